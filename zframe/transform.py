@@ -6,21 +6,48 @@ A :class:`RigidTransform` maps points from a *source* space into a *target* spac
 
     image_to_robot = frame_to_robot @ image_to_frame
 
+The inner names of a product must match (``frame`` above). A transform can carry the
+names itself (``source=``/``target=`` labels); ``@`` then refuses a chain whose inner
+names differ, which catches the classic "inverse forgotten" bug at run time.
+
 Spaces used in zframe:
 
 - ``frame``: the Z-frame model's own coordinates (mm), see :mod:`zframe.geometry`.
 - ``lps``: DICOM patient coordinates (x to patient Left, y to Posterior, z to Superior).
 - ``ras``: the same patient space with x and y negated (3D Slicer, NIfTI world).
+
+Conventions stated once:
+
+- Quaternions are scalar-last ``(x, y, z, w)`` unless ``scalar_first=True``.
+- Rotation vectors are in radians (``from_rotvec``) or degrees (``from_rotvec_deg``):
+  axis times angle, right-handed.
+- Euler angles are in degrees, about the axes named in ``axes`` in that order, either
+  *extrinsic* (about the fixed target axes) or *intrinsic* (about the rotating axes);
+  you must say which (``intrinsic=True/False``), there is no default. These are the
+  conventions of :class:`scipy.spatial.transform.Rotation` (lower-case sequence =
+  extrinsic, upper-case = intrinsic).
+- ITK transform files (``.tfm``/``.txt``) are read and written the way 3D Slicer does for
+  a linear transform node, see :func:`write_itk_tfm`.
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-__all__ = ["RigidTransform", "LPS_TO_RAS"]
+from .errors import InputError
+
+__all__ = [
+    "RigidTransform",
+    "LPS_TO_RAS",
+    "rotation_error_deg",
+    "write_itk_tfm",
+    "read_itk_tfm",
+    "itk_tfm_text",
+]
 
 #: Matrix converting LPS coordinates to RAS coordinates (and back: it is its own inverse).
 LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
@@ -45,6 +72,40 @@ def _validate_rotation(rotation: np.ndarray, tol: float) -> np.ndarray:
     return rotation
 
 
+def _swap_space_suffix(label: str | None, old: str, new: str, which: str) -> str | None:
+    """Relabel ``x_lps`` -> ``x_ras`` (or ``lps`` -> ``ras``) when a side changes convention.
+
+    A label that ends in the *new* convention already means the caller is converting the
+    wrong side: refuse rather than produce a transform whose name lies.
+    """
+    if label is None:
+        return None
+    if label.endswith(new):
+        raise ValueError(
+            f"{which} space is labelled {label!r}, already {new.upper()}: "
+            f"converting it from {old.upper()} would be wrong"
+        )
+    if label.endswith(old):
+        return label[: -len(old)] + new
+    # A label that names no convention ("scanner", "robot") cannot be relabelled safely.
+    return None
+
+
+def _check_euler_axes(axes: str) -> str:
+    if (
+        not isinstance(axes, str)
+        or len(axes) != 3
+        or any(a not in "xyz" for a in axes.lower())
+        or axes.lower()[0] == axes.lower()[1]
+        or axes.lower()[1] == axes.lower()[2]
+    ):
+        raise ValueError(
+            f"axes must be 3 letters from 'xyz' with no axis twice in a row, e.g. 'xyz' or "
+            f"'zyx' or 'zxz'; got {axes!r}"
+        )
+    return axes.lower()
+
+
 @dataclass(frozen=True, eq=False)
 class RigidTransform:
     """A proper rigid transform ``p_target = rotation @ p_source + translation`` (mm).
@@ -55,6 +116,10 @@ class RigidTransform:
         Orthonormal rotation matrix with determinant +1.
     translation : (3,) array_like
         Translation in millimetres, in target-space coordinates.
+    source, target : str, optional
+        Names of the spaces (e.g. ``"frame"``, ``"ras"``). When both operands of ``@``
+        carry names, the inner names must agree or ``ValueError`` is raised; ``None``
+        (the default) means unnamed and is never checked.
 
     Examples
     --------
@@ -65,16 +130,33 @@ class RigidTransform:
     [10.0, 1.0, -5.0]
     >>> (frame_to_lps @ frame_to_lps.inverse()).is_identity()
     True
+
+    Named spaces catch a chain written in the wrong order:
+
+    >>> frame_to_ras = RigidTransform.from_translation([0, 0, 100], source="frame", target="ras")
+    >>> frame_to_robot = RigidTransform.from_translation([5, 0, 0], source="frame", target="robot")
+    >>> robot_to_ras = frame_to_ras @ frame_to_robot.inverse()
+    >>> robot_to_ras.source, robot_to_ras.target
+    ('robot', 'ras')
+    >>> frame_to_ras @ frame_to_robot
+    Traceback (most recent call last):
+    ...
+    ValueError: cannot compose frame_to_ras @ frame_to_robot: inner spaces differ ('frame' != 'robot')
     """
 
     rotation: np.ndarray
     translation: np.ndarray
+    source: str | None = None
+    target: str | None = None
 
     def __post_init__(self) -> None:
         rotation = _validate_rotation(self.rotation, _ORTHO_TOL * 1e3)
         translation = np.asarray(self.translation, dtype=float).reshape(-1)
         if translation.shape != (3,) or not np.all(np.isfinite(translation)):
             raise ValueError(f"translation must be 3 finite numbers, got {self.translation!r}")
+        for label in (self.source, self.target):
+            if label is not None and (not isinstance(label, str) or not label):
+                raise ValueError(f"space names must be non-empty strings or None, got {label!r}")
         # Re-orthonormalize within the accepted tolerance so that long chains do not drift.
         u, _, vt = np.linalg.svd(rotation)
         rotation = u @ vt
@@ -86,17 +168,40 @@ class RigidTransform:
 
     # ----------------------------------------------------------------- constructors
     @classmethod
-    def identity(cls) -> "RigidTransform":
+    def identity(cls, *, source: str | None = None, target: str | None = None) -> "RigidTransform":
         """The identity transform."""
-        return cls(np.eye(3), np.zeros(3))
+        return cls(np.eye(3), np.zeros(3), source, target)
 
     @classmethod
-    def from_matrix(cls, matrix: np.ndarray, tol: float = 1e-4) -> "RigidTransform":
+    def from_translation(
+        cls, translation_mm, *, source: str | None = None, target: str | None = None
+    ) -> "RigidTransform":
+        """A pure translation (mm).
+
+        >>> RigidTransform.from_translation([1, 2, 3]).apply([0, 0, 0]).tolist()
+        [1.0, 2.0, 3.0]
+        """
+        return cls(np.eye(3), translation_mm, source, target)
+
+    @classmethod
+    def from_matrix(
+        cls,
+        matrix: np.ndarray,
+        tol: float = 1e-4,
+        *,
+        source: str | None = None,
+        target: str | None = None,
+    ) -> "RigidTransform":
         """Build from a 4x4 homogeneous matrix.
 
         Raises ``ValueError`` naming the defect when the matrix is not a proper rigid
         transform: wrong shape, bottom row not ``[0 0 0 1]``, non-orthonormal rotation
         (beyond ``tol``), or a reflection (determinant -1).
+
+        >>> RigidTransform.from_matrix(np.diag([1.0, 1.0, -1.0, 1.0]))
+        Traceback (most recent call last):
+        ...
+        ValueError: rotation has determinant -1.000000: it is a reflection, not a rotation
         """
         m = np.asarray(matrix, dtype=float)
         if m.shape != (4, 4):
@@ -106,15 +211,119 @@ class RigidTransform:
         if np.abs(m[3] - [0, 0, 0, 1]).max() > tol:
             raise ValueError(f"bottom row must be [0 0 0 1], got {m[3].tolist()}")
         _validate_rotation(m[:3, :3], tol)
-        return cls(m[:3, :3], m[:3, 3])
+        return cls(m[:3, :3], m[:3, 3], source, target)
 
     @classmethod
-    def from_quaternion(cls, quat_xyzw, translation=(0.0, 0.0, 0.0)) -> "RigidTransform":
-        """Build from a unit quaternion in scalar-last order ``(x, y, z, w)``."""
+    def from_quaternion(
+        cls,
+        quat_xyzw,
+        translation=(0.0, 0.0, 0.0),
+        *,
+        scalar_first: bool = False,
+        source: str | None = None,
+        target: str | None = None,
+    ) -> "RigidTransform":
+        """Build from a quaternion, scalar-last ``(x, y, z, w)`` by default.
+
+        With ``scalar_first=True`` the quaternion is read as ``(w, x, y, z)`` (the order
+        of e.g. ITK's versor print-out and many robot controllers). The quaternion is
+        normalised; ``q`` and ``-q`` give the same rotation.
+
+        >>> half = np.sqrt(0.5)   # 90 degrees about z
+        >>> RigidTransform.from_quaternion([0, 0, half, half]).apply([1, 0, 0]).round(12).tolist()
+        [0.0, 1.0, 0.0]
+        >>> round(RigidTransform.from_quaternion([half, 0, 0, half], scalar_first=True).rotation_angle_deg, 9)
+        90.0
+        """
         q = np.asarray(quat_xyzw, dtype=float)
         if q.shape != (4,) or not np.isfinite(q).all() or np.linalg.norm(q) < 1e-12:
             raise ValueError(f"quaternion must be 4 finite numbers, not all zero: {quat_xyzw!r}")
-        return cls(Rotation.from_quat(q).as_matrix(), translation)
+        if scalar_first:
+            q = np.roll(q, -1)  # (w, x, y, z) -> (x, y, z, w), scipy's order
+        return cls(Rotation.from_quat(q).as_matrix(), translation, source, target)
+
+    @classmethod
+    def from_rotvec(
+        cls,
+        rotvec_rad,
+        translation=(0.0, 0.0, 0.0),
+        *,
+        source: str | None = None,
+        target: str | None = None,
+    ) -> "RigidTransform":
+        """Build from a rotation vector in **radians** (unit axis times angle).
+
+        >>> round(RigidTransform.from_rotvec([0, 0, np.pi / 2]).rotation_angle_deg, 9)
+        90.0
+        """
+        v = np.asarray(rotvec_rad, dtype=float)
+        if v.shape != (3,) or not np.isfinite(v).all():
+            raise ValueError(f"rotation vector must be 3 finite numbers, got {rotvec_rad!r}")
+        return cls(Rotation.from_rotvec(v).as_matrix(), translation, source, target)
+
+    @classmethod
+    def from_rotvec_deg(
+        cls,
+        rotvec_deg,
+        translation=(0.0, 0.0, 0.0),
+        *,
+        source: str | None = None,
+        target: str | None = None,
+    ) -> "RigidTransform":
+        """Build from a rotation vector in **degrees** (unit axis times angle in degrees).
+
+        >>> round(RigidTransform.from_rotvec_deg([0, 30, 0]).rotation_angle_deg, 9)
+        30.0
+        """
+        v = np.asarray(rotvec_deg, dtype=float)
+        if v.shape != (3,) or not np.isfinite(v).all():
+            raise ValueError(f"rotation vector must be 3 finite numbers, got {rotvec_deg!r}")
+        return cls.from_rotvec(np.radians(v), translation, source=source, target=target)
+
+    @classmethod
+    def from_euler_deg(
+        cls,
+        axes: str,
+        angles_deg,
+        translation=(0.0, 0.0, 0.0),
+        *,
+        intrinsic: bool,
+        source: str | None = None,
+        target: str | None = None,
+    ) -> "RigidTransform":
+        """Build from Euler angles in **degrees**.
+
+        Parameters
+        ----------
+        axes : str
+            Three axis letters, e.g. ``"xyz"``, ``"zyx"``, ``"zxz"``; the first angle is
+            about the first axis.
+        angles_deg : (3,) array_like
+            Angles in degrees, right-handed.
+        intrinsic : bool
+            ``False``: extrinsic, rotations about the fixed target axes, applied in the
+            order given, so ``R = R_axes[2] @ R_axes[1] @ R_axes[0]``. ``True``: intrinsic,
+            each rotation about the already-rotated axes, ``R = R_axes[0] @ R_axes[1] @
+            R_axes[2]``. Required: no default, because guessing it is a classic error.
+
+        Examples
+        --------
+        Extrinsic ``xyz`` with angles ``(a, b, c)`` equals intrinsic ``zyx`` with
+        ``(c, b, a)``:
+
+        >>> a = RigidTransform.from_euler_deg("xyz", [10, 20, 30], intrinsic=False)
+        >>> b = RigidTransform.from_euler_deg("zyx", [30, 20, 10], intrinsic=True)
+        >>> a.is_close(b)
+        True
+        """
+        seq = _check_euler_axes(axes)
+        ang = np.asarray(angles_deg, dtype=float)
+        if ang.shape != (3,) or not np.isfinite(ang).all():
+            raise ValueError(f"angles_deg must be 3 finite numbers, got {angles_deg!r}")
+        # scipy: upper-case sequence = intrinsic, lower-case = extrinsic.
+        seq = seq.upper() if intrinsic else seq
+        return cls(Rotation.from_euler(seq, ang, degrees=True).as_matrix(), translation,
+                   source, target)
 
     # ----------------------------------------------------------------- conversions
     @property
@@ -125,30 +334,89 @@ class RigidTransform:
         m[:3, 3] = self.translation
         return m
 
-    def as_quaternion(self) -> np.ndarray:
-        """Rotation as a unit quaternion, scalar-last ``(x, y, z, w)``, with ``w >= 0``."""
+    def as_quaternion(self, *, scalar_first: bool = False) -> np.ndarray:
+        """Rotation as a unit quaternion with non-negative scalar part.
+
+        Scalar-last ``(x, y, z, w)`` by default, ``(w, x, y, z)`` with
+        ``scalar_first=True``.
+
+        >>> RigidTransform.from_rotvec_deg([0, 0, 90]).as_quaternion(scalar_first=True).round(6).tolist()
+        [0.707107, 0.0, 0.0, 0.707107]
+        """
         q = Rotation.from_matrix(self.rotation).as_quat()
-        return q if q[3] >= 0 else -q
+        q = q if q[3] >= 0 else -q
+        return np.roll(q, 1) if scalar_first else q
+
+    def as_rotvec(self) -> np.ndarray:
+        """Rotation vector in **radians** (axis times angle, angle in [0, pi])."""
+        return Rotation.from_matrix(self.rotation).as_rotvec()
+
+    def as_rotvec_deg(self) -> np.ndarray:
+        """Rotation vector in **degrees** (axis times angle, angle in [0, 180]).
+
+        >>> RigidTransform.from_rotvec_deg([0, 0, 45]).as_rotvec_deg().round(9).tolist()
+        [0.0, 0.0, 45.0]
+        """
+        return np.degrees(self.as_rotvec())
+
+    def as_euler_deg(self, axes: str, *, intrinsic: bool) -> np.ndarray:
+        """Euler angles in **degrees**, same convention as :meth:`from_euler_deg`.
+
+        Near gimbal lock the split between the first and third angle is arbitrary (scipy
+        then warns); the rotation itself is still reproduced exactly.
+
+        >>> t = RigidTransform.from_euler_deg("zyx", [30, -20, 10], intrinsic=True)
+        >>> t.as_euler_deg("zyx", intrinsic=True).round(9).tolist()
+        [30.0, -20.0, 10.0]
+        """
+        seq = _check_euler_axes(axes)
+        seq = seq.upper() if intrinsic else seq
+        return Rotation.from_matrix(self.rotation).as_euler(seq, degrees=True)
 
     @property
     def rotation_angle_deg(self) -> float:
         """Angle of the rotation part, degrees, in [0, 180]."""
-        c = (np.trace(self.rotation) - 1.0) / 2.0
-        return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+        # atan2(sin, cos) instead of arccos(cos): arccos loses half the digits near 0
+        # degrees (arccos(1 - 1e-16) is already ~1e-6 deg), which matters for is_identity.
+        r = self.rotation
+        c = (np.trace(r) - 1.0) / 2.0
+        s = 0.5 * np.linalg.norm([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+        return float(np.degrees(np.arctan2(s, c)))
+
+    @property
+    def name(self) -> str:
+        """``"source_to_target"`` from the labels (``"?"`` for an unnamed side)."""
+        return f"{self.source or '?'}_to_{self.target or '?'}"
+
+    def with_names(self, source: str | None, target: str | None) -> "RigidTransform":
+        """The same transform with new space names (``None`` = unnamed)."""
+        return RigidTransform(self.rotation, self.translation, source, target)
 
     # ----------------------------------------------------------------- algebra
     def __matmul__(self, other: "RigidTransform") -> "RigidTransform":
-        """Composition: ``(a @ b).apply(p) == a.apply(b.apply(p))``."""
+        """Composition: ``(a @ b).apply(p) == a.apply(b.apply(p))``.
+
+        Raises ``ValueError`` when both inner names are set and differ
+        (``b.target != a.source``).
+        """
         if not isinstance(other, RigidTransform):
             return NotImplemented
+        if self.source is not None and other.target is not None and self.source != other.target:
+            raise ValueError(
+                f"cannot compose {self.name} @ {other.name}: inner spaces differ "
+                f"({self.source!r} != {other.target!r})"
+            )
         return RigidTransform(
-            self.rotation @ other.rotation, self.rotation @ other.translation + self.translation
+            self.rotation @ other.rotation,
+            self.rotation @ other.translation + self.translation,
+            other.source,
+            self.target,
         )
 
     def inverse(self) -> "RigidTransform":
-        """The inverse transform (target -> source)."""
+        """The inverse transform (target -> source); the names swap."""
         rt = self.rotation.T
-        return RigidTransform(rt, -rt @ self.translation)
+        return RigidTransform(rt, -rt @ self.translation, self.target, self.source)
 
     def apply(self, points) -> np.ndarray:
         """Map points (shape ``(3,)`` or ``(N, 3)``, mm) from source to target space."""
@@ -167,20 +435,198 @@ class RigidTransform:
             np.linalg.norm(self.translation) <= tol_mm and self.rotation_angle_deg <= tol_deg
         )
 
+    def is_close(self, other: "RigidTransform", tol_mm: float = 1e-6,
+                 tol_deg: float = 1e-6) -> bool:
+        """True when ``self`` and ``other`` differ by less than ``tol_mm`` in translation
+        and ``tol_deg`` in rotation (names are ignored)."""
+        d = self.with_names(None, None).inverse() @ other.with_names(None, None)
+        return bool(
+            np.linalg.norm(self.translation - other.translation) <= tol_mm
+            and d.rotation_angle_deg <= tol_deg
+        )
+
     # ----------------------------------------------------------------- LPS / RAS
+    # A transform's *target* side changes convention by left-multiplying with
+    # diag(-1, -1, 1); its *source* side by right-multiplying (the matrix is its own
+    # inverse). Names ending in "lps"/"ras" follow; other names become unknown (None).
     def target_lps_to_ras(self) -> "RigidTransform":
-        """Re-express the *target* space from LPS into RAS (``x_to_lps`` -> ``x_to_ras``)."""
-        return RigidTransform.from_matrix(LPS_TO_RAS @ self.matrix)
+        """Re-express the *target* space from LPS into RAS (``x_to_lps`` -> ``x_to_ras``).
+
+        >>> frame_to_lps = RigidTransform.from_translation([10, 20, 30], source="frame", target="lps")
+        >>> frame_to_ras = frame_to_lps.target_lps_to_ras()
+        >>> frame_to_ras.name, frame_to_ras.translation.tolist()
+        ('frame_to_ras', [-10.0, -20.0, 30.0])
+        """
+        return RigidTransform.from_matrix(
+            LPS_TO_RAS @ self.matrix, source=self.source,
+            target=_swap_space_suffix(self.target, "lps", "ras", "target"))
 
     def target_ras_to_lps(self) -> "RigidTransform":
         """Re-express the *target* space from RAS into LPS (``x_to_ras`` -> ``x_to_lps``)."""
-        return RigidTransform.from_matrix(LPS_TO_RAS @ self.matrix)
+        return RigidTransform.from_matrix(
+            LPS_TO_RAS @ self.matrix, source=self.source,
+            target=_swap_space_suffix(self.target, "ras", "lps", "target"))
+
+    def source_lps_to_ras(self) -> "RigidTransform":
+        """Re-express the *source* space from LPS into RAS (``lps_to_x`` -> ``ras_to_x``).
+
+        The result takes RAS points: ``lps_to_x.apply(p_lps) ==
+        lps_to_x.source_lps_to_ras().apply(p_ras)`` for the same physical point.
+        """
+        return RigidTransform.from_matrix(
+            self.matrix @ LPS_TO_RAS, target=self.target,
+            source=_swap_space_suffix(self.source, "lps", "ras", "source"))
+
+    def source_ras_to_lps(self) -> "RigidTransform":
+        """Re-express the *source* space from RAS into LPS (``ras_to_x`` -> ``lps_to_x``)."""
+        return RigidTransform.from_matrix(
+            self.matrix @ LPS_TO_RAS, target=self.target,
+            source=_swap_space_suffix(self.source, "ras", "lps", "source"))
+
+    def both_lps_to_ras(self) -> "RigidTransform":
+        """Re-express *both* sides from LPS into RAS: ``D @ M @ D``, ``D = diag(-1,-1,1,1)``.
+
+        This is what ITK <-> Slicer conversion does (Slicer treats every space as RAS,
+        ITK every space as LPS), e.g. a motion ``lps_to_lps`` becomes ``ras_to_ras``.
+        """
+        return RigidTransform.from_matrix(
+            LPS_TO_RAS @ self.matrix @ LPS_TO_RAS,
+            source=_swap_space_suffix(self.source, "lps", "ras", "source"),
+            target=_swap_space_suffix(self.target, "lps", "ras", "target"))
+
+    def both_ras_to_lps(self) -> "RigidTransform":
+        """Re-express *both* sides from RAS into LPS (same matrix operation as
+        :meth:`both_lps_to_ras`, named for the direction you mean)."""
+        return RigidTransform.from_matrix(
+            LPS_TO_RAS @ self.matrix @ LPS_TO_RAS,
+            source=_swap_space_suffix(self.source, "ras", "lps", "source"),
+            target=_swap_space_suffix(self.target, "ras", "lps", "target"))
 
     def __repr__(self) -> str:
         rows = np.array2string(self.matrix, precision=5, suppress_small=True, separator=", ")
-        return f"RigidTransform(\n{rows})"
+        if self.source is None and self.target is None:
+            return f"RigidTransform(\n{rows})"
+        return f"RigidTransform({self.name},\n{rows})"
 
 
 def rotation_error_deg(a: RigidTransform, b: RigidTransform) -> float:
     """Angle (deg) of the rotation ``a^-1 b``: how far apart two orientations are."""
-    return (a.inverse() @ b).rotation_angle_deg
+    return (a.with_names(None, None).inverse() @ b.with_names(None, None)).rotation_angle_deg
+
+
+# --------------------------------------------------------------------- ITK files
+_ITK_HEADER = "#Insight Transform File V1.0"
+_ITK_LINEAR_TYPES = (
+    "AffineTransform_double_3_3",
+    "AffineTransform_float_3_3",
+    "MatrixOffsetTransformBase_double_3_3",
+    "MatrixOffsetTransformBase_float_3_3",
+)
+
+
+def itk_tfm_text(to_parent_ras: RigidTransform) -> str:
+    """The text of the ITK transform file 3D Slicer writes for a linear transform node
+    whose matrix (``MatrixTransformToParent``, RAS) is ``to_parent_ras``.
+
+    See :func:`write_itk_tfm` for what the numbers in the file mean.
+    """
+    if not isinstance(to_parent_ras, RigidTransform):
+        raise TypeError(f"expected a RigidTransform, got {type(to_parent_ras).__name__}")
+    # ITK stores the resampling direction ("from parent") and works in LPS; Slicer
+    # converts a RAS matrix to LPS by flipping x and y on both sides (D M D).
+    from_parent_lps = to_parent_ras.inverse().with_names(None, None).both_ras_to_lps()
+    m = from_parent_lps.matrix
+    params = [*m[:3, :3].reshape(-1), *m[:3, 3]]
+    fmt = " ".join(repr(float(v)) for v in params)
+    return (
+        f"{_ITK_HEADER}\n#Transform 0\nTransform: AffineTransform_double_3_3\n"
+        f"Parameters: {fmt}\nFixedParameters: 0 0 0\n"
+    )
+
+
+def write_itk_tfm(path: str | os.PathLike, to_parent_ras: RigidTransform) -> None:
+    """Write an ITK transform file (``.tfm``/``.txt``) exactly as 3D Slicer would save a
+    linear transform node whose to-parent matrix in RAS is ``to_parent_ras`` (for zframe:
+    ``frame_to_ras``; dragging the file into Slicer shows that matrix in the Transforms
+    module).
+
+    What is in the file: an ``AffineTransform_double_3_3`` holding the **inverse**
+    ("from parent", the direction ITK uses for resampling) expressed with **both** sides
+    in LPS, ``D @ inv(to_parent_ras) @ D`` with ``D = diag(-1, -1, 1, 1)``. So for
+    ``frame_to_ras`` the file maps a parent (patient) point in LPS to the frame point with
+    its x and y negated: ``itk.TransformPoint(p_lps) == D3 @ lps_to_frame(p_lps)``. Use
+    :func:`read_itk_tfm` to get ``to_parent_ras`` back.
+
+    Parameters
+    ----------
+    path : str or path-like
+        Output file; the ``.tfm`` or ``.txt`` suffix is conventional (not enforced).
+    to_parent_ras : RigidTransform
+        Child-to-parent transform in RAS, mm (e.g. ``frame_to_ras``).
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> frame_to_ras = RigidTransform.from_rotvec_deg([0, 0, 30], [10, -20, 5])
+    >>> path = pathlib.Path(tempfile.mkdtemp()) / "ZFrameToScanner.tfm"
+    >>> write_itk_tfm(path, frame_to_ras)
+    >>> read_itk_tfm(path).is_close(frame_to_ras)
+    True
+    """
+    text = itk_tfm_text(to_parent_ras)
+    with open(path, "w", encoding="ascii", newline="\n") as fh:
+        fh.write(text)
+
+
+def read_itk_tfm(path: str | os.PathLike, tol: float = 1e-4) -> RigidTransform:
+    """Read an ITK linear transform file the way 3D Slicer does and return the node's
+    to-parent transform in RAS (the inverse of :func:`write_itk_tfm`'s encoding).
+
+    Accepts a single ``AffineTransform_{double,float}_3_3`` or
+    ``MatrixOffsetTransformBase_{double,float}_3_3`` (ITK text format, with the centre of
+    rotation in ``FixedParameters`` honoured). Raises :class:`~zframe.errors.InputError`
+    naming the file for anything else (composite/non-linear transforms, a non-rigid
+    matrix, unreadable numbers).
+    """
+    try:
+        with open(path, encoding="utf-8") as fh:
+            lines = [ln.strip() for ln in fh]
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: cannot read ITK transform file: {exc}") from exc
+    if not lines or not lines[0].startswith("#Insight Transform File"):
+        raise InputError(f"{path}: not an ITK text transform file (missing "
+                         f"'{_ITK_HEADER}' header)")
+    fields: dict[str, list[str]] = {}
+    for ln in lines:
+        if ln.startswith("#") or ":" not in ln:
+            continue
+        key, value = ln.split(":", 1)
+        fields.setdefault(key.strip(), []).append(value.strip())
+    types = fields.get("Transform", [])
+    if len(types) != 1:
+        raise InputError(f"{path}: expected exactly one transform, found {len(types)} "
+                         f"({', '.join(types) or 'none'})")
+    if types[0] not in _ITK_LINEAR_TYPES:
+        raise InputError(f"{path}: transform type {types[0]!r} is not supported; expected "
+                         f"one of {', '.join(_ITK_LINEAR_TYPES)}")
+    try:
+        params = np.array(fields["Parameters"][0].split(), dtype=float)
+        fixed = np.array(fields.get("FixedParameters", ["0 0 0"])[0].split() or [0, 0, 0],
+                         dtype=float)
+    except (KeyError, ValueError) as exc:
+        raise InputError(f"{path}: unreadable Parameters/FixedParameters: {exc}") from exc
+    if params.shape != (12,) or fixed.shape != (3,):
+        raise InputError(f"{path}: expected 12 Parameters and 3 FixedParameters, got "
+                         f"{params.size} and {fixed.size}")
+    lin = params[:9].reshape(3, 3)
+    center = fixed
+    # ITK: T(x) = A (x - c) + c + t, i.e. offset = t + c - A c.
+    offset = params[9:] + center - lin @ center
+    m = np.eye(4)
+    m[:3, :3] = lin
+    m[:3, 3] = offset
+    try:
+        from_parent_lps = RigidTransform.from_matrix(m, tol=tol)
+    except ValueError as exc:
+        raise InputError(f"{path}: the transform is not rigid: {exc}") from exc
+    return from_parent_lps.both_lps_to_ras().inverse()

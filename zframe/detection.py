@@ -1,0 +1,316 @@
+"""Find bright tube cross-sections in one 2D slice and give each a sub-pixel centre.
+
+Stage 2 of the pipeline: images -> :class:`Blob` candidates (pixel coordinates of one
+slice; the caller maps them to LPS with the slice geometry).
+
+Preprocessing is chosen from the data, in millimetres, so it does not depend on pixel
+size: the background level and noise come from robust statistics of the slice, the
+denoising kernel and the size limits are in mm, and the binarization is a hysteresis
+threshold between "clearly above noise" and "a good fraction of the brightest signal".
+
+Two centre methods, selectable so they can be compared:
+
+``"centroid"``
+    Background-subtracted intensity moments inside a dilated blob mask. Unbiased on
+    intact blobs (partial volume and blur are symmetric about the tube axis' crossing
+    of the slice centre plane), and about five times less noisy than a binary centroid.
+``"flip"``
+    The seed paper's flipping method with an ellipse model: when a blob is damaged (a
+    bubble bites into it, or it is cut short), the damaged part is found as the
+    blob's deficit against its convex outline, an ellipse is fitted to the intact
+    boundary, the intact intensities are mirrored through that centre onto the damaged
+    pixels, and the moments of the repaired blob give the centre. Intact blobs are left
+    alone, so on them ``flip`` equals ``centroid``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage as ndi
+
+__all__ = ["Blob", "SliceDetections", "detect_slice", "CENTRE_METHODS"]
+
+CENTRE_METHODS = ("centroid", "flip")
+
+
+@dataclass(frozen=True)
+class Blob:
+    """A bright candidate in one slice. Pixel coordinates ``(row, col)`` of that slice.
+
+    Attributes
+    ----------
+    centre_rc : (2,) ndarray
+        Sub-pixel centre, (row, column), pixels, by the chosen centre method.
+    centroid_rc : (2,) ndarray
+        Plain background-subtracted intensity centroid (always computed, for QA).
+    area_mm2 : float
+        Area of the binarized blob, mm^2.
+    signal : float
+        Integrated background-subtracted intensity, intensity x mm^2.
+    peak : float
+        Peak (denoised) value above the local background.
+    axes_mm : (2,) ndarray
+        Semi-axes (major, minor) of the intensity-moment ellipse, mm.
+    angle_deg : float
+        Orientation of the major axis, degrees from the column axis toward rows.
+    damaged : bool
+        The flip method found and repaired a damaged part (bubble, cut).
+    damage_fraction : float
+        Fraction of the blob's convex outline found missing.
+    bbox : tuple
+        ``(r0, c0, r1, c1)`` pixel bounding box of the blob mask (end exclusive).
+    """
+
+    centre_rc: np.ndarray
+    centroid_rc: np.ndarray
+    area_mm2: float
+    signal: float
+    peak: float
+    axes_mm: np.ndarray
+    angle_deg: float
+    damaged: bool = False
+    damage_fraction: float = 0.0
+    bbox: tuple = ()
+
+
+@dataclass(frozen=True)
+class SliceDetections:
+    """All candidates of one slice and the statistics that chose them."""
+
+    blobs: list[Blob]
+    background: float
+    noise_sigma: float
+    threshold_low: float
+    threshold_high: float
+    rejected: list[tuple[np.ndarray, str]] = field(default_factory=list)  # (centre_rc, reason)
+
+
+def _robust_background(image: np.ndarray) -> tuple[float, float]:
+    """Background level and noise sigma from robust statistics of the slice.
+
+    Masked images (many exact zeros outside a region) would give a zero MAD; the
+    noise is then measured on the non-zero pixels, and failing that on the
+    pixel-to-pixel differences.
+    """
+    flat = image.ravel()
+    bg = float(np.median(flat))
+    sigma = 1.4826 * float(np.median(np.abs(flat - bg)))
+    if sigma <= 0:
+        nz = flat[flat != bg]
+        if nz.size > 16:
+            med = float(np.median(nz))
+            sigma = 1.4826 * float(np.median(np.abs(nz - med)))
+    if sigma <= 0:
+        d = np.diff(image, axis=1).ravel()
+        sigma = 1.4826 * float(np.median(np.abs(d))) / np.sqrt(2)
+    return bg, sigma
+
+
+def detect_slice(
+    image: np.ndarray,
+    pixel_spacing_mm: tuple[float, float],
+    tube_radius_mm: float = 3.0,
+    centre_method: str = "centroid",
+) -> SliceDetections:
+    """Detect tube cross-sections in one slice.
+
+    Parameters
+    ----------
+    image : (rows, cols) ndarray
+        One slice, real-world intensities.
+    pixel_spacing_mm : (row_spacing, col_spacing)
+        DICOM PixelSpacing order, mm.
+    tube_radius_mm : float
+        Nominal fluid radius of the frame's tubes (size prior for the candidates).
+    centre_method : {"centroid", "flip"}
+        How each blob's centre is measured (see module docstring).
+
+    Returns
+    -------
+    SliceDetections
+        Candidates sorted by decreasing integrated signal.
+    """
+    if centre_method not in CENTRE_METHODS:
+        raise ValueError(f"centre_method must be one of {CENTRE_METHODS}, got {centre_method!r}")
+    img = np.asarray(image, np.float64)
+    sr, sc = (float(s) for s in pixel_spacing_mm)
+    pix_area = sr * sc
+    bg, sigma = _robust_background(img)
+    # Denoise for binarization only (centres use the raw data): 0.4 mm Gaussian.
+    smooth = ndi.gaussian_filter(img, sigma=(0.4 / sr, 0.4 / sc), mode="nearest")
+    sigma_s = sigma * 0.5 if sigma > 0 else 0.0  # the kernel roughly halves white noise
+    peak = float(smooth.max())
+    span = peak - bg
+    if span <= 0:
+        return SliceDetections([], bg, sigma, np.inf, np.inf)
+    high = bg + max(8.0 * sigma_s, 0.35 * span)
+    low = bg + max(4.0 * sigma_s, 0.15 * span)
+    strong = smooth > high
+    weak = smooth > low
+    lab_weak, n_weak = ndi.label(weak, structure=np.ones((3, 3)))
+    if n_weak == 0:
+        return SliceDetections([], bg, sigma, low, high)
+    keep_labels = np.unique(lab_weak[strong])
+    keep_labels = keep_labels[keep_labels > 0]
+    tube_area = np.pi * tube_radius_mm**2
+    min_area, max_area = 0.2 * tube_area, 8.0 * tube_area
+    blobs: list[Blob] = []
+    rejected: list[tuple[np.ndarray, str]] = []
+    objects = ndi.find_objects(lab_weak)
+    ring_px = (max(2, int(np.ceil(2.5 / sr))), max(2, int(np.ceil(2.5 / sc))))
+    for lab in keep_labels:
+        sl = objects[lab - 1]
+        mask_small = lab_weak[sl] == lab
+        area = float(mask_small.sum()) * pix_area
+        centre_guess = np.array(
+            [(sl[0].start + sl[0].stop - 1) / 2.0, (sl[1].start + sl[1].stop - 1) / 2.0]
+        )
+        if area < min_area:
+            rejected.append((centre_guess, f"too small ({area:.1f} mm2)"))
+            continue
+        if area > max_area:
+            rejected.append((centre_guess, f"too large ({area:.1f} mm2)"))
+            continue
+        blob = _measure_blob(img, smooth, lab_weak, lab, sl, ring_px, (sr, sc), bg, sigma, centre_method)
+        if blob is None:
+            rejected.append((centre_guess, "touches the image border"))
+            continue
+        blobs.append(blob)
+    blobs.sort(key=lambda b: -b.signal)
+    return SliceDetections(blobs, bg, sigma, low, high, rejected)
+
+
+def _measure_blob(img, smooth, labels, lab, sl, ring_px, spacing, bg_global, sigma, centre_method):
+    sr, sc = spacing
+    rows, cols = img.shape
+    pr, pc = ring_px
+    r0, r1 = sl[0].start - 2 * pr, sl[0].stop + 2 * pr
+    c0, c1 = sl[1].start - 2 * pc, sl[1].stop + 2 * pc
+    if r0 < 0 or c0 < 0 or r1 > rows or c1 > cols:
+        # Clip, but a blob cut by the field of view is not a whole tube section.
+        if sl[0].start == 0 or sl[1].start == 0 or sl[0].stop == rows or sl[1].stop == cols:
+            return None
+        r0, c0, r1, c1 = max(r0, 0), max(c0, 0), min(r1, rows), min(c1, cols)
+    patch = img[r0:r1, c0:c1]
+    spatch = smooth[r0:r1, c0:c1]
+    lab_patch = labels[r0:r1, c0:c1]
+    mask = lab_patch == lab
+    # Dilated measuring mask: catches the blurred, partial-volume rim of the section.
+    struct = _ellipse_struct(max(1, pr // 2), max(1, pc // 2))
+    inner = ndi.binary_dilation(mask, structure=struct)
+    outer = ndi.binary_dilation(inner, structure=_ellipse_struct(pr, pc))
+    ring = outer & ~inner & (lab_patch == 0)
+    local_bg = float(np.median(patch[ring])) if ring.sum() >= 8 else bg_global
+    w = patch - local_bg
+    rr, cc = np.mgrid[r0:r1, c0:c1]
+    centroid, mass, cov = _moments(w, inner, rr, cc)
+    if centroid is None:
+        return None
+    centre = centroid
+    damaged, damage = False, 0.0
+    if centre_method == "flip":
+        level = local_bg + 0.5 * (float(spatch[mask].max()) - local_bg)
+        flipped = _flip_centre(patch, spatch, level, local_bg, inner, rr, cc, (r0, c0), centroid)
+        if flipped is not None:
+            centre, damage = flipped
+            damaged = True
+    evals, evecs = np.linalg.eigh(cov * np.array([[sr * sr, sr * sc], [sr * sc, sc * sc]]))
+    evals = np.clip(evals, 0, None)
+    # Semi-axes of a uniform ellipse with these second moments: a = 2 sqrt(lambda).
+    axes = 2.0 * np.sqrt(evals[::-1])
+    major = evecs[:, 1]
+    angle = float(np.degrees(np.arctan2(major[0], major[1])))
+    ys, xs = np.nonzero(mask)
+    return Blob(
+        centre_rc=np.asarray(centre, float),
+        centroid_rc=np.asarray(centroid, float),
+        area_mm2=float(mask.sum()) * sr * sc,
+        signal=float(mass) * sr * sc,
+        peak=float(spatch[mask].max()) - local_bg,
+        axes_mm=axes,
+        angle_deg=angle,
+        damaged=damaged,
+        damage_fraction=float(damage),
+        bbox=(r0 + int(ys.min()), c0 + int(xs.min()), r0 + int(ys.max()) + 1, c0 + int(xs.max()) + 1),
+    )
+
+
+def _ellipse_struct(ar: int, ac: int) -> np.ndarray:
+    y, x = np.ogrid[-ar : ar + 1, -ac : ac + 1]
+    return (y / max(ar, 1e-9)) ** 2 + (x / max(ac, 1e-9)) ** 2 <= 1.0 + 1e-9
+
+
+def _moments(w, mask, rr, cc):
+    wm = np.where(mask, w, 0.0)
+    mass = wm.sum()
+    if not np.isfinite(mass) or mass <= 0:
+        return None, 0.0, None
+    cr = (wm * rr).sum() / mass
+    ccn = (wm * cc).sum() / mass
+    pos = np.clip(wm, 0, None)
+    pm = pos.sum()
+    dr, dc = rr - cr, cc - ccn
+    cov = np.array(
+        [[(pos * dr * dr).sum(), (pos * dr * dc).sum()], [(pos * dr * dc).sum(), (pos * dc * dc).sum()]]
+    ) / pm
+    return np.array([cr, ccn]), mass, cov
+
+
+def _flip_centre(patch, spatch, level, local_bg, inner, rr, cc, origin, centroid):
+    """The flipping method. Returns ``(centre_rc, damage_fraction)`` or ``None`` if intact.
+
+    Written here (not a library call) because it is the seed paper's own idea: find the
+    damaged part as the deficit of the binarized blob against its convex hull, fit an
+    ellipse to the intact boundary only, mirror intact intensities through the ellipse
+    centre onto the damaged pixels, and take the moments of the repaired blob.
+    """
+    import cv2
+    from skimage.morphology import convex_hull_image
+
+    binary = ndi.binary_fill_holes(spatch > level)  # a bubble fully inside is a hole
+    lab, n = ndi.label(binary)
+    if n == 0:
+        return None
+    if n > 1:
+        sizes = ndi.sum(binary, lab, range(1, n + 1))
+        binary = lab == (1 + int(np.argmax(sizes)))
+    area = int(binary.sum())
+    if area < 12:
+        return None
+    hull = convex_hull_image(binary)
+    deficit = hull & ~binary
+    # A one-pixel staircase along a straight or convex edge is not damage: open it away.
+    deficit = ndi.binary_opening(deficit, structure=np.ones((2, 2)))
+    frac = float(deficit.sum()) / float(hull.sum())
+    if frac < 0.04:
+        return None
+    # Boundary pixels of the blob that do not touch the deficit are the intact outline.
+    edge = binary & ~ndi.binary_erosion(binary)
+    near_deficit = ndi.binary_dilation(deficit, iterations=2)
+    intact = edge & ~near_deficit
+    ys, xs = np.nonzero(intact)
+    if ys.size < 6:
+        return None
+    pts = np.stack([xs, ys], axis=1).astype(np.float32)
+    (ex, ey), (ax1, ax2), _ = cv2.fitEllipse(pts)  # full axes, (x, y) order
+    if not (np.isfinite(ex) and np.isfinite(ey)) or max(ax1, ax2) > 3 * np.sqrt(hull.sum()):
+        return None
+    c = np.array([ey, ex], float)  # patch (row, col)
+    repaired = patch.astype(np.float64).copy()
+    local_r, local_c = rr - origin[0], cc - origin[1]
+    for _ in range(3):
+        src_r, src_c = 2 * c[0] - local_r, 2 * c[1] - local_c
+        mirrored = ndi.map_coordinates(patch, [src_r, src_c], order=1, mode="nearest")
+        fill = ndi.binary_dilation(deficit, iterations=1) & (mirrored > repaired)
+        repaired = np.where(fill, mirrored, patch)
+        meas = inner | ndi.binary_dilation(hull, iterations=1)
+        cen, _, _ = _moments(repaired - local_bg, meas, local_r, local_c)
+        if cen is None:
+            return None
+        if np.abs(cen - c).max() < 1e-3:
+            c = cen
+            break
+        c = cen
+    return c + np.array(origin, float), frac

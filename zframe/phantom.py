@@ -1,0 +1,1056 @@
+"""Synthetic MR images of a Z-frame with a known pose (the ground truth of every test).
+
+A :class:`Scenario` holds every parameter of a phantom: the frame model and its pose
+(frame -> DICOM patient **LPS**, mm), the slice geometry (orientation, matrix, pixel
+spacing, thickness, gap, slice profile) and the imaging effects (in-plane blur, coil
+shading, Rician noise, tissue background, air bubbles, partial or missing tubes,
+distractor blobs). :func:`render` turns a scenario and a seed into a :class:`Phantom`:
+an image :class:`~zframe.volume.Volume` plus ``truth`` (what goes into ``truth.json``).
+:func:`write_phantom` writes a DICOM series, optionally NIfTI, and ``truth.json``.
+
+Physics
+-------
+Each voxel's fluid value is the **fraction of the voxel's volume** (pixel footprint
+weighted by the slice profile across the slab) that lies inside fluid, integrated,
+never point-sampled at the voxel centre:
+
+- Across the slab (along the slice normal) the profile is integrated with ``subplanes``
+  mid-point sub-planes (``rect`` profile) or a proportionally wider set of weighted
+  sub-planes (``gaussian``-edged profile: a rectangle of the slice thickness convolved
+  with a Gaussian of FWHM ``profile_edge_mm``; the weights are normalised so a voxel
+  fully inside fluid is 1).
+- Along the image rows (the column index ``c``) the integral is **exact**: each sample
+  line (one per sub-plane and sub-row) meets a tube in one interval, computed
+  analytically (cylinder quadratic, clipped by the two end caps; bubbles are sphere
+  intervals subtracted from it), and each pixel receives the length of the overlap of
+  that interval with its own footprint ``[c - 1/2, c + 1/2]``.
+- Down the columns (the row index ``r``) ``subrows`` mid-point sub-rows per pixel.
+
+Because the slab profile, the sub-plane set and the cylinder are all symmetric about
+the centre-plane crossing, the intensity centroid of an unclipped tube is the axis
+crossing of the slice's centre plane, for tilted and diagonal tubes alike; the
+convergence of the integral with ``subrows`` / ``subplanes`` is measured in
+``benchmarks/bench_phantom.py``.
+
+The image is then ``shading * (signal * fluid + distractors + background * rest)``,
+blurred in-plane by a Gaussian PSF (FWHM in mm, per pixel axis), and given Rician
+magnitude noise ``|x + N(0, s) + i N(0, s)|`` with ``s = signal / snr``.
+
+- Fluid fractions of tubes that overlap (shared corners of the frame) are clipped at 1.
+- ``background`` is a uniform tissue level filling every part of a voxel that holds
+  neither fluid nor a distractor (the frame body is not modelled separately; set
+  ``background = 0`` for a frame imaged in air, as in the seed paper).
+- Bubbles are spheres of air inside a tube, touching the wall on the side opposite to
+  gravity: the centre is moved from the axis by ``radius - bubble radius`` along
+  ``-gravity`` projected perpendicular to the tube (on the axis when the tube is
+  vertical).
+- Coil shading is ``1 + a * tanh(d / L)``, with ``d`` the signed distance (mm) of the
+  voxel centre from the field-of-view centre along a random unit direction and ``L``
+  half the in-plane field-of-view diagonal: smooth, within ``[1 - a, 1 + a]``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import math
+import shutil
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.ndimage import gaussian_filter
+from scipy.spatial.transform import Rotation
+
+from .errors import InputError
+from .geometry import FrameModel, Tube, load_frame
+from .transform import RigidTransform
+from .volume import Volume
+
+__all__ = [
+    "Bubble",
+    "Distractor",
+    "Scenario",
+    "Phantom",
+    "available_scenarios",
+    "load_scenario",
+    "scenario_from_dict",
+    "render",
+    "write_phantom",
+]
+
+log = logging.getLogger(__name__)
+
+_FWHM_TO_SIGMA = 1.0 / (2.0 * math.sqrt(2.0 * math.log(2.0)))
+_EPS = 1e-12
+
+# LPS (row_dir, col_dir) of the standard DICOM slice orientations.
+_ORIENTATIONS = {
+    "axial": ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0)),
+    "coronal": ((1.0, 0.0, 0.0), (0.0, 0.0, -1.0)),
+    "sagittal": ((0.0, 1.0, 0.0), (0.0, 0.0, -1.0)),
+}
+_PROFILES = ("rect", "gaussian")
+
+
+# ============================================================================ scenario
+
+
+@dataclass(frozen=True)
+class Bubble:
+    """An air bubble (sphere) inside one tube.
+
+    Attributes
+    ----------
+    tube : str
+        Tube name, e.g. ``"P2"``.
+    radius_mm : float
+        Bubble radius, mm (at most the tube radius).
+    at : float, optional
+        Position of the bubble centre along the tube axis as a fraction of the tube
+        length from its start point (0..1).
+    at_mm : float, optional
+        Same, as a distance from the start point in mm. Give exactly one of the two.
+    """
+
+    tube: str
+    radius_mm: float
+    at: float | None = None
+    at_mm: float | None = None
+
+
+@dataclass(frozen=True)
+class Distractor:
+    """A fluid-filled sphere near the frame (e.g. a skin-marker capsule).
+
+    Attributes
+    ----------
+    centre_mm : (3,) tuple of float
+        Centre, mm, in ``space`` coordinates.
+    radius_mm : float
+        Radius, mm.
+    signal : float
+        Signal relative to the tube fluid (1.0 = as bright as the tubes).
+    space : str
+        ``"frame"`` (moves with the frame) or ``"lps"`` (fixed in the patient).
+    """
+
+    centre_mm: tuple[float, float, float]
+    radius_mm: float
+    signal: float = 1.0
+    space: str = "frame"
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Every parameter of a synthetic phantom (units: mm, degrees; spaces: frame, LPS).
+
+    Pose: ``frame_to_lps`` (4x4, frame -> LPS) when given; otherwise random: the frame
+    +z axis points within ``max_tilt_deg`` of LPS +z (patient superior), uniformly over
+    that cone of directions, after an in-plane rotation about frame z drawn uniformly
+    from ``inplane_rotation_deg``; the frame centre lands at ``frame_centre_lps`` plus an
+    offset drawn uniformly from ``[-offset_mm, +offset_mm]`` per LPS axis.
+
+    Slices: ``orientation`` gives the DICOM row / column directions (or ``row_dir`` and
+    ``col_dir`` explicitly), then rotated by ``oblique_deg`` (extrinsic rotations about
+    LPS x, y, z, degrees). ``n_slices`` planes, ``slice_thickness_mm`` thick, centres
+    ``slice_thickness_mm + slice_gap_mm`` apart along the normal, the middle one through
+    the frame centre (plus ``slab_offset_mm`` along the normal). The in-plane image
+    centre is ``fov_centre_lps`` (default: ``frame_centre_lps``, i.e. the nominal frame
+    centre before the random offset).
+
+    Content: tube radius override, ``missing_tubes``, ``tube_limits_mm`` (name ->
+    ``[from, to]`` mm from the tube's start point: the fluid-filled part of a partial
+    tube), ``bubbles``, ``distractors``, ``gravity_lps`` (default supine: +y =
+    posterior). Imaging: ``signal`` (fluid level), ``background`` (tissue level),
+    ``snr`` (signal / noise sigma; ``None`` = no noise), ``psf_fwhm_mm``,
+    ``coil_shading`` (amplitude, 0..1), ``slice_profile``, ``profile_edge_mm``.
+    Numerical precision: ``subrows`` per pixel and ``subplanes`` per slice thickness.
+    """
+
+    name: str = "custom"
+    description: str = ""
+    frame: str = "z001"
+    tube_radius_mm: float | None = None
+    # pose
+    frame_to_lps: tuple | None = None
+    max_tilt_deg: float = 10.0
+    inplane_rotation_deg: tuple[float, float] = (-15.0, 15.0)
+    offset_mm: tuple[float, float, float] = (5.0, 5.0, 3.0)
+    frame_centre_lps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # slice geometry
+    orientation: str = "axial"
+    row_dir: tuple[float, float, float] | None = None
+    col_dir: tuple[float, float, float] | None = None
+    oblique_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rows: int = 256
+    cols: int = 256
+    pixel_spacing_mm: tuple[float, float] = (0.5, 0.5)
+    slice_thickness_mm: float = 3.0
+    slice_gap_mm: float = 0.0
+    n_slices: int = 7
+    slab_offset_mm: float = 0.0
+    fov_centre_lps: tuple[float, float, float] | None = None
+    slice_profile: str = "rect"
+    profile_edge_mm: float = 0.0
+    # imaging
+    signal: float = 1000.0
+    background: float = 0.0
+    snr: float | None = 20.0
+    psf_fwhm_mm: float = 0.0
+    coil_shading: float = 0.0
+    # content
+    missing_tubes: tuple[str, ...] = ()
+    tube_limits_mm: dict = field(default_factory=dict)
+    bubbles: tuple[Bubble, ...] = ()
+    distractors: tuple[Distractor, ...] = ()
+    gravity_lps: tuple[float, float, float] = (0.0, 1.0, 0.0)
+    # numerical precision
+    subrows: int = 8
+    subplanes: int = 8
+
+    def replace(self, **changes) -> "Scenario":
+        """A copy with some parameters changed (validated like :func:`load_scenario`)."""
+        data = self.to_dict()
+        _check_keys(changes, "override")
+        data.update(changes)
+        return scenario_from_dict(data, source=self.name)
+
+    def to_dict(self) -> dict:
+        """Plain JSON-ready dictionary of every parameter."""
+        d = dataclasses.asdict(self)
+        d["bubbles"] = [dataclasses.asdict(b) for b in self.bubbles]
+        d["distractors"] = [dataclasses.asdict(x) for x in self.distractors]
+        return json.loads(json.dumps(d, default=_json_default))
+
+
+_FIELDS = {f.name for f in dataclasses.fields(Scenario)}
+
+
+def _check_keys(data: dict, what: str) -> None:
+    unknown = sorted(set(data) - _FIELDS)
+    if unknown:
+        raise InputError(
+            f"unknown scenario {what} key {unknown[0]!r}"
+            + (f" (and {', '.join(map(repr, unknown[1:]))})" if len(unknown) > 1 else "")
+            + f"; known keys: {', '.join(sorted(_FIELDS))}"
+        )
+
+
+def _vec(value, n: int, key: str, source: str) -> tuple[float, ...]:
+    try:
+        arr = np.asarray(value, float).reshape(-1)
+    except (TypeError, ValueError):
+        raise InputError(f"scenario {source}: {key} must be {n} numbers, got {value!r}") from None
+    if arr.shape != (n,) or not np.isfinite(arr).all():
+        raise InputError(f"scenario {source}: {key} must be {n} finite numbers, got {value!r}")
+    return tuple(float(v) for v in arr)
+
+
+def _num(value, key: str, source: str, *, lo=None, hi=None, lo_open=False) -> float:
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"scenario {source}: {key} must be a number, got {value!r}") from None
+    if not math.isfinite(x) or (lo is not None and (x <= lo if lo_open else x < lo)) or (
+        hi is not None and x > hi
+    ):
+        rng = f"{'>' if lo_open else '>='} {lo}" if lo is not None else ""
+        if hi is not None:
+            rng += f"{' and ' if rng else ''}<= {hi}"
+        raise InputError(f"scenario {source}: {key} must be a finite number {rng}, got {value!r}")
+    return x
+
+
+def _int(value, key: str, source: str, lo: int = 1) -> int:
+    if isinstance(value, bool) or not float(value) == int(float(value)):
+        raise InputError(f"scenario {source}: {key} must be an integer, got {value!r}")
+    x = int(float(value))
+    if x < lo:
+        raise InputError(f"scenario {source}: {key} must be >= {lo}, got {value!r}")
+    return x
+
+
+def scenario_from_dict(data: dict, source: str = "<dict>") -> Scenario:
+    """Build and validate a :class:`Scenario` from a JSON-style dictionary.
+
+    Raises :class:`~zframe.errors.InputError` naming the key for unknown keys and for
+    values of the wrong type or range.
+    """
+    if not isinstance(data, dict):
+        raise InputError(f"scenario {source}: must be a JSON object, got {type(data).__name__}")
+    _check_keys(data, f"({source})")
+    d = {**dataclasses.asdict(Scenario()), **data}
+    s = source
+    out: dict[str, Any] = {
+        "name": str(d["name"]),
+        "description": str(d["description"]),
+        "frame": str(d["frame"]),
+        "tube_radius_mm": None
+        if d["tube_radius_mm"] is None
+        else _num(d["tube_radius_mm"], "tube_radius_mm", s, lo=0, lo_open=True),
+        "max_tilt_deg": _num(d["max_tilt_deg"], "max_tilt_deg", s, lo=0, hi=90),
+        "inplane_rotation_deg": _vec(d["inplane_rotation_deg"], 2, "inplane_rotation_deg", s),
+        "offset_mm": _vec(d["offset_mm"], 3, "offset_mm", s),
+        "frame_centre_lps": _vec(d["frame_centre_lps"], 3, "frame_centre_lps", s),
+        "oblique_deg": _vec(d["oblique_deg"], 3, "oblique_deg", s),
+        "rows": _int(d["rows"], "rows", s),
+        "cols": _int(d["cols"], "cols", s),
+        "pixel_spacing_mm": _vec(d["pixel_spacing_mm"], 2, "pixel_spacing_mm", s),
+        "slice_thickness_mm": _num(d["slice_thickness_mm"], "slice_thickness_mm", s, lo=0, lo_open=True),
+        "n_slices": _int(d["n_slices"], "n_slices", s),
+        "slab_offset_mm": _num(d["slab_offset_mm"], "slab_offset_mm", s),
+        "profile_edge_mm": _num(d["profile_edge_mm"], "profile_edge_mm", s, lo=0),
+        "signal": _num(d["signal"], "signal", s, lo=0, lo_open=True),
+        "background": _num(d["background"], "background", s, lo=0),
+        "psf_fwhm_mm": _num(d["psf_fwhm_mm"], "psf_fwhm_mm", s, lo=0),
+        "coil_shading": _num(d["coil_shading"], "coil_shading", s, lo=0, hi=0.95),
+        "gravity_lps": _vec(d["gravity_lps"], 3, "gravity_lps", s),
+        "subrows": _int(d["subrows"], "subrows", s),
+        "subplanes": _int(d["subplanes"], "subplanes", s),
+    }
+    if out["inplane_rotation_deg"][0] > out["inplane_rotation_deg"][1]:
+        raise InputError(f"scenario {s}: inplane_rotation_deg must be [low, high] with low <= high")
+    if min(out["offset_mm"]) < 0:
+        raise InputError(f"scenario {s}: offset_mm are half-ranges and must be >= 0")
+    if min(out["pixel_spacing_mm"]) <= 0:
+        raise InputError(f"scenario {s}: pixel_spacing_mm must be positive (row, col) mm")
+    if np.linalg.norm(out["gravity_lps"]) < _EPS:
+        raise InputError(f"scenario {s}: gravity_lps must be a non-zero direction")
+    out["slice_gap_mm"] = _num(d["slice_gap_mm"], "slice_gap_mm", s)
+    if out["slice_gap_mm"] <= -out["slice_thickness_mm"]:
+        raise InputError(f"scenario {s}: slice_gap_mm must be > -slice_thickness_mm")
+    # orientation
+    orient = str(d["orientation"]).lower()
+    if orient not in _ORIENTATIONS:
+        raise InputError(
+            f"scenario {s}: orientation must be one of {', '.join(_ORIENTATIONS)}, got {orient!r}"
+        )
+    out["orientation"] = orient
+    for key in ("row_dir", "col_dir"):
+        out[key] = None if d[key] is None else _vec(d[key], 3, key, s)
+    if (out["row_dir"] is None) != (out["col_dir"] is None):
+        raise InputError(f"scenario {s}: give both row_dir and col_dir, or neither")
+    if out["row_dir"] is not None:
+        r, c = np.array(out["row_dir"]), np.array(out["col_dir"])
+        if min(np.linalg.norm(r), np.linalg.norm(c)) < _EPS or abs(r @ c) > 1e-6 * np.linalg.norm(r) * np.linalg.norm(c):
+            raise InputError(f"scenario {s}: row_dir and col_dir must be non-zero and perpendicular")
+    out["fov_centre_lps"] = (
+        None if d["fov_centre_lps"] is None else _vec(d["fov_centre_lps"], 3, "fov_centre_lps", s)
+    )
+    profile = str(d["slice_profile"]).lower()
+    if profile not in _PROFILES:
+        raise InputError(f"scenario {s}: slice_profile must be 'rect' or 'gaussian', got {profile!r}")
+    out["slice_profile"] = profile
+    snr = d["snr"]
+    if snr is not None and (isinstance(snr, str) and snr.lower() in ("inf", "none", "off")):
+        snr = None
+    if snr is not None:
+        snr = _num(snr, "snr", s, lo=0, lo_open=True) if not (
+            isinstance(snr, (int, float)) and math.isinf(snr) and snr > 0
+        ) else None
+    out["snr"] = snr
+    # pose
+    pose = d["frame_to_lps"]
+    if pose is not None:
+        try:
+            m = np.asarray(pose, float)
+            RigidTransform.from_matrix(m)
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"scenario {s}: frame_to_lps is not a rigid 4x4 matrix ({exc})") from None
+        pose = tuple(tuple(float(v) for v in row) for row in m)
+    out["frame_to_lps"] = pose
+    # content
+    out["missing_tubes"] = tuple(str(t) for t in (d["missing_tubes"] or ()))
+    limits = d["tube_limits_mm"] or {}
+    if not isinstance(limits, dict):
+        raise InputError(f"scenario {s}: tube_limits_mm must map tube names to [from, to] mm")
+    out["tube_limits_mm"] = {
+        str(k): _vec(v, 2, f"tube_limits_mm[{k}]", s) for k, v in limits.items()
+    }
+    for k, (a, b) in out["tube_limits_mm"].items():
+        if not a < b:
+            raise InputError(f"scenario {s}: tube_limits_mm[{k}] must be [from, to] with from < to")
+    out["bubbles"] = tuple(_bubble(b, i, s) for i, b in enumerate(d["bubbles"] or ()))
+    out["distractors"] = tuple(_distractor(x, i, s) for i, x in enumerate(d["distractors"] or ()))
+    return Scenario(**out)
+
+
+def _bubble(b, i: int, source: str) -> Bubble:
+    if isinstance(b, Bubble):
+        b = dataclasses.asdict(b)
+    if not isinstance(b, dict):
+        raise InputError(f"scenario {source}: bubbles[{i}] must be an object")
+    unknown = set(b) - {"tube", "radius_mm", "at", "at_mm"}
+    if unknown:
+        raise InputError(f"scenario {source}: bubbles[{i}] has unknown key {sorted(unknown)[0]!r}")
+    if "tube" not in b or "radius_mm" not in b:
+        raise InputError(f"scenario {source}: bubbles[{i}] needs 'tube' and 'radius_mm'")
+    at, at_mm = b.get("at"), b.get("at_mm")
+    if (at is None) == (at_mm is None):
+        raise InputError(f"scenario {source}: bubbles[{i}] needs exactly one of 'at' (0..1) or 'at_mm'")
+    return Bubble(
+        str(b["tube"]),
+        _num(b["radius_mm"], f"bubbles[{i}].radius_mm", source, lo=0, lo_open=True),
+        None if at is None else _num(at, f"bubbles[{i}].at", source, lo=0, hi=1),
+        None if at_mm is None else _num(at_mm, f"bubbles[{i}].at_mm", source),
+    )
+
+
+def _distractor(x, i: int, source: str) -> Distractor:
+    if isinstance(x, Distractor):
+        x = dataclasses.asdict(x)
+    if not isinstance(x, dict):
+        raise InputError(f"scenario {source}: distractors[{i}] must be an object")
+    unknown = set(x) - {"centre_mm", "radius_mm", "signal", "space"}
+    if unknown:
+        raise InputError(
+            f"scenario {source}: distractors[{i}] has unknown key {sorted(unknown)[0]!r}"
+        )
+    if "centre_mm" not in x or "radius_mm" not in x:
+        raise InputError(f"scenario {source}: distractors[{i}] needs 'centre_mm' and 'radius_mm'")
+    space = str(x.get("space", "frame")).lower()
+    if space not in ("frame", "lps"):
+        raise InputError(f"scenario {source}: distractors[{i}].space must be 'frame' or 'lps'")
+    return Distractor(
+        _vec(x["centre_mm"], 3, f"distractors[{i}].centre_mm", source),
+        _num(x["radius_mm"], f"distractors[{i}].radius_mm", source, lo=0, lo_open=True),
+        _num(x.get("signal", 1.0), f"distractors[{i}].signal", source, lo=0),
+        space,
+    )
+
+
+def _scenarios_package():
+    return resources.files("zframe._phantoms").joinpath("scenarios")
+
+
+def available_scenarios() -> list[str]:
+    """Names of the scenario files shipped with zframe (``phantoms/scenarios``)."""
+    return sorted(p.name[:-5] for p in _scenarios_package().iterdir() if p.name.endswith(".json"))
+
+
+def load_scenario(name_or_path: str | Path | Scenario = "paper", **overrides) -> Scenario:
+    """Load a scenario by shipped name (``"paper"``) or JSON file path, with overrides.
+
+    Parameters
+    ----------
+    name_or_path : str or path-like or Scenario
+        Shipped scenario name, path to a JSON file, or a Scenario to modify.
+    **overrides
+        Scenario fields to replace (same names and units as the JSON keys).
+
+    Raises
+    ------
+    InputError
+        Unknown scenario name (lists the shipped ones), missing or invalid JSON file,
+        unknown keys (named) or invalid values.
+    """
+    if isinstance(name_or_path, Scenario):
+        return name_or_path.replace(**overrides) if overrides else name_or_path
+    text = str(name_or_path)
+    path = Path(text)
+    if path.suffix.lower() == ".json" or path.exists():
+        if not path.is_file():
+            raise InputError(f"scenario file not found: {path}")
+        source, raw = str(path), path.read_text(encoding="utf-8")
+    else:
+        res = _scenarios_package().joinpath(f"{text}.json")
+        if not res.is_file():
+            raise InputError(
+                f"unknown scenario {text!r}; shipped scenarios: {', '.join(available_scenarios())} "
+                "(or give a path to a JSON scenario file)"
+            )
+        source, raw = text, res.read_text(encoding="utf-8")
+    try:
+        data = json.loads(raw)
+    except json.JSONDecodeError as exc:
+        raise InputError(f"scenario {source}: not valid JSON ({exc})") from None
+    if isinstance(data, dict):
+        data.setdefault("name", path.stem if path.suffix else text)
+    _check_keys(overrides, "override")
+    return scenario_from_dict({**data, **overrides} if isinstance(data, dict) else data, source)
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if dataclasses.is_dataclass(o):
+        return dataclasses.asdict(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+# ============================================================================ geometry
+
+
+@dataclass(frozen=True)
+class _SliceGeometry:
+    """In-plane grid and slab positions, LPS mm."""
+
+    row_dir: np.ndarray  # LPS direction of growing column index
+    col_dir: np.ndarray  # LPS direction of growing row index
+    normal: np.ndarray
+    origins: np.ndarray  # (K, 3) centre of pixel (0, 0) of each slice
+    spacing: tuple[float, float]  # (row spacing, col spacing) mm
+    shape: tuple[int, int]  # (rows, cols)
+
+
+def random_pose(scenario: Scenario, frame: FrameModel, rng: np.random.Generator) -> tuple[RigidTransform, dict]:
+    """Draw (or take) the frame -> LPS pose of a scenario.
+
+    Returns the transform and a dict of the realised pose parameters (degrees, mm).
+    Draw order is fixed (tilt cosine, tilt azimuth, in-plane angle, offset) so a seed
+    always gives the same pose.
+    """
+    if scenario.frame_to_lps is not None:
+        return RigidTransform.from_matrix(np.array(scenario.frame_to_lps)), {"explicit": True}
+    # Frame +z uniformly distributed over the cone of half-angle max_tilt around LPS +z.
+    cos_max = math.cos(math.radians(scenario.max_tilt_deg))
+    cos_t = 1.0 - rng.uniform(0.0, 1.0) * (1.0 - cos_max)
+    tilt = math.degrees(math.acos(min(1.0, cos_t)))
+    azimuth = rng.uniform(0.0, 360.0)
+    lo, hi = scenario.inplane_rotation_deg
+    psi = rng.uniform(lo, hi)
+    offset = rng.uniform(-1.0, 1.0, 3) * np.asarray(scenario.offset_mm)
+    # Tilt = rotation about a horizontal axis perpendicular to the azimuth direction.
+    az = math.radians(azimuth)
+    axis = np.array([-math.sin(az), math.cos(az), 0.0])
+    rot = (Rotation.from_rotvec(axis * math.radians(tilt)) * Rotation.from_euler("z", psi, degrees=True)).as_matrix()
+    centre = np.asarray(scenario.frame_centre_lps) + offset
+    pose = RigidTransform(rot, centre - rot @ frame.centre)
+    return pose, {
+        "explicit": False,
+        "tilt_deg": tilt,
+        "tilt_azimuth_deg": azimuth,
+        "inplane_rotation_deg": psi,
+        "offset_lps_mm": offset.tolist(),
+    }
+
+
+def slice_geometry(scenario: Scenario, frame_centre_lps) -> _SliceGeometry:
+    """Slice planes of a scenario; the slab is centred on ``frame_centre_lps`` (LPS mm)."""
+    sc = scenario
+    if sc.row_dir is not None:
+        row = np.asarray(sc.row_dir, float)
+        col = np.asarray(sc.col_dir, float)
+    else:
+        row, col = (np.asarray(v, float) for v in _ORIENTATIONS[sc.orientation])
+    row, col = row / np.linalg.norm(row), col / np.linalg.norm(col)
+    obl = Rotation.from_euler("xyz", sc.oblique_deg, degrees=True).as_matrix()
+    row, col = obl @ row, obl @ col
+    normal = np.cross(row, col)
+    normal /= np.linalg.norm(normal)
+    fov = np.asarray(sc.fov_centre_lps if sc.fov_centre_lps is not None else sc.frame_centre_lps, float)
+    s_mid = float(np.asarray(frame_centre_lps, float) @ normal) + sc.slab_offset_mm
+    mid = fov + (s_mid - fov @ normal) * normal
+    step = sc.slice_thickness_mm + sc.slice_gap_mm
+    ks = np.arange(sc.n_slices) - (sc.n_slices - 1) / 2.0
+    sr, sc_ = sc.pixel_spacing_mm
+    corner = -(sc.cols - 1) / 2.0 * sc_ * row - (sc.rows - 1) / 2.0 * sr * col
+    origins = mid + ks[:, None] * step * normal + corner
+    return _SliceGeometry(row, col, normal, origins, (sr, sc_), (sc.rows, sc.cols))
+
+
+def profile_samples(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-plane offsets (mm along the normal) and weights (sum 1) of the slice profile.
+
+    ``rect``: ``subplanes`` mid-points across the thickness, equal weights.
+    ``gaussian``: rectangle (thickness) convolved with a Gaussian of FWHM
+    ``profile_edge_mm``, sampled at the same spacing over +-(thickness/2 + 3 sigma).
+    """
+    t = scenario.slice_thickness_mm
+    n = scenario.subplanes
+    sigma = scenario.profile_edge_mm * _FWHM_TO_SIGMA
+    if scenario.slice_profile == "rect" or sigma == 0.0:
+        s = -t / 2 + (np.arange(n) + 0.5) * t / n
+        return s, np.full(n, 1.0 / n)
+    from scipy.special import erf
+
+    half = t / 2 + 3 * sigma
+    m = int(math.ceil(n * 2 * half / t))
+    s = -half + (np.arange(m) + 0.5) * 2 * half / m
+    w = 0.5 * (erf((s + t / 2) / (sigma * math.sqrt(2))) - erf((s - t / 2) / (sigma * math.sqrt(2))))
+    return s, w / w.sum()
+
+
+# ============================================================================ rendering kernel
+
+
+def _cylinder_intervals(p, u, a, d, radius, t0, t1):
+    """Column-index interval of each sample line inside a capped cylinder.
+
+    Lines are ``p + c * u`` (``p``: (..., 3) LPS mm at column index 0; ``u``: LPS mm per
+    column). The cylinder has axis point ``a``, unit direction ``d``, ``radius`` (mm)
+    and is filled between axial positions ``t0 < t1`` (mm from ``a``). Returns
+    ``(lo, hi)`` with ``hi <= lo`` for lines that miss.
+    """
+    w = p - a
+    wd = w @ d
+    ud = float(u @ d)
+    w_perp = w - wd[..., None] * d
+    u_perp = u - ud * d
+    qa = float(u_perp @ u_perp)
+    qb = w_perp @ u_perp
+    qc = np.einsum("...i,...i->...", w_perp, w_perp) - radius * radius
+    if qa > _EPS:
+        disc = qb * qb - qa * qc
+        root = np.sqrt(np.maximum(disc, 0.0))
+        lo = np.where(disc > 0, (-qb - root) / qa, 0.0)
+        hi = np.where(disc > 0, (-qb + root) / qa, 0.0)
+    else:  # tube axis along the image rows: each line is inside everywhere or nowhere
+        inside = qc < 0
+        lo = np.where(inside, -np.inf, 0.0)
+        hi = np.where(inside, np.inf, 0.0)
+    if abs(ud) > _EPS:
+        c0, c1 = (t0 - wd) / ud, (t1 - wd) / ud
+        lo = np.maximum(lo, np.minimum(c0, c1))
+        hi = np.minimum(hi, np.maximum(c0, c1))
+    else:  # lines perpendicular to the axis: inside the caps or not at all
+        outside = (wd < t0) | (wd > t1)
+        hi = np.where(outside, lo, hi)
+    return lo, hi
+
+
+def _sphere_intervals(p, u, centre, radius):
+    """Column-index interval of each line ``p + c * u`` inside a sphere (LPS mm)."""
+    w = p - centre
+    qa = float(u @ u)
+    qb = w @ u
+    qc = np.einsum("...i,...i->...", w, w) - radius * radius
+    disc = qb * qb - qa * qc
+    root = np.sqrt(np.maximum(disc, 0.0))
+    lo = np.where(disc > 0, (-qb - root) / qa, 0.0)
+    hi = np.where(disc > 0, (-qb + root) / qa, 0.0)
+    return lo, hi
+
+
+def _overlap(lo, hi, c0: int, c1: int) -> np.ndarray:
+    """Length (in columns) of ``[lo, hi]`` inside each pixel footprint ``[c-1/2, c+1/2]``."""
+    edges = np.arange(c0, c1, dtype=float)
+    left = np.maximum(lo[..., None], edges - 0.5)
+    right = np.minimum(hi[..., None], edges + 0.5)
+    return np.maximum(right - left, 0.0)
+
+
+@dataclass(frozen=True)
+class _Solid:
+    """One rendered object: a capped cylinder (with bubbles) or a sphere, LPS mm."""
+
+    kind: str  # "tube" | "sphere"
+    a: np.ndarray  # axis start (tube) or centre (sphere)
+    d: np.ndarray  # unit axis direction (tube)
+    radius: float
+    t0: float = 0.0
+    t1: float = 0.0
+    voids: tuple[tuple[np.ndarray, float], ...] = ()  # (centre, radius) air spheres
+
+    def s_extent(self, normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """End points of the axis (tube) or the centre twice (sphere)."""
+        if self.kind == "sphere":
+            return self.a, self.a
+        return self.a + self.t0 * self.d, self.a + self.t1 * self.d
+
+
+def _bbox(solid: _Solid, geo: _SliceGeometry, k: int, s_half: float):
+    """Pixel box (r0, r1, c0, c1), half-open, holding the solid's footprint in slab k."""
+    n = geo.normal
+    centre_s = float(geo.origins[k] @ n)
+    reach = s_half + solid.radius
+    if solid.kind == "sphere":
+        if abs(float(solid.a @ n) - centre_s) > reach:
+            return None
+        pts = solid.a[None, :]
+    else:
+        # Part of the axis within `reach` of the centre plane holds every point of the
+        # cylinder that lies within the slab.
+        sa = float(solid.a @ n) - centre_s
+        dn = float(solid.d @ n)
+        t_lo, t_hi = solid.t0 - solid.radius, solid.t1 + solid.radius
+        if abs(dn) > _EPS:
+            ta, tb = sorted(((-reach - sa) / dn, (reach - sa) / dn))
+            t_lo, t_hi = max(t_lo, ta), min(t_hi, tb)
+            if t_hi < t_lo:
+                return None
+        elif abs(sa) > reach:
+            return None
+        pts = solid.a + np.array([t_lo, t_hi])[:, None] * solid.d
+    rel = pts - geo.origins[k]
+    sr, sc = geo.spacing
+    r = rel @ geo.col_dir / sr
+    c = rel @ geo.row_dir / sc
+    mr, mc = solid.radius / sr + 2, solid.radius / sc + 2
+    r0 = max(0, int(math.floor(r.min() - mr)))
+    r1 = min(geo.shape[0], int(math.ceil(r.max() + mr)) + 1)
+    c0 = max(0, int(math.floor(c.min() - mc)))
+    c1 = min(geo.shape[1], int(math.ceil(c.max() + mc)) + 1)
+    if r1 <= r0 or c1 <= c0:
+        return None
+    return r0, r1, c0, c1
+
+
+def _render_solid(solid: _Solid, geo: _SliceGeometry, k: int, s_off, s_w, subrows: int, box):
+    """Volume fraction of the solid in each pixel of ``box`` (rows x cols) of slice k."""
+    r0, r1, c0, c1 = box
+    sr, sc = geo.spacing
+    y = r0 - 0.5 + (np.arange((r1 - r0) * subrows) + 0.5) / subrows  # sub-row centres
+    p = (
+        geo.origins[k]
+        + s_off[:, None, None] * geo.normal
+        + (y * sr)[None, :, None] * geo.col_dir
+    )  # (J, M, 3) LPS at column index 0
+    u = geo.row_dir * sc
+    if solid.kind == "sphere":
+        lo, hi = _sphere_intervals(p, u, solid.a, solid.radius)
+        ov = _overlap(lo, hi, c0, c1)
+    else:
+        lo, hi = _cylinder_intervals(p, u, solid.a, solid.d, solid.radius, solid.t0, solid.t1)
+        ov = _overlap(lo, hi, c0, c1)
+        for centre, rb in solid.voids:
+            blo, bhi = _sphere_intervals(p, u, centre, rb)
+            # Only the part of the bubble that is inside the fluid is subtracted.
+            ov -= _overlap(np.maximum(lo, blo), np.minimum(hi, bhi), c0, c1)
+    j, m, nc = ov.shape
+    frac = (s_w @ ov.reshape(j, -1)).reshape(r1 - r0, subrows, nc).sum(axis=1) / subrows
+    return np.clip(frac, 0.0, 1.0)
+
+
+# ============================================================================ phantom
+
+
+@dataclass(frozen=True, eq=False)
+class Phantom:
+    """A rendered phantom.
+
+    Attributes
+    ----------
+    volume : Volume
+        The image (float32, arbitrary signal units), with exact LPS geometry.
+    frame_to_lps : RigidTransform
+        True pose, frame -> LPS (mm).
+    frame : FrameModel
+        The frame model used (with the scenario's radius override, if any).
+    scenario : Scenario
+        Every parameter used.
+    seed : int
+        Random seed.
+    truth : dict
+        JSON-ready ground truth (exactly what :func:`write_phantom` puts in truth.json).
+    """
+
+    volume: Volume
+    frame_to_lps: RigidTransform
+    frame: FrameModel
+    scenario: Scenario
+    seed: int
+    truth: dict
+
+    def crossings(self) -> tuple[np.ndarray, np.ndarray]:
+        """Truth crossings as arrays: LPS ``(K, n_tubes, 3)`` mm and pixel ``(K, n_tubes, 2)``
+        ``(r, c)``; NaN where the truth is null (tube absent, beyond its ends, outside the
+        image)."""
+        rows = self.truth["crossings"]
+        lps = np.full((len(rows), len(self.frame.tubes), 3), np.nan)
+        rc = np.full((len(rows), len(self.frame.tubes), 2), np.nan)
+        for k, row in enumerate(rows):
+            for i, t in enumerate(row["tubes"]):
+                if t["lps"] is not None:
+                    lps[k, i] = t["lps"]
+                    rc[k, i] = t["pixel_rc"]
+        return lps, rc
+
+
+def _frame_with_radius(frame: FrameModel, radius: float | None) -> FrameModel:
+    if radius is None:
+        return frame
+    tubes = tuple(Tube(t.name, t.start, t.end, float(radius)) for t in frame.tubes)
+    return FrameModel(frame.name, tubes, frame.description)
+
+
+def _check_content(sc: Scenario, frame: FrameModel) -> None:
+    names = set(frame.tube_names)
+    where = f"scenario {sc.name}"
+    for t in sc.missing_tubes:
+        if t not in names:
+            raise InputError(f"{where}: missing_tubes names unknown tube {t!r} (frame {frame.name}: {', '.join(frame.tube_names)})")
+    for t in sc.tube_limits_mm:
+        if t not in names:
+            raise InputError(f"{where}: tube_limits_mm names unknown tube {t!r}")
+    by_name = {t.name: t for t in frame.tubes}
+    placed: dict[str, list[tuple[float, float]]] = {}
+    for i, b in enumerate(sc.bubbles):
+        if b.tube not in names:
+            raise InputError(f"{where}: bubbles[{i}] names unknown tube {b.tube!r}")
+        tube = by_name[b.tube]
+        if b.radius_mm > tube.radius_mm:
+            raise InputError(
+                f"{where}: bubbles[{i}] radius {b.radius_mm} mm exceeds the tube radius {tube.radius_mm} mm"
+            )
+        at = _bubble_at_mm(b, tube)
+        for other_at, other_r in placed.get(b.tube, []):
+            if abs(at - other_at) < b.radius_mm + other_r:
+                raise InputError(f"{where}: bubbles[{i}] overlaps another bubble in {b.tube}")
+        placed.setdefault(b.tube, []).append((at, b.radius_mm))
+
+
+def _bubble_at_mm(b: Bubble, tube: Tube) -> float:
+    return b.at_mm if b.at_mm is not None else b.at * tube.length_mm
+
+
+def _solids(sc: Scenario, frame: FrameModel, pose: RigidTransform, gravity: np.ndarray):
+    """LPS solids of the frame's present tubes, and the distractors; plus truth records."""
+    tubes: list[_Solid | None] = []
+    bubbles_truth = []
+    for tube in frame.tubes:
+        if tube.name in sc.missing_tubes:
+            tubes.append(None)
+            continue
+        a = pose.apply(tube.start)
+        d = pose.apply_vector(tube.direction)
+        t0, t1 = sc.tube_limits_mm.get(tube.name, (0.0, tube.length_mm))
+        voids = []
+        for b in sc.bubbles:
+            if b.tube != tube.name:
+                continue
+            at = _bubble_at_mm(b, tube)
+            up = -gravity - (-gravity @ d) * d  # "up" perpendicular to the tube
+            norm = np.linalg.norm(up)
+            up = up / norm if norm > 1e-6 else np.zeros(3)
+            centre = a + at * d + (tube.radius_mm - b.radius_mm) * up
+            voids.append((centre, b.radius_mm))
+            bubbles_truth.append(
+                {"tube": tube.name, "at_mm": at, "radius_mm": b.radius_mm, "centre_lps": centre.tolist()}
+            )
+        tubes.append(_Solid("tube", a, d, tube.radius_mm, float(t0), float(t1), tuple(voids)))
+    spheres = []
+    for x in sc.distractors:
+        c = np.asarray(x.centre_mm, float)
+        c = pose.apply(c) if x.space == "frame" else c
+        spheres.append((_Solid("sphere", c, np.zeros(3), x.radius_mm), x.signal))
+    return tubes, spheres, bubbles_truth
+
+
+def _crossing_truth(frame: FrameModel, tubes, sc: Scenario, pose: RigidTransform, geo: _SliceGeometry, vol: Volume):
+    out = []
+    for k in range(len(geo.origins)):
+        rows = []
+        for i, tube in enumerate(frame.tubes):
+            rec = {"tube": tube.name, "lps": None, "pixel_rc": None, "axial_mm": None}
+            solid = tubes[i]
+            a = pose.apply(tube.start)
+            d = pose.apply_vector(tube.direction)
+            dn = float(d @ geo.normal)
+            if solid is None:
+                rec["status"] = "missing"
+            elif abs(dn) < _EPS:
+                rec["status"] = "parallel_to_plane"
+            else:
+                t = float((geo.origins[k] - a) @ geo.normal) / dn
+                p = a + t * d
+                rc = vol.lps_to_pixel(k, p)
+                rec["axial_mm"] = t
+                if not (solid.t0 <= t <= solid.t1):
+                    rec["status"] = "beyond_tube_end"
+                elif not (-0.5 <= rc[0] <= sc.rows - 0.5 and -0.5 <= rc[1] <= sc.cols - 0.5):
+                    rec["status"] = "outside_image"
+                else:
+                    rec.update(status="ok", lps=p.tolist(), pixel_rc=rc.tolist())
+            rows.append(rec)
+        out.append({"slice": k, "centre_lps": (geo.origins[k] + 0).tolist(), "tubes": rows})
+    return out
+
+
+def _shading(sc: Scenario, geo: _SliceGeometry, fov_centre: np.ndarray, rng) -> np.ndarray:
+    """Smooth multiplicative coil sensitivity at every voxel centre, (K, rows, cols)."""
+    g = rng.standard_normal(3)
+    g /= np.linalg.norm(g)
+    sr, sc_ = geo.spacing
+    half_diag = 0.5 * math.hypot(sc.rows * sr, sc.cols * sc_)
+    base = (geo.origins - fov_centre) @ g  # (K,)
+    dr = sr * float(geo.col_dir @ g)
+    dc = sc_ * float(geo.row_dir @ g)
+    dist = (
+        base[:, None, None]
+        + dr * np.arange(sc.rows)[None, :, None]
+        + dc * np.arange(sc.cols)[None, None, :]
+    )
+    return (1.0 + sc.coil_shading * np.tanh(dist / half_diag)).astype(np.float32), g
+
+
+def render(scenario: Scenario | str = "paper", seed: int = 0) -> Phantom:
+    """Render a phantom; deterministic given the scenario and the seed.
+
+    Parameters
+    ----------
+    scenario : Scenario or str
+        The scenario (or a shipped scenario name / JSON path).
+    seed : int
+        Seed of ``numpy.random.default_rng``: pose (when random), shading direction,
+        noise, drawn in that order.
+
+    Returns
+    -------
+    Phantom
+        Image volume (LPS geometry), true pose and the ground-truth dictionary.
+    """
+    sc = load_scenario(scenario) if not isinstance(scenario, Scenario) else scenario
+    try:
+        frame = load_frame(sc.frame)
+    except ValueError as exc:
+        raise InputError(f"scenario {sc.name}: {exc}") from None
+    frame = _frame_with_radius(frame, sc.tube_radius_mm)
+    _check_content(sc, frame)
+    seed = int(seed)
+    rng = np.random.default_rng(seed)
+    pose, pose_info = random_pose(sc, frame, rng)
+    frame_centre = pose.apply(frame.centre)
+    geo = slice_geometry(sc, frame_centre)
+    gravity = np.asarray(sc.gravity_lps, float)
+    gravity = gravity / np.linalg.norm(gravity)
+    tubes, spheres, bubbles_truth = _solids(sc, frame, pose, gravity)
+
+    s_off, s_w = profile_samples(sc)
+    s_half = float(np.abs(s_off).max()) + 0.5 * (s_off[1] - s_off[0] if len(s_off) > 1 else sc.slice_thickness_mm)
+    shape = (sc.n_slices, sc.rows, sc.cols)
+    fluid = np.zeros(shape, np.float64)
+    other = np.zeros(shape, np.float64)  # distractors, already weighted by their signal
+    other_frac = np.zeros(shape, np.float64)
+    for k in range(sc.n_slices):
+        for solid in tubes:
+            if solid is None:
+                continue
+            box = _bbox(solid, geo, k, s_half)
+            if box is not None:
+                r0, r1, c0, c1 = box
+                fluid[k, r0:r1, c0:c1] += _render_solid(solid, geo, k, s_off, s_w, sc.subrows, box)
+        for solid, rel in spheres:
+            box = _bbox(solid, geo, k, s_half)
+            if box is not None:
+                r0, r1, c0, c1 = box
+                f = _render_solid(solid, geo, k, s_off, s_w, sc.subrows, box)
+                other[k, r0:r1, c0:c1] += rel * f
+                other_frac[k, r0:r1, c0:c1] += f
+    np.minimum(fluid, 1.0, out=fluid)  # overlapping tubes at shared frame corners
+    img = sc.signal * (fluid + other)
+    if sc.background > 0:
+        img += sc.background * np.clip(1.0 - fluid - other_frac, 0.0, 1.0)
+    img = img.astype(np.float32)
+
+    fov_centre = np.asarray(sc.fov_centre_lps if sc.fov_centre_lps is not None else sc.frame_centre_lps, float)
+    shading, g = _shading(sc, geo, fov_centre, rng)
+    if sc.coil_shading > 0:
+        img *= shading
+    if sc.psf_fwhm_mm > 0:
+        sigma = (sc.psf_fwhm_mm * _FWHM_TO_SIGMA / geo.spacing[0], sc.psf_fwhm_mm * _FWHM_TO_SIGMA / geo.spacing[1])
+        for k in range(sc.n_slices):
+            img[k] = gaussian_filter(img[k], sigma, mode="nearest", truncate=4.0)
+    noise_sigma = None
+    if sc.snr is not None:
+        noise_sigma = sc.signal / sc.snr
+        noise = rng.standard_normal((2,) + shape, dtype=np.float32)
+        noise *= np.float32(noise_sigma)
+        img = np.hypot(img + noise[0], noise[1])
+
+    vol = Volume(
+        img.astype(np.float32),
+        geo.origins,
+        geo.row_dir,
+        geo.col_dir,
+        geo.spacing,
+        sc.slice_thickness_mm,
+        source=f"phantom:{sc.name}:seed={seed}",
+        meta={"phantom": sc.name, "seed": seed},
+    )
+    truth = {
+        "generator": "zframe.phantom",
+        "frame": frame.name,
+        "frame_to_lps": pose.matrix.tolist(),
+        "seed": seed,
+        "scenario": sc.to_dict(),
+        "pose": pose_info,
+        "geometry": {
+            "rows": sc.rows,
+            "cols": sc.cols,
+            "n_slices": sc.n_slices,
+            "row_dir": geo.row_dir.tolist(),
+            "col_dir": geo.col_dir.tolist(),
+            "normal": geo.normal.tolist(),
+            "pixel_spacing_mm": list(geo.spacing),
+            "slice_thickness_mm": sc.slice_thickness_mm,
+            "slice_step_mm": sc.slice_thickness_mm + sc.slice_gap_mm,
+            "origins_lps": geo.origins.tolist(),
+        },
+        "noise_sigma": noise_sigma,
+        "coil_shading_direction_lps": g.tolist() if sc.coil_shading > 0 else None,
+        "tubes": [
+            {
+                "name": t.name,
+                "kind": "parallel" if t.is_parallel else "diagonal",
+                "present": tubes[i] is not None,
+                "radius_mm": t.radius_mm,
+                "start_lps": pose.apply(t.start).tolist(),
+                "end_lps": pose.apply(t.end).tolist(),
+                "fluid_range_mm": None if tubes[i] is None else [tubes[i].t0, tubes[i].t1],
+            }
+            for i, t in enumerate(frame.tubes)
+        ],
+        "bubbles": bubbles_truth,
+        "distractors": [
+            {"centre_lps": s.a.tolist(), "radius_mm": s.radius, "signal": rel} for s, rel in spheres
+        ],
+    }
+    truth["crossings"] = _crossing_truth(frame, tubes, sc, pose, geo, vol)
+    return Phantom(vol, pose, frame, sc, seed, truth)
+
+
+# ============================================================================ output
+
+
+def write_phantom(phantom: Phantom, out_dir: str | Path, *, nifti: bool = False, force: bool = False) -> dict[str, Path | list[Path]]:
+    """Write ``OUT_DIR/dicom/IM*.dcm``, ``OUT_DIR/truth.json`` and optionally
+    ``OUT_DIR/volume.nii.gz``.
+
+    Refuses (:class:`~zframe.errors.InputError`, nothing written) when ``out_dir``
+    exists and is not empty, unless ``force``; then only the files this function writes
+    (the ``dicom`` folder, ``truth.json``, ``volume.nii.gz``) are replaced. UIDs derive
+    from the scenario name and seed, so the same phantom gives the same files.
+
+    Returns
+    -------
+    dict
+        ``{"dicom": [paths], "truth": path, "nifti": path}`` (``nifti`` only if written).
+    """
+    from . import io
+
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()):
+        if not force:
+            raise InputError(f"{out}: folder is not empty; use --force to replace its phantom files")
+        if (out / "dicom").is_dir():
+            shutil.rmtree(out / "dicom")
+        for name in ("truth.json", "volume.nii.gz"):
+            if (out / name).is_file():
+                (out / name).unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    # A stable integer from name and seed: same phantom, same UIDs, same bytes.
+    digest = hashlib.sha256(f"{phantom.scenario.name}:{phantom.seed}".encode()).digest()
+    uid_seed = int.from_bytes(digest[:8], "big") >> 1
+    dicom = io.write_dicom_series(
+        phantom.volume,
+        out / "dicom",
+        series_description=f"zframe phantom {phantom.scenario.name} seed {phantom.seed}"[:64],
+        uid_seed=uid_seed,
+    )
+    paths: dict[str, Path | list[Path]] = {"dicom": dicom}
+    if nifti:
+        paths["nifti"] = io.write_nifti(phantom.volume, out / "volume.nii.gz")
+    text = json.dumps(phantom.truth, indent=1, allow_nan=False, default=_json_default)
+    paths["truth"] = io.write_output(out / "truth.json", text + "\n", force=True)
+    log.info("wrote phantom %s (seed %d) to %s", phantom.scenario.name, phantom.seed, out)
+    return paths

@@ -1,0 +1,84 @@
+"""Make docs/phantom_slices.png: the 7 slices of the default ``paper`` phantom.
+
+Run from the repository root: ``python docs/make_phantom_figure.py [--seed N] [--out PATH]``.
+Crosses mark the truth crossings (tube axis through each slice's centre plane).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # headless
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from zframe.phantom import load_scenario, render  # noqa: E402
+
+
+def make_figure(seed: int, out: Path, scenario: str = "paper") -> Path:
+    ph = render(load_scenario(scenario), seed)
+    vox = ph.volume.voxels
+    _, rc = ph.crossings()
+    n = vox.shape[0]
+    sr, sc = ph.volume.pixel_spacing_mm
+    vmax = float(np.percentile(vox, 99.9))
+    ncol = 4
+    nrow = -(-(n + 1) // ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(3.0 * ncol, 3.15 * nrow), constrained_layout=True)
+    axes = axes.ravel()
+    pos = ph.volume.slice_positions_mm
+    for k in range(n):
+        ax = axes[k]
+        ax.imshow(vox[k], cmap="gray", vmin=0, vmax=vmax, interpolation="nearest", aspect=sr / sc)
+        ok = np.isfinite(rc[k, :, 0])
+        ax.plot(rc[k, ok, 1], rc[k, ok, 0], "+", color="tab:red", ms=6, mew=0.8)
+        ax.set_title(f"slice {k + 1}: {pos[k]:+.1f} mm along normal", fontsize=8)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    # Zoom on one diagonal tube in the middle slice: partial volume, blur and noise.
+    k = n // 2
+    diag = [i for i, t in enumerate(ph.frame.tubes) if not t.is_parallel and np.isfinite(rc[k, i, 0])]
+    ax = axes[n]
+    if diag:
+        i = diag[0]
+        r, c = np.round(rc[k, i]).astype(int)
+        h = 16
+        r0, c0 = max(r - h, 0), max(c - h, 0)
+        ax.imshow(vox[k, r0 : r + h + 1, c0 : c + h + 1], cmap="gray", vmin=0, vmax=vmax,
+                  interpolation="nearest", aspect=sr / sc)
+        ax.plot(rc[k, i, 1] - c0, rc[k, i, 0] - r0, "+", color="tab:red", ms=12, mew=1.2)
+        ax.set_title(f"slice {k + 1}, tube {ph.frame.tubes[i].name} (zoom, 1 square = 1 pixel)",
+                     fontsize=8)
+    for ax in axes[n:]:
+        ax.set_xticks([])
+        ax.set_yticks([])
+    for ax in axes[n + 1 :]:
+        ax.axis("off")
+    p = ph.truth["pose"]
+    fig.suptitle(
+        f"zframe phantom '{scenario}', seed {seed}: {vox.shape[1]}x{vox.shape[2]}, "
+        f"{sr:g} mm pixels, {ph.volume.slice_thickness_mm:g} mm slices; tilt {p['tilt_deg']:.1f} deg, "
+        f"in-plane {p['inplane_rotation_deg']:.1f} deg, SNR {ph.scenario.snr:g}.  "
+        "Red + = truth crossing",
+        fontsize=9,
+    )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--scenario", default="paper")
+    ap.add_argument("--out", type=Path, default=Path(__file__).with_name("phantom_slices.png"))
+    args = ap.parse_args()
+    make_figure(args.seed, args.out, args.scenario)
+
+
+if __name__ == "__main__":
+    main()

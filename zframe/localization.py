@@ -1,0 +1,360 @@
+"""``zframe.localize``: volume -> frame pose, with quality figures or a clear failure.
+
+This module only orchestrates the stages (detection -> matching -> solving) and judges
+the result; each stage lives in its own module. The returned pose maps **frame**
+coordinates to DICOM patient **LPS** (mm); ``frame_to_ras`` is the same pose with the
+target expressed in RAS (3D Slicer's convention).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .detection import SliceDetections, detect_slice
+from .geometry import FrameModel, load_frame
+from .matching import SliceMatch, match_slice
+from .solving import (
+    SOLVE_METHODS,
+    Observations,
+    SolveError,
+    in_plane_residuals_mm,
+    solve,
+)
+from .transform import RigidTransform
+from .volume import Volume
+
+__all__ = ["localize", "Localization", "Fiducial", "SliceStatus", "Z_TOWARD"]
+
+log = logging.getLogger(__name__)
+
+#: Patient directions accepted by ``z_toward`` (unit vectors in LPS).
+Z_TOWARD = {
+    "L": np.array([1.0, 0, 0]), "R": np.array([-1.0, 0, 0]),
+    "P": np.array([0, 1.0, 0]), "A": np.array([0, -1.0, 0]),
+    "S": np.array([0, 0, 1.0]), "I": np.array([0, 0, -1.0]),
+}
+
+#: The frame's z axis must be at least this far from perpendicular to the hint (deg).
+_HINT_MIN_DEG = 30.0
+
+
+@dataclass(frozen=True)
+class Fiducial:
+    """One tube centre used (or rejected) by the fit.
+
+    ``lps`` is the measured centre (mm, LPS); ``predicted_lps`` where the posed tube
+    crosses the slice's centre plane; ``residual_mm`` their in-plane distance.
+    """
+
+    slice: int
+    tube: str
+    lps: np.ndarray
+    predicted_lps: np.ndarray
+    residual_mm: float
+    centre_rc: np.ndarray
+    inlier: bool = True
+
+
+@dataclass(frozen=True)
+class SliceStatus:
+    """What happened to one slice: ``status`` is "used", "skipped" or "rejected"."""
+
+    index: int
+    status: str
+    n_candidates: int
+    n_matched: int
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class Localization:
+    """Result of :func:`localize`. ``pose`` is frame -> LPS (mm); ``None`` on failure.
+
+    ``ok`` is true only when a pose was found **and** passed its own quality checks.
+    """
+
+    ok: bool
+    pose: RigidTransform | None
+    frame: str
+    method: str
+    centre_method: str
+    slices_used: list[int]
+    fiducials: list[Fiducial]
+    residual_rms_mm: float | None
+    residual_max_mm: float | None
+    warnings: list[str]
+    error: str | None
+    slice_status: list[SliceStatus] = field(default_factory=list)
+    detections: dict = field(default_factory=dict)  # slice -> SliceDetections
+    matches: dict = field(default_factory=dict)  # slice -> SliceMatch
+    timings_s: dict = field(default_factory=dict)
+
+    @property
+    def frame_to_lps(self) -> RigidTransform | None:
+        return self.pose
+
+    @property
+    def frame_to_ras(self) -> RigidTransform | None:
+        """The pose with its target in RAS (x, y negated): frame -> RAS, mm."""
+        return None if self.pose is None else self.pose.target_lps_to_ras()
+
+
+def _slice_range(spec, n: int) -> list[int]:
+    if spec is None:
+        return list(range(n))
+    if isinstance(spec, str):
+        try:
+            a, b = spec.split(":")
+            start = int(a) if a.strip() else 0
+            end = int(b) if b.strip() else n
+        except ValueError:
+            raise ValueError(f"slices must look like START:END (0-based, END exclusive), got {spec!r}") from None
+    elif isinstance(spec, slice):
+        start, end = spec.start or 0, n if spec.stop is None else spec.stop
+    else:
+        idx = sorted(int(i) for i in spec)
+        bad = [i for i in idx if not 0 <= i < n]
+        if bad:
+            raise ValueError(f"slice indices {bad} are outside 0..{n - 1}")
+        return idx
+    if not (0 <= start < end <= n):
+        raise ValueError(f"slice range {start}:{end} is outside the volume's 0:{n} (0-based, END exclusive)")
+    return list(range(start, end))
+
+
+def _hint_vector(z_toward) -> np.ndarray:
+    if isinstance(z_toward, str):
+        key = z_toward.strip().upper()
+        if key not in Z_TOWARD:
+            raise ValueError(f"z_toward must be one of {', '.join(Z_TOWARD)} (patient directions), got {z_toward!r}")
+        return Z_TOWARD[key]
+    v = np.asarray(z_toward, float)
+    if v.shape != (3,) or not np.isfinite(v).all() or np.linalg.norm(v) == 0:
+        raise ValueError("z_toward must be a patient direction letter or a nonzero LPS 3-vector")
+    return v / np.linalg.norm(v)
+
+
+def localize(
+    volume: Volume,
+    frame: str | FrameModel = "z001",
+    method: str = "multi-slice",
+    centre_method: str = "flip",
+    slices=None,
+    z_toward="S",
+    max_rms_mm: float | None = None,
+) -> Localization:
+    """Find the frame's pose (frame -> LPS, mm) in a volume.
+
+    Parameters
+    ----------
+    volume : Volume
+        Parallel slices cutting the frame's tubes (see :func:`zframe.io.load`).
+    frame : str or FrameModel
+        Frame model name (``"z001"``), JSON path, or model.
+    method : {"multi-slice", "line-fit", "single-image"}
+        Pose solver (see :mod:`zframe.solving`).
+    centre_method : {"flip", "centroid"}
+        Blob centre method (see :mod:`zframe.detection`).
+    slices : "START:END", slice, list of int, optional
+        Slices to use (0-based along the volume's slice axis, END exclusive). Default:
+        automatic, every slice where the frame is seen well enough.
+    z_toward : str or (3,) array
+        Patient direction (``L R A P S I``, or an LPS vector) that frame +z points
+        toward; resolves the frame's 180 degree twin. The fit fails, asking for another
+        hint, when the frame's z axis is within 30 degrees of perpendicular to it.
+    max_rms_mm : float, optional
+        In-plane residual RMS above which the pose is reported as failed. Default:
+        the larger of 0.75 mm and one pixel.
+
+    Returns
+    -------
+    Localization
+        Never raises for a frame that is not found; check ``.ok`` and ``.error``.
+        Raises ``ValueError`` for invalid arguments.
+    """
+    t_start = time.perf_counter()
+    timings = {"detect": 0.0, "match": 0.0, "solve": 0.0}
+    frame_model = load_frame(frame)
+    if method not in SOLVE_METHODS:
+        raise ValueError(f"method must be one of {', '.join(SOLVE_METHODS)}, got {method!r}")
+    hint = _hint_vector(z_toward)
+    wanted = _slice_range(slices, volume.n_slices)
+    auto = slices is None
+    sr, sc = volume.pixel_spacing_mm
+    if max_rms_mm is None:
+        max_rms_mm = max(0.75, sr, sc)
+    warnings = list(volume.warnings)
+    radius = float(np.median(frame_model.radii_mm))
+    n_tubes = len(frame_model.tubes)
+    min_auto = max(4, n_tubes - 2)
+
+    detections: dict[int, SliceDetections] = {}
+    matches: dict[int, SliceMatch] = {}
+    status: dict[int, SliceStatus] = {}
+    strongest = None
+    for k in wanted:
+        t0 = time.perf_counter()
+        det = detect_slice(volume.voxels[k], volume.pixel_spacing_mm, radius, centre_method)
+        timings["detect"] += time.perf_counter() - t0
+        detections[k] = det
+        for b in det.blobs:
+            if strongest is None or b.signal > strongest[1].signal:
+                strongest = (k, b)
+        if len(det.blobs) < 3:
+            status[k] = SliceStatus(k, "skipped", len(det.blobs), 0, f"{len(det.blobs)} candidate(s)")
+            continue
+        t0 = time.perf_counter()
+        uv = np.stack([[b.centre_rc[1] * sc, b.centre_rc[0] * sr] for b in det.blobs])
+        m = match_slice(uv, frame_model, tolerance_mm=max(3.0, 2 * radius / 2), weights=None)
+        timings["match"] += time.perf_counter() - t0
+        if m is None:
+            status[k] = SliceStatus(k, "skipped", len(det.blobs), 0, "no frame pattern among the candidates")
+            continue
+        matches[k] = m
+        n_diag = sum(m.assignment[i] is not None for i, t in enumerate(frame_model.tubes) if not t.is_parallel)
+        if auto and (m.n_matched < min_auto or n_diag == 0):
+            status[k] = SliceStatus(k, "skipped", len(det.blobs), m.n_matched,
+                                    f"only {m.n_matched} of {n_tubes} tubes matched")
+            continue
+        status[k] = SliceStatus(k, "used", len(det.blobs), m.n_matched)
+
+    used = [k for k in wanted if status[k].status == "used"]
+
+    def fail(error: str, pose=None, fiducials=None, rms=None, rmax=None) -> Localization:
+        timings["total"] = time.perf_counter() - t_start
+        return Localization(
+            False, pose, frame_model.name, method, centre_method, used, fiducials or [], rms, rmax,
+            warnings, error, [status[k] for k in wanted], detections, matches, timings,
+        )
+
+    if not used:
+        if strongest is None:
+            return fail(f"no frame found: searched {len(wanted)} slice(s) and found no bright candidate blob")
+        k, b = strongest
+        return fail(
+            f"no frame found: searched {len(wanted)} slice(s); the strongest candidate was in slice {k} at "
+            f"row {b.centre_rc[0]:.1f}, column {b.centre_rc[1]:.1f} ({b.area_mm2:.0f} mm2), and no slice showed "
+            f"the {frame_model.name} pattern ({min_auto}+ of {n_tubes} tubes)"
+        )
+
+    # The same orientation must hold in every slice: re-match the odd ones out.
+    votes = [matches[k].orientation for k in used]
+    major = 1 if votes.count(1) >= votes.count(-1) else -1
+    for k in list(used):
+        if matches[k].orientation != major:
+            det = detections[k]
+            uv = np.stack([[b.centre_rc[1] * sc, b.centre_rc[0] * sr] for b in det.blobs])
+            m = match_slice(uv, frame_model, prefer_orientation=major)
+            if m is not None and m.orientation == major and m.n_matched >= matches[k].n_matched:
+                matches[k] = m
+            else:
+                used.remove(k)
+                status[k] = SliceStatus(k, "rejected", len(det.blobs), matches[k].n_matched,
+                                        "pattern seen mirrored relative to the other slices")
+                warnings.append(f"slice {k}: frame pattern inconsistent with the other slices; not used")
+    if not used:
+        return fail("no frame found: the slices disagree on the frame's orientation")
+
+    obs, rc_of = _observations(volume, frame_model, used, detections, matches)
+    if len(used) == 1 and method != "single-image":
+        warnings.append(f"only one slice ({used[0]}) shows the frame: using the single-image method")
+        method_eff = "single-image"
+    else:
+        method_eff = method
+    t0 = time.perf_counter()
+    try:
+        result = solve(frame_model, obs, method_eff, orientation=major)
+    except SolveError as exc:
+        return fail(f"cannot solve the pose with {method_eff}: {exc}")
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        return fail(f"pose fit failed numerically ({exc}); the detections do not determine a pose")
+    timings["solve"] = time.perf_counter() - t0
+    warnings.extend(result.notes)
+
+    pose, perm, err = _resolve_twin(result.pose, frame_model, hint, z_toward)
+    if err:
+        return fail(err)
+    tube_of = np.array(perm)[obs.tube]
+    obs = Observations(obs.slice_index, tube_of, obs.centre_lps, obs.plane_point_lps, obs.u_dir, obs.v_dir)
+    res = in_plane_residuals_mm(pose, frame_model, obs)
+    rnorm = np.linalg.norm(res, axis=1)
+    inl = result.inliers
+    predicted = obs.centre_lps - (res[:, :1] * obs.u_dir + res[:, 1:] * obs.v_dir)
+    fiducials = [
+        Fiducial(int(obs.slice_index[i]), frame_model.tubes[int(tube_of[i])].name, obs.centre_lps[i].copy(),
+                 predicted[i], float(rnorm[i]), rc_of[i], bool(inl[i]))
+        for i in range(len(obs))
+    ]
+    rms = float(np.sqrt(np.mean(rnorm[inl] ** 2))) if inl.any() else float("inf")
+    rmax = float(rnorm[inl].max()) if inl.any() else float("inf")
+    slices_fit = sorted({int(s) for s in obs.slice_index[inl]})
+    for k in used:
+        if k not in slices_fit:
+            status[k] = SliceStatus(k, "rejected", status[k].n_candidates, status[k].n_matched,
+                                    "all its centres were rejected by the fit")
+    used = slices_fit
+    if auto:
+        log.info("automatic slice choice: %s", used)
+    problems = []
+    if rms > max_rms_mm:
+        problems.append(f"in-plane residual RMS {rms:.2f} mm exceeds {max_rms_mm:.2f} mm")
+    if rmax > 3 * max_rms_mm:
+        problems.append(f"largest residual {rmax:.2f} mm exceeds {3 * max_rms_mm:.2f} mm")
+    n_inl = int(inl.sum())
+    if n_inl < 6:
+        problems.append(f"only {n_inl} centres support the pose")
+    timings["total"] = time.perf_counter() - t_start
+    if problems:
+        return fail("pose failed its quality check: " + "; ".join(problems), pose, fiducials, rms, rmax)
+    return Localization(
+        True, pose, frame_model.name, method_eff, centre_method, used, fiducials, rms, rmax, warnings, None,
+        [status[k] for k in wanted], detections, matches, timings,
+    )
+
+
+def _observations(volume: Volume, frame: FrameModel, used, detections, matches):
+    rows = []
+    for k in used:
+        det, m = detections[k], matches[k]
+        for ti, ci in enumerate(m.assignment):
+            if ci is None:
+                continue
+            rc = det.blobs[ci].centre_rc
+            rows.append((k, ti, volume.pixel_to_lps(k, rc[0], rc[1]), rc))
+    n = len(rows)
+    obs = Observations(
+        np.array([r[0] for r in rows], int),
+        np.array([r[1] for r in rows], int),
+        np.array([r[2] for r in rows], float).reshape(n, 3),
+        volume.origins_lps[[r[0] for r in rows]].reshape(n, 3),
+        np.repeat(volume.row_dir[None], n, 0),
+        np.repeat(volume.col_dir[None], n, 0),
+    )
+    return obs, [np.asarray(r[3], float) for r in rows]
+
+
+def _resolve_twin(pose: RigidTransform, frame: FrameModel, hint: np.ndarray, z_toward):
+    """Pick among the poses the images cannot tell apart the one whose +z follows the hint."""
+    sym = frame.symmetries()
+    identity_perm = list(range(len(frame.tubes)))
+    if len(sym) == 1:
+        return pose, identity_perm, None
+    best = None
+    for s, perm in sym:
+        cand = pose @ s.inverse()
+        dot = float(cand.rotation[:, 2] @ hint)
+        if best is None or dot > best[0]:
+            best = (dot, cand, perm)
+    dot, cand, perm = best
+    angle = float(np.degrees(np.arccos(np.clip(dot, -1, 1))))
+    if abs(90.0 - angle) < _HINT_MIN_DEG or dot < np.sin(np.radians(_HINT_MIN_DEG)):
+        name = z_toward if isinstance(z_toward, str) else np.round(hint, 3).tolist()
+        return None, identity_perm, (
+            f"cannot tell the frame from its 180-degree twin: its z axis is {angle:.0f} deg from the hint "
+            f"direction {name}; pass --z-toward (L, R, A, P, S or I) for the direction frame +z points to"
+        )
+    return cand, perm, None

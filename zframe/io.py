@@ -591,7 +591,7 @@ def format_ds(x: float) -> str:
     """Format a float as a DICOM Decimal String of at most 16 characters.
 
     >>> format_ds(0.1 + 0.2), format_ds(-123456.7890123456), format_ds(1.0e-12)
-    ('0.3', '-123456.789', '1e-12')
+    ('0.3', '-123456.789012', '1e-12')
     """
     x = float(x)
     if not np.isfinite(x):

@@ -81,6 +81,8 @@ __all__ = [
     "scenario_from_dict",
     "render",
     "write_phantom",
+    "generate",
+    "parse_assignment",
 ]
 
 log = logging.getLogger(__name__)
@@ -834,16 +836,22 @@ def _solids(sc: Scenario, frame: FrameModel, pose: RigidTransform, gravity: np.n
     return tubes, spheres, bubbles_truth
 
 
-def _crossing_truth(frame: FrameModel, tubes, sc: Scenario, pose: RigidTransform, geo: _SliceGeometry, vol: Volume):
+def _crossing_truth(frame, tubes, sc: Scenario, pose: RigidTransform, geo: _SliceGeometry, vol: Volume, tube_mm3):
+    """Per slice and tube: where the axis crosses the slice's centre plane (LPS mm and
+    pixel ``(r, c)``), or null with the reason; ``fill`` is the tube's fluid volume in
+    the slab over that of a complete, bubble-free crossing (1 = whole cross-section)."""
     out = []
     for k in range(len(geo.origins)):
         rows = []
         for i, tube in enumerate(frame.tubes):
-            rec = {"tube": tube.name, "lps": None, "pixel_rc": None, "axial_mm": None}
+            rec = {"tube": tube.name, "lps": None, "pixel_rc": None, "axial_mm": None, "fill": 0.0}
             solid = tubes[i]
             a = pose.apply(tube.start)
             d = pose.apply_vector(tube.direction)
             dn = float(d @ geo.normal)
+            if abs(dn) > _EPS:
+                full = math.pi * tube.radius_mm**2 * sc.slice_thickness_mm / abs(dn)
+                rec["fill"] = float(tube_mm3[k, i] / full)
             if solid is None:
                 rec["status"] = "missing"
             elif abs(dn) < _EPS:
@@ -919,14 +927,18 @@ def render(scenario: Scenario | str = "paper", seed: int = 0) -> Phantom:
     fluid = np.zeros(shape, np.float64)
     other = np.zeros(shape, np.float64)  # distractors, already weighted by their signal
     other_frac = np.zeros(shape, np.float64)
+    voxel_mm3 = geo.spacing[0] * geo.spacing[1] * sc.slice_thickness_mm
+    tube_mm3 = np.zeros((sc.n_slices, len(tubes)))  # fluid volume of each tube in each slab
     for k in range(sc.n_slices):
-        for solid in tubes:
+        for i, solid in enumerate(tubes):
             if solid is None:
                 continue
             box = _bbox(solid, geo, k, s_half)
             if box is not None:
                 r0, r1, c0, c1 = box
-                fluid[k, r0:r1, c0:c1] += _render_solid(solid, geo, k, s_off, s_w, sc.subrows, box)
+                f = _render_solid(solid, geo, k, s_off, s_w, sc.subrows, box)
+                fluid[k, r0:r1, c0:c1] += f
+                tube_mm3[k, i] = f.sum() * voxel_mm3
         for solid, rel in spheres:
             box = _bbox(solid, geo, k, s_half)
             if box is not None:
@@ -1003,7 +1015,7 @@ def render(scenario: Scenario | str = "paper", seed: int = 0) -> Phantom:
             {"centre_lps": s.a.tolist(), "radius_mm": s.radius, "signal": rel} for s, rel in spheres
         ],
     }
-    truth["crossings"] = _crossing_truth(frame, tubes, sc, pose, geo, vol)
+    truth["crossings"] = _crossing_truth(frame, tubes, sc, pose, geo, vol, tube_mm3)
     return Phantom(vol, pose, frame, sc, seed, truth)
 
 
@@ -1026,12 +1038,8 @@ def write_phantom(phantom: Phantom, out_dir: str | Path, *, nifti: bool = False,
     """
     from . import io
 
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{out}: exists and is not a folder")
+    out = _check_out_dir(out_dir, force)
     if out.is_dir() and any(out.iterdir()):
-        if not force:
-            raise InputError(f"{out}: folder is not empty; use --force to replace its phantom files")
         if (out / "dicom").is_dir():
             shutil.rmtree(out / "dicom")
         for name in ("truth.json", "volume.nii.gz"):
@@ -1054,3 +1062,50 @@ def write_phantom(phantom: Phantom, out_dir: str | Path, *, nifti: bool = False,
     paths["truth"] = io.write_output(out / "truth.json", text + "\n", force=True)
     log.info("wrote phantom %s (seed %d) to %s", phantom.scenario.name, phantom.seed, out)
     return paths
+
+
+def _check_out_dir(out_dir: str | Path, force: bool) -> Path:
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not force:
+        raise InputError(f"{out}: folder is not empty; use --force to replace its phantom files")
+    return out
+
+
+def parse_assignment(text: str) -> tuple[str, Any]:
+    """Parse a ``KEY=VALUE`` scenario override; VALUE is JSON, else a plain string.
+
+    >>> parse_assignment("snr=null"), parse_assignment("pixel_spacing_mm=[0.6, 0.5]")
+    (('snr', None), ('pixel_spacing_mm', [0.6, 0.5]))
+    """
+    key, sep, value = text.partition("=")
+    key = key.strip().replace("-", "_")
+    if not sep or not key:
+        raise InputError(f"override {text!r}: expected KEY=VALUE (VALUE in JSON), e.g. snr=10")
+    try:
+        parsed = json.loads(value)
+    except json.JSONDecodeError:
+        parsed = value.strip()
+    return key, parsed
+
+
+def generate(
+    out_dir: str | Path,
+    scenario: str | Path | Scenario = "paper",
+    seed: int = 0,
+    *,
+    nifti: bool = False,
+    force: bool = False,
+    **overrides,
+) -> tuple[Phantom, dict]:
+    """Load a scenario (with overrides), render it and write it to ``out_dir``.
+
+    The output folder is checked before anything is rendered, so a refused run
+    (non-empty folder without ``force``) changes nothing. Returns the phantom and the
+    paths from :func:`write_phantom`.
+    """
+    _check_out_dir(out_dir, force)
+    sc = load_scenario(scenario, **overrides)
+    ph = render(sc, seed)
+    return ph, write_phantom(ph, out_dir, nifti=nifti, force=force)

@@ -11,6 +11,8 @@ import argparse
 import logging
 import sys
 
+import numpy as np
+
 from .errors import InputError
 
 __all__ = ["main"]
@@ -88,9 +90,184 @@ def _run_phantom(args) -> int:
     return EXIT_OK
 
 
+# ----------------------------------------------------------------- zframe localize
+def _add_localize_parser(sub) -> None:
+    p = sub.add_parser(
+        "localize",
+        help="find the Z-frame pose (frame -> LPS) in a DICOM folder/file, NIfTI or NRRD",
+        description="Localize the Z-frame in INPUT and print the pose (frame -> DICOM patient LPS, "
+        "mm) with its quality figures. Exit 0: localized; 1: read but no valid pose; 2: unusable "
+        "input or arguments.",
+    )
+    p.add_argument("input", metavar="INPUT", help="DICOM folder (recursive) or file, .nii/.nii.gz, .nrrd")
+    p.add_argument("--frame", default="z001", help="frame model name or JSON file (default z001)")
+    p.add_argument("--method", default="multi-slice", choices=["multi-slice", "line-fit", "single-image"])
+    p.add_argument("--centre", dest="centre_method", default="flip", choices=["flip", "centroid"],
+                   help="blob centre method (default flip)")
+    p.add_argument("--slices", metavar="START:END", help="slices to use, 0-based, END exclusive (default: automatic)")
+    p.add_argument("--z-toward", default="S", metavar="{L,R,A,P,S,I}",
+                   help="patient direction frame +z points toward (default S)")
+    p.add_argument("--series", metavar="UID", help="SeriesInstanceUID, when the folder holds several series")
+    p.add_argument("--json", metavar="OUT", help="write the result as JSON")
+    p.add_argument("--tfm", metavar="OUT", help="write the pose as an ITK transform file (3D Slicer)")
+    p.add_argument("--txt", metavar="OUT", help="write the 4x4 frame -> LPS matrix as text")
+    p.add_argument("--report", metavar="OUT.html", help="write a visual QA report (self-contained HTML)")
+    p.add_argument("--igtl", metavar="HOST:PORT", help="send frame_to_ras to an OpenIGTLink server")
+    p.add_argument("--igtl-name", default="ZFrameToScanner", help="OpenIGTLink message name")
+    p.add_argument("--force", action="store_true", help="replace existing output files")
+    p.set_defaults(func=_run_localize)
+
+
+def _check_outputs(args) -> None:
+    """Refuse before any work when an output cannot be written (nothing is changed)."""
+    from pathlib import Path
+
+    seen = set()
+    for flag in ("json", "tfm", "txt", "report"):
+        value = getattr(args, flag, None)
+        if not value:
+            continue
+        path = Path(value)
+        if path.resolve() in seen:
+            raise InputError(f"--{flag} {path}: the same file is given for two outputs")
+        seen.add(path.resolve())
+        parent = path.parent if str(path.parent) else Path(".")
+        if not parent.is_dir():
+            raise InputError(f"--{flag} {path}: folder {parent} does not exist; create it first")
+        if path.is_dir():
+            raise InputError(f"--{flag} {path}: is a folder, not a file")
+        if path.exists() and not args.force:
+            raise InputError(f"--{flag} {path}: already exists; use --force to replace it")
+
+
+def _localize_any_series(args):
+    """Load INPUT; with several series, localize each and keep the one showing a frame."""
+    from . import io
+    from .localization import localize
+
+    kwargs = dict(frame=args.frame, method=args.method, centre_method=args.centre_method,
+                  slices=args.slices, z_toward=args.z_toward)
+    try:
+        volume = io.load(args.input, series=args.series)
+    except io.MultipleSeriesError as multi:
+        found = []
+        for info in multi.series:
+            try:
+                vol = io.load(args.input, series=info.uid)
+            except InputError:
+                continue
+            loc = _checked_localize(vol, kwargs)
+            if loc.ok:
+                found.append((info, vol, loc))
+        if len(found) == 1:
+            info, vol, loc = found[0]
+            others = len(multi.series) - 1
+            loc.warnings.insert(0, f"{args.input}: picked series {info.uid} ({info.description!r}), the only one "
+                                   f"of {len(multi.series)} in which the frame was found ({others} other(s) ignored)")
+            return vol, loc
+        if not found:
+            listing = "\n".join(f"  {s}" for s in multi.series)
+            raise InputError(f"{args.input}: the frame was not found in any of its {len(multi.series)} series:\n"
+                             f"{listing}\nchoose one with --series UID to see why") from None
+        listing = "\n".join(f"  {info}" for info, _, _ in found)
+        raise InputError(f"{args.input}: the frame was found in {len(found)} series; choose one with "
+                         f"--series UID:\n{listing}") from None
+    return volume, _checked_localize(volume, kwargs)
+
+
+def _checked_localize(volume, kwargs):
+    from .localization import localize
+
+    try:
+        return localize(volume, **kwargs)
+    except ValueError as exc:  # invalid argument values (slices, z-toward, frame file)
+        raise InputError(str(exc)) from None
+
+
+def _run_localize(args) -> int:
+    from . import io, report
+
+    _check_outputs(args)
+    igtl_target = None
+    if args.igtl:
+        from .igtl import parse_host_port
+
+        igtl_target = parse_host_port(args.igtl)
+    volume, loc = _localize_any_series(args)
+    print(report.summary_text(loc, args.input))
+    if args.json:
+        io.write_output(args.json, report.result_json(loc, args.input), force=args.force)
+    if args.report:
+        from .qa import html_report
+
+        io.write_output(args.report, html_report(volume, loc, source=args.input), force=args.force)
+    if not loc.ok:
+        return EXIT_NO_POSE
+    if args.txt:
+        io.write_output(args.txt, report.matrix_text(loc.pose.matrix), force=args.force)
+    if args.tfm:
+        from .transform import itk_tfm_text
+
+        io.write_output(args.tfm, itk_tfm_text(loc.frame_to_ras), force=args.force)
+    if igtl_target is not None:
+        from .igtl import send_transform
+
+        send_transform(igtl_target[0], igtl_target[1], loc.frame_to_ras.matrix, name=args.igtl_name)
+        print(f"  sent {args.igtl_name} (frame_to_ras) to OpenIGTLink server {args.igtl}")
+    return EXIT_OK
+
+
+# ----------------------------------------------------------------- zframe demo
+def _add_demo_parser(sub) -> None:
+    p = sub.add_parser(
+        "demo",
+        help="built-in example: make a phantom scan with a known pose and localize it",
+        description="Render the 'paper' phantom (7 slices, 0.5 mm pixels, 3 mm slices, SNR 20) as a "
+        "DICOM series in OUT_DIR, localize the frame from those files, and compare with the truth.",
+    )
+    p.add_argument("out_dir", nargs="?", default="zframe-demo", metavar="OUT_DIR",
+                   help="folder for the example files (default ./zframe-demo; must be new or empty)")
+    p.add_argument("--seed", type=int, default=0, help="phantom seed (default 0)")
+    p.add_argument("--force", action="store_true", help="reuse a non-empty OUT_DIR")
+    p.set_defaults(func=_run_demo)
+
+
+def _run_demo(args) -> int:
+    from pathlib import Path
+
+    from . import io, phantom, report
+    from .localization import localize
+    from .transform import rotation_error_deg
+
+    out = Path(args.out_dir)
+    ph, paths = phantom.generate(out, "paper", args.seed, force=args.force)
+    dicom_dir = out / "dicom"
+    print(f"zframe demo: wrote a {ph.volume.n_slices}-slice phantom DICOM series to {dicom_dir}")
+    volume = io.load(dicom_dir)
+    loc = localize(volume)
+    print(report.summary_text(loc, str(dicom_dir)))
+    io.write_output(out / "result.json", report.result_json(loc, str(dicom_dir)), force=True)
+    try:
+        from .qa import html_report
+    except ImportError:  # QA report module not available in this build
+        html_report = None
+    if html_report is not None:
+        io.write_output(out / "report.html", html_report(volume, loc, source=str(dicom_dir)), force=True)
+    if not loc.ok:
+        return EXIT_NO_POSE
+    truth = ph.frame_to_lps
+    dt = float(np.linalg.norm(loc.pose.translation - truth.translation))
+    dr = rotation_error_deg(loc.pose, truth)
+    print(f"  versus the phantom's truth: translation error {dt:.4f} mm, rotation error {dr:.4f} deg")
+    print(f"  files: {out / 'result.json'}" + (f", {out / 'report.html'}" if html_report else ""))
+    return EXIT_OK
+
+
 # Each entry adds one subcommand parser and sets ``func`` (args -> exit code) on it.
 # --- subcommands: begin ---
 _SUBCOMMANDS: list = [
+    _add_localize_parser,
+    _add_demo_parser,
     _add_phantom_parser,
 ]
 # --- subcommands: end ---
@@ -111,6 +288,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("zframe: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # never a traceback for the user; -v logs it
+        logging.getLogger("zframe").debug("unexpected error", exc_info=True)
+        print(f"zframe: error: unexpected {type(exc).__name__}: {exc} (the input could not be "
+              "processed; run with -v for details and report it if the input looks valid)", file=sys.stderr)
+        return EXIT_BAD_INPUT
 
 
 if __name__ == "__main__":  # pragma: no cover

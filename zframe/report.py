@@ -1,0 +1,115 @@
+"""Turn a :class:`~zframe.localization.Localization` into what people read and files
+other programs load: a short text summary, the JSON result, the 4x4 matrix text.
+
+Last stage of the pipeline; nothing here changes a result.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from .localization import Localization
+
+__all__ = ["summary_text", "result_dict", "result_json", "matrix_text"]
+
+
+def matrix_text(matrix: np.ndarray) -> str:
+    """A 4x4 matrix as four lines of space-separated numbers (mm for the translation)."""
+    m = np.asarray(matrix, float)
+    return "\n".join(" ".join(f"{v: .9f}" for v in row) for row in m) + "\n"
+
+
+def _euler_text(pose) -> str:
+    rx, ry, rz = np.degrees(_xyz_angles(pose.rotation))
+    return f"rotations about LPS x, y, z (extrinsic, deg): {rx:+.3f} {ry:+.3f} {rz:+.3f}"
+
+
+def _xyz_angles(r: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(r).as_euler("xyz")
+
+
+def summary_text(loc: Localization, source: str = "") -> str:
+    """A few human lines: status, pose (LPS and RAS), residuals, slices, warnings."""
+    lines = []
+    head = f"zframe: {source}" if source else "zframe"
+    if loc.ok:
+        lines.append(f"{head}: frame {loc.frame} localized ({loc.method}, {loc.centre_method} centres)")
+    else:
+        lines.append(f"{head}: FAILED: {loc.error}")
+    if loc.pose is not None:
+        t = loc.pose.translation
+        tr = loc.frame_to_ras.translation
+        label = "pose" if loc.ok else "rejected pose (do not use)"
+        lines.append(f"  {label}: frame origin at LPS ({t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}) mm"
+                     f" = RAS ({tr[0]:.3f}, {tr[1]:.3f}, {tr[2]:.3f}) mm")
+        lines.append(f"  {_euler_text(loc.pose)}; frame z axis in LPS {np.round(loc.pose.rotation[:, 2], 4).tolist()}")
+        lines.append("  frame -> LPS matrix:")
+        lines.extend("    " + row for row in matrix_text(loc.pose.matrix).splitlines())
+    if loc.residual_rms_mm is not None:
+        n_in = sum(f.inlier for f in loc.fiducials)
+        lines.append(f"  in-plane residuals: RMS {loc.residual_rms_mm:.3f} mm, max {loc.residual_max_mm:.3f} mm, "
+                     f"{n_in} of {len(loc.fiducials)} centres used")
+    lines.append(f"  slices used: {_ranges(loc.slices_used) or 'none'}")
+    for w in loc.warnings:
+        lines.append(f"  warning: {w}")
+    return "\n".join(lines)
+
+
+def _ranges(idx) -> str:
+    idx = sorted(idx)
+    out, start, prev = [], None, None
+    for i in idx:
+        if start is None:
+            start = prev = i
+        elif i == prev + 1:
+            prev = i
+        else:
+            out.append(f"{start}" if start == prev else f"{start}-{prev}")
+            start = prev = i
+    if start is not None:
+        out.append(f"{start}" if start == prev else f"{start}-{prev}")
+    return ", ".join(out)
+
+
+def result_dict(loc: Localization, source: str = "") -> dict:
+    """The JSON result (see the README's CLI contract). Matrices are nested lists."""
+    return {
+        "status": "ok" if loc.ok else "failed",
+        "error": loc.error,
+        "input": source,
+        "frame": loc.frame,
+        "method": loc.method,
+        "centre_method": loc.centre_method,
+        "frame_to_lps": None if loc.pose is None or not loc.ok else loc.pose.matrix.tolist(),
+        "frame_to_ras": None if loc.pose is None or not loc.ok else loc.frame_to_ras.matrix.tolist(),
+        "rejected_frame_to_lps": loc.pose.matrix.tolist() if loc.pose is not None and not loc.ok else None,
+        "slices_used": list(loc.slices_used),
+        "fiducials": [
+            {
+                "slice": f.slice,
+                "tube": f.tube,
+                "lps": [round(float(v), 6) for v in f.lps],
+                "predicted_lps": [round(float(v), 6) for v in f.predicted_lps],
+                "residual_mm": round(float(f.residual_mm), 6),
+                "pixel_rc": [round(float(v), 4) for v in f.centre_rc],
+                "inlier": f.inlier,
+            }
+            for f in loc.fiducials
+        ],
+        "residual_rms_mm": loc.residual_rms_mm,
+        "residual_max_mm": loc.residual_max_mm,
+        "slices": [
+            {"slice": s.index, "status": s.status, "candidates": s.n_candidates, "matched": s.n_matched,
+             "reason": s.reason}
+            for s in loc.slice_status
+        ],
+        "warnings": list(loc.warnings),
+    }
+
+
+def result_json(loc: Localization, source: str = "") -> str:
+    return json.dumps(result_dict(loc, source), indent=2) + "\n"

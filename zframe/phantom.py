@@ -583,6 +583,23 @@ def profile_samples(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
 # ============================================================================ rendering kernel
 
 
+def _ramp_integral(a, b, alpha, beta):
+    """Integral over ``[a, b]`` (where ``b > a``, else 0) of ``clip(alpha + beta * c, 0, 1)``.
+
+    ``alpha`` broadcasts against ``a``; ``beta`` is a scalar. Exact: the clipped ramp's
+    antiderivative is piecewise quadratic.
+    """
+    length = np.maximum(b - a, 0.0)
+    if abs(beta) < _EPS:
+        return np.clip(alpha, 0.0, 1.0) * length
+    b = np.maximum(a, b)
+
+    def g(z):  # antiderivative of clip(z, 0, 1) with g(0) = 0
+        return np.where(z <= 0.0, 0.0, np.where(z >= 1.0, z - 0.5, 0.5 * z * z))
+
+    return (g(alpha + beta * b) - g(alpha + beta * a)) / beta
+
+
 def _cylinder_intervals(p, u, a, d, radius, t0, t1):
     """Column-index interval of each sample line inside a capped cylinder.
 
@@ -695,7 +712,46 @@ def _bbox(solid: _Solid, geo: _SliceGeometry, k: int, s_half: float):
     return r0, r1, c0, c1
 
 
-def _render_solid(solid: _Solid, geo: _SliceGeometry, k: int, s_off, s_w, subrows: int, box):
+def _tube_overlap(solid: _Solid, p, u, normal, s_half_step: float, c0: int, c1: int):
+    """Fluid length (columns) of each sample line in each pixel, shape (J, M, C).
+
+    The cylinder wall is exact along the line. The end caps are integrated exactly over
+    each sub-plane's own thickness (``2 * s_half_step`` mm): at a point whose axial
+    position is ``t`` on the centre of the sub-plane, the axial positions covered by
+    the sub-plane are ``t +- delta`` (``delta = |d . n| * s_half_step``), so the filled
+    share is the clipped ramp ``r1 + r0 - 1`` with ``r1 = clip((t1 - t) / 2 delta + 1/2)``
+    and ``r0 = clip((t - t0) / 2 delta + 1/2)`` (exact for any ``t1 - t0 > 0``). Without
+    it a cap inside the slab would be quantised to ``thickness / subplanes``.
+    """
+    d = solid.d
+    delta = abs(float(d @ normal)) * s_half_step
+    lo, hi = _cylinder_intervals(p, u, solid.a, d, solid.radius, solid.t0 - delta, solid.t1 + delta)
+    pairs = [(lo, hi)]
+    for centre, rb in solid.voids:
+        blo, bhi = _sphere_intervals(p, u, centre, rb)
+        # Only the part of the bubble that is inside the fluid is subtracted.
+        pairs.append((np.maximum(lo, blo), np.minimum(hi, bhi)))
+    edges = np.arange(c0, c1, dtype=float)
+    ov = None
+    for n_pair, (a_, b_) in enumerate(pairs):
+        a = np.maximum(a_[..., None], edges - 0.5)
+        b = np.minimum(b_[..., None], edges + 0.5)
+        if delta > 1e-9:
+            wd = ((p - solid.a) @ d)[..., None]  # axial position at column 0, mm
+            ud = float(u @ d)
+            k2 = 1.0 / (2.0 * delta)
+            part = (
+                _ramp_integral(a, b, (solid.t1 - wd) * k2 + 0.5, -ud * k2)
+                + _ramp_integral(a, b, (wd - solid.t0) * k2 + 0.5, ud * k2)
+                - np.maximum(b - a, 0.0)
+            )
+        else:  # tube parallel to the slice plane: the caps are hard clips along the line
+            part = np.maximum(b - a, 0.0)
+        ov = part if n_pair == 0 else ov - part
+    return ov
+
+
+def _render_solid(solid: _Solid, geo: _SliceGeometry, k: int, s_off, s_w, subrows: int, box, s_half_step: float):
     """Volume fraction of the solid in each pixel of ``box`` (rows x cols) of slice k."""
     r0, r1, c0, c1 = box
     sr, sc = geo.spacing
@@ -710,12 +766,7 @@ def _render_solid(solid: _Solid, geo: _SliceGeometry, k: int, s_off, s_w, subrow
         lo, hi = _sphere_intervals(p, u, solid.a, solid.radius)
         ov = _overlap(lo, hi, c0, c1)
     else:
-        lo, hi = _cylinder_intervals(p, u, solid.a, solid.d, solid.radius, solid.t0, solid.t1)
-        ov = _overlap(lo, hi, c0, c1)
-        for centre, rb in solid.voids:
-            blo, bhi = _sphere_intervals(p, u, centre, rb)
-            # Only the part of the bubble that is inside the fluid is subtracted.
-            ov -= _overlap(np.maximum(lo, blo), np.minimum(hi, bhi), c0, c1)
+        ov = _tube_overlap(solid, p, u, geo.normal, s_half_step, c0, c1)
     j, m, nc = ov.shape
     frac = (s_w @ ov.reshape(j, -1)).reshape(r1 - r0, subrows, nc).sum(axis=1) / subrows
     return np.clip(frac, 0.0, 1.0)
@@ -922,7 +973,8 @@ def render(scenario: Scenario | str = "paper", seed: int = 0) -> Phantom:
     tubes, spheres, bubbles_truth = _solids(sc, frame, pose, gravity)
 
     s_off, s_w = profile_samples(sc)
-    s_half = float(np.abs(s_off).max()) + 0.5 * (s_off[1] - s_off[0] if len(s_off) > 1 else sc.slice_thickness_mm)
+    s_step = float(s_off[1] - s_off[0]) if len(s_off) > 1 else sc.slice_thickness_mm
+    s_half = float(np.abs(s_off).max()) + 0.5 * s_step  # half-extent of the profile, mm
     shape = (sc.n_slices, sc.rows, sc.cols)
     fluid = np.zeros(shape, np.float64)
     other = np.zeros(shape, np.float64)  # distractors, already weighted by their signal
@@ -936,14 +988,14 @@ def render(scenario: Scenario | str = "paper", seed: int = 0) -> Phantom:
             box = _bbox(solid, geo, k, s_half)
             if box is not None:
                 r0, r1, c0, c1 = box
-                f = _render_solid(solid, geo, k, s_off, s_w, sc.subrows, box)
+                f = _render_solid(solid, geo, k, s_off, s_w, sc.subrows, box, s_step / 2)
                 fluid[k, r0:r1, c0:c1] += f
                 tube_mm3[k, i] = f.sum() * voxel_mm3
         for solid, rel in spheres:
             box = _bbox(solid, geo, k, s_half)
             if box is not None:
                 r0, r1, c0, c1 = box
-                f = _render_solid(solid, geo, k, s_off, s_w, sc.subrows, box)
+                f = _render_solid(solid, geo, k, s_off, s_w, sc.subrows, box, s_step / 2)
                 other[k, r0:r1, c0:c1] += rel * f
                 other_frac[k, r0:r1, c0:c1] += f
     np.minimum(fluid, 1.0, out=fluid)  # overlapping tubes at shared frame corners

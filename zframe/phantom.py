@@ -732,13 +732,18 @@ def _tube_overlap(solid: _Solid, p, u, normal, s_half_step: float, c0: int, c1: 
         # Only the part of the bubble that is inside the fluid is subtracted.
         pairs.append((np.maximum(lo, blo), np.minimum(hi, bhi)))
     edges = np.arange(c0, c1, dtype=float)
+    wd = ((p - solid.a) @ d)[..., None]  # axial position at column 0, mm
+    ud = float(u @ d)
+    # Axial positions met inside the box; when both caps are beyond them (the usual case
+    # of slices through the frame middle) the ramps are all 1 and can be skipped.
+    t_min = float(wd.min()) + min(ud * (c0 - 0.5), ud * (c1 - 0.5))
+    t_max = float(wd.max()) + max(ud * (c0 - 0.5), ud * (c1 - 0.5))
+    caps_inside = t_min - delta < solid.t0 or t_max + delta > solid.t1
     ov = None
     for n_pair, (a_, b_) in enumerate(pairs):
         a = np.maximum(a_[..., None], edges - 0.5)
         b = np.minimum(b_[..., None], edges + 0.5)
-        if delta > 1e-9:
-            wd = ((p - solid.a) @ d)[..., None]  # axial position at column 0, mm
-            ud = float(u @ d)
+        if delta > 1e-9 and caps_inside:
             k2 = 1.0 / (2.0 * delta)
             part = (
                 _ramp_integral(a, b, (solid.t1 - wd) * k2 + 0.5, -ud * k2)

@@ -6,7 +6,18 @@ name says otherwise (``frame_to_ras``).
 
 from .errors import InputError
 from .geometry import FrameModel, Tube, available_frames, load_frame
-from .transform import RigidTransform
+from .igtl import IgtlError, parse_host_port, send_transform
+from .registration import (
+    IcpResult,
+    PivotCalibrationResult,
+    RegistrationResult,
+    TrePrediction,
+    icp,
+    pivot_calibration,
+    predict_tre,
+    register_points,
+)
+from .transform import RigidTransform, read_itk_tfm, rotation_error_deg, write_itk_tfm
 from .volume import Volume
 
 __version__ = "0.1.0"
@@ -14,9 +25,23 @@ __version__ = "0.1.0"
 __all__ = [
     "FrameModel",
     "InputError",
+    "IcpResult",
+    "IgtlError",
+    "PivotCalibrationResult",
+    "RegistrationResult",
     "RigidTransform",
+    "TrePrediction",
     "Tube",
     "Volume",
     "available_frames",
+    "icp",
     "load_frame",
+    "parse_host_port",
+    "pivot_calibration",
+    "predict_tre",
+    "read_itk_tfm",
+    "register_points",
+    "rotation_error_deg",
+    "send_transform",
+    "write_itk_tfm",
 ]

@@ -98,13 +98,13 @@ def _robust_background(image: np.ndarray) -> tuple[float, float]:
     bg = float(np.median(flat))
     sigma = 1.4826 * float(np.median(np.abs(flat - bg)))
     if sigma <= 0:
-        nz = flat[flat != bg]
-        if nz.size > 16:
-            med = float(np.median(nz))
-            sigma = 1.4826 * float(np.median(np.abs(nz - med)))
-    if sigma <= 0:
-        d = np.diff(image, axis=1).ravel()
-        sigma = 1.4826 * float(np.median(np.abs(d))) / np.sqrt(2)
+        # Pixel-to-pixel differences between neighbours that are both off the masked
+        # level: white noise survives differencing, smooth structure mostly does not.
+        a, b = image[:, :-1], image[:, 1:]
+        keep = (a != bg) & (b != bg)
+        if keep.sum() > 16:
+            d = (b - a)[keep]
+            sigma = 1.4826 * float(np.median(np.abs(d - np.median(d)))) / np.sqrt(2)
     return bg, sigma
 
 
@@ -294,18 +294,26 @@ def _flip_centre(patch, spatch, level, local_bg, inner, rr, cc, origin, centroid
     if ys.size < 6:
         return None
     pts = np.stack([xs, ys], axis=1).astype(np.float32)
-    (ex, ey), (ax1, ax2), _ = cv2.fitEllipse(pts)  # full axes, (x, y) order
+    (ex, ey), (ax1, ax2), ang = cv2.fitEllipse(pts)  # full axes, (x, y) order, degrees
     if not (np.isfinite(ex) and np.isfinite(ey)) or max(ax1, ax2) > 3 * np.sqrt(hull.sum()):
         return None
     c = np.array([ey, ex], float)  # patch (row, col)
-    repaired = patch.astype(np.float64).copy()
     local_r, local_c = rr - origin[0], cc - origin[1]
-    for _ in range(3):
+    # The damaged zone: near the deficit and inside the fitted ellipse grown by the blur
+    # rim. A bite reaches past the chord that closes the convex hull, so the deficit
+    # alone would miss the outer part of the missing section.
+    t = np.radians(ang)
+    dx, dy = local_c - ex, local_r - ey
+    xe = dx * np.cos(t) + dy * np.sin(t)
+    ye = -dx * np.sin(t) + dy * np.cos(t)
+    grown = (xe / (ax1 / 2 + 2.0)) ** 2 + (ye / (ax2 / 2 + 2.0)) ** 2 <= 1.0
+    zone = ndi.binary_dilation(deficit, iterations=3) & grown
+    meas = inner | ndi.binary_dilation(grown, iterations=1)
+    repaired = patch.astype(np.float64).copy()
+    for _ in range(4):
         src_r, src_c = 2 * c[0] - local_r, 2 * c[1] - local_c
         mirrored = ndi.map_coordinates(patch, [src_r, src_c], order=1, mode="nearest")
-        fill = ndi.binary_dilation(deficit, iterations=1) & (mirrored > repaired)
-        repaired = np.where(fill, mirrored, patch)
-        meas = inner | ndi.binary_dilation(hull, iterations=1)
+        repaired = np.where(zone & (mirrored > patch), mirrored, patch)
         cen, _, _ = _moments(repaired - local_bg, meas, local_r, local_c)
         if cen is None:
             return None

@@ -292,3 +292,31 @@ def test_read_itk_bad_files_raise_input_error_naming_file(tmp_path, content, wor
     with pytest.raises(InputError, match=words) as info:
         read_itk_tfm(path)
     assert "bad.tfm" in str(info.value)
+
+
+# ------------------------------------------------------------------ README example
+def test_readme_library_example_runs_as_doctest():
+    """The README's image -> Z-frame -> robot base example is executed verbatim."""
+    import doctest
+    import pathlib
+
+    readme = (pathlib.Path(__file__).resolve().parents[1] / "README.md").read_text()
+    start = readme.index("## Library: from image to robot base")
+    section = readme[start:]
+    nxt = section.find("\n## ", 5)
+    section = section if nxt < 0 else section[:nxt]
+    blocks = [b.split("```", 1)[0] for b in section.split("```python")[1:]]
+    assert blocks, "README library section has no python example"
+    parser = doctest.DocTestParser()
+    runner = doctest.DocTestRunner(optionflags=doctest.ELLIPSIS)
+    globs: dict = {}
+    for i, block in enumerate(blocks):
+        test = parser.get_doctest(block, globs, f"README-library-{i}", "README.md", 0)
+        assert test.examples
+        runner.run(test, clear_globs=False)
+        globs = test.globs  # later blocks continue with earlier names
+    result = runner.summarize(verbose=False)
+    assert result.failed == 0 and result.attempted > 5
+    # Independent check of the chain with plain matrices: robot -> frame -> scanner.
+    m = globs["frame_to_scanner"].matrix @ np.linalg.inv(globs["frame_to_robot"].matrix)
+    np.testing.assert_allclose(globs["robot_to_scanner"].matrix, m, atol=1e-9)

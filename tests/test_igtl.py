@@ -14,9 +14,9 @@ import pytest
 
 pyigtl = pytest.importorskip("pyigtl")
 
-from zframe.errors import InputError  # noqa: E402
-from zframe.igtl import IgtlError, parse_host_port, send_transform  # noqa: E402
-from zframe.transform import RigidTransform  # noqa: E402
+from zframe.errors import InputError
+from zframe.igtl import IgtlError, parse_host_port, send_transform
+from zframe.transform import RigidTransform
 
 
 def _free_port() -> int:
@@ -147,7 +147,7 @@ def test_closed_port_fails_fast_with_clear_message():
 
 def test_connect_timeout_and_unknown_host_are_reported(monkeypatch):
     def fake_timeout(*args, **kwargs):
-        raise socket.timeout("timed out")
+        raise TimeoutError("timed out")
 
     monkeypatch.setattr(socket, "create_connection", fake_timeout)
     with pytest.raises(IgtlError, match="no answer .* within 0.5 s"):

@@ -274,16 +274,19 @@ def test_itk_text_of_a_ras_translation_matches_slicer_sign_pattern():
     assert params == [1, 0, 0, 0, 1, 0, 0, 0, 1, 10, 20, -30]
 
 
+_HEAD = "#Insight Transform File V1.0\n"
+_AFFINE = "Transform: AffineTransform_double_3_3\n"
+
+
 @pytest.mark.parametrize(
     "content, words",
     [
         ("hello\n", "not an ITK"),
-        ("#Insight Transform File V1.0\nTransform: BSplineTransform_double_3_3\n"
-         "Parameters: 1\nFixedParameters: 0\n", "not supported"),
-        ("#Insight Transform File V1.0\nTransform: AffineTransform_double_3_3\n"
-         "Parameters: 2 0 0 0 1 0 0 0 1 0 0 0\nFixedParameters: 0 0 0\n", "not rigid"),
-        ("#Insight Transform File V1.0\nTransform: AffineTransform_double_3_3\n"
-         "Parameters: 1 0 0\nFixedParameters: 0 0 0\n", "12 Parameters"),
+        (_HEAD + "Transform: BSplineTransform_double_3_3\nParameters: 1\nFixedParameters: 0\n",
+         "not supported"),
+        (_HEAD + _AFFINE + "Parameters: 2 0 0 0 1 0 0 0 1 0 0 0\nFixedParameters: 0 0 0\n",
+         "not rigid"),
+        (_HEAD + _AFFINE + "Parameters: 1 0 0\nFixedParameters: 0 0 0\n", "12 Parameters"),
     ],
 )
 def test_read_itk_bad_files_raise_input_error_naming_file(tmp_path, content, words):

@@ -26,8 +26,8 @@ from .errors import InputError
 from .transform import RigidTransform
 
 __all__ = [
-    "DEFAULT_PORT",
     "DEFAULT_NAME",
+    "DEFAULT_PORT",
     "IgtlError",
     "parse_host_port",
     "send_transform",
@@ -71,10 +71,10 @@ def parse_host_port(text: str) -> tuple[str, int]:
     ('localhost', 18944)
     >>> parse_host_port("[::1]:18945")
     ('::1', 18945)
-    >>> parse_host_port("localhost")
+    >>> parse_host_port("localhost")  # doctest: +ELLIPSIS
     Traceback (most recent call last):
     ...
-    zframe.errors.InputError: --igtl expects HOST:PORT, e.g. localhost:18944 (Slicer's default port), got 'localhost'
+    zframe.errors.InputError: --igtl expects HOST:PORT, e.g. localhost:18944 ..., got 'localhost'
     """
     raw = str(text).strip()
     example = f"e.g. localhost:{DEFAULT_PORT} (Slicer's default port)"
@@ -122,7 +122,7 @@ def _drain(sock: socket.socket, budget_s: float) -> None:
         try:
             if not sock.recv(65536):
                 return  # server closed its side
-        except (socket.timeout, BlockingIOError):
+        except (TimeoutError, BlockingIOError):
             return  # nothing more to read
         except OSError:
             return  # the server reset the connection after reading: our data is through
@@ -182,7 +182,7 @@ def send_transform(
     except socket.gaierror as exc:
         raise IgtlError(f"cannot resolve OpenIGTLink host {host!r} ({exc.strerror}): "
                         f"check --igtl") from None
-    except (socket.timeout, TimeoutError):
+    except TimeoutError:
         raise IgtlError(f"no answer from OpenIGTLink server at {where} within {timeout_s:g} s: "
                         f"{hint}") from None
     except OSError as exc:
@@ -194,7 +194,7 @@ def send_transform(
             sock.sendall(payload)
             # Half-close: the server sees our FIN after the complete message.
             sock.shutdown(socket.SHUT_WR)
-        except (socket.timeout, TimeoutError):
+        except TimeoutError:
             raise IgtlError(f"OpenIGTLink server at {where} did not accept the {name} message "
                             f"within {timeout_s:g} s") from None
         except OSError as exc:

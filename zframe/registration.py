@@ -28,14 +28,14 @@ from scipy.spatial import cKDTree
 from .transform import RigidTransform
 
 __all__ = [
+    "IcpResult",
+    "PivotCalibrationResult",
     "RegistrationResult",
     "TrePrediction",
-    "PivotCalibrationResult",
-    "IcpResult",
-    "register_points",
-    "predict_tre",
-    "pivot_calibration",
     "icp",
+    "pivot_calibration",
+    "predict_tre",
+    "register_points",
 ]
 
 # Second singular value of the centred point cloud relative to the first below which the

@@ -41,12 +41,12 @@ from scipy.spatial.transform import Rotation
 from .errors import InputError
 
 __all__ = [
-    "RigidTransform",
     "LPS_TO_RAS",
+    "RigidTransform",
+    "itk_tfm_text",
+    "read_itk_tfm",
     "rotation_error_deg",
     "write_itk_tfm",
-    "read_itk_tfm",
-    "itk_tfm_text",
 ]
 
 #: Matrix converting LPS coordinates to RAS coordinates (and back: it is its own inverse).
@@ -138,10 +138,10 @@ class RigidTransform:
     >>> robot_to_ras = frame_to_ras @ frame_to_robot.inverse()
     >>> robot_to_ras.source, robot_to_ras.target
     ('robot', 'ras')
-    >>> frame_to_ras @ frame_to_robot
+    >>> frame_to_ras @ frame_to_robot  # doctest: +ELLIPSIS
     Traceback (most recent call last):
     ...
-    ValueError: cannot compose frame_to_ras @ frame_to_robot: inner spaces differ ('frame' != 'robot')
+    ValueError: cannot compose frame_to_ras @ frame_to_robot: inner spaces differ ...
     """
 
     rotation: np.ndarray
@@ -168,14 +168,14 @@ class RigidTransform:
 
     # ----------------------------------------------------------------- constructors
     @classmethod
-    def identity(cls, *, source: str | None = None, target: str | None = None) -> "RigidTransform":
+    def identity(cls, *, source: str | None = None, target: str | None = None) -> RigidTransform:
         """The identity transform."""
         return cls(np.eye(3), np.zeros(3), source, target)
 
     @classmethod
     def from_translation(
         cls, translation_mm, *, source: str | None = None, target: str | None = None
-    ) -> "RigidTransform":
+    ) -> RigidTransform:
         """A pure translation (mm).
 
         >>> RigidTransform.from_translation([1, 2, 3]).apply([0, 0, 0]).tolist()
@@ -191,7 +191,7 @@ class RigidTransform:
         *,
         source: str | None = None,
         target: str | None = None,
-    ) -> "RigidTransform":
+    ) -> RigidTransform:
         """Build from a 4x4 homogeneous matrix.
 
         Raises ``ValueError`` naming the defect when the matrix is not a proper rigid
@@ -222,7 +222,7 @@ class RigidTransform:
         scalar_first: bool = False,
         source: str | None = None,
         target: str | None = None,
-    ) -> "RigidTransform":
+    ) -> RigidTransform:
         """Build from a quaternion, scalar-last ``(x, y, z, w)`` by default.
 
         With ``scalar_first=True`` the quaternion is read as ``(w, x, y, z)`` (the order
@@ -232,7 +232,8 @@ class RigidTransform:
         >>> half = np.sqrt(0.5)   # 90 degrees about z
         >>> RigidTransform.from_quaternion([0, 0, half, half]).apply([1, 0, 0]).round(12).tolist()
         [0.0, 1.0, 0.0]
-        >>> round(RigidTransform.from_quaternion([half, 0, 0, half], scalar_first=True).rotation_angle_deg, 9)
+        >>> wxyz = RigidTransform.from_quaternion([half, 0, 0, half], scalar_first=True)
+        >>> round(wxyz.rotation_angle_deg, 9)
         90.0
         """
         q = np.asarray(quat_xyzw, dtype=float)
@@ -250,7 +251,7 @@ class RigidTransform:
         *,
         source: str | None = None,
         target: str | None = None,
-    ) -> "RigidTransform":
+    ) -> RigidTransform:
         """Build from a rotation vector in **radians** (unit axis times angle).
 
         >>> round(RigidTransform.from_rotvec([0, 0, np.pi / 2]).rotation_angle_deg, 9)
@@ -269,7 +270,7 @@ class RigidTransform:
         *,
         source: str | None = None,
         target: str | None = None,
-    ) -> "RigidTransform":
+    ) -> RigidTransform:
         """Build from a rotation vector in **degrees** (unit axis times angle in degrees).
 
         >>> round(RigidTransform.from_rotvec_deg([0, 30, 0]).rotation_angle_deg, 9)
@@ -290,7 +291,7 @@ class RigidTransform:
         intrinsic: bool,
         source: str | None = None,
         target: str | None = None,
-    ) -> "RigidTransform":
+    ) -> RigidTransform:
         """Build from Euler angles in **degrees**.
 
         Parameters
@@ -340,7 +341,8 @@ class RigidTransform:
         Scalar-last ``(x, y, z, w)`` by default, ``(w, x, y, z)`` with
         ``scalar_first=True``.
 
-        >>> RigidTransform.from_rotvec_deg([0, 0, 90]).as_quaternion(scalar_first=True).round(6).tolist()
+        >>> quarter_turn = RigidTransform.from_rotvec_deg([0, 0, 90])
+        >>> quarter_turn.as_quaternion(scalar_first=True).round(6).tolist()
         [0.707107, 0.0, 0.0, 0.707107]
         """
         q = Rotation.from_matrix(self.rotation).as_quat()
@@ -388,12 +390,12 @@ class RigidTransform:
         """``"source_to_target"`` from the labels (``"?"`` for an unnamed side)."""
         return f"{self.source or '?'}_to_{self.target or '?'}"
 
-    def with_names(self, source: str | None, target: str | None) -> "RigidTransform":
+    def with_names(self, source: str | None, target: str | None) -> RigidTransform:
         """The same transform with new space names (``None`` = unnamed)."""
         return RigidTransform(self.rotation, self.translation, source, target)
 
     # ----------------------------------------------------------------- algebra
-    def __matmul__(self, other: "RigidTransform") -> "RigidTransform":
+    def __matmul__(self, other: RigidTransform) -> RigidTransform:
         """Composition: ``(a @ b).apply(p) == a.apply(b.apply(p))``.
 
         Raises ``ValueError`` when both inner names are set and differ
@@ -413,7 +415,7 @@ class RigidTransform:
             self.target,
         )
 
-    def inverse(self) -> "RigidTransform":
+    def inverse(self) -> RigidTransform:
         """The inverse transform (target -> source); the names swap."""
         rt = self.rotation.T
         return RigidTransform(rt, -rt @ self.translation, self.target, self.source)
@@ -435,7 +437,7 @@ class RigidTransform:
             np.linalg.norm(self.translation) <= tol_mm and self.rotation_angle_deg <= tol_deg
         )
 
-    def is_close(self, other: "RigidTransform", tol_mm: float = 1e-6,
+    def is_close(self, other: RigidTransform, tol_mm: float = 1e-6,
                  tol_deg: float = 1e-6) -> bool:
         """True when ``self`` and ``other`` differ by less than ``tol_mm`` in translation
         and ``tol_deg`` in rotation (names are ignored)."""
@@ -449,10 +451,11 @@ class RigidTransform:
     # A transform's *target* side changes convention by left-multiplying with
     # diag(-1, -1, 1); its *source* side by right-multiplying (the matrix is its own
     # inverse). Names ending in "lps"/"ras" follow; other names become unknown (None).
-    def target_lps_to_ras(self) -> "RigidTransform":
+    def target_lps_to_ras(self) -> RigidTransform:
         """Re-express the *target* space from LPS into RAS (``x_to_lps`` -> ``x_to_ras``).
 
-        >>> frame_to_lps = RigidTransform.from_translation([10, 20, 30], source="frame", target="lps")
+        >>> frame_to_lps = RigidTransform.from_translation([10, 20, 30], source="frame",
+        ...                                               target="lps")
         >>> frame_to_ras = frame_to_lps.target_lps_to_ras()
         >>> frame_to_ras.name, frame_to_ras.translation.tolist()
         ('frame_to_ras', [-10.0, -20.0, 30.0])
@@ -461,13 +464,13 @@ class RigidTransform:
             LPS_TO_RAS @ self.matrix, source=self.source,
             target=_swap_space_suffix(self.target, "lps", "ras", "target"))
 
-    def target_ras_to_lps(self) -> "RigidTransform":
+    def target_ras_to_lps(self) -> RigidTransform:
         """Re-express the *target* space from RAS into LPS (``x_to_ras`` -> ``x_to_lps``)."""
         return RigidTransform.from_matrix(
             LPS_TO_RAS @ self.matrix, source=self.source,
             target=_swap_space_suffix(self.target, "ras", "lps", "target"))
 
-    def source_lps_to_ras(self) -> "RigidTransform":
+    def source_lps_to_ras(self) -> RigidTransform:
         """Re-express the *source* space from LPS into RAS (``lps_to_x`` -> ``ras_to_x``).
 
         The result takes RAS points: ``lps_to_x.apply(p_lps) ==
@@ -477,13 +480,13 @@ class RigidTransform:
             self.matrix @ LPS_TO_RAS, target=self.target,
             source=_swap_space_suffix(self.source, "lps", "ras", "source"))
 
-    def source_ras_to_lps(self) -> "RigidTransform":
+    def source_ras_to_lps(self) -> RigidTransform:
         """Re-express the *source* space from RAS into LPS (``ras_to_x`` -> ``lps_to_x``)."""
         return RigidTransform.from_matrix(
             self.matrix @ LPS_TO_RAS, target=self.target,
             source=_swap_space_suffix(self.source, "ras", "lps", "source"))
 
-    def both_lps_to_ras(self) -> "RigidTransform":
+    def both_lps_to_ras(self) -> RigidTransform:
         """Re-express *both* sides from LPS into RAS: ``D @ M @ D``, ``D = diag(-1,-1,1,1)``.
 
         This is what ITK <-> Slicer conversion does (Slicer treats every space as RAS,
@@ -494,7 +497,7 @@ class RigidTransform:
             source=_swap_space_suffix(self.source, "lps", "ras", "source"),
             target=_swap_space_suffix(self.target, "lps", "ras", "target"))
 
-    def both_ras_to_lps(self) -> "RigidTransform":
+    def both_ras_to_lps(self) -> RigidTransform:
         """Re-express *both* sides from RAS into LPS (same matrix operation as
         :meth:`both_lps_to_ras`, named for the direction you mean)."""
         return RigidTransform.from_matrix(

@@ -297,29 +297,44 @@ def test_read_itk_bad_files_raise_input_error_naming_file(tmp_path, content, wor
     assert "bad.tfm" in str(info.value)
 
 
-# ------------------------------------------------------------------ README example
-def test_readme_library_example_runs_as_doctest():
-    """The README's image -> Z-frame -> robot base example is executed verbatim."""
+# ------------------------------------------------------------------ README / docs examples
+def _run_markdown_examples(text: str, name: str) -> dict:
+    """Run every ```python block of ``text`` as one doctest session; return its names."""
     import doctest
-    import pathlib
 
-    readme = (pathlib.Path(__file__).resolve().parents[1] / "README.md").read_text()
-    start = readme.index("## Library: from image to robot base")
-    section = readme[start:]
-    nxt = section.find("\n## ", 5)
-    section = section if nxt < 0 else section[:nxt]
-    blocks = [b.split("```", 1)[0] for b in section.split("```python")[1:]]
-    assert blocks, "README library section has no python example"
+    blocks = [b.split("```", 1)[0] for b in text.split("```python")[1:]]
+    assert blocks, f"{name}: no python example"
     parser = doctest.DocTestParser()
     runner = doctest.DocTestRunner(optionflags=doctest.ELLIPSIS)
     globs: dict = {}
     for i, block in enumerate(blocks):
-        test = parser.get_doctest(block, globs, f"README-library-{i}", "README.md", 0)
+        test = parser.get_doctest(block, globs, f"{name}-{i}", name, 0)
         assert test.examples
         runner.run(test, clear_globs=False)
         globs = test.globs  # later blocks continue with earlier names
     result = runner.summarize(verbose=False)
-    assert result.failed == 0 and result.attempted > 5
+    assert result.failed == 0, f"{name}: {result.failed} example(s) failed (see output)"
+    assert result.attempted > 5
+    return globs
+
+
+def _repo_file(rel: str) -> str:
+    import pathlib
+
+    return (pathlib.Path(__file__).resolve().parents[1] / rel).read_text()
+
+
+def test_readme_library_example_runs_as_doctest():
+    """The README's image -> Z-frame -> robot base example is executed verbatim."""
+    readme = _repo_file("README.md")
+    section = readme[readme.index("## Library: from image to robot base"):]
+    nxt = section.find("\n## ", 5)
+    section = section if nxt < 0 else section[:nxt]
+    globs = _run_markdown_examples(section, "README.md")
     # Independent check of the chain with plain matrices: robot -> frame -> scanner.
     m = globs["frame_to_scanner"].matrix @ np.linalg.inv(globs["frame_to_robot"].matrix)
     np.testing.assert_allclose(globs["robot_to_scanner"].matrix, m, atol=1e-9)
+
+
+def test_library_guide_examples_run():
+    _run_markdown_examples(_repo_file("docs/library.md"), "docs/library.md")

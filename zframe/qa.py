@@ -341,7 +341,7 @@ h1{font-size:1.5em;margin:.2em 0} h2{font-size:1.15em;border-bottom:1px solid #c
 table{border-collapse:collapse;font-size:.88em;margin:.4em 0}
 td,th{border:1px solid #ccc;padding:.18em .5em;text-align:right}
 th{background:#f2f2f2} td.l,th.l{text-align:left}
-tr.bad td{background:#fff0f0} tr.skip td{color:#777}
+tr.bad td{background:#ffd9d9} tr.warn td{background:#fff6dc} tr.skip td{color:#777}
 pre.m{background:#f7f7f7;border:1px solid #ddd;padding:.5em;font-size:.88em;display:inline-block;margin:.2em 1em .2em 0}
 .grid{display:flex;flex-wrap:wrap;gap:8px} .cell{border:1px solid #ddd;padding:4px;background:#fafafa}
 .cell img{display:block} .cell .cap{font-size:.78em;max-width:360px;color:#333}
@@ -437,9 +437,14 @@ def _fiducial_table(loc: Localization, limit_mm: float) -> str:
     rows = ["<table><tr><th>slice</th><th class='l'>tube</th><th>row, col (px)</th><th>measured LPS (mm)</th>"
             "<th>predicted LPS (mm)</th><th>residual (mm)</th><th class='l'>in fit</th></tr>"]
     for f in sorted(loc.fiducials, key=lambda f: (f.slice, f.tube)):
-        bad = (not f.inlier) or f.residual_mm > limit_mm
+        if not f.inlier or f.residual_mm > 3 * limit_mm:
+            cls = " class='bad'"
+        elif f.residual_mm > limit_mm:
+            cls = " class='warn'"
+        else:
+            cls = ""
         rows.append(
-            f"<tr{' class=bad' if bad else ''}><td>{f.slice}</td><td class='l'>{_e(f.tube)}</td>"
+            f"<tr{cls}><td>{f.slice}</td><td class='l'>{_e(f.tube)}</td>"
             f"<td>{f.centre_rc[0]:.2f}, {f.centre_rc[1]:.2f}</td><td>{_vec(f.lps)}</td>"
             f"<td>{_vec(f.predicted_lps)}</td><td>{_fmt(f.residual_mm)}</td>"
             f"<td class='l'>{'yes' if f.inlier else 'no (outlier)'}</td></tr>"
@@ -561,6 +566,9 @@ def html_report(volume: Volume, loc: Localization, source: str = "") -> str:
                 cap += f", {s.n_candidates} candidate(s), {s.n_matched} tube(s) matched"
                 if s.reason:
                     cap += f" &mdash; {_e(s.reason)}"
+            res = [f.residual_mm for f in loc.fiducials if f.slice == k and f.inlier]
+            if res:
+                cap += f"; residual RMS {float(np.sqrt(np.mean(np.square(res)))):.2f} mm, max {max(res):.2f} mm"
             unused = [(rc, why) for rc, why in _slice_marks(volume, loc, _frame_model(loc), k).unused]
             if unused:
                 reasons = sorted({why for _, why in unused})
@@ -582,8 +590,8 @@ def html_report(volume: Volume, loc: Localization, source: str = "") -> str:
 
     parts.append("<h2>Fiducials</h2>")
     parts.append(f"<p class='muted'>In-plane distance between each measured centre and where the posed "
-                 f"tube crosses the slice; rows above {limit:.2f} mm (the RMS limit) or left out of "
-                 f"the fit are highlighted.</p>")
+                 f"tube crosses the slice. Amber: above {limit:.2f} mm (the RMS limit); red: above "
+                 f"{3 * limit:.2f} mm (the largest residual allowed) or left out of the fit.</p>")
     parts.append(_fiducial_table(loc, limit))
     parts.append("</body></html>\n")
     return "\n".join(parts)

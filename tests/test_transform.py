@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from zframe.errors import InputError
 from zframe.transform import (
@@ -189,6 +191,29 @@ def test_is_close_detects_differences():
     assert a.is_close(RigidTransform.from_rotvec_deg([0, 0, 10], [1, 2, 3 + 1e-8]))
     assert not a.is_close(RigidTransform.from_rotvec_deg([0, 0, 10], [1, 2, 3.01]))
     assert not a.is_close(RigidTransform.from_rotvec_deg([0, 0, 10.01], [1, 2, 3]))
+
+
+# ------------------------------------------------------------------ properties
+_finite = st.floats(-1.0, 1.0, allow_nan=False)
+_quat = st.lists(_finite, min_size=4, max_size=4).filter(lambda q: np.linalg.norm(q) > 0.1)
+_trans = st.lists(st.floats(-500, 500, allow_nan=False), min_size=3, max_size=3)
+
+
+@settings(max_examples=60, deadline=None)
+@given(_quat, _trans, _quat, _trans)
+def test_group_laws_hold_for_random_transforms(qa, ta, qb, tb):
+    a = RigidTransform.from_quaternion(qa, ta)
+    b = RigidTransform.from_quaternion(qb, tb)
+    # (a b)^-1 = b^-1 a^-1, and a a^-1 = identity, checked via 4x4 numpy algebra.
+    np.testing.assert_allclose((a @ b).inverse().matrix,
+                               np.linalg.inv(a.matrix @ b.matrix), atol=1e-9)
+    assert (a @ a.inverse()).is_identity(tol_mm=1e-9, tol_deg=1e-6)
+    # Quaternion and rotation-vector round trips rebuild the same rotation.
+    assert RigidTransform.from_quaternion(a.as_quaternion(), ta).is_close(a, 1e-9, 1e-6)
+    assert RigidTransform.from_rotvec(a.as_rotvec(), ta).is_close(a, 1e-9, 1e-6)
+    # Angle from the trace agrees with the quaternion's: 2 acos(|w|).
+    w = abs(np.asarray(qa) / np.linalg.norm(qa))[3]
+    assert a.rotation_angle_deg == pytest.approx(np.degrees(2 * np.arccos(min(w, 1.0))), abs=1e-6)
 
 
 # ------------------------------------------------------------------ LPS / RAS

@@ -29,6 +29,7 @@ __all__ = [
     "DEFAULT_NAME",
     "DEFAULT_PORT",
     "IgtlError",
+    "check_device_name",
     "parse_host_port",
     "send_transform",
 ]
@@ -101,7 +102,15 @@ def parse_host_port(text: str) -> tuple[str, int]:
     return host, port
 
 
-def _check_name(name: str) -> str:
+def check_device_name(name: str) -> str:
+    """Return ``name`` if it is a valid OpenIGTLink device name (1-20 ASCII characters,
+    e.g. the ``--igtl-name`` argument), else raise :class:`~zframe.errors.InputError`.
+
+    Call it before slow work so that a bad name fails at once.
+
+    >>> check_device_name("ZFrameToScanner")
+    'ZFrameToScanner'
+    """
     try:
         encoded = name.encode("ascii")
     except (UnicodeEncodeError, AttributeError):
@@ -164,7 +173,7 @@ def send_transform(
     InputError
         Bad ``name``.
     """
-    name = _check_name(name)
+    name = check_device_name(name)
     if isinstance(matrix_ras_4x4, RigidTransform):
         pose = matrix_ras_4x4
     else:

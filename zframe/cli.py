@@ -263,12 +263,60 @@ def _run_demo(args) -> int:
     return EXIT_OK
 
 
+# ------------------------------------------------------------------- zframe bench
+def _add_bench_parser(sub) -> None:
+    p = sub.add_parser(
+        "bench",
+        help="accuracy benchmark: seeded simulation studies of the localization methods",
+        description="Run seeded phantom studies (methods, flipping, n-slices, relative-motion, "
+        "distribution, sweep-*; groups: paper, sweeps, all) and write OUT/results.csv, "
+        "OUT/report.md, OUT/report.html and the plots (PNG).",
+    )
+    p.add_argument("--scenario", default="paper", help="scenario name or JSON file (default: paper)")
+    p.add_argument("--study", default="methods",
+                   help="study name, group (paper, sweeps, all) or comma list (default: methods)")
+    p.add_argument("--trials", type=int, default=20, help="trials per condition (default: 20)")
+    p.add_argument("--seed", type=int, default=0, help="base seed (default: 0)")
+    p.add_argument("--workers", type=int, default=1, help="worker processes (default: 1)")
+    p.add_argument("--target", metavar="X,Y,Z",
+                   help="TRE target in frame coordinates, mm (default: --target-distance-mm along frame +z)")
+    p.add_argument("--target-distance-mm", type=float, default=100.0,
+                   help="TRE target distance from the frame centre along frame +z, mm (default: 100)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (must be empty unless --force)")
+    p.add_argument("--force", action="store_true", help="overwrite the benchmark files in a non-empty DIR")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run_bench)
+
+
+def _run_bench(args) -> int:
+    from . import bench
+
+    target = None
+    if args.target is not None:
+        try:
+            target = tuple(float(v) for v in args.target.split(","))
+        except ValueError:
+            target = ()
+        if len(target) != 3:
+            raise InputError(f"--target must be three numbers X,Y,Z (mm), got {args.target!r}")
+    studies = tuple(s.name for s in bench.resolve_studies(args.study))
+    config = bench.BenchConfig(
+        scenario=args.scenario, studies=studies, trials=args.trials, seed=args.seed, workers=args.workers,
+        target_frame=target, target_distance_mm=args.target_distance_mm, study_spec=args.study,
+    )
+    written = bench.run_benchmark(config, args.out, force=args.force,
+                                  progress=not args.quiet and sys.stderr.isatty())
+    logging.getLogger("zframe.cli").info("bench: wrote %s", ", ".join(str(p) for p in written.values()))
+    return EXIT_OK
+
+
 # Each entry adds one subcommand parser and sets ``func`` (args -> exit code) on it.
 # --- subcommands: begin ---
 _SUBCOMMANDS: list = [
     _add_localize_parser,
     _add_demo_parser,
     _add_phantom_parser,
+    _add_bench_parser,
 ]
 # --- subcommands: end ---
 

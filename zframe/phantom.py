@@ -171,7 +171,9 @@ class Scenario:
     posterior). Imaging: ``signal`` (fluid level), ``background`` (tissue level),
     ``snr`` (signal / noise sigma; ``None`` = no noise), ``psf_fwhm_mm``,
     ``coil_shading`` (amplitude, 0..1), ``slice_profile``, ``profile_edge_mm``.
-    Numerical precision: ``subrows`` per pixel and ``subplanes`` per slice thickness.
+    Numerical precision: ``subrows`` sample lines per pixel row, and at most
+    ``subplanes`` sub-planes per slab (a tube whose cross-section moves little across
+    the slab uses fewer, see ``_tube_subplanes``).
     """
 
     name: str = "custom"
@@ -212,8 +214,8 @@ class Scenario:
     distractors: tuple[Distractor, ...] = ()
     gravity_lps: tuple[float, float, float] = (0.0, 1.0, 0.0)
     # numerical precision
-    subrows: int = 8
-    subplanes: int = 8
+    subrows: int = 16
+    subplanes: int = 16
 
     def replace(self, **changes) -> "Scenario":
         """A copy with some parameters changed (validated like :func:`load_scenario`)."""
@@ -558,15 +560,15 @@ def slice_geometry(scenario: Scenario, frame_centre_lps) -> _SliceGeometry:
     return _SliceGeometry(row, col, normal, origins, (sr, sc_), (sc.rows, sc.cols))
 
 
-def profile_samples(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
+def profile_samples(scenario: Scenario, n: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Sub-plane offsets (mm along the normal) and weights (sum 1) of the slice profile.
 
-    ``rect``: ``subplanes`` mid-points across the thickness, equal weights.
-    ``gaussian``: rectangle (thickness) convolved with a Gaussian of FWHM
+    ``rect``: ``n`` (default ``scenario.subplanes``) mid-points across the thickness,
+    equal weights. ``gaussian``: rectangle (thickness) convolved with a Gaussian of FWHM
     ``profile_edge_mm``, sampled at the same spacing over +-(thickness/2 + 3 sigma).
     """
     t = scenario.slice_thickness_mm
-    n = scenario.subplanes
+    n = scenario.subplanes if n is None else int(n)
     sigma = scenario.profile_edge_mm * _FWHM_TO_SIGMA
     if scenario.slice_profile == "rect" or sigma == 0.0:
         s = -t / 2 + (np.arange(n) + 0.5) * t / n
@@ -679,16 +681,18 @@ def _bbox(solid: _Solid, geo: _SliceGeometry, k: int, s_half: float):
     """Pixel box (r0, r1, c0, c1), half-open, holding the solid's footprint in slab k."""
     n = geo.normal
     centre_s = float(geo.origins[k] @ n)
-    reach = s_half + solid.radius
     if solid.kind == "sphere":
-        if abs(float(solid.a @ n) - centre_s) > reach:
+        if abs(float(solid.a @ n) - centre_s) > s_half + solid.radius:
             return None
         pts = solid.a[None, :]
     else:
-        # Part of the axis within `reach` of the centre plane holds every point of the
-        # cylinder that lies within the slab.
+        # A cylinder point is axis(t) + rho * e with |rho| <= R, e perpendicular to the
+        # axis, so its distance from the plane differs from axis(t)'s by at most
+        # R * sin(angle(axis, normal)): the axis part within `reach` of the centre plane
+        # holds every cylinder point inside the slab.
         sa = float(solid.a @ n) - centre_s
         dn = float(solid.d @ n)
+        reach = s_half + solid.radius * math.sqrt(max(0.0, 1.0 - dn * dn)) + 1e-6
         t_lo, t_hi = solid.t0 - solid.radius, solid.t1 + solid.radius
         if abs(dn) > _EPS:
             ta, tb = sorted(((-reach - sa) / dn, (reach - sa) / dn))
@@ -754,6 +758,25 @@ def _tube_overlap(solid: _Solid, p, u, normal, s_half_step: float, c0: int, c1: 
             part = np.maximum(b - a, 0.0)
         ov = part if n_pair == 0 else ov - part
     return ov
+
+
+def _tube_subplanes(solid: _Solid, geo: _SliceGeometry, sc: Scenario, s_half: float) -> int:
+    """Sub-planes a tube needs: its cross-section must move <= 0.2 px between two.
+
+    The in-plane shift of a tube's cross-section across the slab is
+    ``2 * s_half * tan(angle between axis and normal)``. The centroid and the integral
+    are exact for any count (the sub-planes are symmetric about the centre plane); the
+    count only sets how well each voxel's share is resolved (measured in
+    ``benchmarks/bench_phantom.py``). Tubes with bubbles always get ``sc.subplanes``:
+    a sphere's cross-section changes with depth even when the tube's does not.
+    """
+    if solid.voids:
+        return sc.subplanes
+    dn = abs(float(solid.d @ geo.normal))
+    if dn < 1e-6:
+        return sc.subplanes
+    shift_px = 2 * s_half * math.sqrt(max(0.0, 1 - dn * dn)) / dn / min(geo.spacing)
+    return int(min(sc.subplanes, max(2, math.ceil(shift_px / 0.2))))
 
 
 def _render_solid(solid: _Solid, geo: _SliceGeometry, k: int, s_off, s_w, subrows: int, box, s_half_step: float):
@@ -977,9 +1000,18 @@ def render(scenario: Scenario | str = "paper", seed: int = 0) -> Phantom:
     gravity = gravity / np.linalg.norm(gravity)
     tubes, spheres, bubbles_truth = _solids(sc, frame, pose, gravity)
 
-    s_off, s_w = profile_samples(sc)
-    s_step = float(s_off[1] - s_off[0]) if len(s_off) > 1 else sc.slice_thickness_mm
-    s_half = float(np.abs(s_off).max()) + 0.5 * s_step  # half-extent of the profile, mm
+    profiles: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
+
+    def profile(n: int):  # (offsets mm, weights, half sub-plane thickness mm), cached
+        if n not in profiles:
+            off, w = profile_samples(sc, n)
+            step = float(off[1] - off[0]) if len(off) > 1 else sc.slice_thickness_mm
+            profiles[n] = (off, w, step / 2)
+        return profiles[n]
+
+    s_off, s_w, s_hs = profile(sc.subplanes)
+    s_half = float(np.abs(s_off).max()) + s_hs  # half-extent of the profile, mm
+    n_sub = [None if t is None else _tube_subplanes(t, geo, sc, s_half) for t in tubes]
     shape = (sc.n_slices, sc.rows, sc.cols)
     fluid = np.zeros(shape, np.float64)
     other = np.zeros(shape, np.float64)  # distractors, already weighted by their signal
@@ -993,14 +1025,15 @@ def render(scenario: Scenario | str = "paper", seed: int = 0) -> Phantom:
             box = _bbox(solid, geo, k, s_half)
             if box is not None:
                 r0, r1, c0, c1 = box
-                f = _render_solid(solid, geo, k, s_off, s_w, sc.subrows, box, s_step / 2)
+                t_off, t_w, t_hs = profile(n_sub[i])
+                f = _render_solid(solid, geo, k, t_off, t_w, sc.subrows, box, t_hs)
                 fluid[k, r0:r1, c0:c1] += f
                 tube_mm3[k, i] = f.sum() * voxel_mm3
         for solid, rel in spheres:
             box = _bbox(solid, geo, k, s_half)
             if box is not None:
                 r0, r1, c0, c1 = box
-                f = _render_solid(solid, geo, k, s_off, s_w, sc.subrows, box, s_step / 2)
+                f = _render_solid(solid, geo, k, s_off, s_w, sc.subrows, box, s_hs)
                 other[k, r0:r1, c0:c1] += rel * f
                 other_frac[k, r0:r1, c0:c1] += f
     np.minimum(fluid, 1.0, out=fluid)  # overlapping tubes at shared frame corners

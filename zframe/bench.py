@@ -45,6 +45,7 @@ import dataclasses
 import datetime
 import html
 import io
+import json
 import logging
 import math
 import platform
@@ -510,7 +511,7 @@ def build_studies() -> dict[str, Study]:
 STUDIES: dict[str, Study] = build_studies()
 #: Named groups of studies accepted by ``--study``.
 STUDY_GROUPS: dict[str, tuple[str, ...]] = {
-    "paper": ("methods", "flipping", "n-slices", "relative-motion", "distribution"),
+    "paper": ("methods", "flipping", "n-slices", "relative-motion"),
     "sweeps": tuple(n for n in STUDIES if n.startswith("sweep-")),
     "all": tuple(STUDIES),
 }
@@ -770,6 +771,8 @@ def run_trials(config: BenchConfig, progress: bool = False) -> list[dict]:
         numbers for any worker count (but for ``seconds``).
     """
     from tqdm import tqdm
+
+    from . import localization, phantom  # noqa: F401  (imported once, before workers fork)
 
     tasks = make_tasks(config)
     if config.workers < 1:
@@ -1121,6 +1124,22 @@ class _Doc:
         return "\n".join(out) + "\n"
 
 
+def _git_state() -> str:
+    """``commit`` of the zframe source tree, plus the zframe files changed since (if any)."""
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True,
+                              text=True, timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "zframe", "phantoms"], cwd=root,
+                               capture_output=True, text=True, timeout=10, check=True).stdout.split("\n")
+    except (OSError, subprocess.SubprocessError):
+        return ""
+    changed = sorted(line[3:] for line in dirty if line.strip() and line[3:] != "zframe/bench.py")
+    return head + (f" (uncommitted changes in: {', '.join(changed)})" if changed else "")
+
+
 def software_versions() -> dict[str, str]:
     """Versions of Python, zframe and the libraries the benchmark depends on."""
     from importlib import metadata
@@ -1128,6 +1147,9 @@ def software_versions() -> dict[str, str]:
     from . import __version__
 
     v = {"python": platform.python_version(), "platform": platform.platform(), "zframe": __version__}
+    git = _git_state()
+    if git:
+        v["zframe git"] = git
     for pkg in ("numpy", "scipy", "matplotlib", "pydicom", "scikit-image", "opencv-python-headless", "tqdm"):
         try:
             v[pkg] = metadata.version(pkg)
@@ -1184,14 +1206,14 @@ def plot_method_comparison(rows, groups, study: str, condition: str) -> bytes:
     """Box plots of the three errors per (method, centre method) of one condition."""
     plt = _mpl()
     gs = _by(groups, study=study, condition=condition)
-    fig, axes = plt.subplots(1, 3, figsize=(13, 4.2))
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.8))
     for ax, (col, label, unit) in zip(axes, METRICS):
         data = [_ok_values(rows, study, condition, g.method, g.centre_method, col) for g in gs]
         labels = [g.name.replace("/", "\n") for g in gs]
         keep = [i for i, d in enumerate(data) if d.size]
         if keep:
             ax.boxplot([data[i] for i in keep], showmeans=True)
-            ax.set_xticks(range(1, len(keep) + 1), [labels[i] for i in keep], fontsize=8)
+            ax.set_xticks(range(1, len(keep) + 1), [labels[i] for i in keep], fontsize=8, rotation=30)
         ax.set_ylabel(f"{label} error ({unit})")
         ax.grid(axis="y", alpha=0.3)
     fig.suptitle(f"{study}: {condition} (box: quartiles, whiskers 1.5 IQR, triangle: mean)")
@@ -1266,7 +1288,7 @@ def plot_conditions(groups, study: str, cols=METRICS) -> bytes:
                  for c in conds]
             ax.bar(np.arange(len(conds)) + (k - (len(names) - 1) / 2) * w, y, w, yerr=np.nan_to_num(e),
                    capsize=2, label=name)
-        ax.set_xticks(range(len(conds)), conds, fontsize=8)
+        ax.set_xticks(range(len(conds)), conds, fontsize=8, rotation=20)
         ax.set_ylabel(f"mean {label} error ({unit})")
         ax.grid(axis="y", alpha=0.3)
     np.atleast_1d(axes)[0].legend(fontsize=7)
@@ -1519,7 +1541,64 @@ def run_benchmark(config: BenchConfig, out: str | Path, *, force: bool = False,
     elapsed = time.perf_counter() - t0
     log.info("%d rows in %.1f s", len(rows), elapsed)
     written = {"results.csv": write_csv(rows, out_dir / "results.csv")}
-    doc, figures = build_report(config, rows, str(out), started, elapsed)
+    run = {"config": dataclasses.asdict(config), "out": str(out), "started": started, "elapsed_s": elapsed}
+    (out_dir / "run.json").write_text(json.dumps(run, indent=2) + "\n", encoding="utf-8")
+    written["run.json"] = out_dir / "run.json"
+    written.update(write_report(config, rows, out_dir, str(out), started, elapsed))
+    return written
+
+
+def rewrite_report(out_dir: str | Path) -> dict[str, Path]:
+    """Rebuild the report and plots of a finished run from its ``results.csv`` and ``run.json``.
+
+    The numbers come from the stored CSV (nothing is re-run), so this is how a change to
+    the report layout is applied to a committed run.
+
+    Parameters
+    ----------
+    out_dir : str or Path
+        Folder written by :func:`run_benchmark`.
+
+    Returns
+    -------
+    dict of str to Path
+        Written files by name.
+    """
+    out_dir = Path(out_dir)
+    try:
+        run = json.loads((out_dir / "run.json").read_text(encoding="utf-8"))
+        rows = read_csv(out_dir / "results.csv")
+    except (OSError, ValueError, KeyError) as exc:
+        raise InputError(f"{out_dir}: not a finished benchmark folder ({exc})") from None
+    cfg = dict(run["config"])
+    cfg["studies"] = tuple(cfg["studies"])
+    if cfg.get("target_frame") is not None:
+        cfg["target_frame"] = tuple(cfg["target_frame"])
+    return write_report(BenchConfig(**cfg), rows, out_dir, run["out"], run["started"], run["elapsed_s"])
+
+
+def write_report(config: BenchConfig, rows: Sequence[dict], out_dir: Path, out: str, started: str,
+                 elapsed: float) -> dict[str, Path]:
+    """Write the PNGs, ``report.md`` and ``report.html`` of a run into ``out_dir``.
+
+    Parameters
+    ----------
+    config : BenchConfig
+    rows : sequence of dict
+    out_dir : Path
+    out : str
+        Output folder as given on the command line (for the reproduce command).
+    started : str
+        Start time of the run.
+    elapsed : float
+        Wall time of the trials, s.
+
+    Returns
+    -------
+    dict of str to Path
+    """
+    written: dict[str, Path] = {}
+    doc, figures = build_report(config, rows, out, started, elapsed)
     for name, png in figures.items():
         (out_dir / name).write_bytes(png)
         written[name] = out_dir / name

@@ -279,6 +279,13 @@ def _flip_centre(patch, spatch, level, local_bg, inner, rr, cc, origin, centroid
     area = int(binary.sum())
     if area < 12:
         return None
+    # Cheap screen first (most blobs are intact): solidity of the outer contour.
+    contours, _ = cv2.findContours(binary.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    if contours:
+        cnt = max(contours, key=cv2.contourArea)
+        hull_area = cv2.contourArea(cv2.convexHull(cnt))
+        if hull_area > 0 and cv2.contourArea(cnt) / hull_area > 0.97:
+            return None
     hull = convex_hull_image(binary)
     deficit = hull & ~binary
     # A one-pixel staircase along a straight or convex edge is not damage: open it away.

@@ -190,9 +190,10 @@ def _run_localize(args) -> int:
     _check_outputs(args)
     igtl_target = None
     if args.igtl:
-        from .igtl import parse_host_port
+        from .igtl import check_device_name, parse_host_port
 
         igtl_target = parse_host_port(args.igtl)
+        check_device_name(args.igtl_name)
     volume, loc = _localize_any_series(args)
     print(report.summary_text(loc, args.input))
     if args.json:

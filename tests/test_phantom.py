@@ -1,0 +1,503 @@
+"""Tests of the synthetic phantom generator (zframe.phantom, ``zframe phantom``).
+
+Every expectation is computed independently of the renderer: crossings from the truth
+pose and plane, volumes from cylinder geometry, voxel shares from an adaptive 1-D
+quadrature of the circle / pixel overlap, geometry from pydicom, SimpleITK and nibabel.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import integrate, ndimage
+from scipy.spatial.transform import Rotation
+
+from zframe import phantom as P
+from zframe.cli import main as cli_main
+from zframe.errors import InputError
+
+SIGNAL = 1000.0
+
+
+def clean(name="paper", **kw):
+    """A scenario with noise, blur and shading off (unless overridden)."""
+    base = dict(snr=None, psf_fwhm_mm=0.0, coil_shading=0.0)
+    base.update(kw)
+    return P.load_scenario(name, **base)
+
+
+def blobs(img, thresh):
+    """Connected components of ``img > thresh`` (8-connectivity)."""
+    return ndimage.label(img > thresh, structure=np.ones((3, 3)))
+
+
+def tube_measures(ph, k, i, contrast, floor=0.0):
+    """Centroid (r, c) and sum of the background-subtracted component holding the truth
+    crossing of tube ``i`` in slice ``k``; ``None`` if that component also holds
+    another tube's crossing (then the tube cannot be measured alone)."""
+    _, rc = ph.crossings()
+    img = ph.volume.voxels[k].astype(np.float64) - floor
+    lab, _ = blobs(img, 1e-4 * contrast)
+    r, c = np.round(rc[k, i]).astype(int)
+    target = lab[r, c]
+    assert target > 0, f"no signal at the truth crossing of {ph.frame.tubes[i].name}, slice {k}"
+    for j in range(len(ph.frame.tubes)):
+        if j != i and np.isfinite(rc[k, j, 0]):
+            rj, cj = np.round(rc[k, j]).astype(int)
+            if 0 <= rj < img.shape[0] and 0 <= cj < img.shape[1] and lab[rj, cj] == target:
+                return None
+    w = np.where(lab == target, img, 0.0)
+    rr, cc = np.indices(img.shape)
+    s = w.sum()
+    return np.array([(w * rr).sum() / s, (w * cc).sum() / s]), s / contrast
+
+
+def expected_volume_mm3(truth, tube, thickness):
+    """Fluid volume of an infinite cylinder in a slab: pi R^2 T / |cos(axis, normal)|."""
+    rot = np.array(truth["frame_to_lps"])[:3, :3]
+    d = rot @ tube.direction
+    n = np.array(truth["geometry"]["normal"])
+    return math.pi * tube.radius_mm**2 * thickness / abs(d @ n)
+
+
+def pose_matrix(rotvec_deg=(0, 0, 0), t=(0, 0, 0)):
+    m = np.eye(4)
+    m[:3, :3] = Rotation.from_rotvec(np.radians(rotvec_deg)).as_matrix()
+    m[:3, 3] = t
+    return m.tolist()
+
+
+# ----------------------------------------------------------------------------- physics
+
+PARALLEL_CASES = {
+    # axis-aligned pose, sub-pixel offset so the tubes do not sit on pixel corners
+    "axis-aligned": dict(frame_to_lps=pose_matrix((0, 0, 0), (0.137, -0.261, 0.4))),
+    "tilted-explicit": dict(frame_to_lps=pose_matrix((7.0, -5.0, 12.0), (1.3, -2.2, 0.7))),
+    "random-tilt": dict(max_tilt_deg=10.0),
+    # background + PSF: background-subtracted, blur preserves centroid and sum
+    "background+psf": dict(background=300.0, psf_fwhm_mm=0.8),
+}
+
+
+@pytest.mark.parametrize("case", list(PARALLEL_CASES))
+def test_parallel_tube_centroid_and_volume(case):
+    kw = PARALLEL_CASES[case]
+    ph = P.render(clean(**kw), seed=5)
+    floor = kw.get("background", 0.0)
+    contrast = SIGNAL - floor
+    sr, sc = ph.volume.pixel_spacing_mm
+    t = ph.volume.slice_thickness_mm
+    _, rc = ph.crossings()
+    checked = 0
+    for k in range(ph.volume.n_slices):
+        for i, tube in enumerate(ph.frame.tubes):
+            if not tube.is_parallel:
+                continue
+            got = tube_measures(ph, k, i, contrast, floor)
+            assert got is not None
+            centroid, frac_sum = got
+            assert np.abs(centroid - rc[k, i]).max() < 0.01, (case, k, tube.name, centroid - rc[k, i])
+            volume = frac_sum * sr * sc * t
+            expected = expected_volume_mm3(ph.truth, tube, t)
+            assert volume == pytest.approx(expected, rel=0.01), (case, k, tube.name)
+            checked += 1
+    assert checked == 4 * ph.volume.n_slices
+
+
+@pytest.mark.parametrize("name,seed", [("paper", 11), ("oblique", 4)])
+def test_diagonal_tube_centroid_and_volume(name, seed):
+    # "oblique": oblique slab, anisotropic pixels, rows != cols, Gaussian-edged profile.
+    ph = P.render(clean(name), seed=seed)
+    sr, sc = ph.volume.pixel_spacing_mm
+    t = ph.volume.slice_thickness_mm
+    _, rc = ph.crossings()
+    checked = 0
+    for k in range(ph.volume.n_slices):
+        for i, tube in enumerate(ph.frame.tubes):
+            if tube.is_parallel:
+                continue
+            got = tube_measures(ph, k, i, SIGNAL)
+            if got is None:  # touches a neighbour in this slice: not measurable alone
+                continue
+            centroid, frac_sum = got
+            assert np.abs(centroid - rc[k, i]).max() < 0.02, (k, tube.name, centroid - rc[k, i])
+            assert frac_sum * sr * sc * t == pytest.approx(
+                expected_volume_mm3(ph.truth, tube, t), rel=0.01
+            )
+            checked += 1
+    assert checked >= 3 * ph.volume.n_slices - 2
+
+
+def circle_pixel_share(cx, cy, radius, x0, x1, y0, y1):
+    """Area of a disc inside the rectangle [x0,x1]x[y0,y1] over the rectangle's area."""
+
+    def chord(y):
+        h = radius * radius - (y - cy) ** 2
+        if h <= 0:
+            return 0.0
+        s = math.sqrt(h)
+        return max(0.0, min(x1, cx + s) - max(x0, cx - s))
+
+    lo, hi = max(y0, cy - radius), min(y1, cy + radius)
+    if hi <= lo:
+        return 0.0
+    pts = [p for p in (cy - radius, cy + radius) if lo < p < hi] or None
+    area = integrate.quad(chord, lo, hi, points=pts, epsabs=1e-12, epsrel=1e-10, limit=200)[0]
+    return area / ((x1 - x0) * (y1 - y0))
+
+
+def test_voxel_values_are_area_fractions():
+    # A tube perpendicular to the slices: every voxel is the share of its pixel covered
+    # by the disc, whatever the slice profile sampling. Anisotropic pixels on purpose.
+    sc = clean(frame_to_lps=pose_matrix((0, 0, 0), (0.137, -0.261, 0.4)), n_slices=1,
+               pixel_spacing_mm=(0.55, 0.4))
+    ph = P.render(sc, 0)
+    vol = ph.volume
+    srow, scol = vol.pixel_spacing_mm
+    cx, cy = -30 + 0.137, -30 - 0.261  # tube P7 axis, LPS
+    r, c = np.round(vol.lps_to_pixel(0, [cx, cy, 0.0])).astype(int)
+    errs = []
+    for rr in range(r - 9, r + 10):
+        for cc in range(c - 10, c + 11):
+            p = vol.pixel_to_lps(0, rr, cc)
+            exact = circle_pixel_share(cx, cy, 3.0, p[0] - scol / 2, p[0] + scol / 2,
+                                       p[1] - srow / 2, p[1] + srow / 2)
+            errs.append(vol.voxels[0, rr, cc] / SIGNAL - exact)
+    errs = np.abs(errs)
+    # Measured with the default 16 sub-rows: worst voxel (where the disc edge is
+    # tangent to the rows) ~1e-2, typical 1e-4.
+    assert errs.max() < 0.015
+    assert errs.mean() < 5e-4
+
+
+def test_tube_end_inside_slab_is_integrated_exactly():
+    # Slab [28, 31] mm along LPS z; the parallel tubes end at z = 30 -> 2/3 filled.
+    sc = clean(frame_to_lps=pose_matrix(), n_slices=1, slab_offset_mm=29.5)
+    ph = P.render(sc, 0)
+    v = ph.volume.voxels[0] / SIGNAL
+    r, c = np.round(ph.volume.lps_to_pixel(0, [-30.0, -30.0, 30.0])).astype(int)  # P7 end
+    assert np.allclose(v[r - 3 : r + 3, c - 3 : c + 3], 2.0 / 3.0, atol=1e-6)
+    fills = {t["tube"]: t["fill"] for t in ph.truth["crossings"][0]["tubes"]}
+    assert fills["P7"] == pytest.approx(2.0 / 3.0, abs=2e-3)
+
+
+def test_gaussian_profile_normalised():
+    # Deep inside a perpendicular tube a voxel is full (1), and the slab volume is R^2 pi T.
+    sc = clean(frame_to_lps=pose_matrix((0, 0, 0), (0.2, 0.1, 0.0)), n_slices=1,
+               slice_profile="gaussian", profile_edge_mm=1.0)
+    ph = P.render(sc, 0)
+    _, rc = ph.crossings()
+    r, c = np.round(rc[0, 0]).astype(int)
+    assert ph.volume.voxels[0, r, c] / SIGNAL == pytest.approx(1.0, abs=1e-5)
+    _, frac_sum = tube_measures(ph, 0, 0, SIGNAL)
+    assert frac_sum * 0.25 * 3.0 == pytest.approx(math.pi * 9 * 3.0, rel=0.005)
+
+
+def test_sampling_convergence():
+    # Default sampling is within 0.02 of a 4x finer render in every voxel.
+    fine = P.render(clean(subrows=64, subplanes=64), 2).volume.voxels / SIGNAL
+    default = P.render(clean(), 2).volume.voxels / SIGNAL
+    err = np.abs(default - fine)
+    assert err.max() < 0.02
+    assert err[fine > 0].mean() < 1e-3
+
+
+def test_noise_is_rician_at_stated_snr():
+    sc = P.load_scenario("paper", snr=10.0, psf_fwhm_mm=0.0, coil_shading=0.0,
+                         frame_to_lps=pose_matrix((0, 0, 0), (0.2, 0.1, 0.0)))
+    ph = P.render(sc, 1)
+    v = ph.volume.voxels.astype(np.float64)
+    sigma = SIGNAL / 10.0
+    assert ph.truth["noise_sigma"] == pytest.approx(sigma)
+    air = v[:, :40, :40]  # no fluid there: Rayleigh, mean sigma * sqrt(pi / 2)
+    assert air.mean() == pytest.approx(sigma * math.sqrt(math.pi / 2), rel=0.03)
+    _, rc = ph.crossings()
+    r, c = np.round(rc[3, 0]).astype(int)
+    inside = v[:, r - 2 : r + 3, c - 2 : c + 3]  # full voxels: ~Gaussian around S
+    assert inside.std() == pytest.approx(sigma, rel=0.2)
+    assert inside.mean() == pytest.approx(SIGNAL, rel=0.03)
+
+
+def test_coil_shading_is_smooth_and_bounded():
+    sc = P.load_scenario("paper", snr=None, psf_fwhm_mm=0.0, coil_shading=0.3, background=500.0)
+    v = P.render(sc, 3).volume.voxels / 500.0
+    far = v[:, :20, :]  # tissue only: shading itself
+    assert far.min() >= 0.7 - 1e-6 and far.max() <= 1.3 + 1e-6
+    assert far.max() - far.min() > 0.01  # it is there
+    assert np.abs(np.diff(v[3, 5, :])).max() < 0.01  # smooth
+
+
+# ----------------------------------------------------------------------------- content
+
+
+def _bubble_shift(gravity):
+    sc = clean("bubbles", gravity_lps=gravity, bubbles=[{"tube": "P1", "at": 0.5, "radius_mm": 2.0}],
+               frame_to_lps=pose_matrix((4.0, 3.0, 8.0), (0.3, 0.2, 0.1)))
+    ph = P.render(sc, 0)
+    ref = P.render(sc.replace(bubbles=[]), 0)
+    i = ph.frame.tube_names.index("P1")
+    lost = []
+    shifts = []
+    for k in range(ph.volume.n_slices):
+        c_b, s_b = tube_measures(ph, k, i, SIGNAL)
+        c_0, s_0 = tube_measures(ref, k, i, SIGNAL)
+        lost.append(s_0 - s_b)
+        shifts.append((c_b - c_0, s_0 - s_b))
+    k = int(np.argmax(lost))
+    drc = shifts[k][0]
+    # pixel shift -> LPS direction
+    d_lps = drc[0] * ph.volume.pixel_spacing_mm[0] * ph.volume.col_dir + drc[1] * ph.volume.pixel_spacing_mm[1] * ph.volume.row_dir
+    return ph, d_lps, np.sum(lost)
+
+
+@pytest.mark.parametrize("gravity", [(0.0, 1.0, 0.0), (1.0, 0.0, 0.0), (0.0, -1.0, 0.0)])
+def test_bubble_floats_against_gravity(gravity):
+    ph, d_lps, lost_px = _bubble_shift(gravity)
+    g = np.array(gravity)
+    # The air sits on the anti-gravity side, so the fluid centroid moves along gravity.
+    assert d_lps @ g > 0.05, d_lps
+    assert abs(d_lps @ g) > 3 * np.linalg.norm(d_lps - (d_lps @ g) * g)
+    # The lost fluid is the bubble's volume (sphere, r = 2 mm, inside the slab stack).
+    sr, sc = ph.volume.pixel_spacing_mm
+    assert lost_px * sr * sc * ph.volume.slice_thickness_mm == pytest.approx(4 / 3 * math.pi * 8, rel=0.01)
+    # truth: centre moved from the axis by R - r toward -gravity (perpendicular to the tube)
+    b = ph.truth["bubbles"][0]
+    tube = ph.truth["tubes"][0]
+    a, e = np.array(tube["start_lps"]), np.array(tube["end_lps"])
+    d = (e - a) / np.linalg.norm(e - a)
+    w = np.array(b["centre_lps"]) - a
+    off = w - (w @ d) * d
+    assert np.linalg.norm(off) == pytest.approx(1.0, abs=1e-9)
+    up = -g - (-g @ d) * d
+    assert off @ up / np.linalg.norm(up) == pytest.approx(1.0, abs=1e-9)
+
+
+def test_missing_tube_is_absent():
+    sc = clean(missing_tubes=["P6"])
+    ph = P.render(sc, 2)
+    full = P.render(sc.replace(missing_tubes=[]), 2)
+    i = ph.frame.tube_names.index("P6")
+    _, rc_full = full.crossings()
+    for k, row in enumerate(ph.truth["crossings"]):
+        assert row["tubes"][i]["status"] == "missing" and row["tubes"][i]["lps"] is None
+        r, c = np.round(rc_full[k, i]).astype(int)
+        assert full.volume.voxels[k, r, c] > 0.9 * SIGNAL  # it would be there...
+        assert np.all(ph.volume.voxels[k, r - 8 : r + 9, c - 8 : c + 9] == 0.0)  # ...but is not
+        # the other tubes are unchanged: the images differ only around P6
+        diff = np.argwhere(full.volume.voxels[k] != ph.volume.voxels[k])
+        assert len(diff) > 50
+        assert np.abs(diff - rc_full[k, i]).max() < 14
+
+
+def test_partial_scenario_has_slices_without_some_tubes():
+    ph = P.render(clean("partial"), 3)
+    status = [[t["status"] for t in row["tubes"]] for row in ph.truth["crossings"]]
+    n_ok = [s.count("ok") for s in status]
+    assert max(n_ok) >= 6 and min(n_ok) <= 3  # slab runs past the tube ends
+    assert all(s[6] == "missing" for s in status)  # P7
+    # Wherever the truth says the centre plane is beyond a tube's end, the image holds
+    # at most a sliver of that tube (fill < 0.5), and the fill says how much.
+    sr, sc = ph.volume.pixel_spacing_mm
+    for k, row in enumerate(ph.truth["crossings"]):
+        for i, t in enumerate(row["tubes"]):
+            if t["status"] == "beyond_tube_end":
+                assert t["fill"] < 0.5
+            if t["status"] == "ok":
+                assert t["fill"] > 0.4
+    # P3 is filled only up to 45 mm: its truth stops below that.
+    p3 = [row["tubes"][2] for row in ph.truth["crossings"]]
+    assert all(t["axial_mm"] <= 45.0 for t in p3 if t["status"] == "ok")
+    assert any(t["status"] == "beyond_tube_end" and t["axial_mm"] < 60.0 for t in p3)
+
+
+def test_distractor_rendered_where_declared():
+    sc = clean("low-snr", background=0.0, frame_to_lps=pose_matrix((3, 0, 0), (1, 2, 0)))
+    ph = P.render(sc, 0)
+    d = ph.truth["distractors"][0]
+    centre = np.array(d["centre_lps"])
+    k = int(np.argmin(np.abs(ph.volume.slice_positions_mm - centre @ ph.volume.normal)))
+    r, c = np.round(ph.volume.lps_to_pixel(k, centre)).astype(int)
+    assert ph.volume.voxels[k, r, c] == pytest.approx(0.9 * SIGNAL, rel=1e-3)
+
+
+# ----------------------------------------------------------------------------- geometry / IO
+
+
+def _voxel_centre_lps(truth, k, r, c):
+    g = truth["geometry"]
+    sr, sc = g["pixel_spacing_mm"]
+    return np.array(g["origins_lps"][k]) + c * sc * np.array(g["row_dir"]) + r * sr * np.array(g["col_dir"])
+
+
+def test_truth_crossings_lie_on_tube_axes_and_planes():
+    ph = P.render("oblique", 7)
+    lps, rc = ph.crossings()
+    n = ph.volume.normal
+    for k in range(ph.volume.n_slices):
+        for i, t in enumerate(ph.truth["tubes"]):
+            a, e = np.array(t["start_lps"]), np.array(t["end_lps"])
+            p = lps[k, i]
+            assert np.isfinite(p).all()
+            assert abs((p - ph.volume.origins_lps[k]) @ n) < 1e-9  # on the centre plane
+            d = (e - a) / np.linalg.norm(e - a)
+            w = p - a
+            assert np.linalg.norm(w - (w @ d) * d) < 1e-9  # on the axis
+            assert np.allclose(ph.volume.pixel_to_lps(k, *rc[k, i]), p, atol=1e-9)
+
+
+def test_dicom_series_geometry_pydicom_simpleitk_nibabel(tmp_path):
+    sitk = pytest.importorskip("SimpleITK")
+    nib = pytest.importorskip("nibabel")
+    from zframe import io
+
+    ph = P.render("oblique", 7)
+    assert ph.volume.shape[1] != ph.volume.shape[2]
+    assert abs(ph.volume.normal[2]) < 0.999  # really oblique
+    paths = P.write_phantom(ph, tmp_path / "out", nifti=True)
+    truth = json.loads(paths["truth"].read_text())
+    g = truth["geometry"]
+    vol = io.load(tmp_path / "out" / "dicom")
+    # pydicom (zframe.io): geometry and values
+    assert vol.shape == ph.volume.shape
+    assert np.allclose(vol.origins_lps, g["origins_lps"], atol=1e-6)
+    assert np.allclose(vol.row_dir, g["row_dir"], atol=1e-9)
+    assert np.allclose(vol.col_dir, g["col_dir"], atol=1e-9)
+    assert np.allclose(vol.pixel_spacing_mm, g["pixel_spacing_mm"])
+    quantum = (ph.volume.voxels.max() - min(ph.volume.voxels.min(), 0)) / 65000
+    assert np.abs(vol.voxels - ph.volume.voxels).max() <= quantum
+    # SimpleITK (GDCM): its own file sort and geometry
+    reader = sitk.ImageSeriesReader()
+    files = reader.GetGDCMSeriesFileNames(str(tmp_path / "out" / "dicom"))
+    assert len(files) == ph.volume.n_slices
+    img = sitk.ReadImage(files)
+    assert img.GetSize() == (g["cols"], g["rows"], g["n_slices"])
+    arr = sitk.GetArrayFromImage(img)  # (k, r, c)
+    assert np.abs(arr - ph.volume.voxels).max() <= quantum * 1.01
+    rng = np.random.default_rng(0)
+    for _ in range(8):
+        k, r, c = (int(rng.integers(0, n)) for n in (g["n_slices"], g["rows"], g["cols"]))
+        p_sitk = np.array(img.TransformIndexToPhysicalPoint((c, r, k)))  # ITK order: (col, row, slice)
+        assert np.allclose(p_sitk, vol.pixel_to_lps(k, r, c), atol=1e-4)
+        assert np.allclose(p_sitk, _voxel_centre_lps(truth, k, r, c), atol=1e-4)
+    for k, row in enumerate(truth["crossings"]):
+        for t in row["tubes"]:
+            r, c = t["pixel_rc"]
+            p = np.array(img.TransformContinuousIndexToPhysicalPoint((c, r, float(k))))
+            assert np.allclose(p, t["lps"], atol=1e-4)
+    # nibabel: RAS world of the NIfTI file, back to LPS
+    nii = nib.load(str(paths["nifti"]))
+    ijk_to_lps = np.diag([-1.0, -1.0, 1.0, 1.0]) @ nii.affine
+    for k, r, c in [(0, 0, 0), (4, 239, 319), (2, 17, 250)]:
+        assert np.allclose((ijk_to_lps @ [c, r, k, 1])[:3], _voxel_centre_lps(truth, k, r, c), atol=1e-4)
+    assert np.allclose(np.asarray(nii.dataobj).transpose(2, 1, 0), ph.volume.voxels, atol=1e-3)
+
+
+def test_same_seed_same_bytes_different_seed_different_noise(tmp_path):
+    sc = P.load_scenario("paper")
+    a, b = P.render(sc, 42), P.render(sc, 42)
+    assert a.volume.voxels.tobytes() == b.volume.voxels.tobytes()
+    assert a.truth == b.truth
+    fixed = sc.replace(frame_to_lps=a.truth["frame_to_lps"])
+    x, y = P.render(fixed, 1), P.render(fixed, 2)
+    assert x.truth["crossings"] == y.truth["crossings"]  # same pose...
+    diff = x.volume.voxels - y.volume.voxels
+    assert np.abs(diff).mean() > 0.5 * SIGNAL / sc.snr  # ...different noise
+    # and the files: identical pixel data for the same seed
+    pa = P.write_phantom(a, tmp_path / "a")
+    pb = P.write_phantom(b, tmp_path / "b")
+    import pydicom
+
+    for fa, fb in zip(pa["dicom"], pb["dicom"]):
+        assert pydicom.dcmread(fa).PixelData == pydicom.dcmread(fb).PixelData
+        assert fa.read_bytes() == fb.read_bytes()
+
+
+def test_random_pose_within_ranges():
+    sc = P.load_scenario("paper")
+    for seed in range(30):
+        ph = P.render(sc.replace(snr=None), seed)
+        rot = np.array(ph.truth["frame_to_lps"])[:3, :3]
+        z = rot[:, 2]
+        assert math.degrees(math.acos(min(1.0, z[2]))) <= 10.0 + 1e-9  # +z superior, tilt
+        lps, _ = ph.crossings()
+        assert np.isfinite(lps).all()  # all 7 tubes in every slice
+        off = np.array(ph.truth["pose"]["offset_lps_mm"])
+        assert np.all(np.abs(off) <= np.array(sc.offset_mm) + 1e-12)
+
+
+# ----------------------------------------------------------------------------- scenarios
+
+
+def test_shipped_scenarios_load_and_render():
+    names = P.available_scenarios()
+    assert {"paper", "bubbles", "low-snr", "oblique", "partial", "wide"} <= set(names)
+    for name in names:
+        sc = P.load_scenario(name, rows=64, cols=64, n_slices=2)
+        ph = P.render(sc, 0)
+        assert ph.volume.shape == (2, 64, 64)
+        assert ph.truth["scenario"]["name"] == name
+
+
+def test_scenario_errors_name_the_key(tmp_path):
+    with pytest.raises(InputError, match="'snrr'"):
+        P.load_scenario("paper", snrr=3)
+    f = tmp_path / "s.json"
+    f.write_text(json.dumps({"frame": "z001", "slice_thicknes_mm": 2}))
+    with pytest.raises(InputError, match="slice_thicknes_mm"):
+        P.load_scenario(f)
+    f.write_text(json.dumps({"frame": "z001", "n_slices": 3, "snr": None}))
+    sc = P.load_scenario(f)
+    assert sc.n_slices == 3 and sc.snr is None and sc.name == "s"
+    with pytest.raises(InputError, match="unknown scenario 'nope'"):
+        P.load_scenario("nope")
+    with pytest.raises(InputError, match="pixel_spacing_mm"):
+        P.load_scenario("paper", pixel_spacing_mm=[0.5])
+    with pytest.raises(InputError, match="exceeds the tube radius"):
+        P.render(P.load_scenario("paper", bubbles=[{"tube": "P1", "at": 0.5, "radius_mm": 4}]), 0)
+    with pytest.raises(InputError, match="unknown tube 'P9'"):
+        P.render(P.load_scenario("paper", missing_tubes=["P9"]), 0)
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def _tree_digest(folder: Path) -> str:
+    h = hashlib.sha256()
+    for p in sorted(folder.rglob("*")):
+        h.update(str(p.relative_to(folder)).encode())
+        if p.is_file():
+            h.update(p.read_bytes())
+            h.update(str(p.stat().st_mtime_ns).encode())
+    return h.hexdigest()
+
+
+def test_cli_phantom_writes_and_refuses_to_overwrite(tmp_path, capsys):
+    out = tmp_path / "ph"
+    assert cli_main(["phantom", str(out), "--scenario", "paper", "--seed", "3"]) == 0
+    dicom = sorted((out / "dicom").glob("*.dcm"))
+    assert len(dicom) == 7
+    truth = json.loads((out / "truth.json").read_text())
+    assert truth["seed"] == 3 and truth["frame"] == "z001"
+    assert np.array(truth["frame_to_lps"]).shape == (4, 4)
+    assert truth["crossings"][0]["tubes"][0]["lps"] is not None
+    before = _tree_digest(out)
+    capsys.readouterr()
+    assert cli_main(["phantom", str(out), "--scenario", "paper", "--seed", "3"]) == 2
+    assert "--force" in capsys.readouterr().err
+    assert _tree_digest(out) == before
+    # --force with overrides replaces the phantom
+    assert cli_main(["phantom", str(out), "--seed", "4", "--slices", "5", "--no-noise",
+                     "--pixel", "0.7", "--nifti", "--force"]) == 0
+    truth = json.loads((out / "truth.json").read_text())
+    assert truth["seed"] == 4 and truth["scenario"]["snr"] is None
+    assert truth["scenario"]["pixel_spacing_mm"] == [0.7, 0.7]
+    assert len(list((out / "dicom").glob("*.dcm"))) == 5 and (out / "volume.nii.gz").is_file()
+    # bad override: exit 2, named key
+    assert cli_main(["phantom", str(tmp_path / "x"), "--set", "snrr=3"]) == 2
+    assert "snrr" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()

@@ -7,6 +7,7 @@ name says otherwise (``frame_to_ras``).
 from .errors import InputError
 from .geometry import FrameModel, Tube, available_frames, load_frame
 from .igtl import IgtlError, parse_host_port, send_transform
+from .phantom import Phantom, Scenario, available_scenarios, load_scenario, render_phantom, write_phantom
 from .registration import (
     IcpResult,
     PivotCalibrationResult,
@@ -27,21 +28,27 @@ __all__ = [
     "InputError",
     "IcpResult",
     "IgtlError",
+    "Phantom",
     "PivotCalibrationResult",
     "RegistrationResult",
     "RigidTransform",
+    "Scenario",
     "TrePrediction",
     "Tube",
     "Volume",
     "available_frames",
+    "available_scenarios",
     "icp",
     "load_frame",
+    "load_scenario",
     "parse_host_port",
     "pivot_calibration",
     "predict_tre",
     "read_itk_tfm",
     "register_points",
+    "render_phantom",
     "rotation_error_deg",
     "send_transform",
     "write_itk_tfm",
+    "write_phantom",
 ]

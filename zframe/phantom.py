@@ -80,6 +80,7 @@ __all__ = [
     "load_scenario",
     "scenario_from_dict",
     "render",
+    "render_phantom",
     "write_phantom",
     "generate",
     "parse_assignment",
@@ -1107,6 +1108,10 @@ def render(scenario: Scenario | str = "paper", seed: int = 0) -> Phantom:
     }
     truth["crossings"] = _crossing_truth(frame, tubes, sc, pose, geo, vol, tube_mm3)
     return Phantom(vol, pose, frame, sc, seed, truth)
+
+
+#: Package-level name (``zframe.render_phantom``) of :func:`render`.
+render_phantom = render
 
 
 # ============================================================================ output

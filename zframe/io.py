@@ -154,11 +154,27 @@ def _scan_folder(folder: Path) -> _Scan:
             scan.non_dicom.append(f)
             continue
         if "Rows" not in ds:  # DICOMDIR, structured reports, presentation states ...
-            scan.no_pixels += 1
+            if _is_image_sop_class(ds):  # an image whose header is cut short
+                scan.corrupt.append((f, "truncated: the image header ends before Rows (0028,0010)"))
+            else:
+                scan.no_pixels += 1
             continue
         uid = str(ds.get("SeriesInstanceUID", "") or "(no SeriesInstanceUID)")
         scan.series.setdefault(uid, []).append((f, ds))
     return scan
+
+
+def _is_image_sop_class(ds) -> bool:
+    """True when the dataset's SOP class (in the dataset or its file meta) is an image
+    storage class, so a header without Rows means the file was cut short."""
+    meta = getattr(ds, "file_meta", None)
+    for uid in (ds.get("SOPClassUID", None), getattr(meta, "MediaStorageSOPClassUID", None) if meta else None):
+        try:
+            if "Image Storage" in str(getattr(uid, "name", "") or ""):
+                return True
+        except Exception:  # a garbage UID value
+            continue
+    return False
 
 
 def list_series(folder: str | os.PathLike) -> list[SeriesInfo]:
@@ -230,10 +246,16 @@ def _load_dicom_files(files, source, series=None, headers=None) -> Volume:
             continue
         if series is not None and str(ds.get("SeriesInstanceUID", "")) != series:
             raise InputError(f"{f}: SeriesInstanceUID is {ds.get('SeriesInstanceUID')}, not {series}")
-        if "PerFrameFunctionalGroupsSequence" in ds:
-            frames, geo, th = _enhanced_frames(ds, f)
-        else:
-            frames, geo, th = _classic_frame(ds, f)
+        try:
+            if "PerFrameFunctionalGroupsSequence" in ds:
+                frames, geo, th = _enhanced_frames(ds, f)
+            else:
+                frames, geo, th = _classic_frame(ds, f)
+        except _UnreadablePixels as exc:  # truncated / corrupt pixel data among good files
+            if len(files) == 1:
+                raise
+            warnings.append(f"skipped unreadable DICOM file {f} ({exc.reason})")
+            continue
         if not meta:
             meta = {
                 "format": "dicom",
@@ -362,10 +384,19 @@ def _check_same_geometry(first, geo, where):
         raise InputError(f"{where}: matrix {shape[0]}x{shape[1]} differs from {Path(str(f0)).name} ({shape0[0]}x{shape0[1]})")
 
 
+class _UnreadablePixels(InputError):
+    """Pixel data that cannot be decoded although its syntax is supported (truncated or
+    corrupt file); a folder loader skips such a file with a warning."""
+
+    def __init__(self, message: str, reason: str):
+        super().__init__(message)
+        self.reason = reason
+
+
 def _pixels(ds, path) -> np.ndarray:
     ts = str(getattr(getattr(ds, "file_meta", None), "TransferSyntaxUID", "") or "")
     if "PixelData" not in ds and "FloatPixelData" not in ds:
-        raise InputError(f"{path}: no pixel data (7FE0,0010)")
+        raise _UnreadablePixels(f"{path}: no pixel data (7FE0,0010)", "no pixel data (7FE0,0010); truncated?")
     try:
         arr = ds.pixel_array
     except Exception as exc:
@@ -376,7 +407,7 @@ def _pixels(ds, path) -> np.ndarray:
                 f"{path}: pixel data uses compressed transfer syntax {ts} that this installation "
                 f"cannot decode ({msg}); install the plugin: pip install {hint}"
             ) from None
-        raise InputError(f"{path}: cannot decode pixel data ({msg})") from None
+        raise _UnreadablePixels(f"{path}: cannot decode pixel data ({msg})", msg) from None
     arr = np.asarray(arr)
     spp = int(getattr(ds, "SamplesPerPixel", 1) or 1)
     if spp == 3 or (arr.ndim >= 3 and arr.shape[-1] == 3 and spp != 1):

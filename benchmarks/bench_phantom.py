@@ -75,9 +75,10 @@ def _tube_errors(ph):
 
 def convergence(seeds=(1, 2, 3)) -> list[tuple]:
     rows = []
-    base = dict(snr=None, psf_fwhm_mm=0.0, coil_shading=0.0)
+    base = {"snr": None, "psf_fwhm_mm": 0.0, "coil_shading": 0.0}
     refs = {
-        s: P.render(P.load_scenario("paper", subrows=64, subplanes=64, **base), s).volume.voxels / 1000
+        s: P.render(P.load_scenario("paper", subrows=64, subplanes=64, **base), s).volume.voxels
+        / 1000
         for s in seeds
     }
     for n in (2, 4, 8, 16, 32):
@@ -105,28 +106,40 @@ def main() -> None:
 
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"zframe phantom benchmark: {os.cpu_count()} CPUs, load average {load:.2f} at start")
-    print(f"render only (no file writing), {args.runs} runs each, seconds; target {TARGET_S} s "
-          "for 'paper'")
-    print(f"{'scenario':<10} {'shape':>14} {'median':>8} {'min':>8} {'max':>8} {'median/target':>14}")
+    print(
+        f"render only (no file writing), {args.runs} runs each, seconds; target {TARGET_S} s "
+        "for 'paper'"
+    )
+    print(
+        f"{'scenario':<10} {'shape':>14} {'median':>8} {'min':>8} {'max':>8} {'median/target':>14}"
+    )
     for name in ("paper", "bubbles", "low-snr", "oblique", "partial", "wide"):
         times = time_render(name, args.runs)
         shape = P.render(P.load_scenario(name, snr=None), 0).volume.shape
         med = statistics.median(times)
         flag = "" if name != "paper" else ("  OK" if med <= TARGET_S else "  OVER TARGET")
-        print(f"{name:<10} {str(shape):>14} {med:8.4f} {min(times):8.4f} {max(times):8.4f} "
-              f"{med / TARGET_S:14.2f}{flag}")
+        print(
+            f"{name:<10} {shape!s:>14} {med:8.4f} {min(times):8.4f} {max(times):8.4f} "
+            f"{med / TARGET_S:14.2f}{flag}"
+        )
 
     if not args.no_convergence:
         print()
         print("convergence ('paper', noise/blur/shading off, seeds 1-3; subrows = subplanes = n;")
         print(" voxel errors vs a 64 x 64 reference render, in units of a full voxel)")
-        print(f"{'n':>3} {'par centroid px':>16} {'diag centroid px':>17} {'volume rel':>11} "
-              f"{'voxel max':>10} {'voxel mean':>11} {'s/render':>9}")
+        print(
+            f"{'n':>3} {'par centroid px':>16} {'diag centroid px':>17} {'volume rel':>11} "
+            f"{'voxel max':>10} {'voxel mean':>11} {'s/render':>9}"
+        )
         for n, par, diag, vol, vmax, vmean, dt in convergence():
-            print(f"{n:>3} {par:16.5f} {diag:17.5f} {vol:11.5f} {vmax:10.5f} {vmean:11.6f} {dt:9.4f}")
+            print(
+                f"{n:>3} {par:16.5f} {diag:17.5f} {vol:11.5f} {vmax:10.5f} {vmean:11.6f} {dt:9.4f}"
+            )
         d = P.Scenario()
-        print(f"defaults: subrows={d.subrows}, subplanes<={d.subplanes} (fewer for tubes whose "
-              "cross-section moves < 0.2 px per sub-plane)")
+        print(
+            f"defaults: subrows={d.subrows}, subplanes<={d.subplanes} (fewer for tubes whose "
+            "cross-section moves < 0.2 px per sub-plane)"
+        )
 
 
 if __name__ == "__main__":

@@ -12,10 +12,10 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")  # headless
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from zframe.phantom import load_scenario, render  # noqa: E402
+from zframe.phantom import load_scenario, render
 
 
 def make_figure(seed: int, out: Path, scenario: str = "paper") -> Path:
@@ -40,18 +40,27 @@ def make_figure(seed: int, out: Path, scenario: str = "paper") -> Path:
         ax.set_yticks([])
     # Zoom on one diagonal tube in the middle slice: partial volume, blur and noise.
     k = n // 2
-    diag = [i for i, t in enumerate(ph.frame.tubes) if not t.is_parallel and np.isfinite(rc[k, i, 0])]
+    diag = [
+        i for i, t in enumerate(ph.frame.tubes) if not t.is_parallel and np.isfinite(rc[k, i, 0])
+    ]
     ax = axes[n]
     if diag:
         i = diag[0]
         r, c = np.round(rc[k, i]).astype(int)
         h = 16
         r0, c0 = max(r - h, 0), max(c - h, 0)
-        ax.imshow(vox[k, r0 : r + h + 1, c0 : c + h + 1], cmap="gray", vmin=0, vmax=vmax,
-                  interpolation="nearest", aspect=sr / sc)
+        ax.imshow(
+            vox[k, r0 : r + h + 1, c0 : c + h + 1],
+            cmap="gray",
+            vmin=0,
+            vmax=vmax,
+            interpolation="nearest",
+            aspect=sr / sc,
+        )
         ax.plot(rc[k, i, 1] - c0, rc[k, i, 0] - r0, "+", color="tab:red", ms=12, mew=1.2)
-        ax.set_title(f"slice {k + 1}, tube {ph.frame.tubes[i].name} (zoom, 1 square = 1 pixel)",
-                     fontsize=8)
+        ax.set_title(
+            f"slice {k + 1}, tube {ph.frame.tubes[i].name} (zoom, 1 square = 1 pixel)", fontsize=8
+        )
     for ax in axes[n:]:
         ax.set_xticks([])
         ax.set_yticks([])
@@ -60,7 +69,8 @@ def make_figure(seed: int, out: Path, scenario: str = "paper") -> Path:
     p = ph.truth["pose"]
     fig.suptitle(
         f"zframe phantom '{scenario}', seed {seed}: {vox.shape[1]}x{vox.shape[2]}, "
-        f"{sr:g} mm pixels, {ph.volume.slice_thickness_mm:g} mm slices; tilt {p['tilt_deg']:.1f} deg, "
+        f"{sr:g} mm pixels, {ph.volume.slice_thickness_mm:g} mm slices; "
+        f"tilt {p['tilt_deg']:.1f} deg, "
         f"in-plane {p['inplane_rotation_deg']:.1f} deg, SNR {ph.scenario.snr:g}.  "
         "Red + = truth crossing",
         fontsize=9,

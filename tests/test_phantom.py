@@ -26,7 +26,7 @@ SIGNAL = 1000.0
 
 def clean(name="paper", **kw):
     """A scenario with noise, blur and shading off (unless overridden)."""
-    base = dict(snr=None, psf_fwhm_mm=0.0, coil_shading=0.0)
+    base = {"snr": None, "psf_fwhm_mm": 0.0, "coil_shading": 0.0}
     base.update(kw)
     return P.load_scenario(name, **base)
 
@@ -76,11 +76,11 @@ def pose_matrix(rotvec_deg=(0, 0, 0), t=(0, 0, 0)):
 
 PARALLEL_CASES = {
     # axis-aligned pose, sub-pixel offset so the tubes do not sit on pixel corners
-    "axis-aligned": dict(frame_to_lps=pose_matrix((0, 0, 0), (0.137, -0.261, 0.4))),
-    "tilted-explicit": dict(frame_to_lps=pose_matrix((7.0, -5.0, 12.0), (1.3, -2.2, 0.7))),
-    "random-tilt": dict(max_tilt_deg=10.0),
+    "axis-aligned": {"frame_to_lps": pose_matrix((0, 0, 0), (0.137, -0.261, 0.4))},
+    "tilted-explicit": {"frame_to_lps": pose_matrix((7.0, -5.0, 12.0), (1.3, -2.2, 0.7))},
+    "random-tilt": {"max_tilt_deg": 10.0},
     # background + PSF: background-subtracted, blur preserves centroid and sum
-    "background+psf": dict(background=300.0, psf_fwhm_mm=0.8),
+    "background+psf": {"background": 300.0, "psf_fwhm_mm": 0.8},
 }
 
 
@@ -101,7 +101,12 @@ def test_parallel_tube_centroid_and_volume(case):
             got = tube_measures(ph, k, i, contrast, floor)
             assert got is not None
             centroid, frac_sum = got
-            assert np.abs(centroid - rc[k, i]).max() < 0.01, (case, k, tube.name, centroid - rc[k, i])
+            assert np.abs(centroid - rc[k, i]).max() < 0.01, (
+                case,
+                k,
+                tube.name,
+                centroid - rc[k, i],
+            )
             volume = frac_sum * sr * sc * t
             expected = expected_volume_mm3(ph.truth, tube, t)
             assert volume == pytest.approx(expected, rel=0.01), (case, k, tube.name)
@@ -154,8 +159,11 @@ def circle_pixel_share(cx, cy, radius, x0, x1, y0, y1):
 def test_voxel_values_are_area_fractions():
     # A tube perpendicular to the slices: every voxel is the share of its pixel covered
     # by the disc, whatever the slice profile sampling. Anisotropic pixels on purpose.
-    sc = clean(frame_to_lps=pose_matrix((0, 0, 0), (0.137, -0.261, 0.4)), n_slices=1,
-               pixel_spacing_mm=(0.55, 0.4))
+    sc = clean(
+        frame_to_lps=pose_matrix((0, 0, 0), (0.137, -0.261, 0.4)),
+        n_slices=1,
+        pixel_spacing_mm=(0.55, 0.4),
+    )
     ph = P.render(sc, 0)
     vol = ph.volume
     srow, scol = vol.pixel_spacing_mm
@@ -165,8 +173,9 @@ def test_voxel_values_are_area_fractions():
     for rr in range(r - 9, r + 10):
         for cc in range(c - 10, c + 11):
             p = vol.pixel_to_lps(0, rr, cc)
-            exact = circle_pixel_share(cx, cy, 3.0, p[0] - scol / 2, p[0] + scol / 2,
-                                       p[1] - srow / 2, p[1] + srow / 2)
+            exact = circle_pixel_share(
+                cx, cy, 3.0, p[0] - scol / 2, p[0] + scol / 2, p[1] - srow / 2, p[1] + srow / 2
+            )
             errs.append(vol.voxels[0, rr, cc] / SIGNAL - exact)
     errs = np.abs(errs)
     # Measured with the default 16 sub-rows: worst voxel (where the disc edge is
@@ -188,8 +197,12 @@ def test_tube_end_inside_slab_is_integrated_exactly():
 
 def test_gaussian_profile_normalised():
     # Deep inside a perpendicular tube a voxel is full (1), and the slab volume is R^2 pi T.
-    sc = clean(frame_to_lps=pose_matrix((0, 0, 0), (0.2, 0.1, 0.0)), n_slices=1,
-               slice_profile="gaussian", profile_edge_mm=1.0)
+    sc = clean(
+        frame_to_lps=pose_matrix((0, 0, 0), (0.2, 0.1, 0.0)),
+        n_slices=1,
+        slice_profile="gaussian",
+        profile_edge_mm=1.0,
+    )
     ph = P.render(sc, 0)
     _, rc = ph.crossings()
     r, c = np.round(rc[0, 0]).astype(int)
@@ -208,8 +221,13 @@ def test_sampling_convergence():
 
 
 def test_noise_is_rician_at_stated_snr():
-    sc = P.load_scenario("paper", snr=10.0, psf_fwhm_mm=0.0, coil_shading=0.0,
-                         frame_to_lps=pose_matrix((0, 0, 0), (0.2, 0.1, 0.0)))
+    sc = P.load_scenario(
+        "paper",
+        snr=10.0,
+        psf_fwhm_mm=0.0,
+        coil_shading=0.0,
+        frame_to_lps=pose_matrix((0, 0, 0), (0.2, 0.1, 0.0)),
+    )
     ph = P.render(sc, 1)
     v = ph.volume.voxels.astype(np.float64)
     sigma = SIGNAL / 10.0
@@ -236,8 +254,12 @@ def test_coil_shading_is_smooth_and_bounded():
 
 
 def _bubble_shift(gravity):
-    sc = clean("bubbles", gravity_lps=gravity, bubbles=[{"tube": "P1", "at": 0.5, "radius_mm": 2.0}],
-               frame_to_lps=pose_matrix((4.0, 3.0, 8.0), (0.3, 0.2, 0.1)))
+    sc = clean(
+        "bubbles",
+        gravity_lps=gravity,
+        bubbles=[{"tube": "P1", "at": 0.5, "radius_mm": 2.0}],
+        frame_to_lps=pose_matrix((4.0, 3.0, 8.0), (0.3, 0.2, 0.1)),
+    )
     ph = P.render(sc, 0)
     ref = P.render(sc.replace(bubbles=[]), 0)
     i = ph.frame.tube_names.index("P1")
@@ -251,7 +273,10 @@ def _bubble_shift(gravity):
     k = int(np.argmax(lost))
     drc = shifts[k][0]
     # pixel shift -> LPS direction
-    d_lps = drc[0] * ph.volume.pixel_spacing_mm[0] * ph.volume.col_dir + drc[1] * ph.volume.pixel_spacing_mm[1] * ph.volume.row_dir
+    d_lps = (
+        drc[0] * ph.volume.pixel_spacing_mm[0] * ph.volume.col_dir
+        + drc[1] * ph.volume.pixel_spacing_mm[1] * ph.volume.row_dir
+    )
     return ph, d_lps, np.sum(lost)
 
 
@@ -264,7 +289,9 @@ def test_bubble_floats_against_gravity(gravity):
     assert abs(d_lps @ g) > 3 * np.linalg.norm(d_lps - (d_lps @ g) * g)
     # The lost fluid is the bubble's volume (sphere, r = 2 mm, inside the slab stack).
     sr, sc = ph.volume.pixel_spacing_mm
-    assert lost_px * sr * sc * ph.volume.slice_thickness_mm == pytest.approx(4 / 3 * math.pi * 8, rel=0.01)
+    assert lost_px * sr * sc * ph.volume.slice_thickness_mm == pytest.approx(
+        4 / 3 * math.pi * 8, rel=0.01
+    )
     # truth: centre moved from the axis by R - r toward -gravity (perpendicular to the tube)
     b = ph.truth["bubbles"][0]
     tube = ph.truth["tubes"][0]
@@ -301,14 +328,22 @@ def test_partial_scenario_has_slices_without_some_tubes():
     assert max(n_ok) >= 6 and min(n_ok) <= 3  # slab runs past the tube ends
     assert all(s[6] == "missing" for s in status)  # P7
     # Wherever the truth says the centre plane is beyond a tube's end, the image holds
-    # at most a sliver of that tube (fill < 0.5), and the fill says how much.
+    # at most a sliver of that tube, and "fill" says how much: checked against renders
+    # holding that one tube only.
     sr, sc = ph.volume.pixel_spacing_mm
-    for k, row in enumerate(ph.truth["crossings"]):
-        for i, t in enumerate(row["tubes"]):
+    t_mm = ph.volume.slice_thickness_mm
+    names = ph.frame.tube_names
+    for i, name in enumerate(names[:6]):
+        alone = P.render(ph.scenario.replace(missing_tubes=[n for n in names if n != name]), 3)
+        full = expected_volume_mm3(ph.truth, ph.frame.tubes[i], t_mm)
+        for k, row in enumerate(ph.truth["crossings"]):
+            t = row["tubes"][i]
+            measured = alone.volume.voxels[k].sum() / SIGNAL * sr * sc * t_mm / full
+            assert t["fill"] == pytest.approx(measured, abs=1e-3)
             if t["status"] == "beyond_tube_end":
-                assert t["fill"] < 0.5
-            if t["status"] == "ok":
-                assert t["fill"] > 0.4
+                assert measured < 0.5
+            else:
+                assert t["status"] == "ok" and measured > 0.4
     # P3 is filled only up to 45 mm: its truth stops below that.
     p3 = [row["tubes"][2] for row in ph.truth["crossings"]]
     assert all(t["axial_mm"] <= 45.0 for t in p3 if t["status"] == "ok")
@@ -331,7 +366,11 @@ def test_distractor_rendered_where_declared():
 def _voxel_centre_lps(truth, k, r, c):
     g = truth["geometry"]
     sr, sc = g["pixel_spacing_mm"]
-    return np.array(g["origins_lps"][k]) + c * sc * np.array(g["row_dir"]) + r * sr * np.array(g["col_dir"])
+    return (
+        np.array(g["origins_lps"][k])
+        + c * sc * np.array(g["row_dir"])
+        + r * sr * np.array(g["col_dir"])
+    )
 
 
 def test_truth_crossings_lie_on_tube_axes_and_planes():
@@ -381,7 +420,9 @@ def test_dicom_series_geometry_pydicom_simpleitk_nibabel(tmp_path):
     rng = np.random.default_rng(0)
     for _ in range(8):
         k, r, c = (int(rng.integers(0, n)) for n in (g["n_slices"], g["rows"], g["cols"]))
-        p_sitk = np.array(img.TransformIndexToPhysicalPoint((c, r, k)))  # ITK order: (col, row, slice)
+        p_sitk = np.array(
+            img.TransformIndexToPhysicalPoint((c, r, k))
+        )  # ITK order: (col, row, slice)
         assert np.allclose(p_sitk, vol.pixel_to_lps(k, r, c), atol=1e-4)
         assert np.allclose(p_sitk, _voxel_centre_lps(truth, k, r, c), atol=1e-4)
     for k, row in enumerate(truth["crossings"]):
@@ -393,7 +434,9 @@ def test_dicom_series_geometry_pydicom_simpleitk_nibabel(tmp_path):
     nii = nib.load(str(paths["nifti"]))
     ijk_to_lps = np.diag([-1.0, -1.0, 1.0, 1.0]) @ nii.affine
     for k, r, c in [(0, 0, 0), (4, 239, 319), (2, 17, 250)]:
-        assert np.allclose((ijk_to_lps @ [c, r, k, 1])[:3], _voxel_centre_lps(truth, k, r, c), atol=1e-4)
+        assert np.allclose(
+            (ijk_to_lps @ [c, r, k, 1])[:3], _voxel_centre_lps(truth, k, r, c), atol=1e-4
+        )
     assert np.allclose(np.asarray(nii.dataobj).transpose(2, 1, 0), ph.volume.voxels, atol=1e-3)
 
 
@@ -491,8 +534,24 @@ def test_cli_phantom_writes_and_refuses_to_overwrite(tmp_path, capsys):
     assert "--force" in capsys.readouterr().err
     assert _tree_digest(out) == before
     # --force with overrides replaces the phantom
-    assert cli_main(["phantom", str(out), "--seed", "4", "--slices", "5", "--no-noise",
-                     "--pixel", "0.7", "--nifti", "--force"]) == 0
+    assert (
+        cli_main(
+            [
+                "phantom",
+                str(out),
+                "--seed",
+                "4",
+                "--slices",
+                "5",
+                "--no-noise",
+                "--pixel",
+                "0.7",
+                "--nifti",
+                "--force",
+            ]
+        )
+        == 0
+    )
     truth = json.loads((out / "truth.json").read_text())
     assert truth["seed"] == 4 and truth["scenario"]["snr"] is None
     assert truth["scenario"]["pixel_spacing_mm"] == [0.7, 0.7]

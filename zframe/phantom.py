@@ -74,16 +74,16 @@ from .volume import Volume
 __all__ = [
     "Bubble",
     "Distractor",
-    "Scenario",
     "Phantom",
+    "Scenario",
     "available_scenarios",
+    "generate",
     "load_scenario",
-    "scenario_from_dict",
+    "parse_assignment",
     "render",
     "render_phantom",
+    "scenario_from_dict",
     "write_phantom",
-    "generate",
-    "parse_assignment",
 ]
 
 log = logging.getLogger(__name__)
@@ -218,7 +218,7 @@ class Scenario:
     subrows: int = 16
     subplanes: int = 16
 
-    def replace(self, **changes) -> "Scenario":
+    def replace(self, **changes) -> Scenario:
         """A copy with some parameters changed (validated like :func:`load_scenario`)."""
         data = self.to_dict()
         _check_keys(changes, "override")
@@ -261,8 +261,10 @@ def _num(value, key: str, source: str, *, lo=None, hi=None, lo_open=False) -> fl
         x = float(value)
     except (TypeError, ValueError):
         raise InputError(f"scenario {source}: {key} must be a number, got {value!r}") from None
-    if not math.isfinite(x) or (lo is not None and (x <= lo if lo_open else x < lo)) or (
-        hi is not None and x > hi
+    if (
+        not math.isfinite(x)
+        or (lo is not None and (x <= lo if lo_open else x < lo))
+        or (hi is not None and x > hi)
     ):
         rng = f"{'>' if lo_open else '>='} {lo}" if lo is not None else ""
         if hi is not None:
@@ -272,9 +274,13 @@ def _num(value, key: str, source: str, *, lo=None, hi=None, lo_open=False) -> fl
 
 
 def _int(value, key: str, source: str, lo: int = 1) -> int:
-    if isinstance(value, bool) or not float(value) == int(float(value)):
+    try:
+        x = int(float(value))
+        ok = not isinstance(value, bool) and float(value) == x
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if not ok:
         raise InputError(f"scenario {source}: {key} must be an integer, got {value!r}")
-    x = int(float(value))
     if x < lo:
         raise InputError(f"scenario {source}: {key} must be >= {lo}, got {value!r}")
     return x
@@ -306,7 +312,9 @@ def scenario_from_dict(data: dict, source: str = "<dict>") -> Scenario:
         "rows": _int(d["rows"], "rows", s),
         "cols": _int(d["cols"], "cols", s),
         "pixel_spacing_mm": _vec(d["pixel_spacing_mm"], 2, "pixel_spacing_mm", s),
-        "slice_thickness_mm": _num(d["slice_thickness_mm"], "slice_thickness_mm", s, lo=0, lo_open=True),
+        "slice_thickness_mm": _num(
+            d["slice_thickness_mm"], "slice_thickness_mm", s, lo=0, lo_open=True
+        ),
         "n_slices": _int(d["n_slices"], "n_slices", s),
         "slab_offset_mm": _num(d["slab_offset_mm"], "slab_offset_mm", s),
         "profile_edge_mm": _num(d["profile_edge_mm"], "profile_edge_mm", s, lo=0),
@@ -342,23 +350,28 @@ def scenario_from_dict(data: dict, source: str = "<dict>") -> Scenario:
         raise InputError(f"scenario {s}: give both row_dir and col_dir, or neither")
     if out["row_dir"] is not None:
         r, c = np.array(out["row_dir"]), np.array(out["col_dir"])
-        if min(np.linalg.norm(r), np.linalg.norm(c)) < _EPS or abs(r @ c) > 1e-6 * np.linalg.norm(r) * np.linalg.norm(c):
-            raise InputError(f"scenario {s}: row_dir and col_dir must be non-zero and perpendicular")
+        if min(np.linalg.norm(r), np.linalg.norm(c)) < _EPS or abs(r @ c) > 1e-6 * np.linalg.norm(
+            r
+        ) * np.linalg.norm(c):
+            raise InputError(
+                f"scenario {s}: row_dir and col_dir must be non-zero and perpendicular"
+            )
     out["fov_centre_lps"] = (
         None if d["fov_centre_lps"] is None else _vec(d["fov_centre_lps"], 3, "fov_centre_lps", s)
     )
     profile = str(d["slice_profile"]).lower()
     if profile not in _PROFILES:
-        raise InputError(f"scenario {s}: slice_profile must be 'rect' or 'gaussian', got {profile!r}")
+        raise InputError(
+            f"scenario {s}: slice_profile must be 'rect' or 'gaussian', got {profile!r}"
+        )
     out["slice_profile"] = profile
     snr = d["snr"]
-    if snr is not None and (isinstance(snr, str) and snr.lower() in ("inf", "none", "off")):
+    # No noise: null in JSON, None or +inf in Python, "inf"/"none"/"off" from a CLI --set.
+    if isinstance(snr, str) and snr.strip().lower() in ("inf", "none", "off"):
         snr = None
-    if snr is not None:
-        snr = _num(snr, "snr", s, lo=0, lo_open=True) if not (
-            isinstance(snr, (int, float)) and math.isinf(snr) and snr > 0
-        ) else None
-    out["snr"] = snr
+    if isinstance(snr, (int, float)) and not isinstance(snr, bool) and snr == math.inf:
+        snr = None
+    out["snr"] = None if snr is None else _num(snr, "snr", s, lo=0, lo_open=True)
     # pose
     pose = d["frame_to_lps"]
     if pose is not None:
@@ -366,7 +379,9 @@ def scenario_from_dict(data: dict, source: str = "<dict>") -> Scenario:
             m = np.asarray(pose, float)
             RigidTransform.from_matrix(m)
         except (TypeError, ValueError) as exc:
-            raise InputError(f"scenario {s}: frame_to_lps is not a rigid 4x4 matrix ({exc})") from None
+            raise InputError(
+                f"scenario {s}: frame_to_lps is not a rigid 4x4 matrix ({exc})"
+            ) from None
         pose = tuple(tuple(float(v) for v in row) for row in m)
     out["frame_to_lps"] = pose
     # content
@@ -392,12 +407,14 @@ def _bubble(b, i: int, source: str) -> Bubble:
         raise InputError(f"scenario {source}: bubbles[{i}] must be an object")
     unknown = set(b) - {"tube", "radius_mm", "at", "at_mm"}
     if unknown:
-        raise InputError(f"scenario {source}: bubbles[{i}] has unknown key {sorted(unknown)[0]!r}")
+        raise InputError(f"scenario {source}: bubbles[{i}] has unknown key {min(unknown)!r}")
     if "tube" not in b or "radius_mm" not in b:
         raise InputError(f"scenario {source}: bubbles[{i}] needs 'tube' and 'radius_mm'")
     at, at_mm = b.get("at"), b.get("at_mm")
     if (at is None) == (at_mm is None):
-        raise InputError(f"scenario {source}: bubbles[{i}] needs exactly one of 'at' (0..1) or 'at_mm'")
+        raise InputError(
+            f"scenario {source}: bubbles[{i}] needs exactly one of 'at' (0..1) or 'at_mm'"
+        )
     return Bubble(
         str(b["tube"]),
         _num(b["radius_mm"], f"bubbles[{i}].radius_mm", source, lo=0, lo_open=True),
@@ -413,9 +430,7 @@ def _distractor(x, i: int, source: str) -> Distractor:
         raise InputError(f"scenario {source}: distractors[{i}] must be an object")
     unknown = set(x) - {"centre_mm", "radius_mm", "signal", "space"}
     if unknown:
-        raise InputError(
-            f"scenario {source}: distractors[{i}] has unknown key {sorted(unknown)[0]!r}"
-        )
+        raise InputError(f"scenario {source}: distractors[{i}] has unknown key {min(unknown)!r}")
     if "centre_mm" not in x or "radius_mm" not in x:
         raise InputError(f"scenario {source}: distractors[{i}] needs 'centre_mm' and 'radius_mm'")
     space = str(x.get("space", "frame")).lower()
@@ -505,7 +520,9 @@ class _SliceGeometry:
     shape: tuple[int, int]  # (rows, cols)
 
 
-def random_pose(scenario: Scenario, frame: FrameModel, rng: np.random.Generator) -> tuple[RigidTransform, dict]:
+def random_pose(
+    scenario: Scenario, frame: FrameModel, rng: np.random.Generator
+) -> tuple[RigidTransform, dict]:
     """Draw (or take) the frame -> LPS pose of a scenario.
 
     Returns the transform and a dict of the realised pose parameters (degrees, mm).
@@ -525,7 +542,10 @@ def random_pose(scenario: Scenario, frame: FrameModel, rng: np.random.Generator)
     # Tilt = rotation about a horizontal axis perpendicular to the azimuth direction.
     az = math.radians(azimuth)
     axis = np.array([-math.sin(az), math.cos(az), 0.0])
-    rot = (Rotation.from_rotvec(axis * math.radians(tilt)) * Rotation.from_euler("z", psi, degrees=True)).as_matrix()
+    rot = (
+        Rotation.from_rotvec(axis * math.radians(tilt))
+        * Rotation.from_euler("z", psi, degrees=True)
+    ).as_matrix()
     centre = np.asarray(scenario.frame_centre_lps) + offset
     pose = RigidTransform(rot, centre - rot @ frame.centre)
     return pose, {
@@ -550,7 +570,9 @@ def slice_geometry(scenario: Scenario, frame_centre_lps) -> _SliceGeometry:
     row, col = obl @ row, obl @ col
     normal = np.cross(row, col)
     normal /= np.linalg.norm(normal)
-    fov = np.asarray(sc.fov_centre_lps if sc.fov_centre_lps is not None else sc.frame_centre_lps, float)
+    fov = np.asarray(
+        sc.fov_centre_lps if sc.fov_centre_lps is not None else sc.frame_centre_lps, float
+    )
     s_mid = float(np.asarray(frame_centre_lps, float) @ normal) + sc.slab_offset_mm
     mid = fov + (s_mid - fov @ normal) * normal
     step = sc.slice_thickness_mm + sc.slice_gap_mm
@@ -577,9 +599,11 @@ def profile_samples(scenario: Scenario, n: int | None = None) -> tuple[np.ndarra
     from scipy.special import erf
 
     half = t / 2 + 3 * sigma
-    m = int(math.ceil(n * 2 * half / t))
+    m = math.ceil(n * 2 * half / t)
     s = -half + (np.arange(m) + 0.5) * 2 * half / m
-    w = 0.5 * (erf((s + t / 2) / (sigma * math.sqrt(2))) - erf((s - t / 2) / (sigma * math.sqrt(2))))
+    w = 0.5 * (
+        erf((s + t / 2) / (sigma * math.sqrt(2))) - erf((s - t / 2) / (sigma * math.sqrt(2)))
+    )
     return s, w / w.sum()
 
 
@@ -708,10 +732,10 @@ def _bbox(solid: _Solid, geo: _SliceGeometry, k: int, s_half: float):
     r = rel @ geo.col_dir / sr
     c = rel @ geo.row_dir / sc
     mr, mc = solid.radius / sr + 2, solid.radius / sc + 2
-    r0 = max(0, int(math.floor(r.min() - mr)))
-    r1 = min(geo.shape[0], int(math.ceil(r.max() + mr)) + 1)
-    c0 = max(0, int(math.floor(c.min() - mc)))
-    c1 = min(geo.shape[1], int(math.ceil(c.max() + mc)) + 1)
+    r0 = max(0, math.floor(r.min() - mr))
+    r1 = min(geo.shape[0], math.ceil(r.max() + mr) + 1)
+    c0 = max(0, math.floor(c.min() - mc))
+    c1 = min(geo.shape[1], math.ceil(c.max() + mc) + 1)
     if r1 <= r0 or c1 <= c0:
         return None
     return r0, r1, c0, c1
@@ -780,15 +804,15 @@ def _tube_subplanes(solid: _Solid, geo: _SliceGeometry, sc: Scenario, s_half: fl
     return int(min(sc.subplanes, max(2, math.ceil(shift_px / 0.2))))
 
 
-def _render_solid(solid: _Solid, geo: _SliceGeometry, k: int, s_off, s_w, subrows: int, box, s_half_step: float):
+def _render_solid(
+    solid: _Solid, geo: _SliceGeometry, k: int, s_off, s_w, subrows: int, box, s_half_step: float
+):
     """Volume fraction of the solid in each pixel of ``box`` (rows x cols) of slice k."""
     r0, r1, c0, c1 = box
     sr, sc = geo.spacing
     y = r0 - 0.5 + (np.arange((r1 - r0) * subrows) + 0.5) / subrows  # sub-row centres
     p = (
-        geo.origins[k]
-        + s_off[:, None, None] * geo.normal
-        + (y * sr)[None, :, None] * geo.col_dir
+        geo.origins[k] + s_off[:, None, None] * geo.normal + (y * sr)[None, :, None] * geo.col_dir
     )  # (J, M, 3) LPS at column index 0
     u = geo.row_dir * sc
     if solid.kind == "sphere":
@@ -796,7 +820,7 @@ def _render_solid(solid: _Solid, geo: _SliceGeometry, k: int, s_off, s_w, subrow
         ov = _overlap(lo, hi, c0, c1)
     else:
         ov = _tube_overlap(solid, p, u, geo.normal, s_half_step, c0, c1)
-    j, m, nc = ov.shape
+    j, _, nc = ov.shape
     frac = (s_w @ ov.reshape(j, -1)).reshape(r1 - r0, subrows, nc).sum(axis=1) / subrows
     return np.clip(frac, 0.0, 1.0)
 
@@ -858,7 +882,10 @@ def _check_content(sc: Scenario, frame: FrameModel) -> None:
     where = f"scenario {sc.name}"
     for t in sc.missing_tubes:
         if t not in names:
-            raise InputError(f"{where}: missing_tubes names unknown tube {t!r} (frame {frame.name}: {', '.join(frame.tube_names)})")
+            raise InputError(
+                f"{where}: missing_tubes names unknown tube {t!r} "
+                f"(frame {frame.name}: {', '.join(frame.tube_names)})"
+            )
     for t in sc.tube_limits_mm:
         if t not in names:
             raise InputError(f"{where}: tube_limits_mm names unknown tube {t!r}")
@@ -870,7 +897,8 @@ def _check_content(sc: Scenario, frame: FrameModel) -> None:
         tube = by_name[b.tube]
         if b.radius_mm > tube.radius_mm:
             raise InputError(
-                f"{where}: bubbles[{i}] radius {b.radius_mm} mm exceeds the tube radius {tube.radius_mm} mm"
+                f"{where}: bubbles[{i}] radius {b.radius_mm} mm exceeds the tube radius "
+                f"{tube.radius_mm} mm"
             )
         at = _bubble_at_mm(b, tube)
         for other_at, other_r in placed.get(b.tube, []):
@@ -905,7 +933,12 @@ def _solids(sc: Scenario, frame: FrameModel, pose: RigidTransform, gravity: np.n
             centre = a + at * d + (tube.radius_mm - b.radius_mm) * up
             voids.append((centre, b.radius_mm))
             bubbles_truth.append(
-                {"tube": tube.name, "at_mm": at, "radius_mm": b.radius_mm, "centre_lps": centre.tolist()}
+                {
+                    "tube": tube.name,
+                    "at_mm": at,
+                    "radius_mm": b.radius_mm,
+                    "centre_lps": centre.tolist(),
+                }
             )
         tubes.append(_Solid("tube", a, d, tube.radius_mm, float(t0), float(t1), tuple(voids)))
     spheres = []
@@ -916,7 +949,9 @@ def _solids(sc: Scenario, frame: FrameModel, pose: RigidTransform, gravity: np.n
     return tubes, spheres, bubbles_truth
 
 
-def _crossing_truth(frame, tubes, sc: Scenario, pose: RigidTransform, geo: _SliceGeometry, vol: Volume, tube_mm3):
+def _crossing_truth(
+    frame, tubes, sc: Scenario, pose: RigidTransform, geo: _SliceGeometry, vol: Volume, tube_mm3
+):
     """Per slice and tube: where the axis crosses the slice's centre plane (LPS mm and
     pixel ``(r, c)``), or null with the reason; ``fill`` is the tube's fluid volume in
     the slab over that of a complete, bubble-free crossing (1 = whole cross-section)."""
@@ -1043,12 +1078,17 @@ def render(scenario: Scenario | str = "paper", seed: int = 0) -> Phantom:
         img += sc.background * np.clip(1.0 - fluid - other_frac, 0.0, 1.0)
     img = img.astype(np.float32)
 
-    fov_centre = np.asarray(sc.fov_centre_lps if sc.fov_centre_lps is not None else sc.frame_centre_lps, float)
+    fov_centre = np.asarray(
+        sc.fov_centre_lps if sc.fov_centre_lps is not None else sc.frame_centre_lps, float
+    )
     shading, g = _shading(sc, geo, fov_centre, rng)
     if sc.coil_shading > 0:
         img *= shading
     if sc.psf_fwhm_mm > 0:
-        sigma = (sc.psf_fwhm_mm * _FWHM_TO_SIGMA / geo.spacing[0], sc.psf_fwhm_mm * _FWHM_TO_SIGMA / geo.spacing[1])
+        sigma = (
+            sc.psf_fwhm_mm * _FWHM_TO_SIGMA / geo.spacing[0],
+            sc.psf_fwhm_mm * _FWHM_TO_SIGMA / geo.spacing[1],
+        )
         for k in range(sc.n_slices):
             img[k] = gaussian_filter(img[k], sigma, mode="nearest", truncate=4.0)
     noise_sigma = None
@@ -1117,7 +1157,9 @@ render_phantom = render
 # ============================================================================ output
 
 
-def write_phantom(phantom: Phantom, out_dir: str | Path, *, nifti: bool = False, force: bool = False) -> dict[str, Path | list[Path]]:
+def write_phantom(
+    phantom: Phantom, out_dir: str | Path, *, nifti: bool = False, force: bool = False
+) -> dict[str, Path | list[Path]]:
     """Write ``OUT_DIR/dicom/IM*.dcm``, ``OUT_DIR/truth.json`` and optionally
     ``OUT_DIR/volume.nii.gz``.
 

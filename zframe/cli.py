@@ -85,7 +85,8 @@ def _run_phantom(args) -> int:
         args.out_dir, args.scenario, args.seed, nifti=args.nifti, force=args.force, **overrides
     )
     logging.getLogger("zframe.cli").info(
-        "phantom %s seed %d: %d slices -> %s", ph.scenario.name, ph.seed, ph.volume.n_slices, args.out_dir
+        "phantom %s seed %d: %d DICOM files, truth %s",
+        ph.scenario.name, ph.seed, len(paths["dicom"]), paths["truth"],
     )
     return EXIT_OK
 

@@ -1266,6 +1266,9 @@ def plot_vs_parameter(groups, study: str, xlabel: str, log_x: bool = False) -> b
         ax.set_ylabel(f"mean {label} error ({unit})")
         if log_x:
             ax.set_xscale("log")
+            ax.minorticks_off()
+        values = sorted({g.value for g in gs})
+        ax.set_xticks(values, [f"{v:g}" for v in values])
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
     fig.suptitle(f"{study}: mean error (bars: 1 SD) against {xlabel}")
@@ -1291,7 +1294,9 @@ def plot_conditions(groups, study: str, cols=METRICS) -> bytes:
         ax.set_xticks(range(len(conds)), conds, fontsize=8, rotation=20)
         ax.set_ylabel(f"mean {label} error ({unit})")
         ax.grid(axis="y", alpha=0.3)
-    np.atleast_1d(axes)[0].legend(fontsize=7)
+    handles, labels = np.atleast_1d(axes)[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=min(len(names), 6), fontsize=8,
+               bbox_to_anchor=(0.5, -0.06))
     fig.suptitle(f"{study}: mean error (bars: 1 SD)")
     return _png(fig)
 

@@ -675,14 +675,6 @@ def _sphere_intervals(p, u, centre, radius):
     return lo, hi
 
 
-def _overlap(lo, hi, c0: int, c1: int) -> np.ndarray:
-    """Length (in columns) of ``[lo, hi]`` inside each pixel footprint ``[c-1/2, c+1/2]``."""
-    edges = np.arange(c0, c1, dtype=float)
-    left = np.maximum(lo[..., None], edges - 0.5)
-    right = np.minimum(hi[..., None], edges + 0.5)
-    return np.maximum(right - left, 0.0)
-
-
 @dataclass(frozen=True)
 class _Solid:
     """One rendered object: a capped cylinder (with bubbles) or a sphere, LPS mm."""
@@ -694,12 +686,6 @@ class _Solid:
     t0: float = 0.0
     t1: float = 0.0
     voids: tuple[tuple[np.ndarray, float], ...] = ()  # (centre, radius) air spheres
-
-    def s_extent(self, normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """End points of the axis (tube) or the centre twice (sphere)."""
-        if self.kind == "sphere":
-            return self.a, self.a
-        return self.a + self.t0 * self.d, self.a + self.t1 * self.d
 
 
 def _bbox(solid: _Solid, geo: _SliceGeometry, k: int, s_half: float):
@@ -741,8 +727,29 @@ def _bbox(solid: _Solid, geo: _SliceGeometry, k: int, s_half: float):
     return r0, r1, c0, c1
 
 
-def _tube_overlap(solid: _Solid, p, u, normal, s_half_step: float, c0: int, c1: int):
-    """Fluid length (columns) of each sample line in each pixel, shape (J, M, C).
+def _line_intervals(solid: _Solid, p, u, normal, s_half_step: float):
+    """Fluid intervals (column index) of each sample line ``p + c * u``, shape (J, M).
+
+    Returns ``(pairs, ramp)``: ``pairs[0]`` is the solid's ``(lo, hi)``; for a tube the
+    further pairs are its bubbles' intervals within the fluid (to subtract), and
+    ``ramp = (wd, ud, delta)`` describes the end caps (see :func:`_strip_overlap`).
+    """
+    if solid.kind == "sphere":
+        return [_sphere_intervals(p, u, solid.a, solid.radius)], None
+    d = solid.d
+    delta = abs(float(d @ normal)) * s_half_step
+    lo, hi = _cylinder_intervals(p, u, solid.a, d, solid.radius, solid.t0 - delta, solid.t1 + delta)
+    pairs = [(lo, hi)]
+    for centre, rb in solid.voids:
+        blo, bhi = _sphere_intervals(p, u, centre, rb)
+        # Only the part of the bubble that is inside the fluid is subtracted.
+        pairs.append((np.maximum(lo, blo), np.minimum(hi, bhi)))
+    wd = (p - solid.a) @ d  # axial position (mm) of each line at column 0
+    return pairs, (wd, float(u @ d), delta)
+
+
+def _strip_overlap(solid: _Solid, pairs, ramp, c0: int, c1: int) -> np.ndarray:
+    """Fluid length (columns) of each sample line in pixels ``c0 .. c1 - 1``, (J, M, C).
 
     The cylinder wall is exact along the line. The end caps are integrated exactly over
     each sub-plane's own thickness (``2 * s_half_step`` mm): at a point whose axial
@@ -752,34 +759,29 @@ def _tube_overlap(solid: _Solid, p, u, normal, s_half_step: float, c0: int, c1: 
     and ``r0 = clip((t - t0) / 2 delta + 1/2)`` (exact for any ``t1 - t0 > 0``). Without
     it a cap inside the slab would be quantised to ``thickness / subplanes``.
     """
-    d = solid.d
-    delta = abs(float(d @ normal)) * s_half_step
-    lo, hi = _cylinder_intervals(p, u, solid.a, d, solid.radius, solid.t0 - delta, solid.t1 + delta)
-    pairs = [(lo, hi)]
-    for centre, rb in solid.voids:
-        blo, bhi = _sphere_intervals(p, u, centre, rb)
-        # Only the part of the bubble that is inside the fluid is subtracted.
-        pairs.append((np.maximum(lo, blo), np.minimum(hi, bhi)))
     edges = np.arange(c0, c1, dtype=float)
-    wd = ((p - solid.a) @ d)[..., None]  # axial position at column 0, mm
-    ud = float(u @ d)
-    # Axial positions met inside the box; when both caps are beyond them (the usual case
-    # of slices through the frame middle) the ramps are all 1 and can be skipped.
-    t_min = float(wd.min()) + min(ud * (c0 - 0.5), ud * (c1 - 0.5))
-    t_max = float(wd.max()) + max(ud * (c0 - 0.5), ud * (c1 - 0.5))
-    caps_inside = t_min - delta < solid.t0 or t_max + delta > solid.t1
+    caps_inside = False
+    if ramp is not None:
+        wd, ud, delta = ramp
+        # Axial positions met in these pixels; when both caps are beyond them (slices
+        # through the frame middle) the ramps are all 1 and can be skipped.
+        t_min = float(wd.min()) + min(ud * (c0 - 0.5), ud * (c1 - 0.5))
+        t_max = float(wd.max()) + max(ud * (c0 - 0.5), ud * (c1 - 0.5))
+        caps_inside = delta > 1e-9 and (t_min - delta < solid.t0 or t_max + delta > solid.t1)
+        # (delta == 0: tube parallel to the slice plane, caps are hard clips along the line)
     ov = None
     for n_pair, (a_, b_) in enumerate(pairs):
         a = np.maximum(a_[..., None], edges - 0.5)
         b = np.minimum(b_[..., None], edges + 0.5)
-        if delta > 1e-9 and caps_inside:
+        if caps_inside:
             k2 = 1.0 / (2.0 * delta)
+            w = wd[..., None]
             part = (
-                _ramp_integral(a, b, (solid.t1 - wd) * k2 + 0.5, -ud * k2)
-                + _ramp_integral(a, b, (wd - solid.t0) * k2 + 0.5, ud * k2)
+                _ramp_integral(a, b, (solid.t1 - w) * k2 + 0.5, -ud * k2)
+                + _ramp_integral(a, b, (w - solid.t0) * k2 + 0.5, ud * k2)
                 - np.maximum(b - a, 0.0)
             )
-        else:  # tube parallel to the slice plane: the caps are hard clips along the line
+        else:
             part = np.maximum(b - a, 0.0)
         ov = part if n_pair == 0 else ov - part
     return ov
@@ -807,7 +809,12 @@ def _tube_subplanes(solid: _Solid, geo: _SliceGeometry, sc: Scenario, s_half: fl
 def _render_solid(
     solid: _Solid, geo: _SliceGeometry, k: int, s_off, s_w, subrows: int, box, s_half_step: float
 ):
-    """Volume fraction of the solid in each pixel of ``box`` (rows x cols) of slice k."""
+    """Volume fraction of the solid in each pixel of ``box`` (rows x cols) of slice k.
+
+    The box is processed in strips of pixel rows, each over only the columns its sample
+    lines actually meet, so that a long tube lying across the image (e.g. in a sagittal
+    slice) costs its footprint, not its bounding rectangle.
+    """
     r0, r1, c0, c1 = box
     sr, sc = geo.spacing
     y = r0 - 0.5 + (np.arange((r1 - r0) * subrows) + 0.5) / subrows  # sub-row centres
@@ -815,14 +822,29 @@ def _render_solid(
         geo.origins[k] + s_off[:, None, None] * geo.normal + (y * sr)[None, :, None] * geo.col_dir
     )  # (J, M, 3) LPS at column index 0
     u = geo.row_dir * sc
-    if solid.kind == "sphere":
-        lo, hi = _sphere_intervals(p, u, solid.a, solid.radius)
-        ov = _overlap(lo, hi, c0, c1)
-    else:
-        ov = _tube_overlap(solid, p, u, geo.normal, s_half_step, c0, c1)
-    j, _, nc = ov.shape
-    frac = (s_w @ ov.reshape(j, -1)).reshape(r1 - r0, subrows, nc).sum(axis=1) / subrows
-    return np.clip(frac, 0.0, 1.0)
+    pairs, ramp = _line_intervals(solid, p, u, geo.normal, s_half_step)
+    lo, hi = pairs[0]
+    out = np.zeros((r1 - r0, c1 - c0))
+    strip = r1 - r0 if c1 - c0 <= 40 else 8  # pixel rows per strip
+    for rs in range(0, r1 - r0, strip):
+        re = min(rs + strip, r1 - r0)
+        m = slice(rs * subrows, re * subrows)
+        lo_s, hi_s = lo[:, m], hi[:, m]
+        hit = hi_s > lo_s
+        if not hit.any():
+            continue
+        # Pixels met: the one holding lo (index round(lo)) to the one holding hi.
+        cmin = max(c0, math.floor(max(float(lo_s[hit].min()), c0 - 1.0) + 0.5))
+        cmax = min(c1, math.floor(min(float(hi_s[hit].max()), c1 + 1.0) + 0.5) + 1)
+        if cmax <= cmin:
+            continue
+        sub_pairs = [(a[:, m], b[:, m]) for a, b in pairs]
+        sub_ramp = None if ramp is None else (ramp[0][:, m], ramp[1], ramp[2])
+        ov = _strip_overlap(solid, sub_pairs, sub_ramp, cmin, cmax)
+        j, _, nc = ov.shape
+        frac = (s_w @ ov.reshape(j, -1)).reshape(re - rs, subrows, nc).sum(axis=1) / subrows
+        out[rs:re, cmin - c0 : cmax - c0] = frac
+    return np.clip(out, 0.0, 1.0)
 
 
 # ============================================================================ phantom

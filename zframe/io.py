@@ -190,7 +190,7 @@ def _series_infos(scan: _Scan) -> list[SeriesInfo]:
     out = []
     for uid, items in scan.series.items():
         ds0 = items[0][1]
-        n = sum(int(getattr(ds, "NumberOfFrames", 1) or 1) for _, ds in items)
+        n = sum(_frames_count(ds) for _, ds in items)
         out.append(SeriesInfo(uid, str(ds0.get("SeriesDescription", "")), tuple(p for p, _ in items), n))
     return sorted(out, key=lambda s: -s.n_slices)
 
@@ -307,7 +307,7 @@ def _classic_frame(ds, path):
     geo = _plane_geometry(ds, path, ds)
     ipp = _vector(ds, "ImagePositionPatient", 3, path)
     img = _pixels(ds, path)
-    if img.ndim == 3 and int(getattr(ds, "NumberOfFrames", 1) or 1) > 1:
+    if img.ndim == 3 and _int_tag(ds, "NumberOfFrames", path, 1) > 1:
         raise InputError(
             f"{path}: multi-frame image without PerFrameFunctionalGroupsSequence; "
             "its slice positions are unknown"
@@ -364,7 +364,7 @@ def _plane_geometry(orient_src, path, ds, measures=None):
     spacing = _vector(measures if measures is not None else ds, "PixelSpacing", 2, path)
     if not np.all(spacing > 0):
         raise InputError(f"{path}: PixelSpacing (0028,0030) must be positive, got {spacing.tolist()}")
-    rows, cols = int(ds.get("Rows", 0) or 0), int(ds.get("Columns", 0) or 0)
+    rows, cols = _int_tag(ds, "Rows", path, 0), _int_tag(ds, "Columns", path, 0)
     if rows <= 0 or cols <= 0:
         raise InputError(f"{path}: Rows/Columns (0028,0010/0011) missing or zero")
     return row_dir, col_dir, (float(spacing[0]), float(spacing[1])), (rows, cols)
@@ -409,7 +409,7 @@ def _pixels(ds, path) -> np.ndarray:
             ) from None
         raise _UnreadablePixels(f"{path}: cannot decode pixel data ({msg})", msg) from None
     arr = np.asarray(arr)
-    spp = int(getattr(ds, "SamplesPerPixel", 1) or 1)
+    spp = _int_tag(ds, "SamplesPerPixel", path, 1)
     if spp == 3 or (arr.ndim >= 3 and arr.shape[-1] == 3 and spp != 1):
         log.warning("%s: colour image converted to grey (mean of channels)", path)
         arr = arr.astype(np.float32).mean(axis=-1)
@@ -426,10 +426,11 @@ def _rescale(arr, group, shared, ds) -> np.ndarray:
             src = g.PixelValueTransformationSequence[0]
             break
     src = src if src is not None else ds
-    if "RescaleSlope" in src:
-        slope = float(src.RescaleSlope)
-    if "RescaleIntercept" in src:
-        intercept = float(src.RescaleIntercept)
+    where = getattr(ds, "filename", "?")
+    slope = _float(src, "RescaleSlope", where, required=False)
+    intercept = _float(src, "RescaleIntercept", where, required=False)
+    slope = 1.0 if slope is None else slope
+    intercept = 0.0 if intercept is None else intercept
     if not np.isfinite(slope) or slope == 0:
         raise InputError(f"{getattr(ds, 'filename', '?')}: RescaleSlope (0028,1053) is {slope}; cannot rescale")
     return np.asarray(arr, np.float32) * np.float32(slope) + np.float32(intercept)
@@ -445,6 +446,25 @@ def _vector(ds, keyword, n, path) -> np.ndarray:
     if v.shape != (n,) or not np.isfinite(v).all():
         raise InputError(f"{path}: tag {keyword} must hold {n} finite numbers, got {ds.get(keyword)!r}")
     return v
+
+
+def _int_tag(ds, keyword, path, default: int) -> int:
+    """An integer tag (``default`` when absent or empty); InputError naming it when garbage."""
+    value = ds.get(keyword, None)
+    if value is None or value == "":
+        return default
+    try:
+        return int(value)
+    except (TypeError, ValueError):
+        raise InputError(f"{path}: tag {keyword} is not an integer: {value!r}") from None
+
+
+def _frames_count(ds) -> int:
+    """NumberOfFrames for the series listing; 1 when absent or unreadable (checked on load)."""
+    try:
+        return max(1, int(ds.get("NumberOfFrames", 1) or 1))
+    except (TypeError, ValueError):
+        return 1
 
 
 def _float(ds, keyword, path, required=True):

@@ -1377,7 +1377,10 @@ _REL_COLS = (
 
 def _section_relative(doc: _Doc, study: Study, rows, groups):
     gs = _by(groups, study=study.name)
-    doc.table(["move"] + _stats_header(_REL_COLS), [[g.condition] + _stats_row(g, _REL_COLS) for g in gs])
+    doc.p("The paper's scalar errors (difference of the displacement length and of the rotation angle):")
+    doc.table(["move"] + _stats_header(_REL_COLS[:2]), [[g.condition] + _stats_row(g, _REL_COLS[:2]) for g in gs])
+    doc.p("Full errors of the recovered move (vector translation difference, residual rotation, TRE):")
+    doc.table(["move"] + _stats_header(METRICS), [[g.condition] + _stats_row(g, METRICS) for g in gs])
     items = []
     for name in dict.fromkeys(g.name for g in gs):
         sub = [g for g in gs if g.name == name]
@@ -1435,6 +1438,17 @@ def build_report(config: BenchConfig, rows: Sequence[dict], out: str, started: s
     doc.h(1, "zframe accuracy benchmark")
     doc.p(f"Simulated with `zframe.phantom`; every number below was computed from this run's `results.csv` "
           f"({len(rows)} rows). Started {started}; trials took {elapsed_s:.0f} s on {config.workers} worker(s).")
+    if "methods" in config.studies:
+        cond = STUDIES["methods"].conditions[0].label
+        gs = _by(groups, study="methods", condition=cond)
+        doc.h(2, "Headline (study `methods`, same images for every method)")
+        items = []
+        for col, label, unit in METRICS:
+            items += ranking_sentences(gs, rows, col, label, unit)
+        items.append(head_to_head(gs, "multi-slice", "line-fit", "flip", "translation_error_mm", "translation", "mm"))
+        items.append(head_to_head(gs, "multi-slice", "single-image", "flip", "translation_error_mm",
+                                  "translation", "mm"))
+        doc.bullets([x for x in items if x])
     doc.h(2, "Reproduce")
     doc.code(config.command(out))
     doc.h(2, "Parameters")

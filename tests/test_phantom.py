@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from scipy import integrate, ndimage
 from scipy.spatial.transform import Rotation
 
@@ -39,7 +41,8 @@ def blobs(img, thresh):
 def tube_measures(ph, k, i, contrast, floor=0.0):
     """Centroid (r, c) and sum of the background-subtracted component holding the truth
     crossing of tube ``i`` in slice ``k``; ``None`` if that component also holds
-    another tube's crossing (then the tube cannot be measured alone)."""
+    another tube's crossing or touches the image border (then the tube cannot be
+    measured alone)."""
     _, rc = ph.crossings()
     img = ph.volume.voxels[k].astype(np.float64) - floor
     lab, _ = blobs(img, 1e-4 * contrast)
@@ -51,7 +54,10 @@ def tube_measures(ph, k, i, contrast, floor=0.0):
             rj, cj = np.round(rc[k, j]).astype(int)
             if 0 <= rj < img.shape[0] and 0 <= cj < img.shape[1] and lab[rj, cj] == target:
                 return None
-    w = np.where(lab == target, img, 0.0)
+    inside = lab == target
+    if inside[0].any() or inside[-1].any() or inside[:, 0].any() or inside[:, -1].any():
+        return None  # cut by the image border
+    w = np.where(inside, img, 0.0)
     rr, cc = np.indices(img.shape)
     s = w.sum()
     return np.array([(w * rr).sum() / s, (w * cc).sum() / s]), s / contrast
@@ -560,3 +566,67 @@ def test_cli_phantom_writes_and_refuses_to_overwrite(tmp_path, capsys):
     assert cli_main(["phantom", str(tmp_path / "x"), "--set", "snrr=3"]) == 2
     assert "snrr" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+# ----------------------------------------------------------------------------- properties
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    rotvec=st.tuples(*[st.floats(-12.0, 12.0)] * 2, st.floats(-180.0, 180.0)),
+    shift=st.tuples(*[st.floats(-3.0, 3.0)] * 3),
+    oblique=st.tuples(*[st.floats(-15.0, 15.0)] * 3),
+    pixel=st.tuples(st.floats(0.35, 0.8), st.floats(0.35, 0.8)),
+    thickness=st.floats(1.0, 5.0),
+    profile=st.sampled_from(["rect", "gaussian"]),
+)
+def test_any_pose_and_plane_centroid_and_volume(rotvec, shift, oblique, pixel, thickness, profile):
+    # Parallel tubes in any pose, any oblique plane, any pixel / slice size: the
+    # intensity centroid is the centre-plane crossing and the volume pi R^2 T / |cos|.
+    sc = clean(
+        frame_to_lps=pose_matrix(rotvec, shift),
+        oblique_deg=oblique,
+        pixel_spacing_mm=pixel,
+        slice_thickness_mm=thickness,
+        slice_profile=profile,
+        profile_edge_mm=0.8,
+        n_slices=1,
+        rows=math.ceil(110 / pixel[0]),  # 110 mm field of view: the whole frame
+        cols=math.ceil(110 / pixel[1]),
+    )
+    ph = P.render(sc, 0)
+    sr, sc_ = ph.volume.pixel_spacing_mm
+    _, rc = ph.crossings()
+    checked = 0
+    for i, tube in enumerate(ph.frame.tubes):
+        if not tube.is_parallel:
+            continue
+        got = tube_measures(ph, 0, i, SIGNAL)
+        assert got is not None
+        centroid, frac_sum = got
+        assert np.abs(centroid - rc[0, i]).max() < 0.01
+        assert frac_sum * sr * sc_ * thickness == pytest.approx(
+            expected_volume_mm3(ph.truth, tube, thickness), rel=0.01
+        )
+        checked += 1
+    assert checked == 4
+
+
+def test_tubes_in_the_slice_plane_and_outside_the_image():
+    # Sagittal slices: the parallel tubes lie in the plane (no crossing, status says so)
+    # and are rendered as bands; a slice through the axis is full along it.
+    sc = clean(orientation="sagittal", frame_to_lps=pose_matrix(), slab_offset_mm=30.0, n_slices=3)
+    ph = P.render(sc, 0)
+    statuses = [t["status"] for t in ph.truth["crossings"][1]["tubes"]]
+    assert statuses.count("parallel_to_plane") == 6 and statuses[3] == "ok"  # only P4 crosses
+    vol = ph.volume
+    for z in (-20.0, 0.0, 20.0):
+        r, c = vol.lps_to_pixel(1, [-30.0, -30.0, z])  # on P7's axis, x = -30 plane
+        assert vol.voxels[1, round(r), round(c)] == pytest.approx(SIGNAL, abs=1e-3)
+    # A field of view smaller than the frame: the truth says the tubes are outside.
+    small = P.render(clean(rows=40, cols=40), 0)
+    assert all(
+        t["status"] == "outside_image" and t["lps"] is None
+        for row in small.truth["crossings"]
+        for t in row["tubes"]
+    )

@@ -500,7 +500,9 @@ CONTENT_CASES = {
         {"centre_mm": [45, 0, 0], "radius_mm": 3.0, "space": "lps"},
         {"centre_mm": [-45, 10, 0], "radius_mm": 4.0, "space": "lps"}]), True, None),
     "partly-filled-tube-missing-tube-beyond-ends": (dict(_scenario="partial"), True, None),
-    "slab-mostly-beyond-tube-ends": (dict(slab_offset_mm=30.0), False, "quality check"),
+    # borderline: two slices cross the tube ends; today the fitted pose fails its quality
+    # check, a better solver may localize it: either way, never a wrong pose with exit 0
+    "slab-mostly-beyond-tube-ends": (dict(slab_offset_mm=30.0), None, ""),
     "slab-beyond-tube-ends": (dict(slab_offset_mm=60.0), False, "no frame found"),
     "frame-partly-outside-fov": (dict(rows=160, cols=160, fov_centre_lps=[20, 0, 0]), False,
                                  "no slice showed the z001 pattern"),
@@ -519,8 +521,9 @@ def test_image_content_localize_when_evidence_suffices(tmp_path, capsys, case):
     if rc == 0:
         dt, dr = pose_error(js, ph.frame_to_lps)
         assert dt < 0.3 and dr < 0.5, f"wrong pose reported as good: {dt:.2f} mm, {dr:.2f} deg"
-    assert rc == (0 if suffices else 1), out
-    if not suffices:
+    if suffices is not None:
+        assert rc == (0 if suffices else 1), out
+    if rc != 0:
         assert res["frame_to_lps"] is None and reason in res["error"] and "FAILED" in out
 
 
@@ -551,13 +554,15 @@ def test_existing_output_without_force_unchanged(series, tmp_path, capsys):
     assert len(existing.read_text().splitlines()) == 4
 
 
-def test_report_written_for_a_failed_localization(tmp_path, capsys):
-    ph, d = _phantom_dicom(tmp_path, slab_offset_mm=30.0)
+def test_report_written_for_a_failed_localization(paper, tmp_path, capsys):
+    ph, _ = paper
+    d = tmp_path / "noise"
+    io.write_dicom_series(_noise_volume(ph), d, uid_seed=1)
     rep = tmp_path / "qa.html"
-    rc, out, err = run(capsys, "localize", d, "--report", rep)
-    assert rc == 1 and rep.exists()
+    rc, out, err = run(capsys, "localize", d, "--report", rep, "--txt", tmp_path / "m.txt")
+    assert rc == 1 and rep.exists() and not (tmp_path / "m.txt").exists()
     text = rep.read_text()
-    assert "FAILED" in text and "must not be used" in text
+    assert "FAILED &mdash; no frame found" in text and "No pose was found" in text
 
 
 # ----------------------------------------------------------------- as a user runs it

@@ -93,8 +93,8 @@ def test_distractor_marked_as_unused_candidate():
 
 
 def test_failed_localization_report():
-    ph = phantom.render(phantom.load_scenario("paper", slab_offset_mm=30.0), 0)
-    loc = localize(ph.volume)
+    ph = phantom.render("paper", 0)
+    loc = localize(ph.volume, max_rms_mm=0.001)  # a pose, refused by its quality check
     assert not loc.ok and loc.pose is not None
     text = html_report(ph.volume, loc)
     assert "FAILED &mdash;" in text and "quality check" in text and "must not be used" in text

@@ -1180,7 +1180,7 @@ render_phantom = render
 
 
 def write_phantom(
-    phantom: Phantom, out_dir: str | Path, *, nifti: bool = False, force: bool = False
+    phantom: Phantom, out_dir: str | Path, nifti: bool = False, force: bool = False
 ) -> dict[str, Path | list[Path]]:
     """Write ``OUT_DIR/dicom/IM*.dcm``, ``OUT_DIR/truth.json`` and optionally
     ``OUT_DIR/volume.nii.gz``.

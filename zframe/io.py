@@ -787,6 +787,12 @@ def write_nifti(volume: Volume, path: str | os.PathLike) -> Path:
     return path
 
 
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def write_output(path: str | os.PathLike, content: str | bytes, force: bool = False) -> Path:
     """Write a user-facing output file atomically.
 
@@ -805,6 +811,7 @@ def write_output(path: str | os.PathLike, content: str | bytes, force: bool = Fa
     data = content.encode("utf-8") if isinstance(content, str) else content
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=parent)
     try:
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual permissions
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
         os.replace(tmp, path)

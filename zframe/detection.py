@@ -94,7 +94,8 @@ def _robust_background(image: np.ndarray) -> tuple[float, float]:
     noise is then measured on the non-zero pixels, and failing that on the
     pixel-to-pixel differences.
     """
-    flat = image.ravel()
+    # A stride-2 grid keeps the statistics robust at a quarter of the cost.
+    flat = image[::2, ::2].ravel() if image.size > 4096 else image.ravel()
     bg = float(np.median(flat))
     sigma = 1.4826 * float(np.median(np.abs(flat - bg)))
     if sigma <= 0:
@@ -198,9 +199,8 @@ def _measure_blob(img, smooth, labels, lab, sl, ring_px, spacing, bg_global, sig
     lab_patch = labels[r0:r1, c0:c1]
     mask = lab_patch == lab
     # Dilated measuring mask: catches the blurred, partial-volume rim of the section.
-    struct = _ellipse_struct(max(1, pr // 2), max(1, pc // 2))
-    inner = ndi.binary_dilation(mask, structure=struct)
-    outer = ndi.binary_dilation(inner, structure=_ellipse_struct(pr, pc))
+    inner = _dilate(mask, max(1, pr // 2), max(1, pc // 2))
+    outer = _dilate(inner, pr, pc)
     ring = outer & ~inner & (lab_patch == 0)
     local_bg = float(np.median(patch[ring])) if ring.sum() >= 8 else bg_global
     w = patch - local_bg
@@ -237,6 +237,14 @@ def _measure_blob(img, smooth, labels, lab, sl, ring_px, spacing, bg_global, sig
     )
 
 
+def _dilate(mask: np.ndarray, ar: int, ac: int) -> np.ndarray:
+    """Binary dilation by an elliptical element of semi-axes (ar, ac) pixels (OpenCV: fast)."""
+    import cv2
+
+    kernel = _ellipse_struct(ar, ac).astype(np.uint8)
+    return cv2.dilate(mask.astype(np.uint8), kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0) > 0
+
+
 def _ellipse_struct(ar: int, ac: int) -> np.ndarray:
     y, x = np.ogrid[-ar : ar + 1, -ac : ac + 1]
     return (y / max(ar, 1e-9)) ** 2 + (x / max(ac, 1e-9)) ** 2 <= 1.0 + 1e-9
@@ -267,7 +275,6 @@ def _flip_centre(patch, spatch, level, local_bg, inner, rr, cc, origin, centroid
     centre onto the damaged pixels, and take the moments of the repaired blob.
     """
     import cv2
-    from skimage.morphology import convex_hull_image
 
     binary = ndi.binary_fill_holes(spatch > level)  # a bubble fully inside is a hole
     lab, n = ndi.label(binary)
@@ -281,12 +288,15 @@ def _flip_centre(patch, spatch, level, local_bg, inner, rr, cc, origin, centroid
         return None
     # Cheap screen first (most blobs are intact): solidity of the outer contour.
     contours, _ = cv2.findContours(binary.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    if contours:
-        cnt = max(contours, key=cv2.contourArea)
-        hull_area = cv2.contourArea(cv2.convexHull(cnt))
-        if hull_area > 0 and cv2.contourArea(cnt) / hull_area > 0.97:
-            return None
-    hull = convex_hull_image(binary)
+    if not contours:
+        return None
+    cnt = max(contours, key=cv2.contourArea)
+    hull_pts = cv2.convexHull(cnt)
+    hull_area = cv2.contourArea(hull_pts)
+    if hull_area > 0 and cv2.contourArea(cnt) / hull_area > 0.97:
+        return None
+    # Pixels whose centres lie in the convex hull of the blob's pixel centres.
+    hull = cv2.fillConvexPoly(np.zeros(binary.shape, np.uint8), hull_pts, 1).astype(bool) | binary
     deficit = hull & ~binary
     # A one-pixel staircase along a straight or convex edge is not damage: open it away.
     deficit = ndi.binary_opening(deficit, structure=np.ones((2, 2)))

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from functools import cached_property
 from importlib import resources
 from pathlib import Path
 
@@ -95,24 +96,24 @@ class FrameModel:
     def diagonal_tubes(self) -> list[Tube]:
         return [t for t in self.tubes if not t.is_parallel]
 
-    @property
+    @cached_property
     def starts(self) -> np.ndarray:
         """(n_tubes, 3) axis start points, frame coordinates, mm."""
-        return np.array([t.start for t in self.tubes], float)
+        return _readonly(np.array([t.start for t in self.tubes], float))
 
-    @property
+    @cached_property
     def ends(self) -> np.ndarray:
         """(n_tubes, 3) axis end points, frame coordinates, mm."""
-        return np.array([t.end for t in self.tubes], float)
+        return _readonly(np.array([t.end for t in self.tubes], float))
 
-    @property
+    @cached_property
     def directions(self) -> np.ndarray:
         """(n_tubes, 3) unit axis directions, frame coordinates."""
-        return np.array([t.direction for t in self.tubes], float)
+        return _readonly(np.array([t.direction for t in self.tubes], float))
 
-    @property
+    @cached_property
     def radii_mm(self) -> np.ndarray:
-        return np.array([t.radius_mm for t in self.tubes], float)
+        return _readonly(np.array([t.radius_mm for t in self.tubes], float))
 
     @property
     def centre(self) -> np.ndarray:
@@ -125,6 +126,10 @@ class FrameModel:
         pts = np.vstack([self.starts, self.ends])
         return float(pts[:, 2].min()), float(pts[:, 2].max())
 
+    @cached_property
+    def _symmetries(self) -> list[tuple[RigidTransform, list[int]]]:
+        return self._find_symmetries(1e-6)
+
     def symmetries(self, tol_mm: float = 1e-6) -> list[tuple[RigidTransform, list[int]]]:
         """Rigid motions ``S`` (frame -> frame) that map the set of tube lines onto itself.
 
@@ -135,6 +140,11 @@ class FrameModel:
         centre (enough for the rectangular frames zframe ships; a model with no such
         symmetry gets only the identity).
         """
+        if tol_mm == 1e-6:
+            return self._symmetries
+        return self._find_symmetries(tol_mm)
+
+    def _find_symmetries(self, tol_mm: float) -> list[tuple[RigidTransform, list[int]]]:
         c = self.centre
         out: list[tuple[RigidTransform, list[int]]] = [
             (RigidTransform.identity(), list(range(len(self.tubes))))
@@ -171,6 +181,12 @@ class FrameModel:
                 for t in self.tubes
             ]
         )
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    # Cached arrays are shared by every caller: make them immutable.
+    a.setflags(write=False)
+    return a
 
 
 def _segments_same_line(a, b, c, d, tol):

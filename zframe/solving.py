@@ -111,24 +111,34 @@ class SolveError(ValueError):
 # ---------------------------------------------------------------------- geometry
 
 
+def _crossings(rot: np.ndarray, t: np.ndarray, starts_f, dirs_f, plane_pts, normals) -> np.ndarray:
+    # Raw-array core of predict_crossings_lps (the solvers call it in their inner loops).
+    starts = starts_f @ rot.T + t
+    dirs = dirs_f @ rot.T
+    denom = (dirs * normals).sum(1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam = ((plane_pts - starts) * normals).sum(1) / denom
+    return starts + lam[:, None] * dirs
+
+
+def _residuals_uv(rot, t, frame: FrameModel, obs: Observations) -> np.ndarray:
+    d = obs.centre_lps - _crossings(rot, t, frame.starts[obs.tube], frame.directions[obs.tube],
+                                    obs.plane_point_lps, obs.normal)
+    return np.stack([(d * obs.u_dir).sum(1), (d * obs.v_dir).sum(1)], axis=1)
+
+
 def predict_crossings_lps(pose: RigidTransform, frame: FrameModel, obs: Observations) -> np.ndarray:
     """Where each observation's posed model tube crosses the observation's slice plane.
 
     Returns ``(N, 3)`` LPS points (NaN where the tube is parallel to the plane).
     """
-    starts = pose.apply(frame.starts[obs.tube])
-    dirs = pose.apply_vector(frame.directions[obs.tube])
-    n = obs.normal
-    denom = (dirs * n).sum(1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        lam = ((obs.plane_point_lps - starts) * n).sum(1) / denom
-    return starts + lam[:, None] * dirs
+    return _crossings(pose.rotation, pose.translation, frame.starts[obs.tube],
+                      frame.directions[obs.tube], obs.plane_point_lps, obs.normal)
 
 
 def in_plane_residuals_mm(pose: RigidTransform, frame: FrameModel, obs: Observations) -> np.ndarray:
     """Measured minus predicted centre, in each slice's ``(u, v)`` axes: ``(N, 2)`` mm."""
-    d = obs.centre_lps - predict_crossings_lps(pose, frame, obs)
-    return np.stack([(d * obs.u_dir).sum(1), (d * obs.v_dir).sum(1)], axis=1)
+    return _residuals_uv(pose.rotation, pose.translation, frame, obs)
 
 
 # ---------------------------------------------------------------------- single image
@@ -224,19 +234,25 @@ def _line_points_at_slices(lines, obs: Observations):
     return np.array(tubes, int), np.array(pts).reshape(-1, 3)
 
 
-def _point_to_line_residuals(pose, frame, tubes, pts):
-    starts = pose.apply(frame.starts[tubes])
-    dirs = pose.apply_vector(frame.directions[tubes])
+def _point_to_line_residuals(rot, t, starts_f, dirs_f, pts):
+    starts = starts_f @ rot.T + t
+    dirs = dirs_f @ rot.T
     d = pts - starts
     return d - (d * dirs).sum(1)[:, None] * dirs
 
 
-def _pose_from_params(x, base: RigidTransform, centre_frame) -> RigidTransform:
+def _params_to_rt(x, base: RigidTransform, centre_frame):
     # Small update about the frame centre: pose(p) = dR R0 (p - c) + R0 c + t0 + dt.
+    # Raw arrays: this runs in the optimizers' inner loops.
     dr = Rotation.from_rotvec(x[:3]).as_matrix()
     rot = dr @ base.rotation
-    c_lps = base.apply(centre_frame)
-    return RigidTransform(rot, c_lps + x[3:] - rot @ centre_frame)
+    c_lps = base.rotation @ centre_frame + base.translation
+    return rot, c_lps + x[3:] - rot @ centre_frame
+
+
+def _pose_from_params(x, base: RigidTransform, centre_frame) -> RigidTransform:
+    rot, t = _params_to_rt(x, base, centre_frame)
+    return RigidTransform(rot, t)
 
 
 def solve_line_fit(frame: FrameModel, obs: Observations, orientation: int = 1) -> SolveResult:
@@ -265,8 +281,10 @@ def solve_line_fit(frame: FrameModel, obs: Observations, orientation: int = 1) -
     base = RigidTransform(rot, t)
     centre = frame.centre
 
+    starts_f, dirs_f = frame.starts[tubes], frame.directions[tubes]
+
     def fun(x):
-        return _point_to_line_residuals(_pose_from_params(x, base, centre), frame, tubes, pts).ravel()
+        return _point_to_line_residuals(*_params_to_rt(x, base, centre), starts_f, dirs_f, pts).ravel()
 
     sol = least_squares(fun, np.zeros(6), method="lm", xtol=1e-12, ftol=1e-12)
     pose = _pose_from_params(sol.x, base, centre)
@@ -276,39 +294,71 @@ def solve_line_fit(frame: FrameModel, obs: Observations, orientation: int = 1) -
 # ---------------------------------------------------------------------- multi-slice
 
 
+def _shape_weights(pose: RigidTransform, frame: FrameModel, obs: Observations, power: float = 0.5):
+    """Per-observation 2x2 maps from an in-plane residual (u, v) to a whitened one.
+
+    A tube crossing the slice at angle ``theta`` to the normal leaves an elliptical
+    section, ``1 / cos(theta)`` longer along the tube's in-plane direction. The
+    intensity-moment centre's noise scales with the section's extent over the square
+    root of its area, so along the tube it grows like ``cos(theta) ** -power`` and across
+    it shrinks like ``cos(theta) ** power`` with ``power = 1/2``. Weighting each residual
+    component by the inverse makes the least-squares fit the maximum-likelihood one.
+    """
+    dirs = pose.apply_vector(frame.directions[obs.tube])
+    n = obs.normal
+    cos_t = np.abs((dirs * n).sum(1)).clip(0.2, 1.0)
+    ip = dirs - (dirs * n).sum(1)[:, None] * n
+    norm = np.linalg.norm(ip, axis=1)
+    along = np.where(norm[:, None] > 1e-9, ip / np.maximum(norm, 1e-12)[:, None], obs.u_dir)
+    across = np.cross(n, along)
+    # Rows: whitened components = diag(w) @ [along; across] expressed in (u, v).
+    basis = np.stack([np.stack([(along * obs.u_dir).sum(1), (along * obs.v_dir).sum(1)], 1),
+                      np.stack([(across * obs.u_dir).sum(1), (across * obs.v_dir).sum(1)], 1)], 1)
+    w = np.stack([cos_t**power, cos_t**-power], 1)
+    return basis * w[:, :, None]
+
+
 def solve_multi_slice(
     frame: FrameModel,
     obs: Observations,
     init: RigidTransform,
     robust_scale_mm: float = 0.2,
     outlier_mm: float | None = None,
+    shape_weighting: bool = True,
 ) -> SolveResult:
     """Fit the pose to all centres at once, residuals in each centre's own slice plane.
 
-    A soft-L1 loss (scale ``robust_scale_mm``) keeps a few bad centres from pulling
-    the fit; then centres farther than ``outlier_mm`` (default: 4 robust sigmas, at
+    Residuals are whitened by the section's shape (:func:`_shape_weights`, computed at
+    the starting pose) unless ``shape_weighting`` is false. A soft-L1 loss (scale
+    ``robust_scale_mm``) keeps a few bad centres from pulling the fit; then centres
+    farther than ``outlier_mm`` (default: 5 robust sigmas of the residual norm, at
     least 0.5 mm) are dropped and the fit is repeated with plain least squares on the
     rest, so that the final estimate is the maximum-likelihood one for Gaussian noise.
     """
     centre = frame.centre
+    weights = _shape_weights(init, frame, obs) if shape_weighting else None
 
-    def fun(x, sub):
-        return in_plane_residuals_mm(_pose_from_params(x, init, centre), frame, sub).ravel()
+    def fun(x, sub, w):
+        r = _residuals_uv(*_params_to_rt(x, init, centre), frame, sub)
+        if w is not None:
+            r = np.einsum("nij,nj->ni", w, r)
+        return r.ravel()
 
-    sol = least_squares(fun, np.zeros(6), args=(obs,), loss="soft_l1", f_scale=robust_scale_mm,
+    sol = least_squares(fun, np.zeros(6), args=(obs, weights), loss="soft_l1", f_scale=robust_scale_mm,
                         xtol=1e-10, ftol=1e-10)
     pose = _pose_from_params(sol.x, init, centre)
     r = np.linalg.norm(in_plane_residuals_mm(pose, frame, obs), axis=1)
     if outlier_mm is None:
-        sigma = 1.4826 * float(np.median(r)) / np.sqrt(np.log(4.0))  # Rayleigh median -> sigma
-        outlier_mm = max(4.0 * sigma * np.sqrt(2.0), 0.5)
+        sigma = float(np.median(r)) / np.sqrt(np.log(4.0))  # Rayleigh: median = sigma sqrt(ln 4)
+        outlier_mm = max(5.0 * sigma, 0.5)
     inliers = r <= outlier_mm
     notes = []
     if inliers.sum() < len(r):
         notes.append(f"{int((~inliers).sum())} centre(s) rejected as outliers (> {outlier_mm:.2f} mm)")
     if inliers.sum() >= 6:
         sub = obs.select(inliers)
-        sol = least_squares(fun, sol.x, args=(sub,), method="lm", xtol=1e-12, ftol=1e-12)
+        w_sub = None if weights is None else weights[inliers]
+        sol = least_squares(fun, sol.x, args=(sub, w_sub), method="lm", xtol=1e-12, ftol=1e-12)
         pose = _pose_from_params(sol.x, init, centre)
     return SolveResult(pose, inliers, "multi-slice", notes=tuple(notes))
 

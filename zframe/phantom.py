@@ -1009,10 +1009,15 @@ def _crossing_truth(
     return out
 
 
-def _shading(sc: Scenario, geo: _SliceGeometry, fov_centre: np.ndarray, rng) -> np.ndarray:
-    """Smooth multiplicative coil sensitivity at every voxel centre, (K, rows, cols)."""
-    g = rng.standard_normal(3)
-    g /= np.linalg.norm(g)
+def _shading(
+    sc: Scenario, geo: _SliceGeometry, fov_centre: np.ndarray, g: np.ndarray
+) -> np.ndarray:
+    """Smooth multiplicative coil sensitivity at every voxel centre, (K, rows, cols).
+
+    ``1 + a * tanh(d / L)``: ``d`` the signed distance (mm) of the voxel centre from
+    ``fov_centre`` (LPS) along the unit direction ``g``, ``L`` half the in-plane field of
+    view diagonal (mm), ``a = sc.coil_shading``.
+    """
     sr, sc_ = geo.spacing
     half_diag = 0.5 * math.hypot(sc.rows * sr, sc.cols * sc_)
     base = (geo.origins - fov_centre) @ g  # (K,)
@@ -1023,7 +1028,7 @@ def _shading(sc: Scenario, geo: _SliceGeometry, fov_centre: np.ndarray, rng) -> 
         + dr * np.arange(sc.rows)[None, :, None]
         + dc * np.arange(sc.cols)[None, None, :]
     )
-    return (1.0 + sc.coil_shading * np.tanh(dist / half_diag)).astype(np.float32), g
+    return (1.0 + sc.coil_shading * np.tanh(dist / half_diag)).astype(np.float32)
 
 
 def render(scenario: Scenario | str = "paper", seed: int = 0) -> Phantom:
@@ -1103,9 +1108,11 @@ def render(scenario: Scenario | str = "paper", seed: int = 0) -> Phantom:
     fov_centre = np.asarray(
         sc.fov_centre_lps if sc.fov_centre_lps is not None else sc.frame_centre_lps, float
     )
-    shading, g = _shading(sc, geo, fov_centre, rng)
+    # Drawn even without shading, so that a seed gives the same noise either way.
+    g = rng.standard_normal(3)
+    g /= np.linalg.norm(g)
     if sc.coil_shading > 0:
-        img *= shading
+        img *= _shading(sc, geo, fov_centre, g)
     if sc.psf_fwhm_mm > 0:
         sigma = (
             sc.psf_fwhm_mm * _FWHM_TO_SIGMA / geo.spacing[0],

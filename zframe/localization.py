@@ -196,6 +196,7 @@ def localize(
     matches: dict[int, SliceMatch] = {}
     status: dict[int, SliceStatus] = {}
     strongest = None
+    last_affine = None
     for k in wanted:
         t0 = time.perf_counter()
         det = detect_slice(volume.voxels[k], volume.pixel_spacing_mm, radius, centre_method)
@@ -209,12 +210,14 @@ def localize(
             continue
         t0 = time.perf_counter()
         uv = np.stack([[b.centre_rc[1] * sc, b.centre_rc[0] * sr] for b in det.blobs])
-        m = match_slice(uv, frame_model, tolerance_mm=max(3.0, 2 * radius / 2), weights=None)
+        m = match_slice(uv, frame_model, tolerance_mm=max(3.0, radius), hint_affine=last_affine)
         timings["match"] += time.perf_counter() - t0
         if m is None:
             status[k] = SliceStatus(k, "skipped", len(det.blobs), 0, "no frame pattern among the candidates")
             continue
         matches[k] = m
+        if m.n_matched == n_tubes:
+            last_affine = m.affine
         n_diag = sum(m.assignment[i] is not None for i, t in enumerate(frame_model.tubes) if not t.is_parallel)
         if auto and (m.n_matched < min_auto or n_diag == 0):
             status[k] = SliceStatus(k, "skipped", len(det.blobs), m.n_matched,

@@ -85,6 +85,7 @@ def match_slice(
     max_stretch: float = 1.6,
     prefer_orientation: int = +1,
     weights: np.ndarray | None = None,
+    hint_affine: np.ndarray | None = None,
 ) -> SliceMatch | None:
     """Label one slice's candidate centres with the frame's tubes.
 
@@ -103,6 +104,10 @@ def match_slice(
         Orientation kept when both explain the slice equally well (symmetric frames).
     weights : (n,) ndarray, optional
         Candidate strengths (e.g. integrated signal); used only to break ties.
+    hint_affine : (2, 3) ndarray, optional
+        A neighbouring slice's affine. When it alone labels every tube, with the
+        preferred orientation, the enumeration is skipped (parallel slices see the
+        parallel tubes at the same place; only the diagonals move).
 
     Returns
     -------
@@ -125,6 +130,10 @@ def match_slice(
     diag_idx = [i for i, t in enumerate(frame.tubes) if not t.is_parallel]
     if n < 3:
         return None
+    if hint_affine is not None:
+        guess = _refine(pts, frame, par_idx, diag_idx, np.asarray(hint_affine, float), tolerance_mm, weights)
+        if guess is not None and guess.n_matched == len(frame.tubes) and guess.orientation == prefer_orientation:
+            return guess
     par_xy = np.array([frame.tubes[i].start[:2] for i in par_idx])
     d_start = np.array([frame.tubes[i].start[:2] for i in diag_idx]).reshape(-1, 2)
     d_end = np.array([frame.tubes[i].end[:2] for i in diag_idx]).reshape(-1, 2)
@@ -159,6 +168,8 @@ def match_slice(
         j = int(np.argmax(score + tie))
         if best is None or score[j] + tie[j] > best[0]:
             best = (score[j] + tie[j], aff[j], int(np.sign(det[j])))
+        if score[j] == len(frame.tubes) and np.sign(det[j]) == prefer_orientation:
+            break  # every tube explained: other model triples cannot do better
     if best is None:
         return None
     return _refine(pts, frame, par_idx, diag_idx, best[1], tolerance_mm, weights)

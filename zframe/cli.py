@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 
 import numpy as np
@@ -18,6 +19,17 @@ from .errors import InputError
 __all__ = ["main"]
 
 EXIT_OK, EXIT_NO_POSE, EXIT_BAD_INPUT = 0, 1, 2
+
+
+def _emit(text: str) -> None:
+    """Print to stdout; a reader that left early (``| head``) does not change the outcome."""
+    try:
+        print(text, flush=True)
+    except BrokenPipeError:
+        try:
+            sys.stdout = open(os.devnull, "w")
+        except OSError:
+            pass
 
 
 class _Parser(argparse.ArgumentParser):
@@ -196,7 +208,7 @@ def _run_localize(args) -> int:
         igtl_target = parse_host_port(args.igtl)
         check_device_name(args.igtl_name)
     volume, loc = _localize_any_series(args)
-    print(report.summary_text(loc, args.input))
+    _emit(report.summary_text(loc, args.input))
     if args.json:
         io.write_output(args.json, report.result_json(loc, args.input), force=args.force)
     if args.report:
@@ -215,7 +227,7 @@ def _run_localize(args) -> int:
         from .igtl import send_transform
 
         send_transform(igtl_target[0], igtl_target[1], loc.frame_to_ras.matrix, name=args.igtl_name)
-        print(f"  sent {args.igtl_name} (frame_to_ras) to OpenIGTLink server {args.igtl}")
+        _emit(f"  sent {args.igtl_name} (frame_to_ras) to OpenIGTLink server {args.igtl}")
     return EXIT_OK
 
 
@@ -244,10 +256,10 @@ def _run_demo(args) -> int:
     out = Path(args.out_dir)
     ph, paths = phantom.generate(out, "paper", args.seed, force=args.force)
     dicom_dir = out / "dicom"
-    print(f"zframe demo: wrote a {ph.volume.n_slices}-slice phantom DICOM series to {dicom_dir}")
+    _emit(f"zframe demo: wrote a {ph.volume.n_slices}-slice phantom DICOM series to {dicom_dir}")
     volume = io.load(dicom_dir)
     loc = localize(volume)
-    print(report.summary_text(loc, str(dicom_dir)))
+    _emit(report.summary_text(loc, str(dicom_dir)))
     io.write_output(out / "result.json", report.result_json(loc, str(dicom_dir)), force=True)
     try:
         from .qa import html_report
@@ -260,8 +272,8 @@ def _run_demo(args) -> int:
     truth = ph.frame_to_lps
     dt = float(np.linalg.norm(loc.pose.translation - truth.translation))
     dr = rotation_error_deg(loc.pose, truth)
-    print(f"  versus the phantom's truth: translation error {dt:.4f} mm, rotation error {dr:.4f} deg")
-    print(f"  files: {out / 'result.json'}" + (f", {out / 'report.html'}" if html_report else ""))
+    _emit(f"  versus the phantom's truth: translation error {dt:.4f} mm, rotation error {dr:.4f} deg")
+    _emit(f"  files: {out / 'result.json'}" + (f", {out / 'report.html'}" if html_report else ""))
     return EXIT_OK
 
 
@@ -330,6 +342,9 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.INFO if args.verbose else logging.WARNING,
         format="zframe: %(levelname)s: %(message)s",
     )
+    if not args.verbose:
+        # pydicom reports every odd value it meets; zframe's own messages say what matters.
+        logging.getLogger("pydicom").setLevel(logging.ERROR)
     try:
         return int(args.func(args))
     except InputError as exc:

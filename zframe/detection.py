@@ -26,6 +26,7 @@ Two centre methods, selectable so they can be compared:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 from scipy import ndimage as ndi
@@ -140,7 +141,7 @@ def detect_slice(
     pix_area = sr * sc
     bg, sigma = _robust_background(img)
     # Denoise for binarization only (centres use the raw data): 0.4 mm Gaussian.
-    smooth = ndi.gaussian_filter(img, sigma=(0.4 / sr, 0.4 / sc), mode="nearest")
+    smooth = _gaussian(img, 0.4 / sr, 0.4 / sc)
     sigma_s = sigma * 0.5 if sigma > 0 else 0.0  # the kernel roughly halves white noise
     peak = float(smooth.max())
     span = peak - bg
@@ -237,6 +238,15 @@ def _measure_blob(img, smooth, labels, lab, sl, ring_px, spacing, bg_global, sig
     )
 
 
+def _gaussian(img: np.ndarray, sigma_r: float, sigma_c: float) -> np.ndarray:
+    """Gaussian smoothing (sigmas in pixels, edge pixels repeated); OpenCV for speed."""
+    import cv2
+
+    kr = 2 * int(np.ceil(4 * sigma_r)) + 1
+    kc = 2 * int(np.ceil(4 * sigma_c)) + 1
+    return cv2.GaussianBlur(img, (kc, kr), sigmaX=sigma_c, sigmaY=sigma_r, borderType=cv2.BORDER_REPLICATE)
+
+
 def _dilate(mask: np.ndarray, ar: int, ac: int) -> np.ndarray:
     """Binary dilation by an elliptical element of semi-axes (ar, ac) pixels (OpenCV: fast)."""
     import cv2
@@ -245,6 +255,7 @@ def _dilate(mask: np.ndarray, ar: int, ac: int) -> np.ndarray:
     return cv2.dilate(mask.astype(np.uint8), kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0) > 0
 
 
+@lru_cache(maxsize=64)
 def _ellipse_struct(ar: int, ac: int) -> np.ndarray:
     y, x = np.ogrid[-ar : ar + 1, -ac : ac + 1]
     return (y / max(ar, 1e-9)) ** 2 + (x / max(ac, 1e-9)) ** 2 <= 1.0 + 1e-9
@@ -276,7 +287,24 @@ def _flip_centre(patch, spatch, level, local_bg, inner, rr, cc, origin, centroid
     """
     import cv2
 
-    binary = ndi.binary_fill_holes(spatch > level)  # a bubble fully inside is a hole
+    from skimage.measure import find_contours
+
+    # Cheap screen first (most blobs are intact): solidity of the longest sub-pixel
+    # iso-contour at the binarization level. Measured on the shipped scenarios, intact
+    # sections give a median of 0.9998 (5th percentile 0.96 at SNR 8), bitten ones <= 0.96.
+    contours = find_contours(spatch, level)
+    if not contours:
+        return None
+    outline = max(contours, key=len).astype(np.float32)
+    hull_area = cv2.contourArea(cv2.convexHull(outline))
+    if hull_area > 0 and cv2.contourArea(outline) / hull_area > 0.985:
+        return None
+    above = (spatch > level).astype(np.uint8)
+    outer, _ = cv2.findContours(above, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    if not outer:
+        return None
+    hull_pts = cv2.convexHull(max(outer, key=cv2.contourArea))
+    binary = ndi.binary_fill_holes(above.astype(bool))
     lab, n = ndi.label(binary)
     if n == 0:
         return None
@@ -285,15 +313,6 @@ def _flip_centre(patch, spatch, level, local_bg, inner, rr, cc, origin, centroid
         binary = lab == (1 + int(np.argmax(sizes)))
     area = int(binary.sum())
     if area < 12:
-        return None
-    # Cheap screen first (most blobs are intact): solidity of the outer contour.
-    contours, _ = cv2.findContours(binary.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    if not contours:
-        return None
-    cnt = max(contours, key=cv2.contourArea)
-    hull_pts = cv2.convexHull(cnt)
-    hull_area = cv2.contourArea(hull_pts)
-    if hull_area > 0 and cv2.contourArea(cnt) / hull_area > 0.97:
         return None
     # Pixels whose centres lie in the convex hull of the blob's pixel centres.
     hull = cv2.fillConvexPoly(np.zeros(binary.shape, np.uint8), hull_pts, 1).astype(bool) | binary

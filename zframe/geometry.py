@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 from importlib import resources
 from pathlib import Path
 
@@ -52,7 +52,7 @@ class Tube:
     end: np.ndarray
     radius_mm: float
 
-    @property
+    @cached_property
     def direction(self) -> np.ndarray:
         """Unit vector from start to end (frame coordinates)."""
         d = np.asarray(self.end, float) - np.asarray(self.start, float)
@@ -62,7 +62,7 @@ class Tube:
     def length_mm(self) -> float:
         return float(np.linalg.norm(np.asarray(self.end, float) - np.asarray(self.start, float)))
 
-    @property
+    @cached_property
     def is_parallel(self) -> bool:
         """True when the tube axis runs along the frame's z axis."""
         d = self.direction
@@ -221,19 +221,29 @@ def load_frame(name_or_path: str | Path | FrameModel) -> FrameModel:
         source = str(path)
         raw = path.read_text(encoding="utf-8")
     else:
-        res = _frames_package().joinpath(f"{text}.json")
-        if not res.is_file():
-            raise ValueError(
-                f"unknown frame model {text!r}; shipped models: {', '.join(available_frames())} "
-                "(or give a path to a JSON frame file)"
-            )
-        source = f"{text} (shipped)"
-        raw = res.read_text(encoding="utf-8")
+        return _load_shipped_frame(text)
     try:
         data = json.loads(raw)
     except json.JSONDecodeError as exc:
         raise ValueError(f"frame model {source}: not valid JSON ({exc})") from None
     return frame_from_dict(data, source=source)
+
+
+@lru_cache(maxsize=32)
+def _load_shipped_frame(name: str) -> FrameModel:
+    # Shipped models are read-only package data and FrameModel is immutable: memoize,
+    # so that repeated localizations do not re-derive the model's symmetries.
+    res = _frames_package().joinpath(f"{name}.json")
+    if not res.is_file():
+        raise ValueError(
+            f"unknown frame model {name!r}; shipped models: {', '.join(available_frames())} "
+            "(or give a path to a JSON frame file)"
+        )
+    try:
+        data = json.loads(res.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"frame model {name} (shipped): not valid JSON ({exc})") from None
+    return frame_from_dict(data, source=f"{name} (shipped)")
 
 
 def frame_from_dict(data: dict, source: str = "<dict>") -> FrameModel:

@@ -24,6 +24,7 @@ All inputs and outputs are LPS millimetres unless a name says ``frame``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -73,8 +74,9 @@ class Observations:
     u_dir: np.ndarray
     v_dir: np.ndarray
 
-    @property
+    @cached_property
     def normal(self) -> np.ndarray:
+        """(N, 3) unit slice normals, ``u_dir x v_dir``."""
         n = np.cross(self.u_dir, self.v_dir)
         return n / np.linalg.norm(n, axis=1, keepdims=True)
 
@@ -122,9 +124,27 @@ def _crossings(rot: np.ndarray, t: np.ndarray, starts_f, dirs_f, plane_pts, norm
 
 
 def _residuals_uv(rot, t, frame: FrameModel, obs: Observations) -> np.ndarray:
-    d = obs.centre_lps - _crossings(rot, t, frame.starts[obs.tube], frame.directions[obs.tube],
-                                    obs.plane_point_lps, obs.normal)
-    return np.stack([(d * obs.u_dir).sum(1), (d * obs.v_dir).sum(1)], axis=1)
+    return _ResidualModel(frame, obs)(rot, t)
+
+
+class _ResidualModel:
+    """In-plane residuals of fixed observations for any (rotation, translation).
+
+    Precomputes everything that does not depend on the pose, because the optimizers
+    evaluate it dozens of times per fit.
+    """
+
+    def __init__(self, frame: FrameModel, obs: Observations):
+        self.starts = frame.starts[obs.tube]
+        self.dirs = frame.directions[obs.tube]
+        self.centres = obs.centre_lps
+        self.planes = obs.plane_point_lps
+        self.normals = obs.normal
+        self.uv = np.stack([obs.u_dir, obs.v_dir], axis=1)  # (N, 2, 3)
+
+    def __call__(self, rot, t) -> np.ndarray:
+        d = self.centres - _crossings(rot, t, self.starts, self.dirs, self.planes, self.normals)
+        return np.einsum("nij,nj->ni", self.uv, d)
 
 
 def predict_crossings_lps(pose: RigidTransform, frame: FrameModel, obs: Observations) -> np.ndarray:
@@ -244,10 +264,19 @@ def _point_to_line_residuals(rot, t, starts_f, dirs_f, pts):
 def _params_to_rt(x, base: RigidTransform, centre_frame):
     # Small update about the frame centre: pose(p) = dR R0 (p - c) + R0 c + t0 + dt.
     # Raw arrays: this runs in the optimizers' inner loops.
-    dr = Rotation.from_rotvec(x[:3]).as_matrix()
-    rot = dr @ base.rotation
+    rot = _rodrigues(x[:3]) @ base.rotation
     c_lps = base.rotation @ centre_frame + base.translation
     return rot, c_lps + x[3:] - rot @ centre_frame
+
+
+def _rodrigues(w) -> np.ndarray:
+    """Rotation matrix of a rotation vector (radians); hand-written as scipy's object
+    construction costs more than the whole residual evaluation in the inner loop."""
+    theta = float(np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2]))
+    k = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if theta < 1e-8:
+        return np.eye(3) + k + 0.5 * (k @ k)
+    return np.eye(3) + (np.sin(theta) / theta) * k + ((1.0 - np.cos(theta)) / theta**2) * (k @ k)
 
 
 def _pose_from_params(x, base: RigidTransform, centre_frame) -> RigidTransform:
@@ -338,14 +367,14 @@ def solve_multi_slice(
     centre = frame.centre
     weights = _shape_weights(init, frame, obs) if shape_weighting else None
 
-    def fun(x, sub, w):
-        r = _residuals_uv(*_params_to_rt(x, init, centre), frame, sub)
+    def fun(x, model, w):
+        r = model(*_params_to_rt(x, init, centre))
         if w is not None:
             r = np.einsum("nij,nj->ni", w, r)
         return r.ravel()
 
-    sol = least_squares(fun, np.zeros(6), args=(obs, weights), loss="soft_l1", f_scale=robust_scale_mm,
-                        xtol=1e-10, ftol=1e-10)
+    sol = least_squares(fun, np.zeros(6), args=(_ResidualModel(frame, obs), weights), loss="soft_l1",
+                        f_scale=robust_scale_mm, xtol=1e-10, ftol=1e-10)
     pose = _pose_from_params(sol.x, init, centre)
     r = np.linalg.norm(in_plane_residuals_mm(pose, frame, obs), axis=1)
     if outlier_mm is None:
@@ -358,7 +387,8 @@ def solve_multi_slice(
     if inliers.sum() >= 6:
         sub = obs.select(inliers)
         w_sub = None if weights is None else weights[inliers]
-        sol = least_squares(fun, sol.x, args=(sub, w_sub), method="lm", xtol=1e-12, ftol=1e-12)
+        sol = least_squares(fun, sol.x, args=(_ResidualModel(frame, sub), w_sub), method="lm",
+                            xtol=1e-12, ftol=1e-12)
         pose = _pose_from_params(sol.x, init, centre)
     return SolveResult(pose, inliers, "multi-slice", notes=tuple(notes))
 

@@ -226,6 +226,20 @@ def localize(
         status[k] = SliceStatus(k, "used", len(det.blobs), m.n_matched)
 
     used = [k for k in wanted if status[k].status == "used"]
+    if auto and len(used) < 2:
+        # Too few well-seen slices for a multi-slice fit: also take slices where at
+        # least 4 tubes, one of them diagonal, were matched (partial views).
+        relaxed = [k for k in wanted if status[k].status == "skipped" and k in matches
+                   and matches[k].n_matched >= 4
+                   and any(matches[k].assignment[i] is not None for i, t in enumerate(frame_model.tubes)
+                           if not t.is_parallel)]
+        if relaxed:
+            for k in relaxed:
+                status[k] = SliceStatus(k, "used", status[k].n_candidates, matches[k].n_matched,
+                                        "partial view (relaxed slice choice)")
+            used = sorted(used + relaxed)
+            warnings.append(f"few slices show the whole frame; also using partial views in slice(s) "
+                            f"{', '.join(map(str, relaxed))}")
 
     def fail(error: str, pose=None, fiducials=None, rms=None, rmax=None) -> Localization:
         timings["total"] = time.perf_counter() - t_start

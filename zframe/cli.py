@@ -261,19 +261,16 @@ def _run_demo(args) -> int:
     loc = localize(volume)
     _emit(report.summary_text(loc, str(dicom_dir)))
     io.write_output(out / "result.json", report.result_json(loc, str(dicom_dir)), force=True)
-    try:
-        from .qa import html_report
-    except ImportError:  # QA report module not available in this build
-        html_report = None
-    if html_report is not None:
-        io.write_output(out / "report.html", html_report(volume, loc, source=str(dicom_dir)), force=True)
+    from .qa import html_report
+
+    io.write_output(out / "report.html", html_report(volume, loc, source=str(dicom_dir)), force=True)
     if not loc.ok:
         return EXIT_NO_POSE
     truth = ph.frame_to_lps
     dt = float(np.linalg.norm(loc.pose.translation - truth.translation))
     dr = rotation_error_deg(loc.pose, truth)
     _emit(f"  versus the phantom's truth: translation error {dt:.4f} mm, rotation error {dr:.4f} deg")
-    _emit(f"  files: {out / 'result.json'}" + (f", {out / 'report.html'}" if html_report else ""))
+    _emit(f"  files: {out / 'result.json'}, {out / 'report.html'}")
     return EXIT_OK
 
 

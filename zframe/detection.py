@@ -95,8 +95,10 @@ def _robust_background(image: np.ndarray) -> tuple[float, float]:
     noise is then measured on the non-zero pixels, and failing that on the
     pixel-to-pixel differences.
     """
-    # A stride-2 grid keeps the statistics robust at a quarter of the cost.
-    flat = image[::2, ::2].ravel() if image.size > 4096 else image.ravel()
+    # A sparser grid (still >= 4096 pixels) keeps the statistics robust at a fraction
+    # of the cost.
+    step = max(1, int(np.sqrt(image.size / 4096)))
+    flat = image[::step, ::step].ravel()
     bg = float(np.median(flat))
     sigma = 1.4826 * float(np.median(np.abs(flat - bg)))
     if sigma <= 0:
@@ -286,10 +288,23 @@ def _flip_centre(patch, spatch, level, local_bg, inner, rr, cc, origin, centroid
     centre onto the damaged pixels, and take the moments of the repaired blob.
     """
     import cv2
-
     from skimage.measure import find_contours
 
-    # Cheap screen first (most blobs are intact): solidity of the longest sub-pixel
+    above = (spatch > level).astype(np.uint8)
+    # Quickest screen: the deepest convexity defect of the pixel outline, relative to
+    # the blob's size. Measured on the shipped scenarios: intact sections 95% below
+    # 0.11 (digitization and noise), bitten ones all above 0.17.
+    outer, _ = cv2.findContours(above, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not outer:
+        return None
+    cnt = max(outer, key=len)
+    if len(cnt) >= 4:
+        defects = cv2.convexityDefects(cnt, cv2.convexHull(cnt, returnPoints=False))
+        defects = np.zeros((0, 4)) if defects is None else np.asarray(defects).reshape(-1, 4)
+        depth = float(defects[:, 3].max()) / 256.0 if len(defects) else 0.0  # fixed point, 1/256 px
+        if depth / np.sqrt(max(int(above.sum()), 1)) < 0.10:
+            return None
+    # Finer screen (most blobs are intact): solidity of the longest sub-pixel
     # iso-contour at the binarization level. Measured on the shipped scenarios, intact
     # sections give a median of 0.9998 (5th percentile 0.96 at SNR 8), bitten ones <= 0.96.
     contours = find_contours(spatch, level)
@@ -299,11 +314,7 @@ def _flip_centre(patch, spatch, level, local_bg, inner, rr, cc, origin, centroid
     hull_area = cv2.contourArea(cv2.convexHull(outline))
     if hull_area > 0 and cv2.contourArea(outline) / hull_area > 0.985:
         return None
-    above = (spatch > level).astype(np.uint8)
-    outer, _ = cv2.findContours(above, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    if not outer:
-        return None
-    hull_pts = cv2.convexHull(max(outer, key=cv2.contourArea))
+    hull_pts = cv2.convexHull(cnt)
     binary = ndi.binary_fill_holes(above.astype(bool))
     lab, n = ndi.label(binary)
     if n == 0:

@@ -156,10 +156,9 @@ def _check_outputs(args) -> None:
 def _localize_any_series(args):
     """Load INPUT; with several series, localize each and keep the one showing a frame."""
     from . import io
-    from .localization import localize
 
-    kwargs = dict(frame=args.frame, method=args.method, centre_method=args.centre_method,
-                  slices=args.slices, z_toward=args.z_toward)
+    kwargs = {"frame": args.frame, "method": args.method, "centre_method": args.centre_method,
+                  "slices": args.slices, "z_toward": args.z_toward}
     try:
         volume = io.load(args.input, series=args.series)
     except io.MultipleSeriesError as multi:
@@ -254,7 +253,7 @@ def _run_demo(args) -> int:
     from .transform import rotation_error_deg
 
     out = Path(args.out_dir)
-    ph, paths = phantom.generate(out, "paper", args.seed, force=args.force)
+    ph, _paths = phantom.generate(out, "paper", args.seed, force=args.force)
     dicom_dir = out / "dicom"
     _emit(f"zframe demo: wrote a {ph.volume.n_slices}-slice phantom DICOM series to {dicom_dir}")
     volume = io.load(dicom_dir)

@@ -31,7 +31,7 @@ from functools import lru_cache
 import numpy as np
 from scipy import ndimage as ndi
 
-__all__ = ["Blob", "SliceDetections", "detect_slice", "CENTRE_METHODS"]
+__all__ = ["CENTRE_METHODS", "Blob", "SliceDetections", "detect_slice"]
 
 CENTRE_METHODS = ("centroid", "flip")
 

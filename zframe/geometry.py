@@ -22,12 +22,12 @@ import numpy as np
 from .transform import RigidTransform
 
 __all__ = [
-    "Tube",
     "FrameModel",
-    "load_frame",
+    "Tube",
     "available_frames",
-    "line_plane_intersection",
     "fit_line_3d",
+    "line_plane_intersection",
+    "load_frame",
 ]
 
 _PARALLEL_TOL = 1e-6

@@ -25,14 +25,14 @@ from .errors import InputError
 from .volume import Volume
 
 __all__ = [
-    "load",
-    "list_series",
-    "SeriesInfo",
     "MultipleSeriesError",
+    "SeriesInfo",
+    "format_ds",
+    "list_series",
+    "load",
     "write_dicom_series",
     "write_nifti",
     "write_output",
-    "format_ds",
 ]
 
 log = logging.getLogger(__name__)
@@ -272,7 +272,7 @@ def _load_dicom_files(files, source, series=None, headers=None) -> Volume:
         slices.extend((origin, img, f, idx) for idx, (origin, img) in enumerate(frames))
     if not slices:
         raise InputError(f"{source}: no readable DICOM image in {len(files)} file(s)")
-    (row_dir, col_dir, spacing, shape), _ = geometry
+    (row_dir, col_dir, spacing, _shape), _ = geometry
     normal = np.cross(row_dir, col_dir)
     normal /= np.linalg.norm(normal)
     positions = np.array([s[0] @ normal for s in slices])

@@ -27,7 +27,7 @@ from .solving import (
 from .transform import RigidTransform
 from .volume import Volume
 
-__all__ = ["localize", "Localization", "Fiducial", "SliceStatus", "Z_TOWARD"]
+__all__ = ["Z_TOWARD", "Fiducial", "Localization", "SliceStatus", "localize"]
 
 log = logging.getLogger(__name__)
 
@@ -184,104 +184,30 @@ def localize(
     hint = _hint_vector(z_toward)
     wanted = _slice_range(slices, volume.n_slices)
     auto = slices is None
-    sr, sc = volume.pixel_spacing_mm
     if max_rms_mm is None:
-        max_rms_mm = max(0.75, sr, sc)
+        max_rms_mm = max(0.75, *volume.pixel_spacing_mm)
     warnings = list(volume.warnings)
-    radius = float(np.median(frame_model.radii_mm))
-    n_tubes = len(frame_model.tubes)
-    min_auto = max(4, n_tubes - 2)
-
-    detections: dict[int, SliceDetections] = {}
-    matches: dict[int, SliceMatch] = {}
-    status: dict[int, SliceStatus] = {}
-    strongest = None
-    last_affine = None
-    for k in wanted:
-        t0 = time.perf_counter()
-        det = detect_slice(volume.voxels[k], volume.pixel_spacing_mm, radius, centre_method)
-        timings["detect"] += time.perf_counter() - t0
-        detections[k] = det
-        for b in det.blobs:
-            if strongest is None or b.signal > strongest[1].signal:
-                strongest = (k, b)
-        if len(det.blobs) < 3:
-            status[k] = SliceStatus(k, "skipped", len(det.blobs), 0, f"{len(det.blobs)} candidate(s)")
-            continue
-        t0 = time.perf_counter()
-        uv = np.stack([[b.centre_rc[1] * sc, b.centre_rc[0] * sr] for b in det.blobs])
-        m = match_slice(uv, frame_model, tolerance_mm=max(3.0, radius), hint_affine=last_affine)
-        timings["match"] += time.perf_counter() - t0
-        if m is None:
-            status[k] = SliceStatus(k, "skipped", len(det.blobs), 0, "no frame pattern among the candidates")
-            continue
-        matches[k] = m
-        if m.n_matched == n_tubes:
-            last_affine = m.affine
-        n_diag = sum(m.assignment[i] is not None for i, t in enumerate(frame_model.tubes) if not t.is_parallel)
-        if auto and (m.n_matched < min_auto or n_diag == 0):
-            status[k] = SliceStatus(k, "skipped", len(det.blobs), m.n_matched,
-                                    f"only {m.n_matched} of {n_tubes} tubes matched")
-            continue
-        status[k] = SliceStatus(k, "used", len(det.blobs), m.n_matched)
-
-    used = [k for k in wanted if status[k].status == "used"]
-    if auto and len(used) < 2:
-        # Too few well-seen slices for a multi-slice fit: also take slices where at
-        # least 4 tubes, one of them diagonal, were matched (partial views).
-        relaxed = [k for k in wanted if status[k].status == "skipped" and k in matches
-                   and matches[k].n_matched >= 4
-                   and any(matches[k].assignment[i] is not None for i, t in enumerate(frame_model.tubes)
-                           if not t.is_parallel)]
-        if relaxed:
-            for k in relaxed:
-                status[k] = SliceStatus(k, "used", status[k].n_candidates, matches[k].n_matched,
-                                        "partial view (relaxed slice choice)")
-            used = sorted(used + relaxed)
-            warnings.append(f"few slices show the whole frame; also using partial views in slice(s) "
-                            f"{', '.join(map(str, relaxed))}")
+    scan = _scan_slices(volume, frame_model, wanted, centre_method, auto, timings)
+    used = _choose_slices(scan, frame_model, wanted, auto, warnings)
 
     def fail(error: str, pose=None, fiducials=None, rms=None, rmax=None) -> Localization:
         timings["total"] = time.perf_counter() - t_start
         return Localization(
             False, pose, frame_model.name, method, centre_method, used, fiducials or [], rms, rmax,
-            warnings, error, [status[k] for k in wanted], detections, matches, timings,
+            warnings, error, [scan.status[k] for k in wanted], scan.detections, scan.matches, timings,
         )
 
     if not used:
-        if strongest is None:
-            return fail(f"no frame found: searched {len(wanted)} slice(s) and found no bright candidate blob")
-        k, b = strongest
-        return fail(
-            f"no frame found: searched {len(wanted)} slice(s); the strongest candidate was in slice {k} at "
-            f"row {b.centre_rc[0]:.1f}, column {b.centre_rc[1]:.1f} ({b.area_mm2:.0f} mm2), and no slice showed "
-            f"the {frame_model.name} pattern ({min_auto}+ of {n_tubes} tubes)"
-        )
-
-    # The same orientation must hold in every slice: re-match the odd ones out.
-    votes = [matches[k].orientation for k in used]
-    major = 1 if votes.count(1) >= votes.count(-1) else -1
-    for k in list(used):
-        if matches[k].orientation != major:
-            det = detections[k]
-            uv = np.stack([[b.centre_rc[1] * sc, b.centre_rc[0] * sr] for b in det.blobs])
-            m = match_slice(uv, frame_model, prefer_orientation=major)
-            if m is not None and m.orientation == major and m.n_matched >= matches[k].n_matched:
-                matches[k] = m
-            else:
-                used.remove(k)
-                status[k] = SliceStatus(k, "rejected", len(det.blobs), matches[k].n_matched,
-                                        "pattern seen mirrored relative to the other slices")
-                warnings.append(f"slice {k}: frame pattern inconsistent with the other slices; not used")
+        return fail(_not_found_message(scan, frame_model, len(wanted)))
+    major = _align_orientations(scan, frame_model, used, volume.pixel_spacing_mm, warnings)
     if not used:
         return fail("no frame found: the slices disagree on the frame's orientation")
 
-    obs, rc_of = _observations(volume, frame_model, used, detections, matches)
+    obs, rc_of = _observations(volume, frame_model, used, scan.detections, scan.matches)
+    method_eff = method
     if len(used) == 1 and method != "single-image":
         warnings.append(f"only one slice ({used[0]}) shows the frame: using the single-image method")
         method_eff = "single-image"
-    else:
-        method_eff = method
     t0 = time.perf_counter()
     try:
         result = solve(frame_model, obs, method_eff, orientation=major)
@@ -295,42 +221,163 @@ def localize(
     pose, perm, err = _resolve_twin(result.pose, frame_model, hint, z_toward)
     if err:
         return fail(err)
-    tube_of = np.array(perm)[obs.tube]
-    obs = Observations(obs.slice_index, tube_of, obs.centre_lps, obs.plane_point_lps, obs.u_dir, obs.v_dir)
-    res = in_plane_residuals_mm(pose, frame_model, obs)
-    rnorm = np.linalg.norm(res, axis=1)
+    obs = Observations(obs.slice_index, np.array(perm)[obs.tube], obs.centre_lps, obs.plane_point_lps,
+                       obs.u_dir, obs.v_dir)
+    fiducials = _fiducials(pose, frame_model, obs, rc_of, result.inliers)
     inl = result.inliers
-    predicted = obs.centre_lps - (res[:, :1] * obs.u_dir + res[:, 1:] * obs.v_dir)
-    fiducials = [
-        Fiducial(int(obs.slice_index[i]), frame_model.tubes[int(tube_of[i])].name, obs.centre_lps[i].copy(),
-                 predicted[i], float(rnorm[i]), rc_of[i], bool(inl[i]))
-        for i in range(len(obs))
-    ]
+    rnorm = np.array([f.residual_mm for f in fiducials])
     rms = float(np.sqrt(np.mean(rnorm[inl] ** 2))) if inl.any() else float("inf")
     rmax = float(rnorm[inl].max()) if inl.any() else float("inf")
-    slices_fit = sorted({int(s) for s in obs.slice_index[inl]})
+    slices_fit = sorted({int(k) for k in obs.slice_index[inl]})
     for k in used:
         if k not in slices_fit:
-            status[k] = SliceStatus(k, "rejected", status[k].n_candidates, status[k].n_matched,
-                                    "all its centres were rejected by the fit")
-    used = slices_fit
+            st = scan.status[k]
+            scan.status[k] = SliceStatus(k, "rejected", st.n_candidates, st.n_matched,
+                                         "all its centres were rejected by the fit")
+    used[:] = slices_fit
     if auto:
         log.info("automatic slice choice: %s", used)
+    problems = _quality_problems(rms, rmax, int(inl.sum()), len(inl), max_rms_mm)
+    if problems:
+        return fail("pose failed its quality check: " + "; ".join(problems), pose, fiducials, rms, rmax)
+    timings["total"] = time.perf_counter() - t_start
+    return Localization(
+        True, pose, frame_model.name, method_eff, centre_method, used, fiducials, rms, rmax, warnings, None,
+        [scan.status[k] for k in wanted], scan.detections, scan.matches, timings,
+    )
+
+
+@dataclass
+class _Scan:
+    """Per-slice detections, matches and statuses gathered by :func:`_scan_slices`."""
+
+    detections: dict
+    matches: dict
+    status: dict
+    strongest: tuple | None
+    tolerance_mm: float
+
+
+def _n_diagonals(frame: FrameModel, m: SliceMatch) -> int:
+    return sum(m.assignment[i] is not None for i, t in enumerate(frame.tubes) if not t.is_parallel)
+
+
+def _centres_mm(det: SliceDetections, spacing) -> np.ndarray:
+    """Blob centres in the slice's in-plane mm coordinates ``(u, v)`` (row dir, col dir)."""
+    sr, sc = spacing
+    return np.array([[b.centre_rc[1] * sc, b.centre_rc[0] * sr] for b in det.blobs]).reshape(-1, 2)
+
+
+def _scan_slices(volume: Volume, frame: FrameModel, wanted, centre_method, auto, timings) -> _Scan:
+    """Detect and match every wanted slice; mark each used or skipped (with the reason)."""
+    radius = float(np.median(frame.radii_mm))
+    tol = max(3.0, radius)
+    n_tubes = len(frame.tubes)
+    min_auto = max(4, n_tubes - 2)
+    scan = _Scan({}, {}, {}, None, tol)
+    last_affine = None
+    for k in wanted:
+        t0 = time.perf_counter()
+        det = detect_slice(volume.voxels[k], volume.pixel_spacing_mm, radius, centre_method)
+        timings["detect"] += time.perf_counter() - t0
+        scan.detections[k] = det
+        for b in det.blobs:
+            if scan.strongest is None or b.signal > scan.strongest[1].signal:
+                scan.strongest = (k, b)
+        if len(det.blobs) < 3:
+            scan.status[k] = SliceStatus(k, "skipped", len(det.blobs), 0, f"{len(det.blobs)} candidate(s)")
+            continue
+        t0 = time.perf_counter()
+        m = match_slice(_centres_mm(det, volume.pixel_spacing_mm), frame, tolerance_mm=tol,
+                        hint_affine=last_affine)
+        timings["match"] += time.perf_counter() - t0
+        if m is None:
+            scan.status[k] = SliceStatus(k, "skipped", len(det.blobs), 0, "no frame pattern among the candidates")
+            continue
+        scan.matches[k] = m
+        if m.n_matched == n_tubes:
+            last_affine = m.affine
+        if auto and (m.n_matched < min_auto or _n_diagonals(frame, m) == 0):
+            scan.status[k] = SliceStatus(k, "skipped", len(det.blobs), m.n_matched,
+                                         f"only {m.n_matched} of {n_tubes} tubes matched")
+            continue
+        scan.status[k] = SliceStatus(k, "used", len(det.blobs), m.n_matched)
+    return scan
+
+
+def _choose_slices(scan: _Scan, frame: FrameModel, wanted, auto, warnings) -> list[int]:
+    used = [k for k in wanted if scan.status[k].status == "used"]
+    if not auto or len(used) >= 2:
+        return used
+    # Too few well-seen slices for a multi-slice fit: also take slices where at least
+    # 4 tubes, one of them diagonal, were matched (partial views).
+    relaxed = [k for k in wanted if scan.status[k].status == "skipped" and k in scan.matches
+               and scan.matches[k].n_matched >= 4 and _n_diagonals(frame, scan.matches[k]) > 0]
+    for k in relaxed:
+        st = scan.status[k]
+        scan.status[k] = SliceStatus(k, "used", st.n_candidates, st.n_matched, "partial view (relaxed slice choice)")
+    if relaxed:
+        warnings.append("few slices show the whole frame; also using partial views in slice(s) "
+                        f"{', '.join(map(str, relaxed))}")
+    return sorted(used + relaxed)
+
+
+def _not_found_message(scan: _Scan, frame: FrameModel, n_searched: int) -> str:
+    if scan.strongest is None:
+        return f"no frame found: searched {n_searched} slice(s) and found no bright candidate blob"
+    k, b = scan.strongest
+    n_tubes = len(frame.tubes)
+    return (
+        f"no frame found: searched {n_searched} slice(s); the strongest candidate was in slice {k} at "
+        f"row {b.centre_rc[0]:.1f}, column {b.centre_rc[1]:.1f} ({b.area_mm2:.0f} mm2), and no slice showed "
+        f"the {frame.name} pattern ({max(4, n_tubes - 2)}+ of {n_tubes} tubes)"
+    )
+
+
+def _align_orientations(scan: _Scan, frame: FrameModel, used: list, spacing, warnings) -> int:
+    """Make every used slice agree on the frame's orientation (majority); re-match or drop
+    the odd ones out (``used`` is edited in place). Returns the orientation, +1 or -1."""
+    votes = [scan.matches[k].orientation for k in used]
+    major = 1 if votes.count(1) >= votes.count(-1) else -1
+    for k in list(used):
+        old = scan.matches[k]
+        if old.orientation == major:
+            continue
+        det = scan.detections[k]
+        m = match_slice(_centres_mm(det, spacing), frame, tolerance_mm=scan.tolerance_mm, prefer_orientation=major)
+        if m is not None and m.orientation == major and m.n_matched >= old.n_matched:
+            scan.matches[k] = m
+            continue
+        used.remove(k)
+        scan.status[k] = SliceStatus(k, "rejected", len(det.blobs), old.n_matched,
+                                     "pattern seen mirrored relative to the other slices")
+        warnings.append(f"slice {k}: frame pattern inconsistent with the other slices; not used")
+    return major
+
+
+def _fiducials(pose, frame: FrameModel, obs: Observations, rc_of, inliers) -> list[Fiducial]:
+    res = in_plane_residuals_mm(pose, frame, obs)
+    rnorm = np.linalg.norm(res, axis=1)
+    predicted = obs.centre_lps - (res[:, :1] * obs.u_dir + res[:, 1:] * obs.v_dir)
+    return [
+        Fiducial(int(obs.slice_index[i]), frame.tubes[int(obs.tube[i])].name, obs.centre_lps[i].copy(),
+                 predicted[i], float(rnorm[i]), rc_of[i], bool(inliers[i]))
+        for i in range(len(obs))
+    ]
+
+
+def _quality_problems(rms: float, rmax: float, n_inliers: int, n_total: int, max_rms_mm: float) -> list[str]:
+    """Why a fitted pose must not be trusted (empty when it passes)."""
     problems = []
     if rms > max_rms_mm:
         problems.append(f"in-plane residual RMS {rms:.2f} mm exceeds {max_rms_mm:.2f} mm")
     if rmax > 3 * max_rms_mm:
         problems.append(f"largest residual {rmax:.2f} mm exceeds {3 * max_rms_mm:.2f} mm")
-    n_inl = int(inl.sum())
-    if n_inl < 6:
-        problems.append(f"only {n_inl} centres support the pose")
-    timings["total"] = time.perf_counter() - t_start
-    if problems:
-        return fail("pose failed its quality check: " + "; ".join(problems), pose, fiducials, rms, rmax)
-    return Localization(
-        True, pose, frame_model.name, method_eff, centre_method, used, fiducials, rms, rmax, warnings, None,
-        [status[k] for k in wanted], detections, matches, timings,
-    )
+    if n_inliers < 6:
+        problems.append(f"only {n_inliers} centres support the pose")
+    elif n_inliers < 0.7 * n_total:
+        problems.append(f"only {n_inliers} of {n_total} matched centres agree with the pose")
+    return problems
 
 
 def _observations(volume: Volume, frame: FrameModel, used, detections, matches):

@@ -150,7 +150,7 @@ def match_slice(
         ok = (sv[:, 0] <= max_stretch) & (sv[:, 1] >= 1.0 / max_stretch)
         if not ok.any():
             continue
-        aff, det, trip = aff[ok], det[ok], cand[ok]
+        aff, det, _trip = aff[ok], det[ok], cand[ok]
         pred_par = np.einsum("tij,pj->tpi", aff[:, :, :2], par_xy) + aff[:, None, :, 2]  # (T, P, 2)
         dpar = np.linalg.norm(pred_par[:, :, None, :] - pts[None, None], axis=-1)  # (T, P, n)
         par_hit = dpar.min(-1) < tolerance_mm

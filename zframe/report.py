@@ -12,7 +12,7 @@ import numpy as np
 
 from .localization import Localization
 
-__all__ = ["summary_text", "result_dict", "result_json", "matrix_text"]
+__all__ = ["matrix_text", "result_dict", "result_json", "summary_text"]
 
 
 def matrix_text(matrix: np.ndarray) -> str:

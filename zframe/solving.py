@@ -35,15 +35,15 @@ from .registration import register_points
 from .transform import RigidTransform
 
 __all__ = [
+    "SOLVE_METHODS",
     "Observations",
     "SolveResult",
-    "SOLVE_METHODS",
-    "predict_crossings_lps",
     "in_plane_residuals_mm",
+    "predict_crossings_lps",
     "solve",
-    "solve_single_image",
     "solve_line_fit",
     "solve_multi_slice",
+    "solve_single_image",
 ]
 
 SOLVE_METHODS = ("multi-slice", "line-fit", "single-image")
@@ -81,9 +81,9 @@ class Observations:
         return n / np.linalg.norm(n, axis=1, keepdims=True)
 
     def __len__(self) -> int:
-        return int(len(self.tube))
+        return len(self.tube)
 
-    def select(self, mask) -> "Observations":
+    def select(self, mask) -> Observations:
         m = np.asarray(mask)
         return Observations(
             self.slice_index[m], self.tube[m], self.centre_lps[m], self.plane_point_lps[m],

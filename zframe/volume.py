@@ -158,7 +158,7 @@ class Volume:
         m[:3, 3] = self.origins_lps[0]
         return m
 
-    def subset(self, indices) -> "Volume":
+    def subset(self, indices) -> Volume:
         """A new Volume holding only the given slice indices (order kept)."""
         idx = np.asarray(indices, int)
         return Volume(

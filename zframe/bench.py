@@ -1006,8 +1006,9 @@ def ranking_sentences(groups: Sequence[Group], rows: Sequence[dict], column: str
                     key=lambda g: g.stats[column].mean)
     if not ranked:
         return [f"No method produced a {label} error (every localization failed)."]
+    noun = label if label == "TRE" else f"{label} error"
     best = ranked[0]
-    out = [f"**{best.name}** has the lowest mean {label} error, {_g(best.stats[column].mean, unit)}"]
+    out = [f"**{best.name}** has the lowest mean {noun}, {_g(best.stats[column].mean, unit)}"]
     if len(ranked) > 1:
         second = next((g for g in ranked[1:] if g.stats[column].mean != best.stats[column].mean), None)
         if second is None:
@@ -1018,9 +1019,14 @@ def ranking_sentences(groups: Sequence[Group], rows: Sequence[dict], column: str
             lo, hi, ties, p = paired_comparison(rows, (best.method, best.centre_method),
                                                 (second.method, second.centre_method), column,
                                                 best.study, best.condition)
-            ptxt = f", Wilcoxon signed-rank p = {p:.2g}" if math.isfinite(p) else ""
+            ptxt = ""
+            if math.isfinite(p):
+                ptxt = f", Wilcoxon signed-rank p = {p:.2g}" + (" (not significant at 5%)" if p >= 0.05 else "")
             out[0] += (f"; on the same images it is lower in {lo} trials, higher in {hi} and tied in "
                        f"{ties}{ptxt}")
+            if best.n_ok != second.n_ok:
+                out[0] += (f" (success {best.n_ok}/{best.n_trials} vs {second.n_ok}/{second.n_trials}: the means "
+                           "are over different trials)")
     out[0] += "."
     return out
 
@@ -1037,7 +1043,10 @@ def head_to_head(groups: Sequence[Group], a: str, b: str, centre: str, column: s
     if ma == mb:
         return f"{a} and {b} ({centre}) have the same mean {label} error, {_g(ma, unit)}."
     win, lose, mw, ml = (a, b, ma, mb) if ma < mb else (b, a, mb, ma)
-    return f"{win} beats {lose} ({centre}) on mean {label} error: {_g(mw, unit)}, {_pct(mw, ml)} {_g(ml, unit)}."
+    text = f"{win} beats {lose} ({centre}) on mean {label} error: {_g(mw, unit)}, {_pct(mw, ml)} {_g(ml, unit)}"
+    if ga.n_ok != gb.n_ok:
+        text += f" (success {a} {ga.n_ok}/{ga.n_trials}, {b} {gb.n_ok}/{gb.n_trials}: means over different trials)"
+    return text + "."
 
 
 # =========================================================================== report
@@ -1413,7 +1422,7 @@ def _section_sweep(doc: _Doc, study: Study, rows, groups):
 
 
 def build_report(config: BenchConfig, rows: Sequence[dict], out: str, started: str,
-                 elapsed_s: float) -> tuple[_Doc, dict[str, bytes]]:
+                 elapsed_s: float, versions: dict | None = None) -> tuple[_Doc, dict[str, bytes]]:
     """Assemble the report blocks and the PNG figures of a run.
 
     Parameters
@@ -1426,6 +1435,8 @@ def build_report(config: BenchConfig, rows: Sequence[dict], out: str, started: s
         Start time (ISO 8601, UTC).
     elapsed_s : float
         Wall time of the trials, s.
+    versions : dict, optional
+        Software versions of the run (default: :func:`software_versions` now).
 
     Returns
     -------
@@ -1465,7 +1476,7 @@ def build_report(config: BenchConfig, rows: Sequence[dict], out: str, started: s
         "95th percentile; time = median wall time of one `localize` call.",
     ])
     doc.h(2, "Software")
-    doc.table(["package", "version"], [[k, v] for k, v in software_versions().items()])
+    doc.table(["package", "version"], [[k, v] for k, v in (versions or software_versions()).items()])
 
     for name in config.studies:
         study = STUDIES[name]
@@ -1560,10 +1571,12 @@ def run_benchmark(config: BenchConfig, out: str | Path, *, force: bool = False,
     elapsed = time.perf_counter() - t0
     log.info("%d rows in %.1f s", len(rows), elapsed)
     written = {"results.csv": write_csv(rows, out_dir / "results.csv")}
-    run = {"config": dataclasses.asdict(config), "out": str(out), "started": started, "elapsed_s": elapsed}
+    versions = software_versions()
+    run = {"config": dataclasses.asdict(config), "out": str(out), "started": started, "elapsed_s": elapsed,
+           "versions": versions}
     (out_dir / "run.json").write_text(json.dumps(run, indent=2) + "\n", encoding="utf-8")
     written["run.json"] = out_dir / "run.json"
-    written.update(write_report(config, rows, out_dir, str(out), started, elapsed))
+    written.update(write_report(config, rows, out_dir, str(out), started, elapsed, versions))
     return written
 
 
@@ -1593,11 +1606,12 @@ def rewrite_report(out_dir: str | Path) -> dict[str, Path]:
     cfg["studies"] = tuple(cfg["studies"])
     if cfg.get("target_frame") is not None:
         cfg["target_frame"] = tuple(cfg["target_frame"])
-    return write_report(BenchConfig(**cfg), rows, out_dir, run["out"], run["started"], run["elapsed_s"])
+    return write_report(BenchConfig(**cfg), rows, out_dir, run["out"], run["started"], run["elapsed_s"],
+                        run.get("versions"))
 
 
 def write_report(config: BenchConfig, rows: Sequence[dict], out_dir: Path, out: str, started: str,
-                 elapsed: float) -> dict[str, Path]:
+                 elapsed: float, versions: dict | None = None) -> dict[str, Path]:
     """Write the PNGs, ``report.md`` and ``report.html`` of a run into ``out_dir``.
 
     Parameters
@@ -1611,13 +1625,15 @@ def write_report(config: BenchConfig, rows: Sequence[dict], out_dir: Path, out: 
         Start time of the run.
     elapsed : float
         Wall time of the trials, s.
+    versions : dict, optional
+        Software versions of the run (default: now).
 
     Returns
     -------
     dict of str to Path
     """
     written: dict[str, Path] = {}
-    doc, figures = build_report(config, rows, out, started, elapsed)
+    doc, figures = build_report(config, rows, out, started, elapsed, versions)
     for name, png in figures.items():
         (out_dir / name).write_bytes(png)
         written[name] = out_dir / name

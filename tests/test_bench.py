@@ -202,7 +202,11 @@ def test_rewrite_report_uses_the_stored_numbers(tmp_path):
     before = (out / "report.md").read_text()
     (out / "report.md").unlink()
     bench.rewrite_report(out)
-    assert (out / "report.md").read_text() == before
+    after = (out / "report.md").read_text()
+    assert "re-rendered from the stored `results.csv`" in after
+    # Apart from that note the report is the same: the numbers come from the stored run.
+    strip = lambda text: [line for line in text.splitlines() if not line.startswith("Simulated with")]
+    assert strip(after) == strip(before)
 
 
 # -------------------------------------------------------------- report text

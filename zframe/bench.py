@@ -1231,9 +1231,11 @@ def plot_method_comparison(rows, groups, study: str, condition: str) -> bytes:
 
 def plot_distribution(rows, groups, study: str, condition: str, column="translation_error_mm",
                       label="translation", unit="mm") -> bytes:
-    """Histogram and empirical CDF of one error, per (method, centre method)."""
+    """Histogram and empirical CDF of one error, per method (flipping centre method when run)."""
     plt = _mpl()
     gs = _by(groups, study=study, condition=condition)
+    if any(g.centre_method == "flip" for g in gs):
+        gs = [g for g in gs if g.centre_method == "flip"]
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.2))
     allv = [_ok_values(rows, study, condition, g.method, g.centre_method, column) for g in gs]
     vmax = max((float(v.max()) for v in allv if v.size), default=1.0)
@@ -1422,7 +1424,7 @@ def _section_sweep(doc: _Doc, study: Study, rows, groups):
 
 
 def build_report(config: BenchConfig, rows: Sequence[dict], out: str, started: str,
-                 elapsed_s: float, versions: dict | None = None) -> tuple[_Doc, dict[str, bytes]]:
+                 elapsed_s: float, versions: dict | None = None, note: str = "") -> tuple[_Doc, dict[str, bytes]]:
     """Assemble the report blocks and the PNG figures of a run.
 
     Parameters
@@ -1437,6 +1439,8 @@ def build_report(config: BenchConfig, rows: Sequence[dict], out: str, started: s
         Wall time of the trials, s.
     versions : dict, optional
         Software versions of the run (default: :func:`software_versions` now).
+    note : str
+        Extra sentence after the introduction (e.g. that the report was re-rendered).
 
     Returns
     -------
@@ -1448,7 +1452,8 @@ def build_report(config: BenchConfig, rows: Sequence[dict], out: str, started: s
     doc = _Doc()
     doc.h(1, "zframe accuracy benchmark")
     doc.p(f"Simulated with `zframe.phantom`; every number below was computed from this run's `results.csv` "
-          f"({len(rows)} rows). Started {started}; trials took {elapsed_s:.0f} s on {config.workers} worker(s).")
+          f"({len(rows)} rows). Started {started}; trials took {elapsed_s:.0f} s on {config.workers} worker(s)."
+          + (f" {note}" if note else ""))
     if "methods" in config.studies:
         cond = STUDIES["methods"].conditions[0].label
         gs = _by(groups, study="methods", condition=cond)
@@ -1509,7 +1514,8 @@ def build_report(config: BenchConfig, rows: Sequence[dict], out: str, started: s
                     doc.image("methods.png", figures["methods.png"], "Method comparison (same images)")
                 fn = "distribution.png" if name == "distribution" else f"{name}_distribution.png"
                 figures[fn] = plot_distribution(rows, groups, name, cond)
-                doc.image(fn, figures[fn], "Distribution of the translation error (histogram and CDF)")
+                doc.image(fn, figures[fn], "Distribution of the translation error (histogram and CDF), "
+                          "flipping centre method")
     return doc, figures
 
 
@@ -1606,12 +1612,15 @@ def rewrite_report(out_dir: str | Path) -> dict[str, Path]:
     cfg["studies"] = tuple(cfg["studies"])
     if cfg.get("target_frame") is not None:
         cfg["target_frame"] = tuple(cfg["target_frame"])
+    now = _git_state() or "unknown"
+    note = (f"This report was re-rendered from the stored `results.csv` by `zframe.bench.rewrite_report` "
+            f"(report code at zframe git {now}); the numbers are those of the run.")
     return write_report(BenchConfig(**cfg), rows, out_dir, run["out"], run["started"], run["elapsed_s"],
-                        run.get("versions"))
+                        run.get("versions"), note)
 
 
 def write_report(config: BenchConfig, rows: Sequence[dict], out_dir: Path, out: str, started: str,
-                 elapsed: float, versions: dict | None = None) -> dict[str, Path]:
+                 elapsed: float, versions: dict | None = None, note: str = "") -> dict[str, Path]:
     """Write the PNGs, ``report.md`` and ``report.html`` of a run into ``out_dir``.
 
     Parameters
@@ -1627,13 +1636,15 @@ def write_report(config: BenchConfig, rows: Sequence[dict], out_dir: Path, out: 
         Wall time of the trials, s.
     versions : dict, optional
         Software versions of the run (default: now).
+    note : str
+        Extra sentence for the introduction.
 
     Returns
     -------
     dict of str to Path
     """
     written: dict[str, Path] = {}
-    doc, figures = build_report(config, rows, out, started, elapsed, versions)
+    doc, figures = build_report(config, rows, out, started, elapsed, versions, note)
     for name, png in figures.items():
         (out_dir / name).write_bytes(png)
         written[name] = out_dir / name

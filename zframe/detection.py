@@ -62,6 +62,11 @@ class Blob:
         Fraction of the blob's convex outline found missing.
     bbox : tuple
         ``(r0, c0, r1, c1)`` pixel bounding box of the blob mask (end exclusive).
+    centre_cov_rc : (2, 2) ndarray or None
+        Covariance of the intensity centroid due to image noise, pixels^2, (row, col)
+        order: ``sigma^2 sum (p - c)(p - c)^T / mass^2`` over the measuring mask. It
+        says how far each centre can be trusted, and in which direction (elongated
+        sections are less certain along their long axis).
     """
 
     centre_rc: np.ndarray
@@ -74,6 +79,7 @@ class Blob:
     damaged: bool = False
     damage_fraction: float = 0.0
     bbox: tuple = ()
+    centre_cov_rc: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -207,15 +213,18 @@ def _measure_blob(img, smooth, labels, lab, sl, ring_px, spacing, bg_global, sig
     ring = outer & ~inner & (lab_patch == 0)
     local_bg = float(np.median(patch[ring])) if ring.sum() >= 8 else bg_global
     w = patch - local_bg
-    rr, cc = np.mgrid[r0:r1, c0:c1]
-    centroid, mass, cov = _moments(w, inner, rr, cc)
+    pix_r, pix_c = np.nonzero(inner)
+    centroid, mass, cov = _moments(w[pix_r, pix_c], pix_r + r0, pix_c + c0)
     if centroid is None:
         return None
+    dr, dc = pix_r + r0 - centroid[0], pix_c + c0 - centroid[1]
+    spread = np.array([[dr @ dr, dr @ dc], [dr @ dc, dc @ dc]])
+    centre_cov = (sigma**2) * spread / mass**2
     centre = centroid
     damaged, damage = False, 0.0
     if centre_method == "flip":
         level = local_bg + 0.5 * (float(spatch[mask].max()) - local_bg)
-        flipped = _flip_centre(patch, spatch, level, local_bg, inner, rr, cc, (r0, c0), centroid)
+        flipped = _flip_centre(patch, spatch, level, local_bg, inner, (r0, c0))
         if flipped is not None:
             centre, damage = flipped
             damaged = True
@@ -237,6 +246,7 @@ def _measure_blob(img, smooth, labels, lab, sl, ring_px, spacing, bg_global, sig
         damaged=damaged,
         damage_fraction=float(damage),
         bbox=(r0 + int(ys.min()), c0 + int(xs.min()), r0 + int(ys.max()) + 1, c0 + int(xs.max()) + 1),
+        centre_cov_rc=centre_cov,
     )
 
 
@@ -263,23 +273,24 @@ def _ellipse_struct(ar: int, ac: int) -> np.ndarray:
     return (y / max(ar, 1e-9)) ** 2 + (x / max(ac, 1e-9)) ** 2 <= 1.0 + 1e-9
 
 
-def _moments(w, mask, rr, cc):
-    wm = np.where(mask, w, 0.0)
-    mass = wm.sum()
+def _moments(values, rows, cols):
+    """Intensity moments of pixel lists: centroid (row, col), mass, and the second
+    moments of the positive part (pixels^2). ``None`` centroid when there is no mass."""
+    mass = values.sum()
     if not np.isfinite(mass) or mass <= 0:
         return None, 0.0, None
-    cr = (wm * rr).sum() / mass
-    ccn = (wm * cc).sum() / mass
-    pos = np.clip(wm, 0, None)
+    cr = (values * rows).sum() / mass
+    ccn = (values * cols).sum() / mass
+    pos = np.clip(values, 0, None)
     pm = pos.sum()
-    dr, dc = rr - cr, cc - ccn
+    dr, dc = rows - cr, cols - ccn
     cov = np.array(
         [[(pos * dr * dr).sum(), (pos * dr * dc).sum()], [(pos * dr * dc).sum(), (pos * dc * dc).sum()]]
     ) / pm
     return np.array([cr, ccn]), mass, cov
 
 
-def _flip_centre(patch, spatch, level, local_bg, inner, rr, cc, origin, centroid):
+def _flip_centre(patch, spatch, level, local_bg, inner, origin):
     """The flipping method. Returns ``(centre_rc, damage_fraction)`` or ``None`` if intact.
 
     Written here (not a library call) because it is the seed paper's own idea: find the
@@ -345,7 +356,7 @@ def _flip_centre(patch, spatch, level, local_bg, inner, rr, cc, origin, centroid
     if not (np.isfinite(ex) and np.isfinite(ey)) or max(ax1, ax2) > 3 * np.sqrt(hull.sum()):
         return None
     c = np.array([ey, ex], float)  # patch (row, col)
-    local_r, local_c = rr - origin[0], cc - origin[1]
+    local_r, local_c = np.mgrid[0 : patch.shape[0], 0 : patch.shape[1]]
     # The damaged zone: near the deficit and inside the fitted ellipse grown by the blur
     # rim. A bite reaches past the chord that closes the convex hull, so the deficit
     # alone would miss the outer part of the missing section.
@@ -361,7 +372,7 @@ def _flip_centre(patch, spatch, level, local_bg, inner, rr, cc, origin, centroid
         src_r, src_c = 2 * c[0] - local_r, 2 * c[1] - local_c
         mirrored = ndi.map_coordinates(patch, [src_r, src_c], order=1, mode="nearest")
         repaired = np.where(zone & (mirrored > patch), mirrored, patch)
-        cen, _, _ = _moments(repaired - local_bg, meas, local_r, local_c)
+        cen, _, _ = _moments((repaired - local_bg)[meas], local_r[meas], local_c[meas])
         if cen is None:
             return None
         if np.abs(cen - c).max() < 1e-3:

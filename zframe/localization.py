@@ -221,8 +221,7 @@ def localize(
     pose, perm, err = _resolve_twin(result.pose, frame_model, hint, z_toward)
     if err:
         return fail(err)
-    obs = Observations(obs.slice_index, np.array(perm)[obs.tube], obs.centre_lps, obs.plane_point_lps,
-                       obs.u_dir, obs.v_dir)
+    obs = obs.with_tubes(np.array(perm)[obs.tube])
     fiducials = _fiducials(pose, frame_model, obs, rc_of, result.inliers)
     inl = result.inliers
     rnorm = np.array([f.residual_mm for f in fiducials])
@@ -387,8 +386,9 @@ def _observations(volume: Volume, frame: FrameModel, used, detections, matches):
         for ti, ci in enumerate(m.assignment):
             if ci is None:
                 continue
-            rc = det.blobs[ci].centre_rc
-            rows.append((k, ti, volume.pixel_to_lps(k, rc[0], rc[1]), rc))
+            blob = det.blobs[ci]
+            rc = blob.centre_rc
+            rows.append((k, ti, volume.pixel_to_lps(k, rc[0], rc[1]), rc, blob.centre_cov_rc))
     n = len(rows)
     obs = Observations(
         np.array([r[0] for r in rows], int),
@@ -397,8 +397,18 @@ def _observations(volume: Volume, frame: FrameModel, used, detections, matches):
         volume.origins_lps[[r[0] for r in rows]].reshape(n, 3),
         np.repeat(volume.row_dir[None], n, 0),
         np.repeat(volume.col_dir[None], n, 0),
+        _covariances_uv([r[4] for r in rows], volume.pixel_spacing_mm),
     )
     return obs, [np.asarray(r[3], float) for r in rows]
+
+
+def _covariances_uv(covs_rc, spacing):
+    """Pixel (row, col) covariances -> in-plane (u, v) mm^2 (u along columns, v along rows)."""
+    if not covs_rc or any(c is None for c in covs_rc):
+        return None
+    sr, sc = spacing
+    j = np.array([[0.0, sc], [sr, 0.0]])
+    return np.einsum("ij,njk,lk->nil", j, np.array(covs_rc, float), j)
 
 
 def _resolve_twin(pose: RigidTransform, frame: FrameModel, hint: np.ndarray, z_toward):

@@ -65,6 +65,8 @@ class Observations:
         A point of the slice's centre plane.
     u_dir, v_dir : (N, 3)
         Unit in-plane axes of the slice (DICOM row and column directions).
+    cov_uv : (N, 2, 2), optional
+        Noise covariance of each centre in ``(u, v)``, mm^2 (from the detection).
     """
 
     slice_index: np.ndarray
@@ -73,6 +75,7 @@ class Observations:
     plane_point_lps: np.ndarray
     u_dir: np.ndarray
     v_dir: np.ndarray
+    cov_uv: np.ndarray | None = None
 
     @cached_property
     def normal(self) -> np.ndarray:
@@ -87,8 +90,13 @@ class Observations:
         m = np.asarray(mask)
         return Observations(
             self.slice_index[m], self.tube[m], self.centre_lps[m], self.plane_point_lps[m],
-            self.u_dir[m], self.v_dir[m],
+            self.u_dir[m], self.v_dir[m], None if self.cov_uv is None else self.cov_uv[m],
         )
+
+    def with_tubes(self, tube) -> "Observations":
+        """The same observations relabelled with other tube indices."""
+        return Observations(self.slice_index, np.asarray(tube, int), self.centre_lps, self.plane_point_lps,
+                            self.u_dir, self.v_dir, self.cov_uv)
 
 
 @dataclass(frozen=True)
@@ -347,6 +355,27 @@ def _shape_weights(pose: RigidTransform, frame: FrameModel, obs: Observations, p
     return basis * w[:, :, None]
 
 
+def _noise_weights(obs: Observations):
+    """Whitening maps from the detections' own centre covariances, or ``None``.
+
+    Scaled to a median of one, so residuals keep their millimetre size (the robust
+    loss scale and the outlier threshold stay in mm); only the relative trust between
+    centres and directions changes.
+    """
+    cov = obs.cov_uv
+    if cov is None or not np.isfinite(cov).all():
+        return None
+    tr = np.trace(cov, axis1=1, axis2=2)
+    if not (tr > 0).all():
+        return None
+    cov = cov + (1e-6 * np.median(tr)) * np.eye(2)  # keep every matrix invertible
+    try:
+        a = np.linalg.cholesky(np.linalg.inv(cov))  # inv(C) = L L^T  ->  |L^T r|^2 = r^T inv(C) r
+    except np.linalg.LinAlgError:
+        return None
+    return np.transpose(a, (0, 2, 1)) * np.sqrt(np.median(tr) / 2.0)
+
+
 def solve_multi_slice(
     frame: FrameModel,
     obs: Observations,
@@ -365,7 +394,11 @@ def solve_multi_slice(
     rest, so that the final estimate is the maximum-likelihood one for Gaussian noise.
     """
     centre = frame.centre
-    weights = _shape_weights(init, frame, obs) if shape_weighting else None
+    weights = None
+    if shape_weighting:
+        weights = _noise_weights(obs)
+        if weights is None:
+            weights = _shape_weights(init, frame, obs)
 
     def fun(x, model, w):
         r = model(*_params_to_rt(x, init, centre))

@@ -426,20 +426,46 @@ def solve_multi_slice(
     return SolveResult(pose, inliers, "multi-slice", notes=tuple(notes))
 
 
+def _robust_start(frame: FrameModel, obs: Observations, candidates: list[RigidTransform]) -> RigidTransform:
+    """The candidate pose with the smallest median in-plane residual over all centres.
+
+    A single mislabelled slice can throw the line fit (which has no outlier handling)
+    far off; the per-slice closed forms are then usually still right. The median
+    ignores the bad slice's centres whichever pose it is judged against.
+    """
+    model = _ResidualModel(frame, obs)
+    scores = [float(np.median(np.linalg.norm(model(p.rotation, p.translation), axis=1))) for p in candidates]
+    return candidates[int(np.argmin(scores))]
+
+
 def solve(frame: FrameModel, obs: Observations, method: str = "multi-slice", orientation: int = 1) -> SolveResult:
-    """Dispatch to a method by name (see module docstring)."""
+    """Dispatch to a method by name (see module docstring).
+
+    ``multi-slice`` starts from the best (smallest median residual) of the line fit,
+    the averaged single-image pose and each slice's own single-image pose.
+    """
     if method not in SOLVE_METHODS:
         raise ValueError(f"method must be one of {SOLVE_METHODS}, got {method!r}")
     if method == "single-image":
         return solve_single_image(frame, obs)
     n_slices = len(np.unique(obs.slice_index))
-    if n_slices >= 2:
-        init = solve_line_fit(frame, obs, orientation)
-    else:
-        init = None
     if method == "line-fit":
-        if init is None:
+        if n_slices < 2:
             raise SolveError("line-fit needs at least 2 slices")
-        return init
-    start = init.pose if init is not None else solve_single_image(frame, obs).pose
-    return solve_multi_slice(frame, obs, start)
+        return solve_line_fit(frame, obs, orientation)
+    candidates = []
+    errors = []
+    if n_slices >= 2:
+        try:
+            candidates.append(solve_line_fit(frame, obs, orientation).pose)
+        except (SolveError, np.linalg.LinAlgError, ValueError) as exc:
+            errors.append(str(exc))
+    try:
+        single = solve_single_image(frame, obs)
+        candidates.append(single.pose)
+        candidates.extend(single.per_slice.values())
+    except SolveError as exc:
+        errors.append(str(exc))
+    if not candidates:
+        raise SolveError("; ".join(errors))
+    return solve_multi_slice(frame, obs, _robust_start(frame, obs, candidates))

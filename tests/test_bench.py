@@ -247,3 +247,24 @@ def test_cli_refuses_non_empty_out_without_force(tmp_path, capsys):
 def test_cli_rejects_unknown_study(tmp_path, capsys):
     assert main(["bench", "--study", "nope", "--out", str(tmp_path / "o"), "--quiet"]) == 2
     assert "unknown study" in capsys.readouterr().err
+
+
+def test_an_exception_in_localize_is_a_recorded_failure_not_the_end_of_the_run(tmp_path, monkeypatch):
+    from zframe import localization
+
+    real = localization.localize
+
+    def flaky(volume, frame, method="multi-slice", **kw):
+        if method == "line-fit":
+            raise RuntimeError("synthetic crash")
+        return real(volume, frame, method=method, **kw)
+
+    monkeypatch.setattr(localization, "localize", flaky)
+    out = tmp_path / "run"
+    bench.run_benchmark(BenchConfig(studies=("methods",), trials=1, seed=2, study_spec="methods"), out)
+    rows = bench.read_csv(out / "results.csv")
+    lf = [r for r in rows if r["method"] == "line-fit"]
+    assert len(lf) == 2 and all(not r["ok"] and r["error"] == "exception: RuntimeError: synthetic crash" for r in lf)
+    assert all(r["ok"] for r in rows if r["method"] != "line-fit")
+    md = (out / "report.md").read_text()
+    assert "2 of 6 rows failed, 2 of them because `localize` raised an exception" in md

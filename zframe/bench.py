@@ -630,11 +630,28 @@ def _base_row(task: _Task, method: str, centre: str) -> dict:
     }
 
 
+@dataclass(frozen=True)
+class _Crash:
+    """Stands in for a Localization when ``localize`` raised instead of returning a failure."""
+
+    error: str
+    ok: bool = False
+    pose: None = None
+    residual_rms_mm: None = None
+    slices_used: tuple = ()
+    timings_s: dict = field(default_factory=dict)
+
+
 def _localize(volume, frame, method, centre, slices):
+    """``localize``; an exception it raises is recorded as a failed trial ("exception: ...")."""
     from .localization import localize
 
-    return localize(volume, frame, method=method, centre_method=centre,
-                    slices=None if slices is None else list(slices))
+    try:
+        return localize(volume, frame, method=method, centre_method=centre,
+                        slices=None if slices is None else list(slices))
+    except Exception as exc:  # noqa: BLE001 - a crash is a result of the benchmark, not its end
+        log.warning("localize raised %s: %s", type(exc).__name__, exc)
+        return _Crash(f"exception: {type(exc).__name__}: {' '.join(str(exc).split())}")
 
 
 def _run_absolute(task: _Task) -> list[dict]:
@@ -1516,7 +1533,29 @@ def build_report(config: BenchConfig, rows: Sequence[dict], out: str, started: s
                 figures[fn] = plot_distribution(rows, groups, name, cond)
                 doc.image(fn, figures[fn], "Distribution of the translation error (histogram and CDF), "
                           "flipping centre method")
+    _section_failures(doc, rows)
     return doc, figures
+
+
+def _section_failures(doc: _Doc, rows: Sequence[dict]) -> None:
+    """Count of failed localizations per study, method and reason (first 100 characters)."""
+    counts: dict[tuple, int] = {}
+    for r in rows:
+        if not r["ok"]:
+            reason = (r["error"] or "no pose")[:100]
+            key = (r["study"], r["condition"], f"{r['method']}/{r['centre_method']}", reason)
+            counts[key] = counts.get(key, 0) + 1
+    doc.h(2, "Failures")
+    if not counts:
+        doc.p("Every localization of this run succeeded.")
+        return
+    crashes = sum(n for k, n in counts.items() if k[3].startswith("exception:"))
+    doc.p(f"{sum(counts.values())} of {len(rows)} rows failed"
+          + (f", {crashes} of them because `localize` raised an exception" if crashes else "")
+          + "; the full messages are in the `error` column of `results.csv`.")
+    doc.table(["study", "condition", "method / centre", "count", "reason"],
+              [[k[0], k[1], k[2], str(n), k[3].replace("|", "/")] for k, n in
+               sorted(counts.items(), key=lambda kv: (kv[0][0], kv[0][1], kv[0][2], -kv[1]))])
 
 
 # ============================================================================== run

@@ -222,6 +222,26 @@ def localize(
     if err:
         return fail(err)
     obs = obs.with_tubes(np.array(perm)[obs.tube])
+    # Second pass: label every slice's candidates by where the pose puts the tubes
+    # (mends slices the pattern matcher mislabelled, e.g. partial views), then refit.
+    t0 = time.perf_counter()
+    guided = _guided_observations(volume, frame_model, scan, wanted, pose)
+    if guided is not None and _labels(guided[0]) != _labels(obs):
+        orientation = 1 if float(pose.rotation[:, 2] @ volume.normal) >= 0 else -1
+        try:
+            result2 = solve(frame_model, guided[0], method_eff, orientation=orientation)
+        except (SolveError, np.linalg.LinAlgError, ValueError):
+            result2 = None
+        if result2 is not None:
+            pose2, perm2, err2 = _resolve_twin(result2.pose, frame_model, hint, z_toward)
+            if err2 is None and perm2 == list(range(len(frame_model.tubes))):
+                obs, rc_of, result, pose = guided[0], guided[1], result2, pose2
+                for k in {int(i) for i in obs.slice_index} - set(used):
+                    st = scan.status[k]
+                    scan.status[k] = SliceStatus(k, "used", st.n_candidates, st.n_matched,
+                                                 "tubes labelled by the fitted pose")
+                used[:] = sorted({int(i) for i in obs.slice_index})
+    timings["solve"] += time.perf_counter() - t0
     fiducials = _fiducials(pose, frame_model, obs, rc_of, result.inliers)
     inl = result.inliers
     rnorm = np.array([f.residual_mm for f in fiducials])
@@ -352,6 +372,45 @@ def _align_orientations(scan: _Scan, frame: FrameModel, used: list, spacing, war
                                      "pattern seen mirrored relative to the other slices")
         warnings.append(f"slice {k}: frame pattern inconsistent with the other slices; not used")
     return major
+
+
+def _labels(obs: Observations) -> set:
+    return {(int(k), int(t)) for k, t in zip(obs.slice_index, obs.tube)}
+
+
+def _guided_observations(volume: Volume, frame: FrameModel, scan: _Scan, wanted, pose):
+    """Label candidates by the pose's predicted tube crossings (nearest within the
+    matching tolerance, each candidate used once). ``None`` when nothing is labelled."""
+    from .solving import predict_crossings_lps
+
+    sr, sc = volume.pixel_spacing_mm
+    n_tubes = len(frame.tubes)
+    keep = []
+    for k in wanted:
+        det = scan.detections.get(k)
+        if det is None or not det.blobs:
+            continue
+        probe = Observations(np.full(n_tubes, k), np.arange(n_tubes), np.zeros((n_tubes, 3)),
+                             np.repeat(volume.origins_lps[k][None], n_tubes, 0),
+                             np.repeat(volume.row_dir[None], n_tubes, 0), np.repeat(volume.col_dir[None], n_tubes, 0))
+        pred_rc = volume.lps_to_pixel(k, predict_crossings_lps(pose, frame, probe))
+        cand_rc = np.array([b.centre_rc for b in det.blobs])
+        d = np.hypot((pred_rc[:, None, 0] - cand_rc[None, :, 0]) * sr, (pred_rc[:, None, 1] - cand_rc[None, :, 1]) * sc)
+        assignment: list = [None] * n_tubes
+        taken: set[int] = set()
+        for flat in np.argsort(d, axis=None):
+            t, c = np.unravel_index(flat, d.shape)
+            if d[t, c] > scan.tolerance_mm:
+                break
+            if assignment[t] is None and int(c) not in taken:
+                assignment[t] = int(c)
+                taken.add(int(c))
+        if sum(a is not None for a in assignment) >= 3:
+            keep.append((k, assignment))
+    if not keep:
+        return None
+    matches = {k: SliceMatch(a, np.zeros((2, 3)), 1, 0.0) for k, a in keep}
+    return _observations(volume, frame, [k for k, _ in keep], scan.detections, matches)
 
 
 def _fiducials(pose, frame: FrameModel, obs: Observations, rc_of, inliers) -> list[Fiducial]:

@@ -310,9 +310,14 @@ def _flip_centre(patch, spatch, level, local_bg, inner, origin):
         return None
     cnt = max(outer, key=len)
     if len(cnt) >= 4:
-        defects = cv2.convexityDefects(cnt, cv2.convexHull(cnt, returnPoints=False))
-        defects = np.zeros((0, 4)) if defects is None else np.asarray(defects).reshape(-1, 4)
-        depth = float(defects[:, 3].max()) / 256.0 if len(defects) else 0.0  # fixed point, 1/256 px
+        try:
+            defects = cv2.convexityDefects(cnt, cv2.convexHull(cnt, returnPoints=False))
+        except cv2.error:  # self-touching pixel outline: leave it to the finer screen
+            defects = None
+            depth = np.inf
+        else:
+            defects = np.zeros((0, 4)) if defects is None else np.asarray(defects).reshape(-1, 4)
+            depth = float(defects[:, 3].max()) / 256.0 if len(defects) else 0.0  # fixed point, 1/256 px
         if depth / np.sqrt(max(int(above.sum()), 1)) < 0.10:
             return None
     # Finer screen (most blobs are intact): solidity of the longest sub-pixel

@@ -385,6 +385,7 @@ def _guided_observations(volume: Volume, frame: FrameModel, scan: _Scan, wanted,
 
     sr, sc = volume.pixel_spacing_mm
     n_tubes = len(frame.tubes)
+    radius = float(np.median(frame.radii_mm))
     keep = []
     for k in wanted:
         det = scan.detections.get(k)
@@ -396,6 +397,12 @@ def _guided_observations(volume: Volume, frame: FrameModel, scan: _Scan, wanted,
         pred_rc = volume.lps_to_pixel(k, predict_crossings_lps(pose, frame, probe))
         cand_rc = np.array([b.centre_rc for b in det.blobs])
         d = np.hypot((pred_rc[:, None, 0] - cand_rc[None, :, 0]) * sr, (pred_rc[:, None, 1] - cand_rc[None, :, 1]) * sc)
+        # Sections closer than two radii plus the blur rim run into each other (a
+        # diagonal near the corner tube it meets): neither centroid is clean.
+        gap = np.hypot((pred_rc[:, None, 0] - pred_rc[None, :, 0]) * sr, (pred_rc[:, None, 1] - pred_rc[None, :, 1]) * sc)
+        np.fill_diagonal(gap, np.inf)
+        crowded = gap.min(axis=1) < 2.0 * radius + 2.0
+        d[crowded] = np.inf
         assignment: list = [None] * n_tubes
         taken: set[int] = set()
         for flat in np.argsort(d, axis=None):

@@ -256,3 +256,15 @@ def test_cli_outputs_and_tfm_round_trip_through_simpleitk(tmp_path, capsys):
     before = out["json"].read_bytes()
     assert main(["localize", str(tmp_path / "ph" / "dicom"), "--json", str(out["json"])]) == 2
     assert out["json"].read_bytes() == before
+
+
+def test_partial_views_are_relabelled_by_the_pose():
+    """Slab past the tube ends, P3 half filled, P7 missing: the pattern matcher alone
+    mislabels some partial slices; the pose-guided pass must mend them."""
+    ph = phantom.render(phantom.load_scenario("partial"), 1692207615)
+    loc = localize(ph.volume)
+    assert loc.ok, loc.error
+    dt, dr = _errors(loc, ph.frame_to_lps)
+    assert dt < 0.05 and dr < 0.1, (dt, dr)
+    assert len(loc.slices_used) >= 3
+    assert "P7" not in {f.tube for f in loc.fiducials}

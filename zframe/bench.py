@@ -49,6 +49,7 @@ import json
 import logging
 import math
 import platform
+import re
 import sys
 import zlib
 from dataclasses import dataclass, field
@@ -1538,11 +1539,12 @@ def build_report(config: BenchConfig, rows: Sequence[dict], out: str, started: s
 
 
 def _section_failures(doc: _Doc, rows: Sequence[dict]) -> None:
-    """Count of failed localizations per study, method and reason (first 100 characters)."""
+    """Count of failed localizations per study, method and reason (numbers as N, first 110 characters)."""
     counts: dict[tuple, int] = {}
     for r in rows:
         if not r["ok"]:
-            reason = (r["error"] or "no pose")[:100]
+            # Numbers vary from trial to trial: group the messages by their wording.
+            reason = re.sub(r"\d+(\.\d+)?", "N", r["error"] or "no pose")[:110]
             key = (r["study"], r["condition"], f"{r['method']}/{r['centre_method']}", reason)
             counts[key] = counts.get(key, 0) + 1
     doc.h(2, "Failures")

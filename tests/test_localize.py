@@ -268,3 +268,15 @@ def test_partial_views_are_relabelled_by_the_pose():
     assert dt < 0.05 and dr < 0.1, (dt, dr)
     assert len(loc.slices_used) >= 3
     assert "P7" not in {f.tube for f in loc.fiducials}
+
+
+@pytest.mark.parametrize("method", ["line-fit", "multi-slice"])
+def test_weak_partial_view_never_gives_a_wrong_ok_pose(method):
+    """A two-slice partial view once let line-fit settle 14 mm / 20 deg off with 0.74 mm
+    residuals (under the RMS limit): labels now come from the robust fit, and a pose
+    must explain the centres about as well as the best fit does."""
+    ph = phantom.render(phantom.load_scenario("partial"), 3990340562)
+    loc = localize(ph.volume, method=method)
+    if loc.ok:
+        dt, dr = _errors(loc, ph.frame_to_lps)
+        assert dt < 0.1 and dr < 0.2, (dt, dr)

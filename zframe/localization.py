@@ -221,13 +221,23 @@ def localize(
     pose, perm, err = _resolve_twin(result.pose, frame_model, hint, z_toward)
     if err:
         return fail(err)
-    obs = obs.with_tubes(np.array(perm)[obs.tube])
     # Second pass: label every slice's candidates by where the pose puts the tubes
     # (mends slices the pattern matcher mislabelled, e.g. partial views), then refit.
+    # The labels come from the robust multi-slice pose whatever the method: a method
+    # without outlier handling may have been thrown by the very labels being mended.
     t0 = time.perf_counter()
-    guided = _guided_observations(volume, frame_model, scan, wanted, pose)
+    guide = pose
+    if method_eff != "multi-slice":
+        try:
+            g = solve(frame_model, obs, "multi-slice", orientation=major)
+            g_pose, _, g_err = _resolve_twin(g.pose, frame_model, hint, z_toward)
+            guide = g_pose if g_err is None else pose
+        except (SolveError, np.linalg.LinAlgError, ValueError):
+            guide = pose
+    obs = obs.with_tubes(np.array(perm)[obs.tube])
+    guided = _guided_observations(volume, frame_model, scan, wanted, guide)
     if guided is not None and _labels(guided[0]) != _labels(obs):
-        orientation = 1 if float(pose.rotation[:, 2] @ volume.normal) >= 0 else -1
+        orientation = 1 if float(guide.rotation[:, 2] @ volume.normal) >= 0 else -1
         try:
             result2 = solve(frame_model, guided[0], method_eff, orientation=orientation)
         except (SolveError, np.linalg.LinAlgError, ValueError):
@@ -257,6 +267,8 @@ def localize(
     if auto:
         log.info("automatic slice choice: %s", used)
     problems = _quality_problems(rms, rmax, int(inl.sum()), len(inl), max_rms_mm)
+    if not problems and method_eff != "multi-slice":
+        problems.extend(_compare_with_best_fit(pose, frame_model, obs.select(inl), rms, method_eff))
     if problems:
         return fail("pose failed its quality check: " + "; ".join(problems), pose, fiducials, rms, rmax)
     timings["total"] = time.perf_counter() - t_start
@@ -429,6 +441,25 @@ def _fiducials(pose, frame: FrameModel, obs: Observations, rc_of, inliers) -> li
                  predicted[i], float(rnorm[i]), rc_of[i], bool(inliers[i]))
         for i in range(len(obs))
     ]
+
+
+def _compare_with_best_fit(pose, frame: FrameModel, obs: Observations, rms: float, method: str) -> list[str]:
+    """A pose from a method without its own outlier handling (line-fit, single-image)
+    must explain the centres nearly as well as the best fit of the same centres does:
+    a weakly constrained view can let such a method settle on a pose that is wrong by
+    millimetres yet leaves sub-millimetre residuals."""
+    orientation = 1 if float(pose.rotation[:, 2] @ obs.normal[0]) >= 0 else -1
+    try:
+        best = solve(frame, obs, "multi-slice", orientation=orientation).pose
+    except (SolveError, np.linalg.LinAlgError, ValueError):
+        return []
+    r_best = np.linalg.norm(in_plane_residuals_mm(best, frame, obs), axis=1)
+    rms_best = float(np.sqrt(np.mean(r_best**2)))
+    moved = float(np.linalg.norm(best.translation - pose.translation))
+    if rms > 2.0 * rms_best + 0.05 and moved > 0.1:
+        return [f"the {method} pose leaves an in-plane RMS of {rms:.2f} mm where the best fit of the same "
+                f"centres leaves {rms_best:.2f} mm, {moved:.2f} mm away; use --method multi-slice"]
+    return []
 
 
 def _quality_problems(rms: float, rmax: float, n_inliers: int, n_total: int, max_rms_mm: float) -> list[str]:

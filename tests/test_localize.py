@@ -277,6 +277,6 @@ def test_weak_partial_view_never_gives_a_wrong_ok_pose(method):
     must explain the centres about as well as the best fit does."""
     ph = phantom.render(phantom.load_scenario("partial"), 3990340562)
     loc = localize(ph.volume, method=method)
-    if loc.ok:
-        dt, dr = _errors(loc, ph.frame_to_lps)
-        assert dt < 0.1 and dr < 0.2, (dt, dr)
+    assert loc.ok, loc.error
+    dt, dr = _errors(loc, ph.frame_to_lps)
+    assert dt < 0.1 and dr < 0.2, (dt, dr)

@@ -280,3 +280,15 @@ def test_weak_partial_view_never_gives_a_wrong_ok_pose(method):
     assert loc.ok, loc.error
     dt, dr = _errors(loc, ph.frame_to_lps)
     assert dt < 0.1 and dr < 0.2, (dt, dr)
+
+
+@pytest.mark.parametrize("seed", [5, 7])
+def test_line_fit_at_30_degree_tilt_is_relabelled_not_refused(seed):
+    """At 30 deg tilt one tube leaves most slices; the remaining pattern is symmetric and
+    slices could pick different labellings, which threw line-fit 70 deg off (reported as
+    a twin ambiguity). Labels now follow the neighbouring slice and the robust fit."""
+    ph = _render("paper", seed=seed, max_tilt_deg=30.0)
+    loc = localize(ph.volume, method="line-fit")
+    assert loc.ok, loc.error
+    dt, dr = _errors(loc, ph.frame_to_lps)
+    assert dt < 0.05 and dr < 0.1, (dt, dr)

@@ -219,24 +219,24 @@ def localize(
     warnings.extend(result.notes)
 
     pose, perm, err = _resolve_twin(result.pose, frame_model, hint, z_toward)
-    if err:
-        return fail(err)
     # Second pass: label every slice's candidates by where the pose puts the tubes
     # (mends slices the pattern matcher mislabelled, e.g. partial views), then refit.
     # The labels come from the robust multi-slice pose whatever the method: a method
     # without outlier handling may have been thrown by the very labels being mended.
     t0 = time.perf_counter()
-    guide = pose
+    guide, guide_err = pose, err
     if method_eff != "multi-slice":
         try:
             g = solve(frame_model, obs, "multi-slice", orientation=major)
-            g_pose, _, g_err = _resolve_twin(g.pose, frame_model, hint, z_toward)
-            guide = g_pose if g_err is None else pose
+            guide, _, guide_err = _resolve_twin(g.pose, frame_model, hint, z_toward)
         except (SolveError, np.linalg.LinAlgError, ValueError):
-            guide = pose
-    obs = obs.with_tubes(np.array(perm)[obs.tube])
+            pass
+    if guide_err:
+        return fail(guide_err)
+    if err is None:
+        obs = obs.with_tubes(np.array(perm)[obs.tube])
     guided = _guided_observations(volume, frame_model, scan, wanted, guide)
-    if guided is not None and _labels(guided[0]) != _labels(obs):
+    if guided is not None and (err is not None or _labels(guided[0]) != _labels(obs)):
         orientation = 1 if float(guide.rotation[:, 2] @ volume.normal) >= 0 else -1
         try:
             result2 = solve(frame_model, guided[0], method_eff, orientation=orientation)
@@ -245,12 +245,14 @@ def localize(
         if result2 is not None:
             pose2, perm2, err2 = _resolve_twin(result2.pose, frame_model, hint, z_toward)
             if err2 is None and perm2 == list(range(len(frame_model.tubes))):
-                obs, rc_of, result, pose = guided[0], guided[1], result2, pose2
+                obs, rc_of, result, pose, err = guided[0], guided[1], result2, pose2, None
                 for k in {int(i) for i in obs.slice_index} - set(used):
                     st = scan.status[k]
                     scan.status[k] = SliceStatus(k, "used", st.n_candidates, st.n_matched,
                                                  "tubes labelled by the fitted pose")
                 used[:] = sorted({int(i) for i in obs.slice_index})
+    if err:
+        return fail(err)
     timings["solve"] += time.perf_counter() - t0
     fiducials = _fiducials(pose, frame_model, obs, rc_of, result.inliers)
     inl = result.inliers
@@ -326,7 +328,7 @@ def _scan_slices(volume: Volume, frame: FrameModel, wanted, centre_method, auto,
             scan.status[k] = SliceStatus(k, "skipped", len(det.blobs), 0, "no frame pattern among the candidates")
             continue
         scan.matches[k] = m
-        if m.n_matched == n_tubes:
+        if m.n_matched >= n_tubes - 1:
             last_affine = m.affine
         if auto and (m.n_matched < min_auto or _n_diagonals(frame, m) == 0):
             scan.status[k] = SliceStatus(k, "skipped", len(det.blobs), m.n_matched,

@@ -165,6 +165,11 @@ def match_slice(
             score = score + (dd.min(-1) < tolerance_mm).sum(-1)
         # Orientation preference and compactness break ties between equal counts.
         tie = 0.01 * (np.sign(det) == prefer_orientation) - 1e-4 * dpar.min(-1).clip(max=tolerance_mm).sum(-1)
+        if hint_affine is not None:
+            # A partial pattern can be symmetric (one diagonal missing): prefer the
+            # labelling closest to the neighbouring slice's, so slices agree.
+            shift = np.linalg.norm(pred_par - (par_xy @ hint_affine[:, :2].T + hint_affine[:, 2])[None], axis=-1)
+            tie = tie - 1e-3 * np.minimum(shift.mean(-1), 9.0)
         j = int(np.argmax(score + tie))
         if best is None or score[j] + tie[j] > best[0]:
             best = (score[j] + tie[j], aff[j], int(np.sign(det[j])))

@@ -292,3 +292,13 @@ def test_line_fit_at_30_degree_tilt_is_relabelled_not_refused(seed):
     assert loc.ok, loc.error
     dt, dr = _errors(loc, ph.frame_to_lps)
     assert dt < 0.05 and dr < 0.1, (dt, dr)
+
+
+def test_self_touching_blob_outline_does_not_crash_the_flip_method():
+    """Regression: a large bubble once made OpenCV's convexity-defect call raise inside
+    the flip screen (found by the benchmark run)."""
+    bubbles = [{"tube": "P1", "at": 0.5, "radius_mm": 2.5}, {"tube": "P4", "at": 0.55, "radius_mm": 1.5}]
+    ph = phantom.render(phantom.load_scenario("bubbles", bubbles=bubbles), 3789191977)
+    loc = localize(ph.volume, centre_method="flip")
+    assert loc.ok, loc.error
+    assert _errors(loc, ph.frame_to_lps)[0] < 0.05

@@ -400,16 +400,22 @@ def scenario_from_dict(data: dict, source: str = "<dict>") -> Scenario:
     return Scenario(**out)
 
 
-def _bubble(b, i: int, source: str) -> Bubble:
-    if isinstance(b, Bubble):
-        b = dataclasses.asdict(b)
-    if not isinstance(b, dict):
-        raise InputError(f"scenario {source}: bubbles[{i}] must be an object")
-    unknown = set(b) - {"tube", "radius_mm", "at", "at_mm"}
+def _item_dict(x, cls, where: str, allowed: set, required: tuple, source: str) -> dict:
+    """One list entry of a scenario (a bubble, a distractor) as a checked dict."""
+    if isinstance(x, cls):
+        x = dataclasses.asdict(x)
+    if not isinstance(x, dict):
+        raise InputError(f"scenario {source}: {where} must be an object")
+    unknown = set(x) - allowed
     if unknown:
-        raise InputError(f"scenario {source}: bubbles[{i}] has unknown key {min(unknown)!r}")
-    if "tube" not in b or "radius_mm" not in b:
-        raise InputError(f"scenario {source}: bubbles[{i}] needs 'tube' and 'radius_mm'")
+        raise InputError(f"scenario {source}: {where} has unknown key {min(unknown)!r}")
+    if any(k not in x for k in required):
+        raise InputError(f"scenario {source}: {where} needs " + " and ".join(f"'{k}'" for k in required))
+    return x
+
+
+def _bubble(b, i: int, source: str) -> Bubble:
+    b = _item_dict(b, Bubble, f"bubbles[{i}]", {"tube", "radius_mm", "at", "at_mm"}, ("tube", "radius_mm"), source)
     at, at_mm = b.get("at"), b.get("at_mm")
     if (at is None) == (at_mm is None):
         raise InputError(
@@ -424,15 +430,8 @@ def _bubble(b, i: int, source: str) -> Bubble:
 
 
 def _distractor(x, i: int, source: str) -> Distractor:
-    if isinstance(x, Distractor):
-        x = dataclasses.asdict(x)
-    if not isinstance(x, dict):
-        raise InputError(f"scenario {source}: distractors[{i}] must be an object")
-    unknown = set(x) - {"centre_mm", "radius_mm", "signal", "space"}
-    if unknown:
-        raise InputError(f"scenario {source}: distractors[{i}] has unknown key {min(unknown)!r}")
-    if "centre_mm" not in x or "radius_mm" not in x:
-        raise InputError(f"scenario {source}: distractors[{i}] needs 'centre_mm' and 'radius_mm'")
+    x = _item_dict(x, Distractor, f"distractors[{i}]", {"centre_mm", "radius_mm", "signal", "space"},
+                   ("centre_mm", "radius_mm"), source)
     space = str(x.get("space", "frame")).lower()
     if space not in ("frame", "lps"):
         raise InputError(f"scenario {source}: distractors[{i}].space must be 'frame' or 'lps'")

@@ -4,7 +4,7 @@ Poses map **frame** coordinates to DICOM patient coordinates (**LPS**), in mm, u
 name says otherwise (``frame_to_ras``).
 """
 
-from .errors import InputError
+from .errors import InputError, LocalizationError, SolveError, ZframeError
 from .geometry import FrameModel, Tube, available_frames, load_frame
 from .igtl import IgtlError, parse_host_port, send_transform
 from .phantom import Phantom, Scenario, available_scenarios, load_scenario, render_phantom, write_phantom
@@ -26,6 +26,9 @@ __version__ = "0.1.0"
 __all__ = [
     "FrameModel",
     "InputError",
+    "LocalizationError",
+    "SolveError",
+    "ZframeError",
     "IcpResult",
     "IgtlError",
     "Phantom",

@@ -14,7 +14,7 @@ import sys
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, LocalizationError
 
 __all__ = ["main"]
 
@@ -346,6 +346,9 @@ def main(argv: list[str] | None = None) -> int:
     except InputError as exc:
         print(f"zframe: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except LocalizationError as exc:
+        print(f"zframe: FAILED: {exc}", file=sys.stderr)
+        return EXIT_NO_POSE
     except KeyboardInterrupt:
         print("zframe: interrupted", file=sys.stderr)
         return 130

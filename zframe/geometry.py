@@ -12,13 +12,15 @@ Tubes whose axis runs along the frame's +z axis are ``parallel``; the others are
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+import re
+from dataclasses import dataclass, field
 from functools import cached_property, lru_cache
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
+from .errors import InputError
 from .transform import RigidTransform
 
 __all__ = [
@@ -26,11 +28,11 @@ __all__ = [
     "Tube",
     "available_frames",
     "fit_line_3d",
+    "frame_from_dict",
+    "frame_from_template_text",
     "line_plane_intersection",
     "load_frame",
 ]
-
-_PARALLEL_TOL = 1e-6
 
 
 @dataclass(frozen=True)
@@ -45,12 +47,16 @@ class Tube:
         Axis end points in frame coordinates, mm.
     radius_mm : float
         Inner (fluid) radius, mm.
+    kind : {"parallel", "diagonal"}, optional
+        Declared role; when omitted, ``parallel`` if the axis runs along frame z
+        (within ``MAX_PARALLEL_TILT_DEG``), else ``diagonal``.
     """
 
     name: str
     start: np.ndarray
     end: np.ndarray
     radius_mm: float
+    kind: str | None = None
 
     @cached_property
     def direction(self) -> np.ndarray:
@@ -64,9 +70,11 @@ class Tube:
 
     @cached_property
     def is_parallel(self) -> bool:
-        """True when the tube axis runs along the frame's z axis."""
-        d = self.direction
-        return bool(abs(abs(d[2]) - 1.0) < _PARALLEL_TOL)
+        """True for a tube along the frame's z axis (declared, or within
+        ``MAX_PARALLEL_TILT_DEG`` of it)."""
+        if self.kind is not None:
+            return self.kind == "parallel"
+        return _tilt_deg(np.asarray(self.start, float), np.asarray(self.end, float)) <= MAX_PARALLEL_TILT_DEG
 
 
 @dataclass(frozen=True)
@@ -83,6 +91,7 @@ class FrameModel:
     name: str
     tubes: tuple[Tube, ...]
     description: str = ""
+    metadata: dict = field(default_factory=dict, compare=False, repr=False)
 
     @property
     def tube_names(self) -> list[str]:
@@ -205,28 +214,45 @@ def available_frames() -> list[str]:
     return sorted(p.name[:-5] for p in _frames_package().iterdir() if p.name.endswith(".json"))
 
 
-def load_frame(name_or_path: str | Path | FrameModel) -> FrameModel:
-    """Load a frame model by shipped name (``"z001"``) or from a JSON file path.
+#: Largest file accepted as a frame model (a model is a few hundred bytes).
+MAX_MODEL_BYTES = 1_000_000
 
-    Raises ``ValueError`` with the list of known models when the name is unknown, and
-    naming the file and field when a JSON file is malformed.
+
+def load_frame(name_or_path: str | Path | FrameModel) -> FrameModel:
+    """Load a frame model by shipped name (``"z001"``), from a JSON file, or from the
+    robot's template configuration text (lines ``Fiducial N: ((x,y,z), (x,y,z))``).
+
+    Raises :class:`~zframe.errors.InputError` (a ``ValueError``) naming the file and
+    field when the model is unknown, unreadable or invalid; ``TypeError`` when the
+    argument is neither a name, a path nor a :class:`FrameModel`.
     """
     if isinstance(name_or_path, FrameModel):
         return name_or_path
+    if not isinstance(name_or_path, (str, Path)):
+        raise TypeError(f"frame must be a model name, a file path or a FrameModel, not {type(name_or_path).__name__}")
     text = str(name_or_path)
     path = Path(text)
-    if path.suffix.lower() == ".json" or path.exists():
-        if not path.is_file():
-            raise ValueError(f"frame model file not found: {path}")
-        source = str(path)
-        raw = path.read_text(encoding="utf-8")
-    else:
+    is_file_like = path.suffix.lower() in (".json", ".txt") or any(sep in text for sep in ("/", "\\"))
+    if not (is_file_like or path.is_file()):
         return _load_shipped_frame(text)
+    if not path.is_file():
+        raise InputError(f"frame model file not found: {path}")
+    try:
+        size = path.stat().st_size
+        if size > MAX_MODEL_BYTES:
+            raise InputError(f"frame model {path}: {size} bytes is not a frame model (limit {MAX_MODEL_BYTES})")
+        raw = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError:
+        raise InputError(f"frame model {path}: not UTF-8 text") from None
+    except OSError as exc:
+        raise InputError(f"frame model {path}: cannot read ({exc.strerror or exc})") from None
+    if path.suffix.lower() != ".json" and _TEMPLATE_LINE.search(raw):
+        return frame_from_template_text(raw, source=str(path), name=path.stem)
     try:
         data = json.loads(raw)
     except json.JSONDecodeError as exc:
-        raise ValueError(f"frame model {source}: not valid JSON ({exc})") from None
-    return frame_from_dict(data, source=source)
+        raise InputError(f"frame model {path}: not valid JSON ({exc})") from None
+    return frame_from_dict(data, source=str(path))
 
 
 @lru_cache(maxsize=32)
@@ -234,49 +260,157 @@ def _load_shipped_frame(name: str) -> FrameModel:
     # Shipped models are read-only package data and FrameModel is immutable: memoize,
     # so that repeated localizations do not re-derive the model's symmetries.
     res = _frames_package().joinpath(f"{name}.json")
-    if not res.is_file():
-        raise ValueError(
+    if not name or not res.is_file():
+        raise InputError(
             f"unknown frame model {name!r}; shipped models: {', '.join(available_frames())} "
-            "(or give a path to a JSON frame file)"
+            "(or give a path to a JSON frame file or a template configuration .txt)"
         )
     try:
         data = json.loads(res.read_text(encoding="utf-8"))
     except json.JSONDecodeError as exc:
-        raise ValueError(f"frame model {name} (shipped): not valid JSON ({exc})") from None
+        raise InputError(f"frame model {name} (shipped): not valid JSON ({exc})") from None
     return frame_from_dict(data, source=f"{name} (shipped)")
 
 
+#: A tube declared (or found) parallel may deviate from frame z by at most this angle
+#: (deg): calibrated, as-built models tilt their tubes by a few tenths of a degree.
+MAX_PARALLEL_TILT_DEG = 3.0
+#: A diagonal tube must make at least this angle (deg) with frame z, or slices cut it
+#: almost like a parallel one and it no longer encodes the slice's height.
+MIN_DIAGONAL_TILT_DEG = 10.0
+#: Plausible fluid radius of a tube, mm (exclusive lower, inclusive upper bound).
+TUBE_RADIUS_RANGE_MM = (0.0, 25.0)
+#: Plausible coordinate magnitude in a frame model, mm.
+MAX_COORDINATE_MM = 1000.0
+
+
+def _tilt_deg(start: np.ndarray, end: np.ndarray) -> float:
+    d = end - start
+    return float(np.degrees(np.arccos(min(1.0, abs(d[2]) / np.linalg.norm(d)))))
+
+
 def frame_from_dict(data: dict, source: str = "<dict>") -> FrameModel:
-    """Build a :class:`FrameModel` from its JSON dictionary (see ``phantoms/frames``)."""
-    try:
-        default_r = float(data.get("tube_radius_mm", 3.0))
-        tubes = []
-        for i, t in enumerate(data["tubes"]):
-            start = np.array(t["start"], float)
-            end = np.array(t["end"], float)
-            if start.shape != (3,) or end.shape != (3,) or np.allclose(start, end):
-                raise ValueError(f"tube {i}: start and end must be two distinct 3D points")
-            tube = Tube(str(t.get("name", f"T{i + 1}")), start, end, float(t.get("radius_mm", default_r)))
-            declared = t.get("kind")
-            if declared is not None and declared not in ("parallel", "diagonal"):
-                raise ValueError(f"tube {tube.name}: kind must be 'parallel' or 'diagonal'")
-            if declared is not None and (declared == "parallel") != tube.is_parallel:
-                raise ValueError(
-                    f"tube {tube.name}: declared {declared!r} but its axis "
-                    f"{'is' if tube.is_parallel else 'is not'} along frame z"
-                )
-            tubes.append(tube)
-        frame = FrameModel(str(data.get("name", source)), tuple(tubes), str(data.get("description", "")))
-    except (KeyError, TypeError) as exc:
-        raise ValueError(f"frame model {source}: missing or malformed field {exc}") from None
-    except ValueError as exc:
-        raise ValueError(f"frame model {source}: {exc}") from None
+    """Build a :class:`FrameModel` from its JSON dictionary (format: ``phantoms/frames``).
+
+    Keys: ``name``, ``description``, ``tube_radius_mm`` (default 3), ``tubes``: a list of
+    ``{"name", "kind": "parallel" | "diagonal", "start": [x, y, z], "end": [x, y, z],
+    "radius_mm"}`` in frame mm (``kind`` and ``radius_mm`` optional). Other keys (for
+    example a ``calibration`` block) are kept in :attr:`FrameModel.metadata`.
+
+    Every value is checked; a bad one raises :class:`~zframe.errors.InputError` naming
+    ``source`` and the field: non-finite or absurd coordinates, a radius outside
+    ``TUBE_RADIUS_RANGE_MM``, repeated tube names, a declared kind its axis
+    contradicts, fewer than 3 parallel tubes or no diagonal.
+    """
+    if not isinstance(data, dict):
+        raise InputError(f"frame model {source}: the top level must be a JSON object")
+    where = f"frame model {source}"
+    default_r = _model_number(data.get("tube_radius_mm", 3.0), f"{where}: tube_radius_mm")
+    raw_tubes = data.get("tubes")
+    if not isinstance(raw_tubes, list) or not raw_tubes:
+        raise InputError(f"{where}: 'tubes' must be a non-empty list of tubes")
+    if len(raw_tubes) > 64:
+        raise InputError(f"{where}: {len(raw_tubes)} tubes is not a Z-frame (at most 64)")
+    tubes = []
+    for i, t in enumerate(raw_tubes):
+        if not isinstance(t, dict):
+            raise InputError(f"{where}: tubes[{i}] must be an object with start and end")
+        name = str(t.get("name", f"T{i + 1}"))
+        at = f"{where}: tube {name} (tubes[{i}])"
+        start = _model_point(t.get("start"), f"{at}: start")
+        end = _model_point(t.get("end"), f"{at}: end")
+        if np.linalg.norm(end - start) < 1.0:
+            raise InputError(f"{at}: start and end must be two distinct points (at least 1 mm apart)")
+        radius = _model_number(t.get("radius_mm", default_r), f"{at}: radius_mm")
+        lo, hi = TUBE_RADIUS_RANGE_MM
+        if not lo < radius <= hi:
+            raise InputError(f"{at}: radius_mm must be in ({lo:g}, {hi:g}] mm, got {radius!r}")
+        tilt = _tilt_deg(start, end)
+        declared = t.get("kind")
+        if declared is None:
+            if tilt <= MAX_PARALLEL_TILT_DEG:
+                kind = "parallel"
+            elif tilt >= MIN_DIAGONAL_TILT_DEG:
+                kind = "diagonal"
+            else:
+                raise InputError(f"{at}: its axis is {tilt:.1f} deg from frame z, neither parallel "
+                                 f"(<= {MAX_PARALLEL_TILT_DEG:g}) nor diagonal (>= {MIN_DIAGONAL_TILT_DEG:g})")
+        elif declared == "parallel":
+            if tilt > MAX_PARALLEL_TILT_DEG:
+                raise InputError(f"{at}: declared 'parallel' but its axis is {tilt:.1f} deg from frame z "
+                                 f"(at most {MAX_PARALLEL_TILT_DEG:g})")
+            kind = declared
+        elif declared == "diagonal":
+            if tilt < MIN_DIAGONAL_TILT_DEG:
+                raise InputError(f"{at}: declared 'diagonal' but its axis is only {tilt:.1f} deg from frame z "
+                                 f"(at least {MIN_DIAGONAL_TILT_DEG:g})")
+            kind = declared
+        else:
+            raise InputError(f"{at}: kind must be 'parallel' or 'diagonal', got {declared!r}")
+        tubes.append(Tube(name, start, end, radius, kind))
+    names = [t.name for t in tubes]
+    dupes = sorted({n for n in names if names.count(n) > 1})
+    if dupes:
+        raise InputError(f"{where}: tube names must be unique ({', '.join(dupes)} repeated)")
+    extra = {k: v for k, v in data.items() if k not in ("name", "description", "tube_radius_mm", "tubes")}
+    frame = FrameModel(str(data.get("name", source)), tuple(tubes), str(data.get("description", "")),
+                       metadata=extra)
     if len(frame.parallel_tubes) < 3:
-        raise ValueError(
-            f"frame model {source}: needs at least 3 tubes along frame z (found "
-            f"{len(frame.parallel_tubes)}) for the slice-pattern matcher"
+        raise InputError(
+            f"{where}: needs at least 3 tubes along frame z (found {len(frame.parallel_tubes)}) for the "
+            "slice-pattern matcher"
         )
+    if not frame.diagonal_tubes:
+        raise InputError(f"{where}: needs at least one diagonal tube (it encodes the slice's height)")
     return frame
+
+
+def _model_number(value, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InputError(f"{where}: must be a number, got {value!r}")
+    v = float(value)
+    if not np.isfinite(v):
+        raise InputError(f"{where}: must be finite, got {value!r}")
+    return v
+
+
+def _model_point(value, where: str) -> np.ndarray:
+    if not isinstance(value, (list, tuple)) or len(value) != 3:
+        raise InputError(f"{where}: must be three numbers [x, y, z] (mm), got {value!r}")
+    p = np.array([_model_number(v, where) for v in value], float)
+    if np.abs(p).max() > MAX_COORDINATE_MM:
+        raise InputError(f"{where}: coordinate {p.tolist()} is beyond +-{MAX_COORDINATE_MM:g} mm")
+    return p
+
+
+_NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+_TRIPLE = rf"\(\s*({_NUM})\s*,\s*({_NUM})\s*,\s*({_NUM})\s*\)"
+_TEMPLATE_LINE = re.compile(rf"^\s*Fiducial\s*(\d+)\s*[:=]\s*\(\s*{_TRIPLE}\s*,\s*{_TRIPLE}\s*\)", re.M | re.I)
+
+
+def frame_from_template_text(text: str, source: str = "<text>", name: str = "template",
+                             radius_mm: float = 3.0) -> FrameModel:
+    """A frame model from a robot template configuration text.
+
+    Each tube is one line ``Fiducial N: ((x1, y1, z1), (x2, y2, z2))`` (frame mm, start
+    then end point); other lines are ignored. Tubes are named ``T<N>`` and classified
+    parallel or diagonal by their axis (see :func:`frame_from_dict`).
+
+    >>> frame = frame_from_template_text(
+    ...     "Fiducial 1: ((30,-30,-30),(30,-30,30))\\nFiducial 2: ((30,30,-30),(30,-30,30))\\n"
+    ...     "Fiducial 3: ((30,30,-30),(30,30,30))\\nFiducial 4: ((-30,30,-30),(-30,30,30))")
+    >>> [t.name for t in frame.tubes], [t.kind for t in frame.tubes][:2]
+    (['T1', 'T2', 'T3', 'T4'], ['parallel', 'diagonal'])
+    """
+    tubes = []
+    for m in _TEMPLATE_LINE.finditer(text):
+        n = int(m.group(1))
+        vals = [float(v) for v in m.groups()[1:]]
+        tubes.append({"name": f"T{n}", "start": vals[:3], "end": vals[3:]})
+    if not tubes:
+        raise InputError(f"frame model {source}: no 'Fiducial N: ((x,y,z), (x,y,z))' lines found")
+    return frame_from_dict({"name": name, "tube_radius_mm": radius_mm, "tubes": tubes,
+                            "description": f"read from template configuration {source}"}, source=source)
 
 
 def line_plane_intersection(line_point, line_dir, plane_point, plane_normal) -> np.ndarray:

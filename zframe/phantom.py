@@ -894,8 +894,8 @@ class Phantom:
 def _frame_with_radius(frame: FrameModel, radius: float | None) -> FrameModel:
     if radius is None:
         return frame
-    tubes = tuple(Tube(t.name, t.start, t.end, float(radius)) for t in frame.tubes)
-    return FrameModel(frame.name, tubes, frame.description)
+    tubes = tuple(Tube(t.name, t.start, t.end, float(radius), t.kind) for t in frame.tubes)
+    return FrameModel(frame.name, tubes, frame.description, metadata=frame.metadata)
 
 
 def _check_content(sc: Scenario, frame: FrameModel) -> None:

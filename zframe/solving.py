@@ -30,6 +30,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
+from .errors import SolveError
 from .geometry import FrameModel, fit_line_3d
 from .registration import register_points
 from .transform import RigidTransform
@@ -112,10 +113,6 @@ class SolveResult:
     method: str
     per_slice: dict | None = None
     notes: tuple[str, ...] = ()
-
-
-class SolveError(ValueError):
-    """The observations do not determine a pose with this method."""
 
 
 # ---------------------------------------------------------------------- geometry

@@ -47,7 +47,9 @@ class Fiducial:
     """One tube centre used (or rejected) by the fit.
 
     ``lps`` is the measured centre (mm, LPS); ``predicted_lps`` where the posed tube
-    crosses the slice's centre plane; ``residual_mm`` their in-plane distance.
+    crosses the slice's centre plane; ``residual_mm`` their in-plane distance;
+    ``centre_rc`` the centre in pixels (row, column) of its slice; ``flipped`` whether
+    the flipping method repaired the blob (a damaged section).
     """
 
     slice: int
@@ -57,6 +59,7 @@ class Fiducial:
     residual_mm: float
     centre_rc: np.ndarray
     inlier: bool = True
+    flipped: bool = False
 
 
 @dataclass(frozen=True)
@@ -440,7 +443,7 @@ def _fiducials(pose, frame: FrameModel, obs: Observations, rc_of, inliers) -> li
     predicted = obs.centre_lps - (res[:, :1] * obs.u_dir + res[:, 1:] * obs.v_dir)
     return [
         Fiducial(int(obs.slice_index[i]), frame.tubes[int(obs.tube[i])].name, obs.centre_lps[i].copy(),
-                 predicted[i], float(rnorm[i]), rc_of[i], bool(inliers[i]))
+                 predicted[i], float(rnorm[i]), rc_of[i][0], bool(inliers[i]), rc_of[i][1])
         for i in range(len(obs))
     ]
 
@@ -487,7 +490,7 @@ def _observations(volume: Volume, frame: FrameModel, used, detections, matches):
                 continue
             blob = det.blobs[ci]
             rc = blob.centre_rc
-            rows.append((k, ti, volume.pixel_to_lps(k, rc[0], rc[1]), rc, blob.centre_cov_rc))
+            rows.append((k, ti, volume.pixel_to_lps(k, rc[0], rc[1]), rc, blob.centre_cov_rc, blob.damaged))
     n = len(rows)
     obs = Observations(
         np.array([r[0] for r in rows], int),
@@ -498,7 +501,7 @@ def _observations(volume: Volume, frame: FrameModel, used, detections, matches):
         np.repeat(volume.col_dir[None], n, 0),
         _covariances_uv([r[4] for r in rows], volume.pixel_spacing_mm),
     )
-    return obs, [np.asarray(r[3], float) for r in rows]
+    return obs, [(np.asarray(r[3], float), bool(r[5])) for r in rows]
 
 
 def _covariances_uv(covs_rc, spacing):

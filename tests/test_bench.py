@@ -1,9 +1,11 @@
-"""Tests of zframe.bench: metrics, relative motion, CSV schema, determinism, report text."""
+"""Tests of zframe.bench: metrics, relative motion, the grid and registry, CSV schema, determinism,
+executors (serial, process pool, Dask), report text."""
 
 from __future__ import annotations
 
 import csv
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,7 +14,7 @@ from scipy.spatial.transform import Rotation
 from zframe import bench
 from zframe.bench import BenchConfig
 from zframe.cli import main
-from zframe.transform import RigidTransform
+from zframe.transform import RigidTransform, rotation_angle_deg
 
 REQUIRED = ("scenario", "trial", "seed", "method", "centre_method", "n_slices", "translation_error_mm",
             "rotation_error_deg", "tre_mm", "ok", "seconds")
@@ -39,7 +41,7 @@ def test_rotation_angle_matches_scipy_including_tiny_angles():
     for angle in (1e-4, 0.01, 0.3, 45.0, 120.0, 179.0):
         rv = rng.normal(size=3)
         rv *= np.radians(angle) / np.linalg.norm(rv)
-        got = bench.rotation_angle_deg(Rotation.from_rotvec(rv).as_matrix())
+        got = rotation_angle_deg(Rotation.from_rotvec(rv).as_matrix())
         assert got == pytest.approx(angle, rel=1e-7, abs=1e-10)
 
 
@@ -162,7 +164,7 @@ def test_results_do_not_depend_on_worker_count():
     one = bench.run_trials(BenchConfig(workers=1, **base))
     two = bench.run_trials(BenchConfig(workers=2, **base))
     _same(one, two)
-    assert len(one) == 3 * len(bench.COMBOS)
+    assert len(one) == 3 * len(bench.grid())
     other = bench.run_trials(BenchConfig(workers=1, **{**base, "seed": 8}))
     assert [r["translation_error_mm"] for r in other] != [r["translation_error_mm"] for r in one]
 
@@ -171,7 +173,7 @@ def test_csv_schema_and_outputs(tmp_path):
     out = tmp_path / "run"
     cfg = BenchConfig(studies=("methods",), trials=2, seed=3, study_spec="methods")
     written = bench.run_benchmark(cfg, out)
-    for name in ("results.csv", "report.md", "report.html", "methods.png", "methods_distribution.png"):
+    for name in ("results.csv", "report.md", "report.html", "methods_box.png", "methods_cdf.png"):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
         assert name in written
     with (out / "results.csv").open(newline="") as f:
@@ -179,13 +181,15 @@ def test_csv_schema_and_outputs(tmp_path):
         assert tuple(reader.fieldnames) == bench.CSV_COLUMNS
         raw = list(reader)
     assert set(REQUIRED) <= set(bench.CSV_COLUMNS)
-    assert len(raw) == 2 * len(bench.COMBOS)
-    assert {(r["method"], r["centre_method"]) for r in raw} == set(bench.COMBOS)
+    assert len(raw) == 2 * len(bench.grid())
+    assert {(r["method"], r["centre_method"]) for r in raw} == {(v["method"], v["centre_method"]) for v in bench.grid()}
     assert [int(r["trial"]) for r in raw] == sorted(int(r["trial"]) for r in raw)
     for r in raw:
         assert r["ok"] in ("true", "false") and r["scenario"] == "paper" and int(r["n_slices"]) == 7
         if r["ok"] == "true":
             assert float(r["translation_error_mm"]) >= 0 and float(r["seconds"]) > 0
+        # Intact blobs: every centre found, none flipped, none left out.
+        assert (int(r["n_fiducials"]), int(r["n_flipped"]), int(r["n_outliers"])) == (49, 0, 0)
     # read_csv gives back the rows that were written.
     rows = bench.read_csv(out / "results.csv")
     assert rows[0]["trial"] == 0 and isinstance(rows[0]["ok"], bool)
@@ -194,6 +198,11 @@ def test_csv_schema_and_outputs(tmp_path):
     md = (out / "report.md").read_text()
     assert "zframe bench --study methods --scenario paper --trials 2 --seed 3 --workers 1" in md
     assert "numpy" in md and "scipy" in md
+    # Identical variants are one row, and the report says so and why.
+    assert "flip = centroid on all 2 trials for multi-slice, line-fit, single-image (flipping fired on 0 of 588 centres)" in md
+    assert "| multi-slice/flip = centroid |" in md and "| multi-slice/flip |" not in md
+    # Results first, then how to reproduce.
+    assert md.index("## Methods") < md.index("## Failures") < md.index("## Reproduce") < md.index("## Software")
 
 
 def test_rewrite_report_uses_the_stored_numbers(tmp_path):
@@ -225,15 +234,57 @@ def _fake_rows(errors: dict) -> list[dict]:
     return rows
 
 
-@pytest.mark.parametrize("winner,loser", [("line-fit", "multi-slice"), ("multi-slice", "line-fit")])
-def test_report_text_names_the_method_the_numbers_favour(winner, loser):
-    rows = _fake_rows({(winner, "flip"): [0.10, 0.20, 0.30], (loser, "flip"): [0.20, 0.30, 0.40]})
+def _sentence(errors: dict) -> str:
+    rows = _fake_rows(errors)
     groups = bench.aggregate(rows)
-    text = bench.ranking_sentences(groups, rows, "translation_error_mm", "translation", "mm")[0]
-    assert text.startswith(f"**{winner}/flip** has the lowest mean translation error, 0.2 mm")
-    assert "33.3% lower than the next best" in text and "lower in 3 trials" in text
-    h2h = bench.head_to_head(groups, "multi-slice", "line-fit", "flip", "translation_error_mm", "translation", "mm")
-    assert h2h.startswith(f"{winner} beats {loser}")
+    from zframe.bench.report import collapse
+
+    return bench.comparison_sentence(rows, collapse(rows, groups), "translation_error_mm", "translation", "mm")
+
+
+@pytest.mark.parametrize("winner,loser", [("line-fit", "multi-slice"), ("multi-slice", "line-fit")])
+def test_report_names_the_lower_variant_only_when_the_paired_test_is_significant(winner, loser):
+    rng = np.random.default_rng(0)
+    base = rng.uniform(0.1, 0.3, 20)
+    text = _sentence({(winner, "flip"): list(base), (loser, "flip"): list(base + rng.uniform(0.01, 0.05, 20))})
+    assert text.startswith(f"**Translation error**: lowest **{winner}/flip**, mean {base.mean():.4g} mm")
+    assert "higher in 20 of 20 paired trials, lower in 0, p = " in text
+
+
+def test_report_calls_a_non_significant_difference_a_tie():
+    rng = np.random.default_rng(1)
+    a = rng.uniform(0.1, 0.3, 20)
+    b = a + rng.normal(0, 0.02, 20)  # differs trial by trial, no systematic shift
+    text = _sentence({("multi-slice", "flip"): list(a), ("line-fit", "flip"): list(b)})
+    assert "tied (no significant difference)" in text and "lowest **" not in text
+
+
+def test_report_calls_equal_errors_exactly_tied_and_identical_rows_one_row():
+    a = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7]
+    rows = _fake_rows({("multi-slice", "flip"): a, ("multi-slice", "centroid"): a, ("line-fit", "flip"): a})
+    from zframe.bench.report import collapse, identity_note
+
+    table = collapse(rows, bench.aggregate(rows))
+    # Not a product of axis values: the members are named in full.
+    assert [r.label for r in table] == ["multi-slice/flip = multi-slice/centroid = line-fit/flip"]
+    rows = _fake_rows({("multi-slice", "flip"): a, ("multi-slice", "centroid"): a,
+                       ("line-fit", "flip"): [x + 0.01 for x in a]})
+    table = collapse(rows, bench.aggregate(rows))
+    assert [r.label for r in table] == ["multi-slice/flip = centroid", "line-fit/flip"]
+    assert identity_note(table) == ["flip = centroid on all 7 trials for multi-slice: one row for each."]
+    assert _sentence({("multi-slice", "flip"): a, ("line-fit", "flip"): list(a)}).startswith(
+        "**Translation error**: exactly tied: multi-slice = line-fit/flip (the same errors on all 7 trials)")
+    # Equal translation errors, different rotation errors: two rows, an exact tie in translation.
+    rows = _fake_rows({("multi-slice", "flip"): a, ("line-fit", "flip"): a})
+    for r in rows:
+        if r["method"] == "line-fit":
+            r["rotation_error_deg"] += 0.01
+    from zframe.bench.report import comparison_sentence
+
+    table = collapse(rows, bench.aggregate(rows))
+    assert len(table) == 2
+    text = comparison_sentence(rows, table, "translation_error_mm", "translation", "mm")
+    assert text.startswith("**Translation error**: exactly tied: multi-slice/flip, line-fit/flip")
 
 
 # --------------------------------------------------------------------- CLI
@@ -268,3 +319,126 @@ def test_an_exception_in_localize_is_a_recorded_failure_not_the_end_of_the_run(t
     assert all(r["ok"] for r in rows if r["method"] != "line-fit")
     md = (out / "report.md").read_text()
     assert "2 of 6 rows failed, 2 of them because `localize` raised an exception" in md
+
+
+# ------------------------------------------------------- grid and registry
+def test_a_new_grid_dimension_is_one_axis(monkeypatch):
+    from zframe.bench import method_grid as grid_mod
+
+    extra = grid_mod.Axis("robust", (False, True), ("plain", "robust"))
+    monkeypatch.setattr(grid_mod, "METHOD_GRID", grid_mod.METHOD_GRID[:1] + (extra,) + grid_mod.METHOD_GRID[1:])
+    full = grid_mod.grid()
+    assert len(full) == 3 * 2 * 2
+    assert full[0].name == "multi-slice/plain/flip" and full[0].kwargs == {
+        "method": "multi-slice", "robust": False, "centre_method": "flip"}
+    assert [v.name for v in grid_mod.grid(method="line-fit", centre_method="flip")] == [
+        "line-fit/plain/flip", "line-fit/robust/flip"]
+    assert grid_mod.axis_keywords() == ("method", "robust", "centre_method")
+    with pytest.raises(ValueError, match="no value 'sometimes'"):
+        grid_mod.grid(robust="sometimes")
+
+
+def test_grid_rejects_unknown_axes_and_values():
+    with pytest.raises(ValueError, match="no method-grid axis 'solver'"):
+        bench.grid(solver="x")
+    with pytest.raises(ValueError, match="has no value 'ransac'"):
+        bench.grid(method="ransac")
+
+
+def test_register_study_runs_through_the_runner_and_groups():
+    @bench.register_study
+    def tiny() -> bench.Study:
+        return bench.Study("test-tiny", "Tiny", "One condition, one variant.",
+                           (bench.Condition("snr=30", bench.grid(method="multi-slice", centre_method="flip"),
+                                            "paper", {"snr": 30.0}, "snr", 30.0),),
+                           groups=("test-group",))
+
+    try:
+        assert tiny().name == "test-tiny"  # the decorated function stays callable
+        assert [s.name for s in bench.resolve_studies("test-group")] == ["test-tiny"]
+        assert "test-tiny" in bench.study_groups()["all"]
+        with pytest.raises(ValueError, match="already registered"):
+            bench.register_study(tiny)
+        rows = bench.run_trials(BenchConfig(studies=("test-tiny",), trials=1, seed=4, study_spec="test-tiny"))
+        assert len(rows) == 1 and rows[0]["ok"] and rows[0]["condition"] == "snr=30"
+        assert rows[0]["translation_error_mm"] < 0.1
+    finally:
+        bench.unregister_study("test-tiny")
+    assert "test-group" not in bench.study_groups()
+    with pytest.raises(ValueError, match="layout"):
+        bench.Study("x", "X", "", (bench.Condition("c"),), layout="fancy")
+
+
+def test_every_shipped_study_is_declared_consistently():
+    studies = bench.all_studies()
+    assert list(studies)[:4] == ["methods", "flipping", "n-slices", "relative-motion"]
+    assert bench.study_groups()["paper"] == ("methods", "flipping", "n-slices", "relative-motion")
+    for s in studies.values():
+        for c in s.conditions:
+            assert c.measure in bench.MEASURES
+            if s.layout == "parameter":
+                assert c.value is not None and c.parameter
+
+
+def test_centre_counts_from_the_fiducials():
+    from types import SimpleNamespace as NS
+
+    from zframe.bench.trials import centre_counts
+
+    loc = NS(fiducials=[NS(flipped=True, inlier=True), NS(flipped=False, inlier=False), NS(flipped=False, inlier=True)])
+    crash = NS()  # a crashed localize has no fiducials
+    assert centre_counts(loc, loc, crash) == {"n_fiducials": 6, "n_flipped": 2, "n_outliers": 2}
+
+
+# ---------------------------------------------------------------- report form
+def test_tables_wider_than_the_page_are_refused():
+    from zframe.bench.document import Document
+
+    doc = Document()
+    doc.table(["a", "b"], [["1", "2"]])
+    with pytest.raises(ValueError, match="px wide"):
+        doc.table([f"column number {i}" for i in range(19)], [["0.005457"] * 19])
+
+
+def test_failure_messages_are_grouped_and_shown_in_full(tmp_path):
+    long_reason = ("pose failed its quality check: in-plane residual RMS 1.25 mm exceeds 0.75 mm; "
+                   "slices 0 and 6 reach past the tube ends and tube P3 is missing in slices 2, 3 and 4; "
+                   "rescan through the frame middle or leave the end slices out with --slices A:B")
+    assert len(long_reason) > 200
+    rows = _fake_rows({("multi-slice", "flip"): [0.1, 0.2, 0.3], ("line-fit", "flip"): [0.1, 0.2, 0.3]})
+    for r in rows[1:3] + rows[4:]:
+        r.update(ok=False, error=long_reason.replace("1.25", str(0.5 + r["trial"])),
+                 translation_error_mm=float("nan"))
+    from zframe.bench.document import Document
+    from zframe.bench.report import _section_failures
+
+    doc = Document()
+    _section_failures(doc, rows)
+    md = doc.markdown()
+    assert "4 of 6 rows failed, for 1 different reason(s)" in md
+    assert ("pose failed its quality check: in-plane residual RMS N mm exceeds N mm; slices N and N reach past the "
+            "tube ends and tube PN is missing in slices N, N and N; rescan through the frame middle or leave the end "
+            "slices out with --slices A:B |") in md
+    assert "methods / all slices: multi-slice/flip 2, line-fit/flip 2" in md
+
+
+def test_report_figures_leave_the_plotting_state_alone(tmp_path):
+    # A program that chose its own backend keeps it, and no figure stays registered
+    # with pyplot (the report draws on Figure objects with their own Agg canvas).
+    import subprocess
+    import sys
+
+    code = (
+        "import matplotlib; matplotlib.use('svg')\n"
+        "from zframe import bench; from zframe.bench.runner import RunInfo\n"
+        "import tests.test_bench as t\n"
+        "rows = t._fake_rows({('multi-slice', 'flip'): [0.1, 0.2, 0.3], ('line-fit', 'flip'): [0.2, 0.3, 0.5]})\n"
+        "doc, figs = bench.build_report(bench.BenchConfig(), rows, 'out', 'now', RunInfo('test', 1, 0.0, 3), {})\n"
+        "assert {'methods_box.png', 'methods_cdf.png'} <= set(figs), sorted(figs)\n"
+        "assert all(p[:4] == b'\\x89PNG' for p in figs.values())\n"
+        "assert matplotlib.get_backend() == 'svg', matplotlib.get_backend()\n"
+        "import matplotlib.pyplot as plt; assert plt.get_fignums() == [], plt.get_fignums()\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=str(Path(__file__).parent.parent))
+    assert res.returncode == 0, res.stderr

@@ -278,21 +278,26 @@ def _add_bench_parser(sub) -> None:
     p = sub.add_parser(
         "bench",
         help="accuracy benchmark: seeded simulation studies of the localization methods",
-        description="Run seeded phantom studies (methods, flipping, n-slices, relative-motion, "
-        "distribution, sweep-*; groups: paper, sweeps, all) and write OUT/results.csv, "
-        "OUT/report.md, OUT/report.html and the plots (PNG).",
+        description="Run seeded phantom studies (--list shows them and their groups) and write "
+        "OUT/results.csv, OUT/report.md, OUT/report.html and the plots (PNG). The same --seed gives "
+        "the same numbers for any --workers and --scheduler.",
     )
     p.add_argument("--scenario", default="paper", help="scenario name or JSON file (default: paper)")
     p.add_argument("--study", default="methods",
-                   help="study name, group (paper, sweeps, all) or comma list (default: methods)")
+                   help="study name, group (paper, sweeps, all, ...) or comma list (default: methods)")
+    p.add_argument("--list", action="store_true", help="list the studies and groups, then exit")
     p.add_argument("--trials", type=int, default=20, help="trials per condition (default: 20)")
     p.add_argument("--seed", type=int, default=0, help="base seed (default: 0)")
-    p.add_argument("--workers", type=int, default=1, help="worker processes (default: 1)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="worker processes, or the LocalCluster size with --scheduler local (default: 1)")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run the trials on Dask: 'local' starts a LocalCluster of --workers processes, "
+                   "tcp://HOST:PORT uses a running scheduler (needs pip install \"zframe[distributed]\")")
     p.add_argument("--target", metavar="X,Y,Z",
                    help="TRE target in frame coordinates, mm (default: --target-distance-mm along frame +z)")
     p.add_argument("--target-distance-mm", type=float, default=100.0,
                    help="TRE target distance from the frame centre along frame +z, mm (default: 100)")
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder (must be empty unless --force)")
+    p.add_argument("--out", metavar="DIR", help="output folder (must be empty unless --force); required")
     p.add_argument("--force", action="store_true", help="overwrite the benchmark files in a non-empty DIR")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run_bench)
@@ -301,6 +306,15 @@ def _add_bench_parser(sub) -> None:
 def _run_bench(args) -> int:
     from . import bench
 
+    if args.list:
+        for s in bench.all_studies().values():
+            _emit(f"{s.name:18s} {s.title} ({len(s.conditions)} condition(s), "
+                  f"{len({v for c in s.conditions for v in c.variants})} variant(s))")
+        for g, names in bench.study_groups().items():
+            _emit(f"group {g}: {', '.join(names)}")
+        return EXIT_OK
+    if args.out is None:
+        raise InputError("zframe bench needs --out DIR (or --list)")
     target = None
     if args.target is not None:
         try:
@@ -313,6 +327,7 @@ def _run_bench(args) -> int:
     config = bench.BenchConfig(
         scenario=args.scenario, studies=studies, trials=args.trials, seed=args.seed, workers=args.workers,
         target_frame=target, target_distance_mm=args.target_distance_mm, study_spec=args.study,
+        scheduler=args.scheduler,
     )
     written = bench.run_benchmark(config, args.out, force=args.force,
                                   progress=not args.quiet and sys.stderr.isatty())

@@ -22,15 +22,15 @@ result.
 
 from __future__ import annotations
 
-import base64
 import html
-import io as _io
 from dataclasses import dataclass
 
 import numpy as np
 
+from .figures import png_data_uri
 from .geometry import FrameModel, load_frame
 from .localization import Localization
+from .report import slice_ranges
 from .volume import Volume
 
 __all__ = ["html_report", "crop_box", "slice_figure_png", "view3d_png"]
@@ -54,16 +54,6 @@ def _letters(v: np.ndarray) -> str:
         if abs(v[i]) > 0.25:
             out += names[i][0] if v[i] > 0 else names[i][1]
     return out or "?"
-
-
-def _png(fig) -> str:
-    """Render a matplotlib Figure (Agg) to a base64 PNG data URI."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-
-    FigureCanvasAgg(fig)
-    buf = _io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100)
-    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
 
 
 def _frame_model(loc: Localization) -> FrameModel | None:
@@ -263,7 +253,7 @@ def slice_figure_png(volume: Volume, loc: Localization, k: int, box=None) -> str
     pos = float(volume.slice_positions_mm[k])
     title = f"slice {k}  ({pos:+.1f} mm)  {status.status if status else ''}"
     fig.suptitle(title, fontsize=9, y=0.995, va="top")
-    return _png(fig)
+    return png_data_uri(fig, dpi=100)
 
 
 def view3d_png(volume: Volume, loc: Localization) -> str | None:
@@ -325,7 +315,7 @@ def view3d_png(volume: Volume, loc: Localization) -> str | None:
     if len(pts):
         ax.legend(loc="upper left", fontsize=8)
     fig.subplots_adjust(left=0.0, right=1.0, bottom=0.02, top=0.98)
-    return _png(fig)
+    return png_data_uri(fig, dpi=100)
 
 
 # ---------------------------------------------------------------------- HTML
@@ -397,24 +387,11 @@ def _pose_section(loc: Localization) -> str:
         "<table><tr><th class='l'>frame</th><th class='l'>method</th><th class='l'>centres</th>"
         "<th>slices used</th><th>centres in fit</th><th>residual RMS (mm)</th><th>residual max (mm)</th></tr>"
         f"<tr><td class='l'>{_e(loc.frame)}</td><td class='l'>{_e(loc.method)}</td>"
-        f"<td class='l'>{_e(loc.centre_method)}</td><td>{_e(_ranges(loc.slices_used) or 'none')}</td>"
+        f"<td class='l'>{_e(loc.centre_method)}</td><td>{_e(slice_ranges(loc.slices_used) or 'none')}</td>"
         f"<td>{n_in} of {len(loc.fiducials)}</td><td>{_fmt(loc.residual_rms_mm)}</td>"
         f"<td>{_fmt(loc.residual_max_mm)}</td></tr></table>"
     )
     return "\n".join(parts)
-
-
-def _ranges(idx) -> str:
-    idx = sorted(int(i) for i in idx)
-    out, start, prev = [], None, None
-    for i in idx + [None]:
-        if start is not None and (i is None or i != prev + 1):
-            out.append(f"{start}" if start == prev else f"{start}-{prev}")
-            start = None
-        if i is not None and start is None:
-            start = i
-        prev = i
-    return ", ".join(out)
 
 
 def _slice_table(volume: Volume, loc: Localization) -> str:

@@ -12,7 +12,7 @@ import numpy as np
 
 from .localization import Localization
 
-__all__ = ["matrix_text", "result_dict", "result_json", "summary_text"]
+__all__ = ["matrix_text", "result_dict", "result_json", "slice_ranges", "summary_text"]
 
 
 def matrix_text(matrix: np.ndarray) -> str:
@@ -53,14 +53,21 @@ def summary_text(loc: Localization, source: str = "") -> str:
         n_in = sum(f.inlier for f in loc.fiducials)
         lines.append(f"  in-plane residuals: RMS {loc.residual_rms_mm:.3f} mm, max {loc.residual_max_mm:.3f} mm, "
                      f"{n_in} of {len(loc.fiducials)} centres used")
-    lines.append(f"  slices used: {_ranges(loc.slices_used) or 'none'}")
+    lines.append(f"  slices used: {slice_ranges(loc.slices_used) or 'none'}")
     for w in loc.warnings:
         lines.append(f"  warning: {w}")
     return "\n".join(lines)
 
 
-def _ranges(idx) -> str:
-    idx = sorted(idx)
+def slice_ranges(idx) -> str:
+    """Slice indices as ranges, e.g. ``"2-5, 8"`` (sorted; ``""`` for none).
+
+    Examples
+    --------
+    >>> slice_ranges([8, 2, 3, 4, 5])
+    '2-5, 8'
+    """
+    idx = sorted(int(i) for i in idx)
     out, start, prev = [], None, None
     for i in idx:
         if start is None:

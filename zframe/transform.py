@@ -32,6 +32,7 @@ Conventions stated once:
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 
@@ -45,6 +46,7 @@ __all__ = [
     "RigidTransform",
     "itk_tfm_text",
     "read_itk_tfm",
+    "rotation_angle_deg",
     "rotation_error_deg",
     "write_itk_tfm",
 ]
@@ -377,13 +379,8 @@ class RigidTransform:
 
     @property
     def rotation_angle_deg(self) -> float:
-        """Angle of the rotation part, degrees, in [0, 180]."""
-        # atan2(sin, cos) instead of arccos(cos): arccos loses half the digits near 0
-        # degrees (arccos(1 - 1e-16) is already ~1e-6 deg), which matters for is_identity.
-        r = self.rotation
-        c = (np.trace(r) - 1.0) / 2.0
-        s = 0.5 * np.linalg.norm([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
-        return float(np.degrees(np.arctan2(s, c)))
+        """Angle of the rotation part, degrees, in [0, 180] (see :func:`rotation_angle_deg`)."""
+        return rotation_angle_deg(self.rotation)
 
     @property
     def name(self) -> str:
@@ -510,6 +507,35 @@ class RigidTransform:
         if self.source is None and self.target is None:
             return f"RigidTransform(\n{rows})"
         return f"RigidTransform({self.name},\n{rows})"
+
+
+def rotation_angle_deg(rotation) -> float:
+    """Angle of a 3x3 rotation matrix, degrees, in [0, 180].
+
+    ``atan2(sin, cos)`` instead of ``arccos(cos)``: arccos loses half the digits near
+    0 degrees (``arccos(1 - 1e-16)`` is already ~1e-6 deg), which matters for
+    ``is_identity`` and for the tiny errors of a good localization.
+
+    Parameters
+    ----------
+    rotation : (3, 3) array_like
+        Rotation matrix (not re-orthonormalized).
+
+    Returns
+    -------
+    float
+        Rotation angle, degrees.
+
+    Examples
+    --------
+    >>> c, s = np.cos(np.radians(30)), np.sin(np.radians(30))
+    >>> round(rotation_angle_deg([[c, -s, 0], [s, c, 0], [0, 0, 1]]), 9)
+    30.0
+    """
+    r = np.asarray(rotation, dtype=float)
+    c = (np.trace(r) - 1.0) / 2.0
+    s = 0.5 * np.linalg.norm([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    return float(np.degrees(math.atan2(s, c)))
 
 
 def rotation_error_deg(a: RigidTransform, b: RigidTransform) -> float:

@@ -1,0 +1,8 @@
+"""The shipped studies. Importing this package registers them, module by module, in
+report order (``--study all`` runs them in this order).
+
+To add studies, write a module here that calls :func:`zframe.bench.register_study`
+and add its name to the import line below (see the :mod:`zframe.bench` docstring).
+"""
+
+from . import paper, sweeps  # noqa: F401  (modules register their studies on import)

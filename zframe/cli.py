@@ -128,6 +128,9 @@ def _add_localize_parser(sub) -> None:
     p.add_argument("--igtl", metavar="HOST:PORT", help="send frame_to_ras to an OpenIGTLink server")
     p.add_argument("--igtl-name", default="ZFrameToScanner", help="OpenIGTLink message name")
     p.add_argument("--force", action="store_true", help="replace existing output files")
+    # --- issue 11 (uncertainty): TRE target ---
+    p.add_argument("--target", metavar="X,Y,Z", help="TRE target of the uncertainty, frame mm "
+                   "(default 0,0,100: 100 mm along frame +z)")
     p.set_defaults(func=_run_localize)
 
 
@@ -196,6 +199,18 @@ def _checked_localize(volume, kwargs):
         raise InputError(str(exc)) from None
 
 
+# --- issue 11: --target for the uncertainty ---
+def _parse_target(text: str) -> tuple[float, float, float]:
+    """``--target X,Y,Z`` (frame mm) -> three finite floats, or an InputError."""
+    try:
+        target = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        target = ()
+    if len(target) != 3 or not all(np.isfinite(target)):
+        raise InputError(f"--target must be three numbers X,Y,Z (frame mm), got {text!r}")
+    return target
+
+
 def _run_localize(args) -> int:
     from . import io, report
 
@@ -206,7 +221,12 @@ def _run_localize(args) -> int:
 
         igtl_target = parse_host_port(args.igtl)
         check_device_name(args.igtl_name)
+    target = _parse_target(args.target) if getattr(args, "target", None) else None  # issue 11
     volume, loc = _localize_any_series(args)
+    if target is not None and loc.uncertainty is not None:  # issue 11: TRE at --target
+        import dataclasses
+
+        loc = dataclasses.replace(loc, uncertainty=loc.uncertainty.at_target(target))
     _emit(report.summary_text(loc, args.input))
     if args.json:
         io.write_output(args.json, report.result_json(loc, args.input), force=args.force)

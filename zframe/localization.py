@@ -95,6 +95,8 @@ class Localization:
     detections: dict = field(default_factory=dict)  # slice -> SliceDetections
     matches: dict = field(default_factory=dict)  # slice -> SliceMatch
     timings_s: dict = field(default_factory=dict)
+    # --- issue 11 (zframe.uncertainty): the pose's error bar, None on failure ---
+    uncertainty: object = None  # PoseUncertainty: covariance, SDs, TRE at the target
 
     @property
     def frame_to_lps(self) -> RigidTransform | None:
@@ -276,10 +278,18 @@ def localize(
         problems.extend(_compare_with_best_fit(pose, frame_model, obs.select(inl), rms, method_eff))
     if problems:
         return fail("pose failed its quality check: " + "; ".join(problems), pose, fiducials, rms, rmax)
+    # --- issue 11: attach the pose's uncertainty (zframe.uncertainty.pose_uncertainty) ---
+    from .uncertainty import pose_uncertainty
+
+    try:
+        uncertainty = pose_uncertainty(frame_model, obs, pose, inl)
+    except ValueError:  # too few centres to measure the noise, or a singular fit
+        uncertainty = None
+    # --- end issue 11 ---
     timings["total"] = time.perf_counter() - t_start
     return Localization(
         True, pose, frame_model.name, method_eff, centre_method, used, fiducials, rms, rmax, warnings, None,
-        [scan.status[k] for k in wanted], scan.detections, scan.matches, timings,
+        [scan.status[k] for k in wanted], scan.detections, scan.matches, timings, uncertainty=uncertainty,
     )
 
 

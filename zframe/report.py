@@ -12,7 +12,7 @@ import numpy as np
 
 from .localization import Localization
 
-__all__ = ["matrix_text", "result_dict", "result_json", "slice_ranges", "summary_text"]
+__all__ = ["matrix_text", "result_dict", "result_json", "slice_ranges", "summary_text", "uncertainty_lines"]
 
 
 def matrix_text(matrix: np.ndarray) -> str:
@@ -53,10 +53,26 @@ def summary_text(loc: Localization, source: str = "") -> str:
         n_in = sum(f.inlier for f in loc.fiducials)
         lines.append(f"  in-plane residuals: RMS {loc.residual_rms_mm:.3f} mm, max {loc.residual_max_mm:.3f} mm, "
                      f"{n_in} of {len(loc.fiducials)} centres used")
+    lines.extend(uncertainty_lines(loc))
     lines.append(f"  slices used: {slice_ranges(loc.slices_used) or 'none'}")
     for w in loc.warnings:
         lines.append(f"  warning: {w}")
     return "\n".join(lines)
+
+
+def uncertainty_lines(loc: Localization) -> list[str]:
+    """Summary lines of the pose's error bar (``loc.uncertainty``; none when absent)."""
+    u = getattr(loc, "uncertainty", None)
+    if u is None or not loc.ok:
+        return []
+    t = ", ".join(f"{v:.3f}" for v in u.translation_sd_mm)
+    r = ", ".join(f"{v:.3f}" for v in u.rotation_sd_deg)
+    tgt = ", ".join(f"{v:g}" for v in u.target_frame_mm)
+    return [
+        f"  uncertainty (1 SD along / about LPS x, y, z): frame origin {t} mm; rotation {r} deg",
+        f"  TRE at frame ({tgt}) mm: RMS {u.tre_rms_mm:.3f} mm, 95% bound {u.tre_95_mm:.3f} mm "
+        "(first order, noise scales measured from the residuals)",
+    ]
 
 
 def slice_ranges(idx) -> str:
@@ -115,7 +131,13 @@ def result_dict(loc: Localization, source: str = "") -> dict:
             for s in loc.slice_status
         ],
         "warnings": list(loc.warnings),
+        "uncertainty": _uncertainty_dict(loc),
     }
+
+
+def _uncertainty_dict(loc: Localization) -> dict | None:
+    u = getattr(loc, "uncertainty", None)
+    return u.to_dict() if u is not None and loc.ok else None
 
 
 def result_json(loc: Localization, source: str = "") -> str:

@@ -1,0 +1,524 @@
+"""How far a fitted pose can be trusted: the covariance of the 6 pose parameters and the
+target registration error (TRE) it implies.
+
+The multi-slice fit (:mod:`zframe.solving`) minimises the in-plane residuals of the
+tube centres, each measured in its own slice plane against the point where the posed
+model tube crosses that plane. Linearised at the solution, the residuals are
+``r ~ r0 - J dx`` for a small pose change ``dx``; with independent centre errors of
+covariance ``sigma^2 C_i`` the least-squares pose has covariance
+
+``Sigma = sigma^2 (J^T W J)^-1``,  ``W = blockdiag(C_i^-1)``
+
+(Gauss-Markov; the same first-order argument as Fitzpatrick, West & Maurer's TRE for
+point registration, :func:`zframe.registration.predict_tre`, which this module
+generalises from paired points to points constrained to lines). The relative
+covariances ``C_i`` are the ones the solver whitened with (the detection's own
+centroid covariances, else the section-shape model).
+
+The error scales are **measured** from the fit's own residuals, never assumed, as
+variance components (an unbiased moment estimator: ``E[r^T A r] = tr(A M E M)`` with
+``M = I - H`` the residual maker, one equation per component):
+
+- independent centre noise, **separately for parallel and diagonal tubes** (their
+  centres are measured differently well: a diagonal's section is elongated and its
+  centre moves with partial volume and blur in ways a round section's does not);
+- an error **shared by all centres of one tube**, the same in every slice (intensity
+  shading across a section shifts its centroid; a tube off its model position). Such
+  an error does not average down over slices; treating it as independent noise
+  would understate the pose error by up to the square root of the number of slices.
+
+The pose covariance is then the sandwich ``(J^T J)^-1 J^T E J (J^T J)^-1`` (whitened
+``J``), ``E`` the estimated error covariance. Only the fit's inliers count, so a
+rejected outlier neither inflates nor deflates the noise.
+
+What the bound covers, and what it does not
+--------------------------------------------
+It covers image noise and per-tube errors that vary from tube to tube like random
+draws. It does **not** cover errors the residuals cannot show: any error pattern
+that a pose change absorbs leaves no residual at all. A frame that differs from its
+model (an as-built frame; calibrate it, :mod:`zframe.calibration`) is systematic, not
+noise: its per-tube part inflates the tube term (so the bound widens honestly for an
+uncalibrated frame), but the part of it that mimics a rigid motion (the whole frame
+shifted or turned against its nominal model), a scale or gradient non-linearity
+error of the scanner, a slice position error, a common shift of every centre
+(intensity shading across the whole frame moves every centroid the same way), or a
+wrong tube labelling are not in the bound. The bound is first order (valid
+while the errors are small compared with the frame) and is the covariance of the
+multi-slice least-squares pose; line-fit and single-image poses are less efficient
+estimates of the same centres, so for them it is optimistic.
+
+Parameters and spaces
+---------------------
+The pose ``frame_to_lps`` (frame mm -> LPS mm) is perturbed as
+``R' = exp([w]x) R``, ``t' = t + dt``: ``w`` a small rotation vector about the LPS
+axes (radians) applied after the pose, ``dt`` the shift of the frame origin in LPS
+(mm). ``covariance`` is that of ``(w, dt)``; ``rotation_sd_deg`` and
+``translation_sd_mm`` are the square roots of its diagonal, about / along LPS x, y, z.
+The target is given in frame coordinates (mm); its error is in LPS.
+
+``tre_rms_mm`` is the square root of the target covariance's trace. ``tre_95_mm`` is
+the 95 % quantile of the length of a Gaussian 3D error with that covariance (from a
+fixed quasi-random sample: deterministic, relative error below 0.1 %), widened
+because the covariance is itself estimated from the residuals: by
+``sqrt(3 F_0.95(3, nu) / chi2_0.95(3))``, the exact factor for an isotropic error,
+with ``nu`` the Satterthwaite effective degrees of freedom of the target variance
+(``dof``; from the variance-component estimates' own covariance). With many centres
+and independent noise the factor is about 1.02; when a per-tube error dominates,
+only the tubes count (``nu`` ~ 8 for z001) and it is about 1.25.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .geometry import FrameModel, load_frame
+from .solving import Observations, in_plane_residuals_mm
+from .transform import RigidTransform
+
+__all__ = [
+    "DEFAULT_TARGET_FRAME_MM",
+    "PoseUncertainty",
+    "localization_uncertainty",
+    "observations_from_localization",
+    "pose_uncertainty",
+    "tre_quantile_mm",
+]
+
+#: Default TRE target: 100 mm along frame +z from the frame origin (frame mm), where a
+#: needle guide typically sits relative to the Z-frame.
+DEFAULT_TARGET_FRAME_MM = (0.0, 0.0, 100.0)
+
+#: Finite-difference steps of the Jacobian: rotation (rad) and translation (mm). The
+#: residuals are smooth and nearly linear over these steps (central differences).
+_STEP_RAD = 1e-6
+_STEP_MM = 1e-4
+
+#: Quasi-random sample size of the TRE quantile (2^16; Sobol, fixed).
+_N_QUANTILE_SAMPLES = 1 << 16
+
+
+@dataclass(frozen=True, eq=False)
+class PoseUncertainty:
+    """The error bar of one pose (frame -> LPS); see the module docstring for the model.
+
+    Attributes
+    ----------
+    covariance : (6, 6) ndarray
+        Covariance of ``(w, dt)``: rotation vector about LPS x, y, z (rad) applied after
+        the pose, then shift of the frame origin in LPS (mm). Units rad^2, rad mm, mm^2.
+    frame_to_lps : RigidTransform
+        The pose it belongs to (frame mm -> LPS mm).
+    target_frame_mm : (3,) ndarray
+        The TRE target, frame coordinates (mm).
+    target_lps_mm : (3,) ndarray
+        The target mapped by the pose (LPS mm).
+    target_covariance_lps : (3, 3) ndarray
+        Covariance of the target's LPS position, mm^2.
+    translation_sd_mm : (3,) ndarray
+        SD of the frame origin along LPS x, y, z, mm.
+    rotation_sd_deg : (3,) ndarray
+        SD of the rotation about LPS x, y, z, degrees.
+    tre_rms_mm : float
+        RMS of the target's 3D error, mm.
+    tre_95_mm : float
+        95 % bound of the target's 3D error, mm (Gaussian quantile of the target
+        covariance, widened for the estimated noise scales' degrees of freedom).
+    noise_sd_mm : dict
+        Measured noise SD of one in-plane centre coordinate by tube kind
+        (``"parallel"``, ``"diagonal"``), mm: the RMS of the inlier residual
+        components over their degrees of freedom.
+    tube_sd_mm : float
+        Measured SD of an error shared by all centres of one tube (per in-plane axis,
+        mm): a per-tube offset that the same in every slice, which does not average
+        down over slices (0 when the residuals show none, or no tube is seen in 3+
+        slices).
+    n_centres : int
+        Inlier centres used.
+    dof : float
+        Effective degrees of freedom of the target's estimated variance (Satterthwaite;
+        about ``2 n_centres - 6`` when independent noise dominates, about the number of
+        tubes when the per-tube error does): the fewer, the wider ``tre_95_mm``.
+    """
+
+    covariance: np.ndarray
+    frame_to_lps: RigidTransform
+    target_frame_mm: np.ndarray
+    target_lps_mm: np.ndarray
+    target_covariance_lps: np.ndarray
+    translation_sd_mm: np.ndarray
+    rotation_sd_deg: np.ndarray
+    tre_rms_mm: float
+    tre_95_mm: float
+    noise_sd_mm: dict = field(default_factory=dict)
+    tube_sd_mm: float = 0.0
+    n_centres: int = 0
+    dof: float = 0.0
+    parts: object = field(default=None, repr=False)
+
+    def to_dict(self) -> dict:
+        """The JSON ``uncertainty`` block (mm, degrees)."""
+        return {
+            "target_frame_mm": [float(v) for v in self.target_frame_mm],
+            "translation_sd_mm": [round(float(v), 6) for v in self.translation_sd_mm],
+            "rotation_sd_deg": [round(float(v), 6) for v in self.rotation_sd_deg],
+            "tre_rms_mm": round(float(self.tre_rms_mm), 6),
+            "tre_95_mm": round(float(self.tre_95_mm), 6),
+            "noise_sd_mm": {k: round(float(v), 6) for k, v in self.noise_sd_mm.items()},
+            "tube_sd_mm": round(float(self.tube_sd_mm), 6),
+            "n_centres": int(self.n_centres),
+            "dof": round(float(self.dof), 2) if np.isfinite(self.dof) else None,
+            "axes": "LPS",
+        }
+
+    def at_target(self, target_frame_mm) -> PoseUncertainty:
+        """The same pose covariance, with the TRE figures for another target (frame mm)."""
+        return _summary(self.parts, self.frame_to_lps, target_frame_mm, self.noise_sd_mm,
+                        self.tube_sd_mm, self.n_centres)
+
+
+# ---------------------------------------------------------------------- helpers
+
+
+def _perturbed(pose: RigidTransform, x: np.ndarray) -> RigidTransform:
+    rot = Rotation.from_rotvec(x[:3]).as_matrix() @ pose.rotation
+    return RigidTransform(rot, pose.translation + x[3:])
+
+
+def _target_jacobian(pose: RigidTransform, target_frame: np.ndarray) -> np.ndarray:
+    """d(target LPS) / d(w, dt): ``[-[R p]x, I]`` (3 x 6)."""
+    p = pose.rotation @ target_frame
+    skew = np.array([[0.0, -p[2], p[1]], [p[2], 0.0, -p[0]], [-p[1], p[0], 0.0]])
+    return np.hstack([-skew, np.eye(3)])
+
+
+def residual_jacobian(pose: RigidTransform, frame: FrameModel, obs: Observations) -> np.ndarray:
+    """Jacobian of the in-plane residuals (``(N, 2)`` mm, flattened) with respect to
+    the pose parameters ``(w, dt)`` (rad, mm) of the module docstring: ``(2N, 6)``.
+
+    Central finite differences; the residuals are smooth in the pose.
+    """
+    steps = np.array([_STEP_RAD] * 3 + [_STEP_MM] * 3)
+    cols = []
+    for j in range(6):
+        dx = np.zeros(6)
+        dx[j] = steps[j]
+        rp = in_plane_residuals_mm(_perturbed(pose, dx), frame, obs).ravel()
+        rm = in_plane_residuals_mm(_perturbed(pose, -dx), frame, obs).ravel()
+        cols.append((rp - rm) / (2.0 * steps[j]))
+    return np.column_stack(cols)
+
+
+def _whitening(pose: RigidTransform, frame: FrameModel, obs: Observations) -> np.ndarray:
+    """The 2x2 whitening maps the multi-slice solver used (same rule, same code)."""
+    from .solving import _noise_weights, _shape_weights  # the solver's own weighting
+
+    w = _noise_weights(obs)
+    return _shape_weights(pose, frame, obs) if w is None else w
+
+
+@lru_cache(maxsize=1)
+def _normal_samples_sq() -> np.ndarray:
+    """Squares of a fixed (N, 3) quasi-random standard normal sample."""
+    from scipy.stats import norm, qmc
+
+    u = qmc.Sobol(3, scramble=True, seed=20240611).random(_N_QUANTILE_SAMPLES)
+    z = norm.ppf(np.clip(u, 1e-12, 1 - 1e-12))
+    out = z * z
+    out.setflags(write=False)
+    return out
+
+
+def tre_quantile_mm(cov3: np.ndarray, q: float = 0.95) -> float:
+    """The ``q`` quantile of ``|e|`` for a 3D Gaussian error ``e ~ N(0, cov3)`` (mm).
+
+    ``|e|^2`` is a weighted sum of three chi-square(1) variables, the weights being the
+    eigenvalues of ``cov3``; the quantile is read from a fixed quasi-random sample.
+
+    >>> round(tre_quantile_mm(np.eye(3)), 3)   # chi(3) 95 %: sqrt(7.815) = 2.795
+    2.795
+    >>> round(tre_quantile_mm(np.diag([1.0, 0, 0])), 2)   # |N(0,1)| 95 %: 1.96
+    1.96
+    """
+    lam = np.clip(np.linalg.eigvalsh(np.asarray(cov3, float)), 0.0, None)
+    return float(np.sqrt(np.quantile(_normal_samples_sq() @ lam, q)))
+
+
+
+def _kind(tube) -> str:
+    return tube.kind or ("parallel" if tube.is_parallel else "diagonal")
+
+
+def _error_components(frame, obs: Observations, w: np.ndarray, kind: np.ndarray, group_by_kind: bool,
+                      tube_effect: bool) -> list[tuple[str, np.ndarray]]:
+    """The covariance structures (whitened, ``2n x 2n``) whose scales are estimated.
+
+    ``parallel`` / ``diagonal`` (or ``all``): independent errors of each centre, with the
+    relative covariance the solver assumed. ``tube``: an error shared by every centre
+    of one tube (a shift of that tube's centres, the same in every slice, in the slice
+    axes; mm^2 before whitening), included when some tube is seen in 3+ slices.
+    """
+    n = len(obs)
+    comps = []
+    groups = [g for g in ("parallel", "diagonal") if (kind == g).any()] if group_by_kind else []
+    # A group needs enough residuals of its own to be measured apart from the others.
+    if len(groups) < 2 or min(int((kind == g).sum()) for g in groups) < 4:
+        groups = []
+    if groups:
+        for g in groups:
+            comps.append((g, np.diag(np.repeat((kind == g).astype(float), 2))))
+    else:
+        comps.append(("all", np.eye(2 * n)))
+    if tube_effect:
+        counts = np.bincount(obs.tube, minlength=len(frame.tubes))
+        if counts.max() >= 3:
+            same = (obs.tube[:, None] == obs.tube[None, :]).astype(float)  # n x n
+            # W_i I W_j^T for centres i, j of one tube.
+            blocks = np.einsum("ij,iab,jcb->iajc", same, w, w).reshape(2 * n, 2 * n)
+            comps.append(("tube", blocks))
+    return comps
+
+
+def _variance_components(res: np.ndarray, jac: np.ndarray, jtj_inv: np.ndarray,
+                         components) -> tuple[np.ndarray, np.ndarray]:
+    """Unbiased moment (MINQUE-like) estimates of the scales of the error components,
+    and their covariance.
+
+    For residuals ``r = M e`` (``M = I - J (J^T J)^-1 J^T``) and an error covariance
+    ``E = sum_k s_k C_k``, ``E[r^T C_j r] = sum_k s_k tr(C_j M C_k M)``: one linear
+    equation per component, solved exactly; a component whose estimate comes out
+    negative (the residuals show no sign of it) is set to 0 and the others are
+    re-estimated without it. For Gaussian errors ``cov(r^T C_j r, r^T C_k r) =
+    2 tr(C_j M E M C_k M E M)``, which gives the covariance of the estimates (used for
+    the effective degrees of freedom of the bound).
+    """
+    m = np.eye(len(res)) - jac @ jtj_inv @ jac.T
+    mc = [m @ c @ m for _, c in components]
+    a = np.array([[float(np.sum(ci * mck)) for mck in mc] for _, ci in components])
+    b = np.array([float(res @ c @ res) for _, c in components])
+    active = list(range(len(components)))
+    scales = np.zeros(len(components))
+    while active:
+        sub = np.linalg.lstsq(a[np.ix_(active, active)], b[active], rcond=None)[0]
+        if (sub >= 0).all():
+            scales[active] = sub
+            break
+        # Drop the most negative component (the residuals show no sign of it), re-solve.
+        active.pop(int(np.argmin(sub)))
+    scale_cov = np.zeros((len(components), len(components)))
+    if active:
+        mem = sum(scales[k] * mc[k] for k in active)
+        cm = [components[k][1] @ mem for k in active]
+        q_cov = np.array([[2.0 * float(np.sum(x * y.T)) for y in cm] for x in cm])
+        a_inv = np.linalg.pinv(a[np.ix_(active, active)])
+        scale_cov[np.ix_(active, active)] = a_inv @ q_cov @ a_inv.T
+    return scales, scale_cov
+
+
+# ---------------------------------------------------------------------- main entry
+
+
+def pose_uncertainty(
+    frame: FrameModel | str,
+    observations: Observations,
+    pose: RigidTransform,
+    inliers=None,
+    target_frame_mm=DEFAULT_TARGET_FRAME_MM,
+    whitening: np.ndarray | None = None,
+    group_by_kind: bool = True,
+    tube_effect: bool = True,
+) -> PoseUncertainty:
+    """The covariance of a fitted pose and the TRE at a target (module docstring).
+
+    Parameters
+    ----------
+    frame : FrameModel or str
+        The frame model the pose was fitted with (frame mm).
+    observations : Observations
+        The tube-labelled centres (LPS mm), as given to the solver.
+    pose : RigidTransform
+        The fitted pose, frame -> LPS (mm).
+    inliers : (N,) bool, optional
+        The centres the fit kept (default: all).
+    target_frame_mm : (3,) array_like
+        TRE target in frame coordinates, mm (default 100 mm along frame +z).
+    whitening : (N, 2, 2) ndarray, optional
+        Maps from a centre's in-plane residual to its whitened residual, as the solver
+        used them; default: the multi-slice solver's own rule (detection covariances,
+        else the section-shape model).
+    group_by_kind : bool
+        Measure the noise scale separately for parallel and diagonal tubes (default);
+        false: one scale for all centres.
+    tube_effect : bool
+        Also estimate an error shared by all centres of a tube (constant across slices:
+        intensity shading, a tube off its model position), default true.
+
+    Returns
+    -------
+    PoseUncertainty
+
+    Raises
+    ------
+    ValueError
+        Fewer than 4 inlier centres (no residual degrees of freedom), or observations
+        that do not determine the pose (singular normal matrix).
+    """
+    frame = load_frame(frame)
+    target = _target(target_frame_mm)
+    n_all = len(observations)
+    keep = np.ones(n_all, bool) if inliers is None else np.asarray(inliers, bool)
+    if keep.shape != (n_all,):
+        raise ValueError(f"inliers must be a boolean mask of length {n_all}")
+    w_all = _whitening(pose, frame, observations) if whitening is None else np.asarray(whitening, float)
+    obs = observations.select(keep)
+    w = w_all[keep]
+    n = len(obs)
+    if n < 4:
+        raise ValueError(f"pose uncertainty needs at least 4 centres (2N > 6 residuals), got {n}")
+    # Whitened residuals and Jacobian (rows: 2 per centre).
+    res = np.einsum("nij,nj->ni", w, in_plane_residuals_mm(pose, frame, obs)).ravel()
+    jac = residual_jacobian(pose, frame, obs).reshape(n, 2, 6)
+    jac = np.einsum("nij,njk->nik", w, jac).reshape(2 * n, 6)
+    # The residual changes by -J dx for a change dx of the pose (r = measured - predicted):
+    # the sign does not matter for the covariance.
+    jtj = jac.T @ jac
+    if np.linalg.cond(jtj) > 1e12:
+        raise ValueError("the centres do not determine all 6 pose parameters (singular normal matrix)")
+    jtj_inv = np.linalg.inv(jtj)
+    kind = np.array([_kind(frame.tubes[int(t)]) for t in obs.tube])
+    components = _error_components(frame, obs, w, kind, group_by_kind, tube_effect)
+    scales, scale_cov = _variance_components(res, jac, jtj_inv, components)
+    # Pose covariance per unit scale of each component: (J^T J)^-1 J^T C_k J (J^T J)^-1.
+    parts = np.array([jtj_inv @ (jac.T @ c @ jac) @ jtj_inv for _, c in components])
+    parts = 0.5 * (parts + np.transpose(parts, (0, 2, 1)))
+    noise_sd, tube_sd = {}, 0.0
+    for sc, (name, _) in zip(scales, components):
+        if name == "tube":
+            tube_sd = float(np.sqrt(sc))
+        else:
+            # In mm: undo the whitening's average gain so the figure reads as a centre error.
+            wg = w if name == "all" else w[kind == name]
+            gain2 = float(np.mean(np.einsum("nij,nij->n", wg, wg)) / 2.0)
+            noise_sd[name] = float(np.sqrt(sc / gain2))
+    return _summary(_Parts(scales, scale_cov, parts), pose, target, noise_sd, tube_sd, n)
+
+
+@dataclass(frozen=True, eq=False)
+class _Parts:
+    """Variance-component scales, their covariance, and the pose covariance per unit
+    scale of each component (``(k, 6, 6)``): enough to re-derive any target's bound."""
+
+    scales: np.ndarray
+    scale_cov: np.ndarray
+    unit_covs: np.ndarray
+
+    @property
+    def covariance(self) -> np.ndarray:
+        return np.tensordot(self.scales, self.unit_covs, axes=1)
+
+    def effective_dof(self, a: np.ndarray) -> float:
+        """Satterthwaite degrees of freedom of the estimated ``tr(A Sigma A^T)``."""
+        g = np.array([float(np.trace(a @ c @ a.T)) for c in self.unit_covs])
+        v = float(self.scales @ g)
+        var_v = float(g @ self.scale_cov @ g)
+        return float("inf") if var_v <= 0 or v <= 0 else 2.0 * v * v / var_v
+
+
+def _summary(parts: _Parts, pose, target_frame_mm, noise_sd, tube_sd, n) -> PoseUncertainty:
+    target = _target(target_frame_mm)
+    cov = parts.covariance
+    a = _target_jacobian(pose, target)
+    cov_t = a @ cov @ a.T
+    sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    dof = parts.effective_dof(a)
+    return PoseUncertainty(
+        covariance=cov,
+        frame_to_lps=pose,
+        target_frame_mm=target,
+        target_lps_mm=pose.apply(target),
+        target_covariance_lps=cov_t,
+        translation_sd_mm=sd[3:],
+        rotation_sd_deg=np.degrees(sd[:3]),
+        tre_rms_mm=float(np.sqrt(max(np.trace(cov_t), 0.0))),
+        tre_95_mm=tre_quantile_mm(cov_t, 0.95) * _estimated_scale_factor(dof),
+        noise_sd_mm=dict(noise_sd),
+        tube_sd_mm=float(tube_sd),
+        n_centres=int(n),
+        dof=dof,
+        parts=parts,
+    )
+
+
+def _estimated_scale_factor(dof: float, q: float = 0.95) -> float:
+    """Widening of a 3D Gaussian ``q`` bound whose covariance was estimated with ``dof``
+    degrees of freedom: ``sqrt(3 F_q(3, dof) / chi2_q(3))`` (the prediction bound of an
+    isotropic error with an estimated scale; 1 for ``dof`` = inf)."""
+    from scipy.stats import chi2, f
+
+    if not np.isfinite(dof) or dof > 1e6:
+        return 1.0
+    dof = max(dof, 1.0)
+    return float(np.sqrt(3.0 * f.ppf(q, 3, dof) / chi2.ppf(q, 3)))
+
+
+def _target(target_frame_mm) -> np.ndarray:
+    target = np.asarray(target_frame_mm, float).reshape(-1)
+    if target.shape != (3,) or not np.isfinite(target).all():
+        raise ValueError(f"target_frame_mm must be 3 finite numbers (frame mm), got {target_frame_mm!r}")
+    return target
+
+
+# ---------------------------------------------------------------------- from a Localization
+
+
+def observations_from_localization(loc, volume) -> tuple[Observations, np.ndarray]:
+    """Rebuild the solver's observations from a :class:`~zframe.localization.Localization`
+    and the volume it came from: ``(observations, inliers)``.
+
+    Each fiducial's measured centre (LPS mm) lies in its slice's centre plane (point
+    ``volume.origins_lps[slice]``, in-plane axes ``volume.row_dir``, ``volume.col_dir``);
+    the centre's noise covariance is the detection's (``loc.detections``), when known.
+    """
+    frame = loc.frame_model if getattr(loc, "frame_model", None) is not None else load_frame(loc.frame)
+    index = {name: i for i, name in enumerate(frame.tube_names)}
+    fids = list(loc.fiducials)
+    n = len(fids)
+    k = np.array([f.slice for f in fids], int)
+    covs = []
+    for f in fids:
+        det = loc.detections.get(f.slice) if loc.detections else None
+        cov = None
+        if det is not None:
+            for b in det.blobs:
+                if np.allclose(b.centre_rc, f.centre_rc, atol=1e-9):
+                    cov = b.centre_cov_rc
+                    break
+        covs.append(cov)
+    from .localization import _covariances_uv  # the pixel -> (u, v) mm^2 conversion localize uses
+
+    obs = Observations(
+        k,
+        np.array([index[f.tube] for f in fids], int),
+        np.array([f.lps for f in fids], float).reshape(n, 3),
+        np.asarray(volume.origins_lps, float)[k].reshape(n, 3),
+        np.repeat(np.asarray(volume.row_dir, float)[None], n, 0),
+        np.repeat(np.asarray(volume.col_dir, float)[None], n, 0),
+        _covariances_uv(covs, volume.pixel_spacing_mm),
+    )
+    return obs, np.array([f.inlier for f in fids], bool)
+
+
+def localization_uncertainty(loc, volume, target_frame_mm=DEFAULT_TARGET_FRAME_MM) -> PoseUncertainty | None:
+    """:func:`pose_uncertainty` of a successful localization (``None`` when it failed
+    or its centres do not determine the pose)."""
+    if not loc.ok or loc.pose is None or not loc.fiducials:
+        return None
+    obs, inliers = observations_from_localization(loc, volume)
+    frame = loc.frame_model if getattr(loc, "frame_model", None) is not None else load_frame(loc.frame)
+    try:
+        return pose_uncertainty(frame, obs, loc.pose, inliers, target_frame_mm)
+    except ValueError:
+        return None

@@ -177,7 +177,7 @@ def _localize_any_series(args):
         if len(found) == 1:
             info, vol, loc = found[0]
             others = len(multi.series) - 1
-            loc.warnings.insert(0, f"{args.input}: picked series {info.uid} ({info.description!r}), the only one "
+            loc = loc.with_warning(f"{args.input}: picked series {info.uid} ({info.description!r}), the only one "
                                    f"of {len(multi.series)} in which the frame was found ({others} other(s) ignored)")
             return vol, loc
         if not found:

@@ -30,6 +30,7 @@ __all__ = [
     "fit_line_3d",
     "frame_from_dict",
     "frame_from_template_text",
+    "rigid_fit",
     "line_plane_intersection",
     "load_frame",
 ]
@@ -77,7 +78,7 @@ class Tube:
         return _tilt_deg(np.asarray(self.start, float), np.asarray(self.end, float)) <= MAX_PARALLEL_TILT_DEG
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class FrameModel:
     """A rigid set of fiducial tubes, in frame coordinates (mm).
 
@@ -429,6 +430,31 @@ def line_plane_intersection(line_point, line_dir, plane_point, plane_normal) -> 
         return np.full(3, np.nan)
     s = ((np.asarray(plane_point, float) - p0) @ n) / denom
     return p0 + s * d
+
+
+def rigid_fit(source, target, weights=None) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares rotation and translation mapping paired points ``source`` onto
+    ``target`` (Arun et al. 1987 with Umeyama's determinant correction: always a proper
+    rotation, also for coplanar points). Any one space on each side, mm.
+
+    Returns ``(R, t)`` with ``target ~ source @ R.T + t``. No input checks: callers
+    pass N >= 3 non-collinear finite points (:func:`zframe.registration.register_points`
+    is the checked, user-facing version).
+
+    >>> r, t = rigid_fit([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[1, 2, 3], [1, 3, 3], [0, 2, 3]])
+    >>> np.round(r @ [1, 0, 0], 6).tolist(), np.round(t, 6).tolist()
+    ([0.0, 1.0, 0.0], [1.0, 2.0, 3.0])
+    """
+    a = np.asarray(source, float)
+    b = np.asarray(target, float)
+    w = np.ones(len(a)) if weights is None else np.asarray(weights, float)
+    w = w / w.sum()
+    mu_a, mu_b = w @ a, w @ b
+    h = (w[:, None] * (a - mu_a)).T @ (b - mu_b)
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(vt.T @ u.T)) or 1.0
+    rot = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    return rot, mu_b - rot @ mu_a
 
 
 def fit_line_3d(points) -> tuple[np.ndarray, np.ndarray]:

@@ -1,45 +1,101 @@
-"""``zframe.localize``: volume -> frame pose, with quality figures or a clear failure.
+"""``zframe.localize``: volume -> frame pose (frame -> LPS, mm), checked, or a clear failure.
 
-This module only orchestrates the stages (detection -> matching -> solving) and judges
-the result; each stage lives in its own module. The returned pose maps **frame**
-coordinates to DICOM patient **LPS** (mm); ``frame_to_ras`` is the same pose with the
-target expressed in RAS (3D Slicer's convention).
+A short chain of stages, each a pure function in its own module, passing immutable
+values:
+
+1. **detect** (:mod:`zframe.detection`): each slice -> candidate blobs with sub-pixel
+   centres;
+2. **label** (:mod:`zframe.matching`): each slice's pattern -> tube labels; the clearest
+   slices (most tubes, one diagonal at least) seed the search;
+3. **observations** (:mod:`zframe.observations`): labels -> LPS centres with their planes;
+4. **estimate** (:mod:`zframe.solving`): any solver, with or without the robust wrapper
+   (:mod:`zframe.robust`);
+5. **relabel by the pose** (:func:`zframe.matching.label_by_pose`): every slice labelled
+   where the pose puts the tubes, so dim and partial slices count; refit until the
+   labels settle;
+6. **hypotheses** (:mod:`zframe.hypotheses`): every pose the frame's symmetries allow,
+   weighed by the evidence (including tubes predicted where the image is dark), decided
+   by the images or a hint, or refused;
+7. **consistency** (:mod:`zframe.consistency`): did the frame move between slices?
+8. **judge** (:mod:`zframe.verdict`): residual limits derived from the data, and each
+   check's outcome.
+
+The result, :class:`Localization`, keeps the frame model, the parameters, every
+stage's output and the verdict; slice statuses and fiducials are derived from them.
+Poses map **frame** coordinates to DICOM patient **LPS** (mm); ``frame_to_ras`` is the
+same pose with the target in RAS (3D Slicer's convention).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import logging
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
 
 import numpy as np
 
-from .detection import SliceDetections, detect_slice
+from .consistency import ConsistencyParams, MotionTest, detect_motion
+from .detection import CENTRE_METHODS, SliceDetections, detect_slice
+from .errors import InputError, LocalizationError
 from .geometry import FrameModel, load_frame
-from .matching import SliceMatch, match_slice
-from .solving import (
-    SOLVE_METHODS,
-    Observations,
-    SolveError,
-    in_plane_residuals_mm,
-    solve,
+from .hypotheses import (
+    DIRECTIONS,
+    HypothesisParams,
+    HypothesisReport,
+    PoseHints,
+    direction_vector,
+    weigh_hypotheses,
 )
+from .matching import CrossingStatus, MatchParams, PoseLabels, SliceMatch, label_by_pose, match_slice
+from .observations import Observations, from_labels
+from .robust import RobustFit, RobustParams, plain_fit, robust_fit
+from .solving import SOLVE_METHODS, SOLVERS, FailedFit, in_plane_residuals_mm
 from .transform import RigidTransform
+from .verdict import Check, QualityLimits, QualityParams, Verdict, quality_limits
 from .volume import Volume
 
-__all__ = ["Z_TOWARD", "Fiducial", "Localization", "SliceStatus", "localize"]
+__all__ = ["Z_TOWARD", "Fiducial", "LocalizeParams", "Localization", "SliceStatus", "Stages", "localize"]
 
 log = logging.getLogger(__name__)
 
-#: Patient directions accepted by ``z_toward`` (unit vectors in LPS).
-Z_TOWARD = {
-    "L": np.array([1.0, 0, 0]), "R": np.array([-1.0, 0, 0]),
-    "P": np.array([0, 1.0, 0]), "A": np.array([0, -1.0, 0]),
-    "S": np.array([0, 0, 1.0]), "I": np.array([0, 0, -1.0]),
-}
+#: Patient directions accepted by ``z_toward`` / ``x_toward`` (unit vectors in LPS).
+Z_TOWARD = DIRECTIONS
 
-#: The frame's z axis must be at least this far from perpendicular to the hint (deg).
-_HINT_MIN_DEG = 30.0
+
+@dataclass(frozen=True)
+class LocalizeParams:
+    """Every setting of :func:`localize`, one frozen dataclass per stage (units in each).
+
+    Attributes
+    ----------
+    match : MatchParams
+    robust : RobustParams
+    hypotheses : HypothesisParams
+    consistency : ConsistencyParams
+    quality : QualityParams
+    seed_min_tubes : int or None
+        Tubes a slice's pattern must show (one diagonal among them) to seed the search;
+        None: the model's tube count minus 2, at least 4.
+    relabel_rounds : int
+        Relabel-and-refit rounds at most (they stop when the labels settle).
+    """
+
+    match: MatchParams = MatchParams()
+    robust: RobustParams = RobustParams()
+    hypotheses: HypothesisParams = HypothesisParams()
+    consistency: ConsistencyParams = ConsistencyParams()
+    quality: QualityParams = QualityParams()
+    seed_min_tubes: int | None = None
+    relabel_rounds: int = 4
+
+    def to_dict(self) -> dict:
+        """Plain nested dict (for the JSON result and results.csv)."""
+        return dataclasses.asdict(self)
 
 
 @dataclass(frozen=True)
@@ -73,30 +129,100 @@ class SliceStatus:
     reason: str = ""
 
 
-@dataclass(frozen=True)
-class Localization:
-    """Result of :func:`localize`. ``pose`` is frame -> LPS (mm); ``None`` on failure.
+@dataclass(frozen=True, eq=False)
+class Stages:
+    """What each stage produced (read-only; mappings are keyed by slice index).
 
-    ``ok`` is true only when a pose was found **and** passed its own quality checks.
+    Attributes
+    ----------
+    slices : tuple of int
+        The slices searched.
+    detections : mapping slice -> SliceDetections
+    matches : mapping slice -> SliceMatch
+        The pattern matcher's labels (slices where it found a pattern).
+    seeds : tuple of int
+        Slices whose patterns seeded the search.
+    labels : mapping slice -> PoseLabels
+        Labels by the final pose.
+    observations : Observations or None
+        The labelled centres of the final fit.
+    fit : RobustFit or None
+        The final fit (``fit.inliers`` marks the centres kept).
+    hypotheses : HypothesisReport or None
+    motion : MotionTest or None
+    uncertainty : object or None
+        The pose's uncertainty (see :mod:`zframe.uncertainty` when available).
+    timings_s : dict
     """
 
-    ok: bool
-    pose: RigidTransform | None
-    frame: str
-    method: str
-    centre_method: str
-    slices_used: list[int]
-    fiducials: list[Fiducial]
-    residual_rms_mm: float | None
-    residual_max_mm: float | None
-    warnings: list[str]
-    error: str | None
-    slice_status: list[SliceStatus] = field(default_factory=list)
-    detections: dict = field(default_factory=dict)  # slice -> SliceDetections
-    matches: dict = field(default_factory=dict)  # slice -> SliceMatch
-    timings_s: dict = field(default_factory=dict)
-    # --- issue 11 (zframe.uncertainty): the pose's error bar, None on failure ---
-    uncertainty: object = None  # PoseUncertainty: covariance, SDs, TRE at the target
+    slices: tuple
+    detections: Mapping
+    matches: Mapping
+    seeds: tuple = ()
+    labels: Mapping = field(default_factory=dict)
+    observations: Observations | None = None
+    fit: RobustFit | None = None
+    hypotheses: HypothesisReport | None = None
+    motion: MotionTest | None = None
+    uncertainty: object | None = None
+    timings_s: Mapping = field(default_factory=dict)
+
+
+@dataclass(frozen=True, eq=False)
+class Localization:
+    """Result of :func:`localize`. ``pose`` is frame -> LPS (mm); ``ok`` only when a pose
+    was found and passed every check of its :class:`~zframe.verdict.Verdict`.
+
+    Attributes
+    ----------
+    frame_model : FrameModel
+    params : LocalizeParams
+    request : dict
+        The arguments that shaped the run (method, centre method, slices, hints, robust).
+    stages : Stages
+    verdict : Verdict
+    """
+
+    frame_model: FrameModel
+    params: LocalizeParams
+    request: Mapping
+    stages: Stages
+    verdict: Verdict
+
+    # ------------------------------------------------------------ verdict
+    @property
+    def ok(self) -> bool:
+        return self.verdict.ok
+
+    @property
+    def error(self) -> str | None:
+        return self.verdict.error
+
+    @property
+    def warnings(self) -> tuple[str, ...]:
+        return self.verdict.warnings
+
+    @property
+    def limits(self) -> QualityLimits | None:
+        return self.verdict.limits
+
+    def raise_for_status(self) -> Localization:
+        """Return self when ok, else raise :class:`~zframe.errors.LocalizationError`."""
+        if not self.ok:
+            raise LocalizationError(self.error)
+        return self
+
+    def with_warning(self, text: str) -> Localization:
+        """The same result with one more warning, first."""
+        verdict = dataclasses.replace(self.verdict, warnings=(text, *self.verdict.warnings))
+        return dataclasses.replace(self, verdict=verdict)
+
+    # ------------------------------------------------------------ pose
+    @property
+    def pose(self) -> RigidTransform | None:
+        """frame -> LPS (mm): the accepted pose, or on failure the rejected one (if any)."""
+        fit = self.stages.fit
+        return None if fit is None else fit.pose
 
     @property
     def frame_to_lps(self) -> RigidTransform | None:
@@ -106,6 +232,127 @@ class Localization:
     def frame_to_ras(self) -> RigidTransform | None:
         """The pose with its target in RAS (x, y negated): frame -> RAS, mm."""
         return None if self.pose is None else self.pose.target_lps_to_ras()
+
+    @property
+    def uncertainty(self):
+        return self.stages.uncertainty
+
+    # ------------------------------------------------------------ request
+    @property
+    def frame(self) -> str:
+        return self.frame_model.name
+
+    @property
+    def method(self) -> str:
+        return self.request["method"]
+
+    @property
+    def centre_method(self) -> str:
+        return self.request["centre_method"]
+
+    @property
+    def robust(self) -> bool:
+        return bool(self.request["robust"])
+
+    # ------------------------------------------------------------ stages
+    @property
+    def detections(self) -> Mapping:
+        return self.stages.detections
+
+    @property
+    def matches(self) -> Mapping:
+        return self.stages.matches
+
+    @property
+    def timings_s(self) -> Mapping:
+        return self.stages.timings_s
+
+    @property
+    def observations(self) -> Observations | None:
+        return self.stages.observations
+
+    @property
+    def inliers(self) -> np.ndarray | None:
+        return None if self.stages.fit is None else self.stages.fit.inliers
+
+    @property
+    def hypotheses(self) -> HypothesisReport | None:
+        return self.stages.hypotheses
+
+    @property
+    def motion(self) -> MotionTest | None:
+        return self.stages.motion
+
+    @cached_property
+    def fiducials(self) -> list[Fiducial]:
+        obs, fit = self.stages.observations, self.stages.fit
+        if obs is None or fit is None or not len(obs):
+            return []
+        res = in_plane_residuals_mm(fit.pose, self.frame_model, obs)
+        rnorm = np.linalg.norm(res, axis=1)
+        predicted = obs.centre_lps - (res[:, :1] * obs.u_dir + res[:, 1:] * obs.v_dir)
+        out = []
+        for i in range(len(obs)):
+            k, c = int(obs.slice_index[i]), int(obs.candidate[i])
+            blob = self.stages.detections[k].blobs[c]
+            out.append(Fiducial(k, self.frame_model.tubes[int(obs.tube[i])].name, obs.centre_lps[i].copy(),
+                                predicted[i], float(rnorm[i]), np.asarray(blob.centre_rc, float).copy(),
+                                bool(fit.inliers[i]), bool(blob.damaged)))
+        return out
+
+    @cached_property
+    def slices_used(self) -> list[int]:
+        """Slices with at least one centre kept by the final fit."""
+        obs, fit = self.stages.observations, self.stages.fit
+        if obs is None or fit is None:
+            return []
+        return sorted({int(k) for k in obs.slice_index[fit.inliers]})
+
+    @cached_property
+    def residual_rms_mm(self) -> float | None:
+        r = [f.residual_mm for f in self.fiducials if f.inlier]
+        return float(np.sqrt(np.mean(np.square(r)))) if r else None
+
+    @cached_property
+    def residual_max_mm(self) -> float | None:
+        r = [f.residual_mm for f in self.fiducials if f.inlier]
+        return float(max(r)) if r else None
+
+    @cached_property
+    def slice_status(self) -> list[SliceStatus]:
+        return [_slice_status(self, k) for k in self.stages.slices]
+
+
+def _slice_status(loc: Localization, k: int) -> SliceStatus:
+    st = loc.stages
+    det = st.detections.get(k)
+    n_cand = 0 if det is None else len(det.blobs)
+    lab = st.labels.get(k)
+    n_lab = 0 if lab is None else sum(a is not None for a in lab.assignment)
+    used = set(loc.slices_used)
+    if k in used:
+        obs = st.observations
+        n_in = int(np.count_nonzero(st.fit.inliers[obs.slice_index == k]))
+        reason = "" if k in st.seeds else "tubes labelled by the fitted pose"
+        return SliceStatus(k, "used", n_cand, n_in, reason)
+    if n_lab:
+        return SliceStatus(k, "rejected", n_cand, n_lab, "all its centres disagree with the pose (outliers)")
+    if n_cand == 0:
+        return SliceStatus(k, "skipped", 0, 0, "no candidate blob")
+    if lab is None:
+        m = st.matches.get(k)
+        if m is None:
+            return SliceStatus(k, "skipped", n_cand, 0, "no frame pattern among the candidates")
+        return SliceStatus(k, "skipped", n_cand, m.n_matched, f"only {m.n_matched} tubes matched")
+    counts: dict[str, int] = {}
+    for s in lab.status:
+        if s != CrossingStatus.SEEN:
+            counts[s] = counts.get(s, 0) + 1
+    detail = ", ".join(f"{n} {s}" for s, n in sorted(counts.items()))
+    return SliceStatus(k, "skipped", n_cand, 0, f"no tube labelled by the pose ({detail})")
+
+
+# ====================================================================== arguments
 
 
 def _slice_range(spec, n: int) -> list[int]:
@@ -119,28 +366,206 @@ def _slice_range(spec, n: int) -> list[int]:
         except ValueError:
             raise ValueError(f"slices must look like START:END (0-based, END exclusive), got {spec!r}") from None
     elif isinstance(spec, slice):
+        if spec.step not in (None, 1):
+            raise ValueError("slices: a slice with a step is not supported; give a list of indices")
         start, end = spec.start or 0, n if spec.stop is None else spec.stop
-    else:
-        idx = sorted(int(i) for i in spec)
+    elif isinstance(spec, (list, tuple, range, np.ndarray)):
+        try:
+            idx = sorted({int(i) for i in spec})
+        except (TypeError, ValueError):
+            raise ValueError(f"slices must be START:END, a slice or a list of int, got {spec!r}") from None
         bad = [i for i in idx if not 0 <= i < n]
-        if bad:
-            raise ValueError(f"slice indices {bad} are outside 0..{n - 1}")
+        if bad or not idx:
+            raise ValueError(f"slice indices {bad or '[]'} are outside 0..{n - 1}")
         return idx
+    else:
+        raise TypeError(f"slices must be None, 'START:END', a slice or a list of int, not {type(spec).__name__}")
     if not (0 <= start < end <= n):
         raise ValueError(f"slice range {start}:{end} is outside the volume's 0:{n} (0-based, END exclusive)")
     return list(range(start, end))
 
 
-def _hint_vector(z_toward) -> np.ndarray:
-    if isinstance(z_toward, str):
-        key = z_toward.strip().upper()
-        if key not in Z_TOWARD:
-            raise ValueError(f"z_toward must be one of {', '.join(Z_TOWARD)} (patient directions), got {z_toward!r}")
-        return Z_TOWARD[key]
-    v = np.asarray(z_toward, float)
-    if v.shape != (3,) or not np.isfinite(v).all() or np.linalg.norm(v) == 0:
-        raise ValueError("z_toward must be a patient direction letter or a nonzero LPS 3-vector")
-    return v / np.linalg.norm(v)
+def _near_pose(near) -> tuple[RigidTransform | None, str | None]:
+    if near is None:
+        return None, None
+    if isinstance(near, RigidTransform):
+        return near, "pose"
+    if isinstance(near, (str, Path)):
+        path = Path(near)
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise InputError(f"--near {path}: cannot read a zframe result JSON ({exc})") from None
+        m = data.get("frame_to_lps") if isinstance(data, dict) else None
+        if m is None and isinstance(data, dict):
+            m = data.get("rejected_frame_to_lps")
+        try:
+            return RigidTransform.from_matrix(m), str(path)
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"--near {path}: no valid 'frame_to_lps' 4x4 matrix ({exc})") from None
+    try:
+        return RigidTransform.from_matrix(near), "matrix"
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"near must be a RigidTransform, a 4x4 frame -> LPS matrix or a result JSON path ({exc})") \
+            from None
+
+
+def _hints(z_toward, x_toward, near) -> PoseHints:
+    z = None if z_toward is None else direction_vector(z_toward, "z_toward")
+    x = None if x_toward is None else direction_vector(x_toward, "x_toward")
+    near_pose, near_label = _near_pose(near)
+    labels = {"z_toward": z_toward if isinstance(z_toward, str) or z_toward is None else np.round(z, 3).tolist(),
+              "x_toward": x_toward if isinstance(x_toward, str) or x_toward is None else np.round(x, 3).tolist(),
+              "near": near_label}
+    return PoseHints(z, x, near_pose, {k: v for k, v in labels.items() if v is not None})
+
+
+def _checked_volume(volume) -> tuple[Volume, list[str]]:
+    if not isinstance(volume, Volume):
+        raise TypeError(f"localize needs a zframe.Volume (from zframe.load or zframe.io.load), not "
+                        f"{type(volume).__name__}")
+    vox = np.asarray(volume.voxels)
+    if vox.size == 0:
+        raise InputError(f"{volume.source}: the volume has no voxels ({vox.shape})")
+    if not np.issubdtype(vox.dtype, np.number) or np.iscomplexobj(vox):
+        raise InputError(f"{volume.source}: voxels must be real numbers, got {vox.dtype}")
+    bad = ~np.isfinite(vox)
+    if bad.any():
+        clean = np.where(bad, 0.0, vox)
+        vol = dataclasses.replace(volume, voxels=clean)
+        return vol, [f"{volume.source}: {int(bad.sum())} NaN/infinite voxel value(s) set to 0"]
+    return volume, []
+
+
+# ====================================================================== stages
+
+
+def _detect(volume: Volume, wanted, frame: FrameModel, centre_method: str) -> dict[int, SliceDetections]:
+    radius = float(np.median(frame.radii_mm))
+    return {k: detect_slice(volume.voxels[k], volume.pixel_spacing_mm, radius, centre_method) for k in wanted}
+
+
+def _match(planes, detections, frame: FrameModel, params: MatchParams) -> dict[int, SliceMatch]:
+    """Pattern-match each slice, the neighbour's affine as a hint (slices in order)."""
+    out = {}
+    last = None
+    for k in sorted(planes):
+        blobs = detections[k].blobs
+        if len(blobs) < 3:
+            continue
+        uv = planes[k].pixel_to_uv(np.array([b.centre_rc for b in blobs]))
+        m = match_slice(uv, frame, params, hint_affine=last)
+        if m is None:
+            continue
+        out[k] = m
+        if m.n_matched >= len(frame.tubes) - 1:
+            last = m.affine
+    return out
+
+
+def _seed_slices(matches: Mapping[int, SliceMatch], frame: FrameModel, params: LocalizeParams) -> list[int]:
+    n = len(frame.tubes)
+    need = params.seed_min_tubes if params.seed_min_tubes is not None else max(4, n - 2)
+    seeds = [k for k, m in matches.items() if m.n_matched >= need and m.n_diagonals(frame) > 0]
+    if len(seeds) >= 2 or not matches:
+        return sorted(seeds)
+    # Too few clear slices: partial views (4 tubes, one diagonal) seed too.
+    relaxed = [k for k, m in matches.items() if m.n_matched >= 4 and m.n_diagonals(frame) > 0]
+    return sorted(set(seeds) | set(relaxed))
+
+
+def _agree_orientation(seeds, matches, planes, detections, frame, params: MatchParams):
+    """Seed labels that agree on the frame's orientation (the majority); the odd ones
+    re-matched with the majority's orientation, or dropped."""
+    votes = [matches[k].orientation for k in seeds]
+    major = 1 if votes.count(1) >= votes.count(-1) else -1
+    labels = {}
+    for k in seeds:
+        m = matches[k]
+        if m.orientation != major:
+            uv = planes[k].pixel_to_uv(np.array([b.centre_rc for b in detections[k].blobs]))
+            m2 = match_slice(uv, frame, params, prefer_orientation=major)
+            if m2 is None or m2.orientation != major or m2.n_matched < m.n_matched:
+                continue
+            m = m2
+        labels[k] = m.assignment
+    return labels
+
+
+def _fitter(method: str, robust: bool, frame: FrameModel, params: RobustParams):
+    solver = SOLVERS[method]
+    if robust:
+        return lambda obs, init: robust_fit(solver, frame, obs, params, init)
+    return lambda obs, init: plain_fit(solver, frame, obs, init)
+
+
+def _not_found_message(detections: Mapping, frame: FrameModel, n_searched: int, need: int) -> str:
+    strongest = None
+    for k, det in detections.items():
+        for b in det.blobs:
+            if strongest is None or b.signal > strongest[1].signal:
+                strongest = (k, b)
+    if strongest is None:
+        return f"no frame found: searched {n_searched} slice(s) and found no bright candidate blob"
+    k, b = strongest
+    return (
+        f"no frame found: searched {n_searched} slice(s); the strongest candidate was in slice {k} at "
+        f"row {b.centre_rc[0]:.1f}, column {b.centre_rc[1]:.1f} ({b.area_mm2:.0f} mm2), and no slice showed "
+        f"the {frame.name} pattern ({need}+ of {len(frame.tubes)} tubes, one of them diagonal)"
+    )
+
+
+def _judge(frame: FrameModel, volume: Volume, fit: RobustFit, obs: Observations, motion: MotionTest | None,
+           method: str, uncertainty, params: QualityParams) -> tuple[list[Check], QualityLimits]:
+    inl = fit.inliers
+    kept = obs.select(inl)
+    limits = quality_limits(frame, kept, fit.pose, volume.slice_thickness_mm, params)
+    r = np.linalg.norm(in_plane_residuals_mm(fit.pose, frame, kept), axis=1) if len(kept) else np.zeros(0)
+    rms = float(np.sqrt(np.mean(r**2))) if r.size else float("inf")
+    rmax = float(r.max()) if r.size else float("inf")
+    n_in, n_all = int(inl.sum()), len(inl)
+    checks = [
+        Check("residual RMS", rms <= limits.rms_mm, rms, limits.rms_mm,
+              f"in-plane residual RMS {rms:.2f} mm exceeds {limits.rms_mm:.2f} mm"),
+        Check("largest residual", rmax <= limits.max_mm, rmax, limits.max_mm,
+              f"largest residual {rmax:.2f} mm exceeds {limits.max_mm:.2f} mm"),
+        Check("supporting centres", n_in >= params.min_inliers, n_in, params.min_inliers,
+              f"only {n_in} centres support the pose (at least {params.min_inliers} needed)"),
+        Check("agreeing fraction", n_in >= params.min_inlier_fraction * n_all, n_in / max(n_all, 1),
+              params.min_inlier_fraction, f"only {n_in} of {n_all} labelled centres agree with the pose"),
+    ]
+    if motion is not None:
+        checks.append(Check("frame still", not motion.moved, motion.effect_mm, None,
+                            f"the frame moved between slices {motion.split_after} and "
+                            f"{motion.second_group[0] if motion.second_group else '?'}: {motion.describe()}; "
+                            "rescan with the frame still, or choose one group with --slices"))
+    if uncertainty is not None and params.max_tre_95_mm is not None:
+        tre95 = float(getattr(uncertainty, "tre_95_mm", np.nan))
+        checks.append(Check("target error bound", bool(tre95 <= params.max_tre_95_mm), tre95, params.max_tre_95_mm,
+                            f"the 95% error bound at the target, {tre95:.2f} mm, exceeds {params.max_tre_95_mm:.2f} mm:"
+                            " the slices do not determine the pose well enough"))
+    if method != "multi-slice" and len(kept) >= 6:
+        checks.append(_agreement_check(frame, kept, fit.pose, rms, method))
+    return checks, limits
+
+
+def _agreement_check(frame: FrameModel, obs: Observations, pose: RigidTransform, rms: float, method: str) -> Check:
+    """A pose from a method that is not the maximum-likelihood fit must explain its
+    centres nearly as well as that fit does: a weakly constrained view can let line-fit
+    or single-image settle millimetres away while its residuals stay small."""
+    best = SOLVERS["multi-slice"].from_estimate(frame, obs, pose)
+    if not best:
+        return Check("agrees with the best fit", True, None, None, "")
+    r_best = np.linalg.norm(in_plane_residuals_mm(best.pose, frame, obs), axis=1)
+    rms_best = float(np.sqrt(np.mean(r_best**2)))
+    moved = float(np.linalg.norm(best.pose.translation - pose.translation))
+    ok = not (rms > 2.0 * rms_best + 0.05 and moved > 0.1)
+    return Check("agrees with the best fit", ok, rms, 2.0 * rms_best + 0.05,
+                 f"the {method} pose leaves an in-plane RMS of {rms:.2f} mm where the best fit of the same "
+                 f"centres leaves {rms_best:.2f} mm, {moved:.2f} mm away; use --method multi-slice")
+
+
+# ====================================================================== localize
 
 
 def localize(
@@ -150,397 +575,151 @@ def localize(
     centre_method: str = "flip",
     slices=None,
     z_toward="S",
+    x_toward=None,
+    near=None,
+    robust: bool = True,
     max_rms_mm: float | None = None,
+    params: LocalizeParams | None = None,
 ) -> Localization:
-    """Find the frame's pose (frame -> LPS, mm) in a volume.
+    """Find the frame's pose (frame -> LPS, mm) in a volume, and judge it.
 
     Parameters
     ----------
     volume : Volume
-        Parallel slices cutting the frame's tubes (see :func:`zframe.io.load`).
+        Parallel slices cutting the frame's tubes (:func:`zframe.io.load`).
     frame : str or FrameModel
-        Frame model name (``"z001"``), JSON path, or model.
+        Frame model name (``"z001"``), JSON / template path, or model.
     method : {"multi-slice", "line-fit", "single-image"}
-        Pose solver (see :mod:`zframe.solving`).
+        Pose solver, used in every stage (see :mod:`zframe.solving`).
     centre_method : {"flip", "centroid"}
         Blob centre method (see :mod:`zframe.detection`).
     slices : "START:END", slice, list of int, optional
-        Slices to use (0-based along the volume's slice axis, END exclusive). Default:
-        automatic, every slice where the frame is seen well enough.
-    z_toward : str or (3,) array
-        Patient direction (``L R A P S I``, or an LPS vector) that frame +z points
-        toward; resolves the frame's 180 degree twin. The fit fails, asking for another
-        hint, when the frame's z axis is within 30 degrees of perpendicular to it.
+        Slices to search (0-based, END exclusive). Default: all; every slice whose
+        tubes the pose explains is used.
+    z_toward : str or (3,) array or None
+        Patient direction (``L R A P S I``, or an LPS vector) frame +z points toward:
+        resolves the frame's 180 degree twin (default ``"S"``).
+    x_toward : str or (3,) array, optional
+        The same for frame +x: resolves turns about the frame's z axis when a tube is
+        empty or outside the field of view.
+    near : RigidTransform, 4x4 array or path to a result JSON, optional
+        An earlier pose (frame -> LPS) of the same mounted frame, as a hint.
+    robust : bool
+        Reject outlying centres around the solver (:mod:`zframe.robust`).
     max_rms_mm : float, optional
-        In-plane residual RMS above which the pose is reported as failed. Default:
-        the larger of 0.75 mm and one pixel.
+        Fixed in-plane residual RMS limit (mm); default: derived from the data
+        (:mod:`zframe.verdict`).
+    params : LocalizeParams, optional
+        Every other setting.
 
     Returns
     -------
     Localization
-        Never raises for a frame that is not found; check ``.ok`` and ``.error``.
-        Raises ``ValueError`` for invalid arguments.
+        Never raises for a frame that is not found; check ``.ok`` and ``.error`` (or call
+        ``.raise_for_status()``). Raises ``TypeError`` / ``ValueError`` for invalid
+        arguments and :class:`~zframe.errors.InputError` for unusable input.
     """
     t_start = time.perf_counter()
-    timings = {"detect": 0.0, "match": 0.0, "solve": 0.0}
+    volume, warnings = _checked_volume(volume)
     frame_model = load_frame(frame)
     if method not in SOLVE_METHODS:
         raise ValueError(f"method must be one of {', '.join(SOLVE_METHODS)}, got {method!r}")
-    hint = _hint_vector(z_toward)
+    if centre_method not in CENTRE_METHODS:
+        raise ValueError(f"centre_method must be one of {', '.join(CENTRE_METHODS)}, got {centre_method!r}")
+    if not isinstance(robust, (bool, np.bool_)):
+        raise TypeError(f"robust must be True or False, not {robust!r}")
+    if params is None:
+        params = LocalizeParams()
+    elif not isinstance(params, LocalizeParams):
+        raise TypeError(f"params must be a LocalizeParams, not {type(params).__name__}")
+    if max_rms_mm is not None:
+        params = dataclasses.replace(params, quality=dataclasses.replace(params.quality, max_rms_mm=max_rms_mm))
+    hints = _hints(z_toward, x_toward, near)
     wanted = _slice_range(slices, volume.n_slices)
-    auto = slices is None
-    if max_rms_mm is None:
-        max_rms_mm = max(0.75, *volume.pixel_spacing_mm)
-    warnings = list(volume.warnings)
-    scan = _scan_slices(volume, frame_model, wanted, centre_method, auto, timings)
-    used = _choose_slices(scan, frame_model, wanted, auto, warnings)
+    request = {"method": method, "centre_method": centre_method, "slices": tuple(wanted),
+               "slices_given": slices is not None, "robust": bool(robust), **hints.labels}
+    warnings = list(volume.warnings) + warnings
+    timings: dict[str, float] = {}
 
-    def fail(error: str, pose=None, fiducials=None, rms=None, rmax=None) -> Localization:
+    def result(stages: Stages, error: str | None, checks=(), limits=None) -> Localization:
         timings["total"] = time.perf_counter() - t_start
-        return Localization(
-            False, pose, frame_model.name, method, centre_method, used, fiducials or [], rms, rmax,
-            warnings, error, [scan.status[k] for k in wanted], scan.detections, scan.matches, timings,
-        )
+        ok = error is None
+        verdict = Verdict(ok, error, tuple(checks), limits, tuple(warnings))
+        return Localization(frame_model, params, request, dataclasses.replace(stages, timings_s=dict(timings)),
+                            verdict)
 
-    if not used:
-        return fail(_not_found_message(scan, frame_model, len(wanted)))
-    major = _align_orientations(scan, frame_model, used, volume.pixel_spacing_mm, warnings)
-    if not used:
-        return fail("no frame found: the slices disagree on the frame's orientation")
-
-    obs, rc_of = _observations(volume, frame_model, used, scan.detections, scan.matches)
-    method_eff = method
-    if len(used) == 1 and method != "single-image":
-        warnings.append(f"only one slice ({used[0]}) shows the frame: using the single-image method")
-        method_eff = "single-image"
+    # 1. detect
     t0 = time.perf_counter()
-    try:
-        result = solve(frame_model, obs, method_eff, orientation=major)
-    except SolveError as exc:
-        return fail(f"cannot solve the pose with {method_eff}: {exc}")
-    except (np.linalg.LinAlgError, ValueError) as exc:
-        return fail(f"pose fit failed numerically ({exc}); the detections do not determine a pose")
+    planes = {k: volume.plane(k) for k in wanted}
+    detections = _detect(volume, wanted, frame_model, centre_method)
+    timings["detect"] = time.perf_counter() - t0
+    # 2. label by pattern; seeds
+    t0 = time.perf_counter()
+    matches = _match(planes, detections, frame_model, params.match)
+    seeds = _seed_slices(matches, frame_model, params)
+    timings["match"] = time.perf_counter() - t0
+    stages = Stages(tuple(wanted), detections, matches, tuple(seeds))
+    if not seeds:
+        need = params.seed_min_tubes if params.seed_min_tubes is not None else max(4, len(frame_model.tubes) - 2)
+        return result(stages, _not_found_message(detections, frame_model, len(wanted), need))
+    seed_labels = _agree_orientation(seeds, matches, planes, detections, frame_model, params.match)
+    dropped = sorted(set(seeds) - set(seed_labels))
+    if dropped:
+        warnings.append(f"slice(s) {', '.join(map(str, dropped))}: frame pattern seen mirrored relative to the "
+                        "other slices; not used as seeds")
+    # 3-5. estimate, relabel by the pose, refit until the labels settle
+    t0 = time.perf_counter()
+    fitter = _fitter(method, robust, frame_model, params.robust)
+    obs = from_labels(planes, detections, seed_labels)
+    fit = fitter(obs, None)
+    if not fit:
+        timings["solve"] = time.perf_counter() - t0
+        return result(dataclasses.replace(stages, observations=obs),
+                      f"cannot solve the pose with {method}: {fit.message}")
+    labels: dict[int, PoseLabels] = {}
+    for _ in range(params.relabel_rounds):
+        labels = label_by_pose(planes, detections, frame_model, fit.pose, volume.slice_thickness_mm, params.match)
+        new_obs = from_labels(planes, detections, {k: lab.assignment for k, lab in labels.items()})
+        new_fit = fitter(new_obs, fit.pose) if len(new_obs) else FailedFit(method, "no centre labelled by the pose")
+        if not new_fit:
+            break
+        settled = new_obs.labels() == obs.labels() and np.array_equal(new_fit.inliers, getattr(fit, "inliers", None))
+        obs, fit = new_obs, new_fit
+        if settled:
+            break
+    if not labels or len(obs) == 0:
+        labels = label_by_pose(planes, detections, frame_model, fit.pose, volume.slice_thickness_mm, params.match)
     timings["solve"] = time.perf_counter() - t0
-    warnings.extend(result.notes)
-
-    pose, perm, err = _resolve_twin(result.pose, frame_model, hint, z_toward)
-    # Second pass: label every slice's candidates by where the pose puts the tubes
-    # (mends slices the pattern matcher mislabelled, e.g. partial views), then refit.
-    # The labels come from the robust multi-slice pose whatever the method: a method
-    # without outlier handling may have been thrown by the very labels being mended.
+    stages = dataclasses.replace(stages, labels=labels, observations=obs, fit=fit)
+    # 6. hypotheses
     t0 = time.perf_counter()
-    guide, guide_err = pose, err
-    if method_eff != "multi-slice":
-        try:
-            g = solve(frame_model, obs, "multi-slice", orientation=major)
-            guide, _, guide_err = _resolve_twin(g.pose, frame_model, hint, z_toward)
-        except (SolveError, np.linalg.LinAlgError, ValueError):
-            pass
-    if guide_err:
-        return fail(guide_err)
-    if err is None:
-        obs = obs.with_tubes(np.array(perm)[obs.tube])
-    guided = _guided_observations(volume, frame_model, scan, wanted, guide)
-    if guided is not None and (err is not None or _labels(guided[0]) != _labels(obs)):
-        orientation = 1 if float(guide.rotation[:, 2] @ volume.normal) >= 0 else -1
-        try:
-            result2 = solve(frame_model, guided[0], method_eff, orientation=orientation)
-        except (SolveError, np.linalg.LinAlgError, ValueError):
-            result2 = None
-        if result2 is not None:
-            pose2, perm2, err2 = _resolve_twin(result2.pose, frame_model, hint, z_toward)
-            if err2 is None and perm2 == list(range(len(frame_model.tubes))):
-                obs, rc_of, result, pose, err = guided[0], guided[1], result2, pose2, None
-                for k in {int(i) for i in obs.slice_index} - set(used):
-                    st = scan.status[k]
-                    scan.status[k] = SliceStatus(k, "used", st.n_candidates, st.n_matched,
-                                                 "tubes labelled by the fitted pose")
-                used[:] = sorted({int(i) for i in obs.slice_index})
-    if err:
-        return fail(err)
-    timings["solve"] += time.perf_counter() - t0
-    fiducials = _fiducials(pose, frame_model, obs, rc_of, result.inliers)
-    inl = result.inliers
-    rnorm = np.array([f.residual_mm for f in fiducials])
-    rms = float(np.sqrt(np.mean(rnorm[inl] ** 2))) if inl.any() else float("inf")
-    rmax = float(rnorm[inl].max()) if inl.any() else float("inf")
-    slices_fit = sorted({int(k) for k in obs.slice_index[inl]})
-    for k in used:
-        if k not in slices_fit:
-            st = scan.status[k]
-            scan.status[k] = SliceStatus(k, "rejected", st.n_candidates, st.n_matched,
-                                         "all its centres were rejected by the fit")
-    used[:] = slices_fit
-    if auto:
-        log.info("automatic slice choice: %s", used)
-    problems = _quality_problems(rms, rmax, int(inl.sum()), len(inl), max_rms_mm)
-    if not problems and method_eff != "multi-slice":
-        problems.extend(_compare_with_best_fit(pose, frame_model, obs.select(inl), rms, method_eff))
-    if problems:
-        return fail("pose failed its quality check: " + "; ".join(problems), pose, fiducials, rms, rmax)
-    # --- issue 11: attach the pose's uncertainty (zframe.uncertainty.pose_uncertainty) ---
-    from .uncertainty import pose_uncertainty
-
-    try:
-        uncertainty = pose_uncertainty(frame_model, obs, pose, inl)
-    except ValueError:  # too few centres to measure the noise, or a singular fit
-        uncertainty = None
-    # --- end issue 11 ---
-    timings["total"] = time.perf_counter() - t_start
-    return Localization(
-        True, pose, frame_model.name, method_eff, centre_method, used, fiducials, rms, rmax, warnings, None,
-        [scan.status[k] for k in wanted], scan.detections, scan.matches, timings, uncertainty=uncertainty,
-    )
-
-
-@dataclass
-class _Scan:
-    """Per-slice detections, matches and statuses gathered by :func:`_scan_slices`."""
-
-    detections: dict
-    matches: dict
-    status: dict
-    strongest: tuple | None
-    tolerance_mm: float
-
-
-def _n_diagonals(frame: FrameModel, m: SliceMatch) -> int:
-    return sum(m.assignment[i] is not None for i, t in enumerate(frame.tubes) if not t.is_parallel)
-
-
-def _centres_mm(det: SliceDetections, spacing) -> np.ndarray:
-    """Blob centres in the slice's in-plane mm coordinates ``(u, v)`` (row dir, col dir)."""
-    sr, sc = spacing
-    return np.array([[b.centre_rc[1] * sc, b.centre_rc[0] * sr] for b in det.blobs]).reshape(-1, 2)
-
-
-def _scan_slices(volume: Volume, frame: FrameModel, wanted, centre_method, auto, timings) -> _Scan:
-    """Detect and match every wanted slice; mark each used or skipped (with the reason)."""
-    radius = float(np.median(frame.radii_mm))
-    tol = max(3.0, radius)
-    n_tubes = len(frame.tubes)
-    min_auto = max(4, n_tubes - 2)
-    scan = _Scan({}, {}, {}, None, tol)
-    last_affine = None
-    for k in wanted:
-        t0 = time.perf_counter()
-        det = detect_slice(volume.voxels[k], volume.pixel_spacing_mm, radius, centre_method)
-        timings["detect"] += time.perf_counter() - t0
-        scan.detections[k] = det
-        for b in det.blobs:
-            if scan.strongest is None or b.signal > scan.strongest[1].signal:
-                scan.strongest = (k, b)
-        if len(det.blobs) < 3:
-            scan.status[k] = SliceStatus(k, "skipped", len(det.blobs), 0, f"{len(det.blobs)} candidate(s)")
-            continue
-        t0 = time.perf_counter()
-        m = match_slice(_centres_mm(det, volume.pixel_spacing_mm), frame, tolerance_mm=tol,
-                        hint_affine=last_affine)
-        timings["match"] += time.perf_counter() - t0
-        if m is None:
-            scan.status[k] = SliceStatus(k, "skipped", len(det.blobs), 0, "no frame pattern among the candidates")
-            continue
-        scan.matches[k] = m
-        if m.n_matched >= n_tubes - 1:
-            last_affine = m.affine
-        if auto and (m.n_matched < min_auto or _n_diagonals(frame, m) == 0):
-            scan.status[k] = SliceStatus(k, "skipped", len(det.blobs), m.n_matched,
-                                         f"only {m.n_matched} of {n_tubes} tubes matched")
-            continue
-        scan.status[k] = SliceStatus(k, "used", len(det.blobs), m.n_matched)
-    return scan
-
-
-def _choose_slices(scan: _Scan, frame: FrameModel, wanted, auto, warnings) -> list[int]:
-    used = [k for k in wanted if scan.status[k].status == "used"]
-    if not auto or len(used) >= 2:
-        return used
-    # Too few well-seen slices for a multi-slice fit: also take slices where at least
-    # 4 tubes, one of them diagonal, were matched (partial views).
-    relaxed = [k for k in wanted if scan.status[k].status == "skipped" and k in scan.matches
-               and scan.matches[k].n_matched >= 4 and _n_diagonals(frame, scan.matches[k]) > 0]
-    for k in relaxed:
-        st = scan.status[k]
-        scan.status[k] = SliceStatus(k, "used", st.n_candidates, st.n_matched, "partial view (relaxed slice choice)")
-    if relaxed:
-        warnings.append("few slices show the whole frame; also using partial views in slice(s) "
-                        f"{', '.join(map(str, relaxed))}")
-    return sorted(used + relaxed)
-
-
-def _not_found_message(scan: _Scan, frame: FrameModel, n_searched: int) -> str:
-    if scan.strongest is None:
-        return f"no frame found: searched {n_searched} slice(s) and found no bright candidate blob"
-    k, b = scan.strongest
-    n_tubes = len(frame.tubes)
-    return (
-        f"no frame found: searched {n_searched} slice(s); the strongest candidate was in slice {k} at "
-        f"row {b.centre_rc[0]:.1f}, column {b.centre_rc[1]:.1f} ({b.area_mm2:.0f} mm2), and no slice showed "
-        f"the {frame.name} pattern ({max(4, n_tubes - 2)}+ of {n_tubes} tubes)"
-    )
-
-
-def _align_orientations(scan: _Scan, frame: FrameModel, used: list, spacing, warnings) -> int:
-    """Make every used slice agree on the frame's orientation (majority); re-match or drop
-    the odd ones out (``used`` is edited in place). Returns the orientation, +1 or -1."""
-    votes = [scan.matches[k].orientation for k in used]
-    major = 1 if votes.count(1) >= votes.count(-1) else -1
-    for k in list(used):
-        old = scan.matches[k]
-        if old.orientation == major:
-            continue
-        det = scan.detections[k]
-        m = match_slice(_centres_mm(det, spacing), frame, tolerance_mm=scan.tolerance_mm, prefer_orientation=major)
-        if m is not None and m.orientation == major and m.n_matched >= old.n_matched:
-            scan.matches[k] = m
-            continue
-        used.remove(k)
-        scan.status[k] = SliceStatus(k, "rejected", len(det.blobs), old.n_matched,
-                                     "pattern seen mirrored relative to the other slices")
-        warnings.append(f"slice {k}: frame pattern inconsistent with the other slices; not used")
-    return major
-
-
-def _labels(obs: Observations) -> set:
-    return {(int(k), int(t)) for k, t in zip(obs.slice_index, obs.tube)}
-
-
-def _guided_observations(volume: Volume, frame: FrameModel, scan: _Scan, wanted, pose):
-    """Label candidates by the pose's predicted tube crossings (nearest within the
-    matching tolerance, each candidate used once). ``None`` when nothing is labelled."""
-    from .solving import predict_crossings_lps
-
-    sr, sc = volume.pixel_spacing_mm
-    n_tubes = len(frame.tubes)
-    radius = float(np.median(frame.radii_mm))
-    keep = []
-    for k in wanted:
-        det = scan.detections.get(k)
-        if det is None or not det.blobs:
-            continue
-        probe = Observations(np.full(n_tubes, k), np.arange(n_tubes), np.zeros((n_tubes, 3)),
-                             np.repeat(volume.origins_lps[k][None], n_tubes, 0),
-                             np.repeat(volume.row_dir[None], n_tubes, 0), np.repeat(volume.col_dir[None], n_tubes, 0))
-        pred_rc = volume.lps_to_pixel(k, predict_crossings_lps(pose, frame, probe))
-        cand_rc = np.array([b.centre_rc for b in det.blobs])
-        d = np.hypot((pred_rc[:, None, 0] - cand_rc[None, :, 0]) * sr, (pred_rc[:, None, 1] - cand_rc[None, :, 1]) * sc)
-        # Sections closer than two radii plus the blur rim run into each other (a
-        # diagonal near the corner tube it meets): neither centroid is clean.
-        gap = np.hypot((pred_rc[:, None, 0] - pred_rc[None, :, 0]) * sr, (pred_rc[:, None, 1] - pred_rc[None, :, 1]) * sc)
-        np.fill_diagonal(gap, np.inf)
-        crowded = gap.min(axis=1) < 2.0 * radius + 2.0
-        d[crowded] = np.inf
-        assignment: list = [None] * n_tubes
-        taken: set[int] = set()
-        for flat in np.argsort(d, axis=None):
-            t, c = np.unravel_index(flat, d.shape)
-            if d[t, c] > scan.tolerance_mm:
-                break
-            if assignment[t] is None and int(c) not in taken:
-                assignment[t] = int(c)
-                taken.add(int(c))
-        if sum(a is not None for a in assignment) >= 3:
-            keep.append((k, assignment))
-    if not keep:
-        return None
-    matches = {k: SliceMatch(a, np.zeros((2, 3)), 1, 0.0) for k, a in keep}
-    return _observations(volume, frame, [k for k, _ in keep], scan.detections, matches)
-
-
-def _fiducials(pose, frame: FrameModel, obs: Observations, rc_of, inliers) -> list[Fiducial]:
-    res = in_plane_residuals_mm(pose, frame, obs)
-    rnorm = np.linalg.norm(res, axis=1)
-    predicted = obs.centre_lps - (res[:, :1] * obs.u_dir + res[:, 1:] * obs.v_dir)
-    return [
-        Fiducial(int(obs.slice_index[i]), frame.tubes[int(obs.tube[i])].name, obs.centre_lps[i].copy(),
-                 predicted[i], float(rnorm[i]), rc_of[i][0], bool(inliers[i]), rc_of[i][1])
-        for i in range(len(obs))
-    ]
-
-
-def _compare_with_best_fit(pose, frame: FrameModel, obs: Observations, rms: float, method: str) -> list[str]:
-    """A pose from a method without its own outlier handling (line-fit, single-image)
-    must explain the centres nearly as well as the best fit of the same centres does:
-    a weakly constrained view can let such a method settle on a pose that is wrong by
-    millimetres yet leaves sub-millimetre residuals."""
-    orientation = 1 if float(pose.rotation[:, 2] @ obs.normal[0]) >= 0 else -1
-    try:
-        best = solve(frame, obs, "multi-slice", orientation=orientation).pose
-    except (SolveError, np.linalg.LinAlgError, ValueError):
-        return []
-    r_best = np.linalg.norm(in_plane_residuals_mm(best, frame, obs), axis=1)
-    rms_best = float(np.sqrt(np.mean(r_best**2)))
-    moved = float(np.linalg.norm(best.translation - pose.translation))
-    if rms > 2.0 * rms_best + 0.05 and moved > 0.1:
-        return [f"the {method} pose leaves an in-plane RMS of {rms:.2f} mm where the best fit of the same "
-                f"centres leaves {rms_best:.2f} mm, {moved:.2f} mm away; use --method multi-slice"]
-    return []
-
-
-def _quality_problems(rms: float, rmax: float, n_inliers: int, n_total: int, max_rms_mm: float) -> list[str]:
-    """Why a fitted pose must not be trusted (empty when it passes)."""
-    problems = []
-    if rms > max_rms_mm:
-        problems.append(f"in-plane residual RMS {rms:.2f} mm exceeds {max_rms_mm:.2f} mm")
-    if rmax > 3 * max_rms_mm:
-        problems.append(f"largest residual {rmax:.2f} mm exceeds {3 * max_rms_mm:.2f} mm")
-    if n_inliers < 6:
-        problems.append(f"only {n_inliers} centres support the pose")
-    elif n_inliers < 0.7 * n_total:
-        problems.append(f"only {n_inliers} of {n_total} matched centres agree with the pose")
-    return problems
-
-
-def _observations(volume: Volume, frame: FrameModel, used, detections, matches):
-    rows = []
-    for k in used:
-        det, m = detections[k], matches[k]
-        for ti, ci in enumerate(m.assignment):
-            if ci is None:
-                continue
-            blob = det.blobs[ci]
-            rc = blob.centre_rc
-            rows.append((k, ti, volume.pixel_to_lps(k, rc[0], rc[1]), rc, blob.centre_cov_rc, blob.damaged))
-    n = len(rows)
-    obs = Observations(
-        np.array([r[0] for r in rows], int),
-        np.array([r[1] for r in rows], int),
-        np.array([r[2] for r in rows], float).reshape(n, 3),
-        volume.origins_lps[[r[0] for r in rows]].reshape(n, 3),
-        np.repeat(volume.row_dir[None], n, 0),
-        np.repeat(volume.col_dir[None], n, 0),
-        _covariances_uv([r[4] for r in rows], volume.pixel_spacing_mm),
-    )
-    return obs, [(np.asarray(r[3], float), bool(r[5])) for r in rows]
-
-
-def _covariances_uv(covs_rc, spacing):
-    """Pixel (row, col) covariances -> in-plane (u, v) mm^2 (u along columns, v along rows)."""
-    if not covs_rc or any(c is None for c in covs_rc):
-        return None
-    sr, sc = spacing
-    j = np.array([[0.0, sc], [sr, 0.0]])
-    return np.einsum("ij,njk,lk->nil", j, np.array(covs_rc, float), j)
-
-
-def _resolve_twin(pose: RigidTransform, frame: FrameModel, hint: np.ndarray, z_toward):
-    """Pick among the poses the images cannot tell apart the one whose +z follows the hint."""
-    sym = frame.symmetries()
-    identity_perm = list(range(len(frame.tubes)))
-    if len(sym) == 1:
-        return pose, identity_perm, None
-    best = None
-    for s, perm in sym:
-        cand = pose @ s.inverse()
-        dot = float(cand.rotation[:, 2] @ hint)
-        if best is None or dot > best[0]:
-            best = (dot, cand, perm)
-    dot, cand, perm = best
-    angle = float(np.degrees(np.arccos(np.clip(dot, -1, 1))))
-    if abs(90.0 - angle) < _HINT_MIN_DEG or dot < np.sin(np.radians(_HINT_MIN_DEG)):
-        name = z_toward if isinstance(z_toward, str) else np.round(hint, 3).tolist()
-        return None, identity_perm, (
-            f"cannot tell the frame from its 180-degree twin: its z axis is {angle:.0f} deg from the hint "
-            f"direction {name}; pass --z-toward (L, R, A, P, S or I) for the direction frame +z points to"
-        )
-    return cand, perm, None
+    report = weigh_hypotheses(volume, frame_model, planes, detections, fit, obs, labels, fitter, hints,
+                              params.hypotheses, params.match)
+    timings["hypotheses"] = time.perf_counter() - t0
+    chosen = report.chosen_hypothesis
+    if chosen is None:
+        best = report.hypotheses[report.best]
+        stages = dataclasses.replace(stages, labels=best.labels, observations=best.observations, fit=best.fit,
+                                     hypotheses=report)
+        return result(stages, report.error)
+    if report.decided_by not in ("images", "z_toward") or report.chosen != 0:
+        if report.decided_by not in ("images", "z_toward"):
+            warnings.append(f"the images allow {len(report.remaining)} poses; {report.decided_by.replace('_', '-')} "
+                            "chose this one")
+    fit, obs, labels = chosen.fit, chosen.observations, chosen.labels
+    warnings.extend(fit.notes)
+    # 7. consistency
+    t0 = time.perf_counter()
+    kept = obs.select(fit.inliers)
+    motion = detect_motion(frame_model, kept, fit.pose, params.consistency)
+    rejected_slices = sorted(set(obs.slices) - set(kept.slices))
+    if rejected_slices:
+        warnings.append(f"slice(s) {', '.join(map(str, rejected_slices))} disagree with the others (all their centres "
+                        "rejected): not used; the frame may have moved, or those slices show something else")
+    timings["consistency"] = time.perf_counter() - t0
+    stages = dataclasses.replace(stages, labels=labels, observations=obs, fit=fit, hypotheses=report, motion=motion)
+    # 8. judge
+    checks, limits = _judge(frame_model, volume, fit, obs, motion, method, None, params.quality)
+    failed = [c for c in checks if not c.passed]
+    error = None if not failed else "pose failed its quality check: " + "; ".join(c.message for c in failed)
+    return result(stages, error, checks, limits)

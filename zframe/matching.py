@@ -1,46 +1,99 @@
-"""Match the candidates of one slice to the frame model's tubes, by the frame's geometry.
+"""Label candidate blobs with the frame model's tubes: by the slice's pattern, or by a pose.
 
-Stage 3 of the pipeline: blob centres (in-plane mm of one slice) -> tube labels.
+Stage 3 of the pipeline: blob centres -> tube labels. Two ways:
 
-Why this works for any pose and any model with at least three non-collinear tubes
-along frame z: a plane cuts parallel lines in a pattern that is an *affine* image of
-their cross-section in the frame's xy plane (projection along frame z onto the slice).
-So three candidates taken as three parallel tubes fix a 2D affine map, which predicts
-where the other parallel tubes must be; each diagonal tube then must lie on the image
-of the segment between its end points' xy positions. Hypotheses are enumerated for
-all ordered candidate triples at once (vectorized), which makes the matcher
-indifferent to in-plane rotation, tolerant of tilt (the affine absorbs the stretch),
-of extra blobs (they are simply not chosen) and of a missing tube (other model
-triples are tried too).
+:func:`match_slice`, the pattern matcher (no pose needed)
+    A plane cuts parallel lines in a pattern that is an *affine* image of their
+    cross-section in the frame's xy plane (projection along frame z onto the slice). So
+    three candidates taken as three parallel tubes fix a 2D affine map, which predicts
+    where the other parallel tubes must be; each diagonal tube then must lie on the
+    image of the segment between its end points' xy positions. Hypotheses are
+    enumerated for all ordered candidate triples and all model triples of parallel
+    tubes at once (vectorized), which makes the matcher indifferent to in-plane
+    rotation, tolerant of tilt (the affine absorbs the stretch), of extra blobs (they
+    are not chosen) and of a missing tube (other model triples are tried too). Nothing
+    in it is specific to one frame: any model with three non-collinear parallel tubes
+    works (z001's seven tubes, z003's nine).
 
-The 2D map's orientation sign tells whether frame +z points along the slice normal
-(+1) or against it (-1). For frames with a symmetry (z001 is unchanged by a 180 degree
-turn about its y axis) both signs explain the slice equally well; the matcher then
-prefers +1 and the localizer resolves the twin with a direction hint.
+    The 2D map's orientation sign tells whether frame +z points along the slice normal
+    (+1) or against it (-1). A partial pattern can fit several labellings equally (the
+    frame's symmetries): the matcher returns one, preferring the orientation and the
+    neighbouring slice's labelling it is given; :mod:`zframe.hypotheses` weighs the
+    alternatives on the whole stack.
+:func:`label_by_pose`
+    Given a pose, each tube's predicted crossing of each slice labels the nearest blob
+    within tolerance. Also says, for every (slice, tube), why nothing was labelled:
+    the crossing is outside the image, near the tube's end, crowded by another tube's
+    crossing, or simply has no blob (the evidence :mod:`zframe.hypotheses` weighs).
+
+Coordinates: candidate centres in a slice's in-plane mm ``(u, v)``
+(:class:`~zframe.plane.SlicePlane`); model coordinates in frame mm.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from itertools import combinations, permutations
 
 import numpy as np
 
 from .geometry import FrameModel
+from .plane import SlicePlane
+from .transform import RigidTransform
 
-__all__ = ["SliceMatch", "match_slice"]
+__all__ = ["CrossingStatus", "MatchParams", "PoseLabels", "SliceMatch", "label_by_pose", "match_slice"]
+
+
+@dataclass(frozen=True)
+class MatchParams:
+    """Labelling settings (mm unless stated).
+
+    Attributes
+    ----------
+    tolerance_mm : float
+        How far a candidate may lie from where a hypothesis puts its tube. 3 mm: the
+        frame's tubes are tens of millimetres apart, and a nominal model can be off by
+        about a millimetre on a real frame (as-built errors, gradient non-linearity).
+    max_stretch : float
+        Largest singular value of the slice pattern's affine map accepted (a slice
+        tilted by ``theta`` to the tubes stretches the pattern by ``1 / cos(theta)``;
+        1.6 allows about 50 degrees).
+    max_candidates : int or None
+        Candidates per slice the pattern matcher considers, strongest first (None: the
+        number of tubes plus 8). Bounds the enumeration on slices full of anatomy.
+    crowd_gap_mm : float
+        Beyond twice the tube radius, how close two predicted crossings may be before
+        their sections run into one blob (blur and partial-volume rim): such crossings
+        are not labelled by a pose, since neither centre would be clean.
+    """
+
+    tolerance_mm: float = 3.0
+    max_stretch: float = 1.6
+    max_candidates: int | None = None
+    crowd_gap_mm: float = 2.0
+
+    def __post_init__(self):
+        for name in ("tolerance_mm", "max_stretch", "crowd_gap_mm"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+                raise ValueError(f"MatchParams.{name} must be a positive finite number, got {v!r}")
+        if self.max_stretch < 1:
+            raise ValueError("MatchParams.max_stretch must be at least 1")
+        if self.max_candidates is not None and not (isinstance(self.max_candidates, int) and self.max_candidates >= 3):
+            raise ValueError("MatchParams.max_candidates must be an integer >= 3 or None")
 
 
 @dataclass(frozen=True)
 class SliceMatch:
-    """Tube labels of one slice's candidates.
+    """Tube labels of one slice's candidates from the pattern matcher.
 
     Attributes
     ----------
-    assignment : list[int | None]
+    assignment : tuple of (int or None)
         For each model tube (model order), the index of its candidate, or ``None``.
     affine : (2, 3) ndarray
-        Frame xy (mm) -> in-plane slice coordinates (mm) map found for the parallel tubes.
+        Frame xy (mm) -> in-plane slice coordinates (mm) map of the parallel tubes.
     orientation : int
         +1 when frame +z points along the slice normal, -1 against it.
     residual_mm : float
@@ -48,7 +101,7 @@ class SliceMatch:
         matched diagonals to their predicted segment, mm.
     """
 
-    assignment: list
+    assignment: tuple
     affine: np.ndarray
     orientation: int
     residual_mm: float
@@ -57,13 +110,23 @@ class SliceMatch:
     def n_matched(self) -> int:
         return sum(a is not None for a in self.assignment)
 
+    def n_diagonals(self, frame: FrameModel) -> int:
+        return sum(a is not None and not frame.tubes[i].is_parallel for i, a in enumerate(self.assignment))
+
+
+def _parallel_xy(frame: FrameModel, idx) -> np.ndarray:
+    """xy (frame mm) where the parallel tubes ``idx`` meet the plane through the frame
+    centre: their projection along frame z (exact for tubes along z, the best single
+    point for a calibrated tube tilted by a fraction of a degree)."""
+    z = frame.centre[2]
+    s, d = frame.starts[idx], frame.directions[idx]
+    return (s + ((z - s[:, 2]) / d[:, 2])[:, None] * d)[:, :2]
+
 
 def _affine_from_triples(model3: np.ndarray, image3: np.ndarray) -> np.ndarray:
     """Batched exact 2D affine maps: model3 (3, 2) -> image3 (T, 3, 2). Returns (T, 2, 3)."""
-    m = np.hstack([model3, np.ones((3, 1))])  # (3, 3)
-    minv = np.linalg.inv(m)
-    # A^T = minv @ image  => (T, 3, 2)
-    at = np.einsum("ij,tjk->tik", minv, image3)
+    m = np.hstack([model3, np.ones((3, 1))])
+    at = np.einsum("ij,tjk->tik", np.linalg.inv(m), image3)
     return np.transpose(at, (0, 2, 1))
 
 
@@ -81,33 +144,25 @@ def _segment_distance(points, a, b):
 def match_slice(
     centres_mm: np.ndarray,
     frame: FrameModel,
-    tolerance_mm: float = 3.0,
-    max_stretch: float = 1.6,
+    params: MatchParams = MatchParams(),
     prefer_orientation: int = +1,
-    weights: np.ndarray | None = None,
     hint_affine: np.ndarray | None = None,
 ) -> SliceMatch | None:
-    """Label one slice's candidate centres with the frame's tubes.
+    """Label one slice's candidate centres with the frame's tubes, from the pattern alone.
 
     Parameters
     ----------
     centres_mm : (n, 2) ndarray
-        Candidate centres in the slice's in-plane coordinates, mm: ``(u, v)`` along the
-        slice's row direction and column direction (any consistent right-handed pair).
+        Candidate centres in the slice's in-plane mm ``(u, v)``, strongest first (only the
+        first ``params.max_candidates`` are considered).
     frame : FrameModel
-    tolerance_mm : float
-        How far a candidate may lie from its predicted position.
-    max_stretch : float
-        Largest singular value of the affine accepted (a slice tilted by ``theta`` to
-        the tubes stretches the pattern by ``1 / cos(theta)``; 1.6 allows about 50 deg).
+    params : MatchParams
     prefer_orientation : {+1, -1}
         Orientation kept when both explain the slice equally well (symmetric frames).
-    weights : (n,) ndarray, optional
-        Candidate strengths (e.g. integrated signal); used only to break ties.
     hint_affine : (2, 3) ndarray, optional
-        A neighbouring slice's affine. When it alone labels every tube, with the
-        preferred orientation, the enumeration is skipped (parallel slices see the
-        parallel tubes at the same place; only the diagonals move).
+        A neighbouring slice's affine. When it alone labels every tube with the preferred
+        orientation, the enumeration is skipped (parallel slices see the parallel tubes
+        at the same place); otherwise it breaks ties toward the same labelling.
 
     Returns
     -------
@@ -125,16 +180,20 @@ def match_slice(
     (True, 1)
     """
     pts = np.asarray(centres_mm, float).reshape(-1, 2)
+    cap = params.max_candidates if params.max_candidates is not None else len(frame.tubes) + 8
+    pts = pts[:cap]
     n = len(pts)
+    tol = params.tolerance_mm
     par_idx = [i for i, t in enumerate(frame.tubes) if t.is_parallel]
     diag_idx = [i for i, t in enumerate(frame.tubes) if not t.is_parallel]
     if n < 3:
         return None
-    if hint_affine is not None:
-        guess = _refine(pts, frame, par_idx, diag_idx, np.asarray(hint_affine, float), tolerance_mm, weights)
+    hint = None if hint_affine is None else np.asarray(hint_affine, float)
+    if hint is not None:
+        guess = _refine(pts, frame, par_idx, diag_idx, hint, tol)
         if guess is not None and guess.n_matched == len(frame.tubes) and guess.orientation == prefer_orientation:
             return guess
-    par_xy = np.array([frame.tubes[i].start[:2] for i in par_idx])
+    par_xy = _parallel_xy(frame, par_idx)
     d_start = np.array([frame.tubes[i].start[:2] for i in diag_idx]).reshape(-1, 2)
     d_end = np.array([frame.tubes[i].end[:2] for i in diag_idx]).reshape(-1, 2)
     cand = np.array(list(permutations(range(n), 3)))  # (T, 3)
@@ -146,49 +205,49 @@ def match_slice(
         aff = _affine_from_triples(m3, pts[cand])  # (T, 2, 3)
         lin = aff[:, :, :2]
         sv = np.linalg.svd(lin, compute_uv=False)
-        det = np.linalg.det(lin)
-        ok = (sv[:, 0] <= max_stretch) & (sv[:, 1] >= 1.0 / max_stretch)
+        ok = (sv[:, 0] <= params.max_stretch) & (sv[:, 1] >= 1.0 / params.max_stretch)
         if not ok.any():
             continue
-        aff, det, _trip = aff[ok], det[ok], cand[ok]
+        aff = aff[ok]
+        det = np.linalg.det(aff[:, :, :2])
         pred_par = np.einsum("tij,pj->tpi", aff[:, :, :2], par_xy) + aff[:, None, :, 2]  # (T, P, 2)
         dpar = np.linalg.norm(pred_par[:, :, None, :] - pts[None, None], axis=-1)  # (T, P, n)
-        par_hit = dpar.min(-1) < tolerance_mm
-        score = par_hit.sum(-1).astype(float)
-        if len(diag_idx):
+        score = (dpar.min(-1) < tol).sum(-1).astype(float)
+        if diag_idx:
             a = np.einsum("tij,pj->tpi", aff[:, :, :2], d_start) + aff[:, None, :, 2]
             b = np.einsum("tij,pj->tpi", aff[:, :, :2], d_end) + aff[:, None, :, 2]
             dd, tt = _segment_distance(pts, a, b)
             # Stay clear of the segment ends: those are the parallel tubes themselves.
-            margin = tolerance_mm / np.maximum(np.linalg.norm(b - a, axis=-1), 1e-9)[..., None]
+            margin = tol / np.maximum(np.linalg.norm(b - a, axis=-1), 1e-9)[..., None]
             dd = np.where((tt > margin) & (tt < 1 - margin), dd, np.inf)
-            score = score + (dd.min(-1) < tolerance_mm).sum(-1)
+            score = score + (dd.min(-1) < tol).sum(-1)
         # Orientation preference and compactness break ties between equal counts.
-        tie = 0.01 * (np.sign(det) == prefer_orientation) - 1e-4 * dpar.min(-1).clip(max=tolerance_mm).sum(-1)
-        if hint_affine is not None:
-            # A partial pattern can be symmetric (one diagonal missing): prefer the
-            # labelling closest to the neighbouring slice's, so slices agree.
-            shift = np.linalg.norm(pred_par - (par_xy @ hint_affine[:, :2].T + hint_affine[:, 2])[None], axis=-1)
+        tie = 0.01 * (np.sign(det) == prefer_orientation) - 1e-4 * dpar.min(-1).clip(max=tol).sum(-1)
+        if hint is not None:
+            shift = np.linalg.norm(pred_par - (par_xy @ hint[:, :2].T + hint[:, 2])[None], axis=-1)
             tie = tie - 1e-3 * np.minimum(shift.mean(-1), 9.0)
         j = int(np.argmax(score + tie))
         if best is None or score[j] + tie[j] > best[0]:
-            best = (score[j] + tie[j], aff[j], int(np.sign(det[j])))
+            best = (score[j] + tie[j], aff[j])
         if score[j] == len(frame.tubes) and np.sign(det[j]) == prefer_orientation:
             break  # every tube explained: other model triples cannot do better
     if best is None:
         return None
-    return _refine(pts, frame, par_idx, diag_idx, best[1], tolerance_mm, weights)
+    return _refine(pts, frame, par_idx, diag_idx, best[1], tol)
 
 
-def _refine(pts, frame, par_idx, diag_idx, aff, tol, weights):
+def _refine(pts, frame, par_idx, diag_idx, aff, tol) -> SliceMatch | None:
     """Assign greedily from one hypothesis, refit the affine on all matched parallels."""
-    par_xy = np.array([frame.tubes[i].start[:2] for i in par_idx])
+    par_xy = _parallel_xy(frame, par_idx)
+    assignment: list = [None] * len(frame.tubes)
+    used: set[int] = set()
+    residuals: list[float] = []
     for _ in range(2):
-        assignment: list = [None] * len(frame.tubes)
-        used: set[int] = set()
+        assignment = [None] * len(frame.tubes)
+        used = set()
+        residuals = []
         pred = par_xy @ aff[:, :2].T + aff[:, 2]
         d = np.linalg.norm(pred[:, None, :] - pts[None], axis=-1)
-        residuals = []
         for flat in np.argsort(d, axis=None):
             p, c = np.unravel_index(flat, d.shape)
             if d[p, c] >= tol:
@@ -197,12 +256,11 @@ def _refine(pts, frame, par_idx, diag_idx, aff, tol, weights):
                 continue
             assignment[par_idx[p]] = int(c)
             used.add(int(c))
-            residuals.append(d[p, c])
+            residuals.append(float(d[p, c]))
         matched = [(k, assignment[i]) for k, i in enumerate(par_idx) if assignment[i] is not None]
         if len(matched) >= 3:
             src = np.hstack([par_xy[[k for k, _ in matched]], np.ones((len(matched), 1))])
-            dst = pts[[c for _, c in matched]]
-            sol, *_ = np.linalg.lstsq(src, dst, rcond=None)
+            sol, *_ = np.linalg.lstsq(src, pts[[c for _, c in matched]], rcond=None)
             aff = sol.T
     for i in diag_idx:
         t = frame.tubes[i]
@@ -219,10 +277,146 @@ def _refine(pts, frame, par_idx, diag_idx, aff, tol, weights):
                 continue
             assignment[i] = int(c)
             used.add(int(c))
-            residuals.append(dd[c])
+            residuals.append(float(dd[c]))
             break
     if sum(a is not None for a in assignment) < 3:
         return None
     orientation = int(np.sign(np.linalg.det(aff[:, :2]))) or 1
     rms = float(np.sqrt(np.mean(np.square(residuals)))) if residuals else 0.0
-    return SliceMatch(assignment, aff, orientation, rms)
+    return SliceMatch(tuple(assignment), aff, orientation, rms)
+
+
+# ---------------------------------------------------------------------- by pose
+
+
+class CrossingStatus:
+    """Why a (slice, tube) crossing was or was not labelled by a pose (string constants)."""
+
+    SEEN = "seen"          #: a blob was labelled
+    NO_BLOB = "no blob"    #: should be visible, but no candidate within tolerance
+    OUTSIDE = "outside"    #: outside the image (or too close to its edge to be whole)
+    END = "tube end"       #: the slab reaches past the tube's end: the section is cut
+    CROWDED = "crowded"    #: another tube's section runs into it
+    PARALLEL = "in plane"  #: the tube runs along the slice
+
+
+@dataclass(frozen=True)
+class PoseLabels:
+    """One slice labelled by a pose.
+
+    Attributes
+    ----------
+    assignment : tuple of (int or None)
+        For each model tube, the index of its blob, or None.
+    status : tuple of str
+        For each model tube, a :class:`CrossingStatus` value.
+    predicted_rc : (n_tubes, 2) ndarray
+        Where the pose puts each tube's crossing of the slice's centre plane, pixels
+        (row, column); NaN for tubes in the plane.
+    """
+
+    assignment: tuple
+    status: tuple
+    predicted_rc: np.ndarray
+
+
+def section_extent_mm(frame: FrameModel, pose: RigidTransform, plane: SlicePlane, thickness_mm: float):
+    """For each tube: the crossing of its posed axis with the slice's centre plane (LPS),
+    the crossing's position along the tube from its start (mm), and how far along the
+    tube the slab's section reaches on either side of it (mm).
+
+    A slab of thickness ``T`` cuts a tube at angle ``theta`` to its normal over
+    ``T / (2 cos theta) + r tan theta`` on each side of the centre-plane crossing: the
+    section is whole only when that stays inside the tube's two ends.
+    """
+    starts = pose.apply(frame.starts)
+    dirs = pose.apply_vector(frame.directions)
+    cross = plane.line_crossings_lps(starts, dirs)
+    along = ((cross - starts) * dirs).sum(1)
+    cos_t = np.abs(dirs @ plane.normal).clip(1e-6, 1.0)
+    tan_t = np.sqrt(np.maximum(1.0 - cos_t**2, 0.0)) / cos_t
+    reach = thickness_mm / (2.0 * cos_t) + frame.radii_mm * tan_t
+    return cross, along, reach
+
+
+def label_by_pose(
+    planes: Mapping[int, SlicePlane],
+    detections: Mapping,
+    frame: FrameModel,
+    pose: RigidTransform,
+    thickness_mm: float,
+    params: MatchParams = MatchParams(),
+    end_tilt_deg: float = 3.0,
+) -> dict[int, PoseLabels]:
+    """Label every slice's blobs by where ``pose`` puts the tubes.
+
+    Parameters
+    ----------
+    planes : mapping slice -> SlicePlane
+    detections : mapping slice -> SliceDetections
+    frame : FrameModel
+    pose : RigidTransform
+        frame -> LPS, mm.
+    thickness_mm : float
+        Slice thickness (decides whether a section near a tube's end is whole).
+    params : MatchParams
+        ``tolerance_mm`` and ``crowd_gap_mm`` are used.
+    end_tilt_deg : float
+        A tube crossing the slices within this angle of their normal keeps an unbiased
+        in-plane centre even when the slab runs past its end (only its brightness
+        drops), so its end zone is not excluded.
+
+    Returns
+    -------
+    dict slice -> PoseLabels
+        Only the slices in ``planes``; each candidate is labelled at most once, nearest
+        first.
+    """
+    out = {}
+    n_tubes = len(frame.tubes)
+    lengths = np.array([t.length_mm for t in frame.tubes])
+    radii = frame.radii_mm
+    for k, plane in planes.items():
+        det = detections.get(k)
+        cross, along, reach = section_extent_mm(frame, pose, plane, thickness_mm)
+        status = [CrossingStatus.NO_BLOB] * n_tubes
+        pred_rc = plane.lps_to_pixel(cross)
+        cos_t = np.abs(pose.apply_vector(frame.directions) @ plane.normal)
+        tilted = cos_t < np.cos(np.radians(end_tilt_deg))
+        margin = np.where(tilted, reach, 0.0)
+        in_tube = (along >= margin) & (along <= lengths - margin)
+        sr, sc = plane.spacing_mm
+        # Whole section inside the image: its elongated extent plus the blur rim.
+        extent_px = (radii / np.maximum(cos_t, 0.2) + 1.0) / min(sr, sc) + 1.0
+        inside = plane.inside(pred_rc, extent_px)
+        uv = plane.lps_to_uv(cross)
+        gap = np.linalg.norm(uv[:, None] - uv[None], axis=-1)
+        np.fill_diagonal(gap, np.inf)
+        crowded = (gap < (radii[:, None] + radii[None, :]) + params.crowd_gap_mm).any(1)
+        for t in range(n_tubes):
+            if not np.isfinite(cross[t]).all():
+                status[t] = CrossingStatus.PARALLEL
+            elif not inside[t]:
+                status[t] = CrossingStatus.OUTSIDE
+            elif not in_tube[t]:
+                status[t] = CrossingStatus.END
+            elif crowded[t]:
+                status[t] = CrossingStatus.CROWDED
+        assignment: list = [None] * n_tubes
+        if det is not None and det.blobs:
+            cand_uv = plane.pixel_to_uv(np.array([b.centre_rc for b in det.blobs]))
+            d = np.linalg.norm(uv[:, None, :] - cand_uv[None], axis=-1)
+            eligible = np.array([s == CrossingStatus.NO_BLOB for s in status])
+            d[~eligible] = np.inf
+            d[~np.isfinite(d)] = np.inf
+            taken: set[int] = set()
+            for flat in np.argsort(d, axis=None):
+                t, c = np.unravel_index(flat, d.shape)
+                if d[t, c] > params.tolerance_mm:
+                    break
+                if assignment[t] is None and int(c) not in taken:
+                    assignment[t] = int(c)
+                    taken.add(int(c))
+                    status[t] = CrossingStatus.SEEN
+        out[k] = PoseLabels(tuple(assignment), tuple(status), pred_rc)
+    return out

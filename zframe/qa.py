@@ -57,10 +57,7 @@ def _letters(v: np.ndarray) -> str:
 
 
 def _frame_model(loc: Localization) -> FrameModel | None:
-    try:
-        return load_frame(loc.frame)
-    except Exception:  # a custom frame file that moved: the report still renders
-        return None
+    return loc.frame_model
 
 
 def _tube_crossings(volume: Volume, loc: Localization, frame: FrameModel | None, k: int):
@@ -76,7 +73,8 @@ def _tube_crossings(volume: Volume, loc: Localization, frame: FrameModel | None,
             out[f.tube] = volume.lps_to_pixel(k, f.predicted_lps)
     if loc.pose is None or frame is None:
         return out
-    point, normal = volume.plane(k)
+    plane = volume.plane(k)
+    point, normal = plane.origin_lps, plane.normal
     for t in frame.tubes:
         if t.name in out:
             continue

@@ -24,6 +24,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .plane import SlicePlane
+
 __all__ = ["Volume"]
 
 
@@ -133,9 +135,14 @@ class Volume:
         d = np.asarray(points_lps, float) - self.origins_lps[k]
         return np.stack([d @ self.col_dir / sr, d @ self.row_dir / sc], axis=-1)
 
-    def plane(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """``(point, unit_normal)`` of slice ``k``'s centre plane, LPS mm."""
-        return self.origins_lps[k].copy(), self.normal
+    def plane(self, k: int) -> SlicePlane:
+        """Slice ``k``'s centre plane and pixel grid: every pixel <-> in-plane mm <-> LPS
+        conversion of that slice (see :class:`zframe.plane.SlicePlane`)."""
+        k = int(k)
+        if not 0 <= k < self.n_slices:
+            raise IndexError(f"slice {k} is outside 0..{self.n_slices - 1}")
+        return SlicePlane(k, self.origins_lps[k].copy(), self.row_dir, self.col_dir, self.pixel_spacing_mm,
+                          (int(self.voxels.shape[1]), int(self.voxels.shape[2])))
 
     @property
     def affine_kji_to_lps(self) -> np.ndarray:

@@ -1,0 +1,183 @@
+"""Did the frame move between slices? A change-point test on the fit's residuals.
+
+Stage 6 of the pipeline: a fitted pose and its centres -> whether two groups of
+slices want different poses.
+
+The slices are taken in order along the slice normal (acquisition order for
+sequential scans). For every split into the slices before and after a point, the
+pose is allowed to differ between the two groups. Linearised at the common fit (the
+whitened Jacobian ``J`` of the in-plane residuals ``r``), each group's own best
+correction is the least-squares solution of ``J_g d = r_g``, and the fit improves by
+``dRSS = sum_g r_g' H_g r_g`` (``H_g`` the projection onto ``J_g``'s columns). Under no
+motion and Gaussian noise of the size the residuals themselves show,
+
+    F = (dRSS / q) / (RSS_split / (n - p_A - p_B))
+
+follows Fisher's F distribution with ``q = p_A + p_B - 6`` and ``n - p_A - p_B``
+degrees of freedom (``p_g`` the rank of ``J_g``, ``n`` the number of residual
+components). The largest F over the splits is compared with the F quantile at the
+false-alarm probability ``alpha / (number of splits)`` (Bonferroni). The noise scale is
+the fit's own: on a real scan whose frame differs from its model by a few tenths of a
+millimetre the residuals are larger and only a correspondingly larger step counts.
+
+A significant split is reported as motion only if the two groups' poses differ by at
+least ``min_effect_mm`` at the frame's tubes (RMS displacement of the tube end points)
+or ``min_effect_deg``: the test is exact enough on clean phantoms to flag a micrometre.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import f as f_dist
+
+from .geometry import FrameModel
+from .observations import Observations
+from .solving import ResidualModel, pose_jacobian, whitening
+from .transform import RigidTransform
+
+__all__ = ["ConsistencyParams", "MotionTest", "detect_motion"]
+
+
+@dataclass(frozen=True)
+class ConsistencyParams:
+    """Motion test settings.
+
+    Attributes
+    ----------
+    alpha : float
+        Family-wise probability of calling a still frame moved (Bonferroni over the
+        splits). 1e-6: this test may refuse a pose, so it must almost never fire on
+        noise alone.
+    min_effect_mm : float
+        Smallest pose change between the groups reported as motion: RMS displacement of
+        the tube end points, mm.
+    min_effect_deg : float
+        The same for the rotation between the groups, degrees.
+    """
+
+    alpha: float = 1e-6
+    min_effect_mm: float = 0.05
+    min_effect_deg: float = 0.05
+
+
+@dataclass(frozen=True)
+class MotionTest:
+    """Result of :func:`detect_motion`.
+
+    Attributes
+    ----------
+    moved : bool
+        A split is significant and large enough.
+    split_after : int or None
+        The last slice (volume index) of the first group of the strongest split.
+    first_group, second_group : tuple of int
+        Slice indices on either side of it.
+    f_statistic, p_value : float
+        Of the strongest split (p before the Bonferroni factor).
+    threshold_p : float
+        ``alpha / number of splits``.
+    effect_mm, effect_deg : float
+        Pose change between the groups (see :class:`ConsistencyParams`).
+    """
+
+    moved: bool
+    split_after: int | None
+    first_group: tuple
+    second_group: tuple
+    f_statistic: float
+    p_value: float
+    threshold_p: float
+    effect_mm: float
+    effect_deg: float
+
+    def describe(self) -> str:
+        if self.split_after is None:
+            return "no split tested (fewer than 2 slices)"
+        a, b = self.first_group, self.second_group
+        return (f"slices {_span(a)} and {_span(b)} want poses {self.effect_mm:.2f} mm / {self.effect_deg:.2f} deg "
+                f"apart (F = {self.f_statistic:.1f}, p = {self.p_value:.1e}, limit {self.threshold_p:.1e})")
+
+
+def _span(idx) -> str:
+    idx = sorted(idx)
+    return f"{idx[0]}" if len(idx) == 1 else f"{idx[0]}-{idx[-1]}"
+
+
+def _projection_gain(j: np.ndarray, r: np.ndarray) -> tuple[float, int, np.ndarray]:
+    """``r' H r`` for the projection H onto the column space of j, its rank, and the
+    least-squares solution."""
+    if j.shape[0] == 0:
+        return 0.0, 0, np.zeros(j.shape[1])
+    u, s, vt = np.linalg.svd(j, full_matrices=False)
+    keep = s > s.max() * 1e-8 if s.size and s.max() > 0 else np.zeros(0, bool)
+    u, s, vt = u[:, keep], s[keep], vt[keep]
+    proj = u.T @ r
+    sol = vt.T @ (proj / s)
+    return float(proj @ proj), int(keep.sum()), sol
+
+
+def _effect(frame: FrameModel, pose: RigidTransform, delta: np.ndarray) -> tuple[float, float]:
+    """RMS displacement (mm) of the posed tube end points and rotation (deg) of a small
+    pose change ``delta`` (rotation vector about the frame centre, rad; translation, mm)."""
+    pts = pose.apply(np.vstack([frame.starts, frame.ends]))
+    c = pose.apply(frame.centre)
+    disp = np.cross(delta[:3], pts - c) + delta[3:]
+    return float(np.sqrt(np.mean(np.sum(disp**2, axis=1)))), float(np.degrees(np.linalg.norm(delta[:3])))
+
+
+def detect_motion(frame: FrameModel, obs: Observations, pose: RigidTransform,
+                params: ConsistencyParams = ConsistencyParams()) -> MotionTest:
+    """Test whether the slices before and after some point want different poses.
+
+    Parameters
+    ----------
+    frame : FrameModel
+    obs : Observations
+        The centres the pose was fitted to (inliers only).
+    pose : RigidTransform
+        The common fit (frame -> LPS).
+    params : ConsistencyParams
+
+    Returns
+    -------
+    MotionTest
+    """
+    slices = sorted({int(k) for k in obs.slice_index},
+                    key=lambda k: float(obs.plane_point_lps[obs.slice_index == k][0] @ obs.normal[0]))
+    none = MotionTest(False, None, tuple(slices), (), 0.0, 1.0, params.alpha, 0.0, 0.0)
+    if len(slices) < 2 or len(obs) < 8:
+        return none
+    w = whitening(pose, frame, obs)
+    r = np.einsum("nij,nj->ni", w, ResidualModel(frame, obs)(pose.rotation, pose.translation)).ravel()
+    j = pose_jacobian(pose, frame, obs, w)
+    rows_slice = np.repeat(obs.slice_index, 2)
+    rss0 = float(r @ r)
+    n = r.size
+    n_splits = len(slices) - 1
+    threshold = params.alpha / n_splits
+    best = None
+    for i in range(n_splits):
+        first = set(slices[: i + 1])
+        a = np.isin(rows_slice, list(first))
+        gain_a, pa, da = _projection_gain(j[a], r[a])
+        gain_b, pb, db = _projection_gain(j[~a], r[~a])
+        q = pa + pb - 6
+        dof = n - pa - pb
+        if q <= 0 or dof <= 0:
+            continue
+        rss_split = max(rss0 - gain_a - gain_b, 1e-30)
+        f_stat = ((gain_a + gain_b) / q) / (rss_split / dof)
+        p = float(f_dist.sf(f_stat, q, dof))
+        if best is None or p < best[1]:
+            best = (i, p, f_stat, da, db)
+    if best is None:
+        return none
+    i, p, f_stat, da, db = best
+    effect_mm, effect_deg = _effect(frame, pose, db - da)
+    moved = p < threshold and (effect_mm >= params.min_effect_mm or effect_deg >= params.min_effect_deg)
+    return MotionTest(bool(moved), slices[i], tuple(slices[: i + 1]), tuple(slices[i + 1:]), float(f_stat), p,
+                      threshold, effect_mm, effect_deg)
+
+

@@ -1,0 +1,455 @@
+"""Which pose do the images support? Every frame-model hypothesis that explains the
+blobs, weighed by the evidence, then decided by the images or by a hint, or refused.
+
+Stage 5 of the pipeline: a fitted pose -> the alternatives the frame's symmetries allow
+(:mod:`zframe.symmetry`) -> evidence for each -> a chosen pose or an ambiguity.
+
+For the tubes actually seen, every symmetry ``S`` of the model whose domain holds them
+gives an alternative pose ``P @ S.inverse()`` that explains the same blobs as well as
+``P`` does. Each alternative is relabelled on every slice and refitted with the same
+estimator, then scored by what it predicts:
+
+- **unexplained blobs**: centres labelled under the best hypothesis but not under this
+  one (a blob on a tube position this pose does not have);
+- **absent tubes**: crossings this pose predicts inside the image, inside the tube
+  (not near its end), not crowded by another tube, where no blob was found *and* the
+  image is dark: the mean intensity in a disc of 0.6 tube radii is below
+  ``absent_contrast`` of the seen tubes' contrast in that slice and at least
+  ``absent_sigmas`` noise units below it. A crossing outside the field of view or past
+  a tube's end is no evidence either way; a dim tube the detector missed is not
+  "absent" either, because its disc is bright;
+- **fit**: the whitened residual sum of squares, in units of the best fit's noise.
+
+A hypothesis's penalty is its unexplained blobs plus its absent crossings. The best
+has the lowest penalty (then the lowest residual). Another hypothesis is **excluded by
+the images** when its penalty is at least ``penalty_margin`` higher or its residuals
+are worse by ``chi2_margin`` (in units of the noise variance). Hypotheses within
+``same_pose_deg`` of the best are the same pose.
+
+What remains (the best and those not excluded) is decided by hints, which never
+override the images: ``z_toward`` (the patient direction frame +z points toward;
+default superior), ``x_toward`` (the same for frame +x) and ``near`` (an earlier pose
+of the same mounted frame). A hint agrees with a pose when the hinted axis is within
+``90 - hint_margin_deg`` of the hint direction, disagrees beyond ``90 +
+hint_margin_deg``, and cannot decide in between; ``near`` agrees within
+``near_max_deg`` and disagrees beyond twice that. Exactly one remaining pose must agree
+with every hint and each other must disagree with at least one, or the localization
+fails with a message naming the ambiguity and the hint that would resolve it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .geometry import FrameModel
+from .matching import CrossingStatus, MatchParams, PoseLabels, label_by_pose
+from .observations import Observations, from_labels
+from .robust import RobustFit
+from .symmetry import Symmetry, frame_symmetries
+from .transform import RigidTransform
+
+__all__ = [
+    "DIRECTIONS",
+    "Hypothesis",
+    "HypothesisParams",
+    "HypothesisReport",
+    "PoseHints",
+    "direction_vector",
+    "weigh_hypotheses",
+]
+
+#: Patient directions accepted by the ``*_toward`` hints (unit vectors in LPS).
+DIRECTIONS = {
+    "L": np.array([1.0, 0, 0]), "R": np.array([-1.0, 0, 0]),
+    "P": np.array([0, 1.0, 0]), "A": np.array([0, -1.0, 0]),
+    "S": np.array([0, 0, 1.0]), "I": np.array([0, 0, -1.0]),
+}
+
+
+def direction_vector(value, name: str) -> np.ndarray:
+    """A patient direction letter (``L R A P S I``) or an LPS 3-vector, as a unit vector.
+
+    Raises ``ValueError`` naming the argument otherwise.
+    """
+    if isinstance(value, str):
+        key = value.strip().upper()
+        if key not in DIRECTIONS:
+            raise ValueError(f"{name} must be one of {', '.join(DIRECTIONS)} (patient directions) "
+                             f"or an LPS 3-vector, got {value!r}")
+        return DIRECTIONS[key]
+    try:
+        v = np.asarray(value, float)
+    except (TypeError, ValueError):
+        v = np.zeros(0)
+    if v.shape != (3,) or not np.isfinite(v).all() or np.linalg.norm(v) == 0:
+        raise ValueError(f"{name} must be a patient direction letter or a nonzero finite LPS 3-vector, got {value!r}")
+    return v / np.linalg.norm(v)
+
+
+@dataclass(frozen=True)
+class PoseHints:
+    """What the user knows about the pose, to choose among poses the images cannot tell
+    apart (never to override them).
+
+    Attributes
+    ----------
+    z_toward, x_toward : (3,) ndarray or None
+        Unit LPS directions frame +z / +x point toward (roughly).
+    near : RigidTransform or None
+        An earlier pose (frame -> LPS) of the same mounted frame.
+    labels : dict
+        Display names of the hints (``{"z_toward": "S"}``) for messages.
+    """
+
+    z_toward: np.ndarray | None = None
+    x_toward: np.ndarray | None = None
+    near: RigidTransform | None = None
+    labels: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class HypothesisParams:
+    """How hypotheses are weighed (see the module docstring).
+
+    Attributes
+    ----------
+    symmetry_tol_mm : float
+        Near-symmetries carrying tubes within this distance of other tubes are weighed
+        too (mm).
+    penalty_margin : int
+        Unexplained blobs plus absent crossings by which another pose must be worse to
+        be excluded: 2, so one doubtful crossing (a bubble, a blob at the edge of
+        detection) never decides a pose alone.
+    chi2_margin : float
+        Residual sum of squares, in units of the best fit's noise variance, by which
+        another pose must fit worse to be excluded (25: five sigmas).
+    absent_contrast : float
+        A crossing with no blob is "absent" when its disc contrast is below this
+        fraction of the seen tubes' contrast in the slice...
+    absent_sigmas : float
+        ...and at least this many noise units below it.
+    same_pose_deg : float
+        Poses closer than this (rotation, degrees) are the same hypothesis.
+    hint_margin_deg : float
+        A direction hint decides only when the hinted axis is at least this far from
+        perpendicular to it (degrees).
+    near_max_deg : float
+        ``near`` agrees with a pose within this rotation (degrees) and disagrees beyond
+        twice it.
+    """
+
+    symmetry_tol_mm: float = 2.0
+    penalty_margin: int = 2
+    chi2_margin: float = 25.0
+    absent_contrast: float = 0.3
+    absent_sigmas: float = 5.0
+    same_pose_deg: float = 1.0
+    hint_margin_deg: float = 30.0
+    near_max_deg: float = 30.0
+
+
+@dataclass(frozen=True, eq=False)
+class Hypothesis:
+    """One pose the images might support, with its evidence.
+
+    Attributes
+    ----------
+    symmetry : Symmetry or None
+        The model symmetry relating it to the first fit (None: the first fit itself).
+    fit : RobustFit
+        Its own fit (pose frame -> LPS, inliers).
+    observations : Observations
+        Its labelled centres.
+    labels : dict slice -> PoseLabels
+    n_explained : int
+        Centres it labels and keeps.
+    absent : tuple of (slice, tube index)
+        Crossings it predicts visible where the image is dark.
+    rss : float
+        Whitened residual sum of squares of its inliers (mm^2).
+    """
+
+    symmetry: Symmetry | None
+    fit: RobustFit
+    observations: Observations
+    labels: Mapping[int, PoseLabels]
+    n_explained: int
+    absent: tuple
+    rss: float
+
+    @property
+    def pose(self) -> RigidTransform:
+        return self.fit.pose
+
+    @property
+    def n_absent(self) -> int:
+        return len(self.absent)
+
+
+@dataclass(frozen=True, eq=False)
+class HypothesisReport:
+    """The hypotheses weighed and the decision.
+
+    Attributes
+    ----------
+    hypotheses : tuple of Hypothesis
+        The first fit first.
+    best : int
+        Index of the hypothesis the images favour.
+    remaining : tuple of int
+        The best and every other the images cannot exclude (more than
+        ``same_pose_deg`` away).
+    chosen : int or None
+        The hypothesis reported, or None when undecided.
+    decided_by : str
+        ``"images"``, or the hints that decided (``"z_toward"``, ...), or ``""``.
+    error : str or None
+        Why no hypothesis was chosen.
+    penalties : tuple of int
+        Unexplained blobs + absent crossings of each hypothesis.
+    """
+
+    hypotheses: tuple
+    best: int
+    remaining: tuple
+    chosen: int | None
+    decided_by: str
+    error: str | None
+    penalties: tuple
+
+    @property
+    def chosen_hypothesis(self) -> Hypothesis | None:
+        return None if self.chosen is None else self.hypotheses[self.chosen]
+
+
+def _disc_contrast(image: np.ndarray, rc, radius_px: tuple[float, float]) -> tuple[float, float]:
+    """Mean over a disc of 0.6 radii minus the median of a ring (1.6 to 2.4 radii) around
+    pixel ``rc``, and the noise of that difference. Radii in pixels (row, column)."""
+    rr, rcol = radius_px
+    r0, c0 = float(rc[0]), float(rc[1])
+    h_r, h_c = int(np.ceil(2.5 * rr)) + 1, int(np.ceil(2.5 * rcol)) + 1
+    rows, cols = image.shape
+    a, b = max(0, int(round(r0)) - h_r), min(rows, int(round(r0)) + h_r + 1)
+    c, d = max(0, int(round(c0)) - h_c), min(cols, int(round(c0)) + h_c + 1)
+    if b - a < 3 or d - c < 3:
+        return np.nan, np.nan
+    patch = np.asarray(image[a:b, c:d], float)
+    yy, xx = np.mgrid[a:b, c:d]
+    rho = np.sqrt(((yy - r0) / rr) ** 2 + ((xx - c0) / rcol) ** 2)
+    disc = patch[rho <= 0.6]
+    ring = patch[(rho >= 1.6) & (rho <= 2.4)]
+    if disc.size < 3 or ring.size < 8:
+        return np.nan, np.nan
+    bg = float(np.median(ring))
+    noise = 1.4826 * float(np.median(np.abs(ring - bg)))
+    return float(disc.mean()) - bg, noise * np.sqrt(1.0 / disc.size + np.pi / (2 * ring.size))
+
+
+def _absent_crossings(volume, frame: FrameModel, labels: Mapping[int, PoseLabels], detections,
+                      params: HypothesisParams) -> tuple:
+    """(slice, tube) crossings predicted visible, with no blob, where the image is dark."""
+    out = []
+    sr, sc = volume.pixel_spacing_mm
+    r_mm = float(np.median(frame.radii_mm))
+    rad = (r_mm / sr, r_mm / sc)
+    for k, lab in labels.items():
+        missing = [t for t, s in enumerate(lab.status) if s == CrossingStatus.NO_BLOB]
+        if not missing:
+            continue
+        image = volume.voxels[k]
+        seen = [_disc_contrast(image, lab.predicted_rc[t], rad)[0]
+                for t, s in enumerate(lab.status) if s == CrossingStatus.SEEN]
+        seen = [c for c in seen if np.isfinite(c)]
+        if not seen:
+            continue
+        ref = float(np.median(seen))
+        if ref <= 0:
+            continue
+        for t in missing:
+            c, noise = _disc_contrast(image, lab.predicted_rc[t], rad)
+            if not np.isfinite(c):
+                continue
+            if c < params.absent_contrast * ref and (ref - c) > params.absent_sigmas * max(noise, 1e-12):
+                out.append((int(k), int(t)))
+    return tuple(out)
+
+
+def _rss(fit: RobustFit, frame: FrameModel, obs: Observations) -> float:
+    from .solving import ResidualModel, whitening
+
+    sub = obs.select(fit.inliers)
+    if len(sub) == 0:
+        return float("inf")
+    r = ResidualModel(frame, sub)(fit.pose.rotation, fit.pose.translation)
+    w = whitening(fit.pose, frame, sub)
+    return float(np.sum(np.einsum("nij,nj->ni", w, r) ** 2))
+
+
+def _rotation_deg(a: RigidTransform, b: RigidTransform) -> float:
+    r = a.rotation.T @ b.rotation
+    return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def _evaluate(symmetry, fit: RobustFit, obs: Observations, labels, volume, frame, detections, params):
+    return Hypothesis(symmetry, fit, obs, labels, int(np.count_nonzero(fit.inliers)),
+                      _absent_crossings(volume, frame, labels, detections, params), _rss(fit, frame, obs))
+
+
+def weigh_hypotheses(
+    volume,
+    frame: FrameModel,
+    planes: Mapping,
+    detections: Mapping,
+    first: RobustFit,
+    first_obs: Observations,
+    first_labels: Mapping[int, PoseLabels],
+    refit,
+    hints: PoseHints,
+    params: HypothesisParams = HypothesisParams(),
+    match_params: MatchParams = MatchParams(),
+) -> HypothesisReport:
+    """Weigh every symmetric alternative of a fit and decide (see the module docstring).
+
+    Parameters
+    ----------
+    volume : Volume
+        Its voxels give the absent-tube evidence.
+    frame : FrameModel
+    planes, detections : mapping slice -> SlicePlane / SliceDetections
+        The slices searched.
+    first, first_obs, first_labels
+        The fit to weigh, its labelled centres and its per-slice labels.
+    refit : callable (Observations, init pose) -> RobustFit or falsy
+        The estimator (with its robust wrapper, if any) used for the first fit.
+    hints : PoseHints
+    params : HypothesisParams
+    match_params : MatchParams
+        For relabelling each alternative by its pose.
+
+    Returns
+    -------
+    HypothesisReport
+    """
+    thickness = volume.slice_thickness_mm
+    hyps = [_evaluate(None, first, first_obs, first_labels, volume, frame, detections, params)]
+    seen = first_obs.select(first.inliers).tubes_seen
+    for sym in frame_symmetries(frame, params.symmetry_tol_mm):
+        if not seen <= sym.domain:
+            continue
+        pose = first.pose @ sym.transform.inverse()
+        if any(_rotation_deg(pose, h.pose) < params.same_pose_deg for h in hyps):
+            continue
+        labels = label_by_pose(planes, detections, frame, pose, thickness, match_params)
+        obs = from_labels(planes, detections, {k: lab.assignment for k, lab in labels.items()})
+        fit = refit(obs, pose) if len(obs) else None
+        if not fit:
+            continue
+        hyps.append(_evaluate(sym, fit, obs, labels, volume, frame, detections, params))
+    return _decide(hyps, frame, hints, params)
+
+
+def _decide(hyps: list, frame: FrameModel, hints: PoseHints, params: HypothesisParams) -> HypothesisReport:
+    n_max = max(h.n_explained for h in hyps)
+    penalty = [(n_max - h.n_explained) + h.n_absent for h in hyps]
+    best = min(range(len(hyps)), key=lambda i: (penalty[i], hyps[i].rss))
+    b = hyps[best]
+    dof = max(2 * b.n_explained - 6, 1)
+    sigma2 = max(b.rss / dof, 1e-12)
+    remaining = [best]
+    for i, h in enumerate(hyps):
+        if i == best or _rotation_deg(h.pose, b.pose) < params.same_pose_deg:
+            continue
+        excluded = (penalty[i] - penalty[best] >= params.penalty_margin
+                    or (h.rss - b.rss) / sigma2 >= params.chi2_margin)
+        if not excluded:
+            remaining.append(i)
+    report = dict(hypotheses=tuple(hyps), best=best, remaining=tuple(remaining), penalties=tuple(penalty))
+    if len(remaining) == 1:
+        return HypothesisReport(chosen=best, decided_by="images", error=None, **report)
+    chosen, decided_by, error = _apply_hints([hyps[i] for i in remaining], frame, hints, params)
+    return HypothesisReport(chosen=None if chosen is None else remaining[chosen], decided_by=decided_by,
+                            error=error, **report)
+
+
+def _verdicts(value: np.ndarray | None, axis_of, poses, margin_deg: float):
+    """+1 agree, -1 disagree, 0 undecided, per pose, for a direction hint on one axis."""
+    lo = np.cos(np.radians(90.0 - margin_deg))
+    out = []
+    for p in poses:
+        dot = float(axis_of(p) @ value)
+        out.append(1 if dot >= lo else (-1 if dot <= -lo else 0))
+    return out
+
+
+def _apply_hints(cands: list, frame: FrameModel, hints: PoseHints, params: HypothesisParams):
+    """Keep the poses no hint disagrees with; one left that a hint agrees with is chosen."""
+    poses = [h.pose for h in cands]
+    votes = []  # (hint name, per-pose verdicts)
+    if hints.z_toward is not None:
+        votes.append(("z_toward", _verdicts(hints.z_toward, lambda p: p.rotation[:, 2], poses, params.hint_margin_deg)))
+    if hints.x_toward is not None:
+        votes.append(("x_toward", _verdicts(hints.x_toward, lambda p: p.rotation[:, 0], poses, params.hint_margin_deg)))
+    if hints.near is not None:
+        v = []
+        for p in poses:
+            a = _rotation_deg(p, hints.near)
+            v.append(1 if a <= params.near_max_deg else (-1 if a > 2 * params.near_max_deg else 0))
+        votes.append(("near", v))
+    keep = [i for i in range(len(cands)) if not any(vs[i] == -1 for _, vs in votes)]
+    if len(keep) == 1 and any(vs[keep[0]] == 1 for _, vs in votes):
+        used = [name for name, vs in votes if any(v == -1 for v in vs)]
+        return keep[0], ",".join(used), None
+    if not keep:
+        label = _hint_label(hints)
+        return None, "", (f"the hints ({label}) disagree with every pose the images allow: check them (frame +z "
+                          "and +x directions in patient coordinates, or the --near pose)")
+    return None, "", _ambiguity_message([cands[i] for i in keep], frame, hints, params)
+
+
+def _hint_label(hints: PoseHints) -> str:
+    return ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in hints.labels.items() if v is not None)
+
+
+def _axis_name(axis: np.ndarray) -> str:
+    if np.abs(axis).max() > 0.99:
+        return ["x", "y", "z"][int(np.argmax(np.abs(axis)))]
+    return "(" + ", ".join(f"{a:.2f}" for a in axis) + ")"
+
+
+def _ambiguity_message(cands: list, frame: FrameModel, hints: PoseHints, params: HypothesisParams) -> str:
+    first = cands[0]
+    alts = []
+    for h in cands[1:]:
+        rel = first.pose.inverse() @ h.pose
+        v = rel.as_rotvec()
+        alts.append(f"{rel.rotation_angle_deg:.0f} deg about the frame's {_axis_name(v / (np.linalg.norm(v) or 1))} axis")
+    far = np.cos(np.radians(2 * params.hint_margin_deg))
+    z_differ = any(float(h.pose.rotation[:, 2] @ first.pose.rotation[:, 2]) < far for h in cands[1:])
+    x_differ = any(float(h.pose.rotation[:, 0] @ first.pose.rotation[:, 0]) < far for h in cands[1:])
+    label = _hint_label(hints)
+    if all(h.symmetry is None or h.symmetry.exact for h in cands) and z_differ:
+        z = hints.z_toward
+        if z is None:
+            return ("cannot tell the frame from its 180-degree twin (the frame looks the same turned 180 deg "
+                    "about its y axis); pass --z-toward (L, R, A, P, S or I) for the direction frame +z points to")
+        angle = float(np.degrees(np.arccos(np.clip(first.pose.rotation[:, 2] @ z, -1, 1))))
+        return (f"cannot tell the frame from its 180-degree twin: its z axis is {angle:.0f} deg from the hint "
+                f"direction ({label}), too close to perpendicular; pass --z-toward (L, R, A, P, S or I) for the "
+                "direction frame +z points to")
+    empties = sorted({n for h in cands if h.symmetry is not None and not h.symmetry.exact
+                      for n in h.symmetry.missing_names(frame)})
+    why = "the images explain the blobs equally well with the frame turned " + " or ".join(alts)
+    if empties:
+        why += (f" (tube(s) {', '.join(empties)} would then be empty or out of view: check that every tube is "
+                "filled and inside the field of view)")
+    fixes = []
+    if z_differ:
+        fixes.append("--z-toward L|R|A|P|S|I (the patient direction frame +z points toward)")
+    if x_differ or not z_differ:
+        fixes.append("--x-toward L|R|A|P|S|I (the patient direction frame +x points toward)")
+    fixes.append("--near POSE.json (an earlier zframe result for the same mounted frame)")
+    given = f"; hints given: {label}" if label else ""
+    return f"cannot decide the pose: {why}{given}; pass " + ", or ".join(fixes)

@@ -1,0 +1,132 @@
+"""Labelled centres: the data every pose solver works on.
+
+Stage 3 of the pipeline: detections (pixels of each slice) + tube labels ->
+:class:`Observations`, one row per (slice, tube) centre, all in LPS mm, each with the
+plane it was measured in. Built in one place (:func:`from_labels`) from the slices'
+:class:`~zframe.plane.SlicePlane`, so pixel -> mm -> LPS is never rewritten.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+
+from .plane import SlicePlane
+
+__all__ = ["Observations", "from_labels"]
+
+
+@dataclass(frozen=True, eq=False)
+class Observations:
+    """Tube-labelled centres, one row per (slice, tube) detection, all in LPS mm.
+
+    Attributes
+    ----------
+    slice_index : (N,) int
+        Index of the slice in the volume.
+    tube : (N,) int
+        Index of the tube in the frame model.
+    centre_lps : (N, 3)
+        Measured centre (lies in its slice's centre plane).
+    plane_point_lps : (N, 3)
+        A point of the slice's centre plane.
+    u_dir, v_dir : (N, 3)
+        Unit in-plane axes of the slice (DICOM row and column directions).
+    cov_uv : (N, 2, 2), optional
+        Noise covariance of each centre in ``(u, v)``, mm^2 (from the detection).
+    candidate : (N,) int, optional
+        Index of the centre's blob in its slice's ``SliceDetections.blobs``.
+    """
+
+    slice_index: np.ndarray
+    tube: np.ndarray
+    centre_lps: np.ndarray
+    plane_point_lps: np.ndarray
+    u_dir: np.ndarray
+    v_dir: np.ndarray
+    cov_uv: np.ndarray | None = None
+    candidate: np.ndarray | None = None
+
+    @cached_property
+    def normal(self) -> np.ndarray:
+        """(N, 3) unit slice normals, ``u_dir x v_dir``."""
+        n = np.cross(self.u_dir, self.v_dir)
+        return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+    def __len__(self) -> int:
+        return len(self.tube)
+
+    @property
+    def slices(self) -> list[int]:
+        """Sorted distinct slice indices."""
+        return sorted({int(k) for k in self.slice_index})
+
+    @property
+    def tubes_seen(self) -> frozenset:
+        """Indices of the tubes with at least one centre."""
+        return frozenset(int(t) for t in self.tube)
+
+    def select(self, mask) -> Observations:
+        """The rows picked by a boolean mask or an index array."""
+        m = np.asarray(mask)
+        return Observations(
+            self.slice_index[m], self.tube[m], self.centre_lps[m], self.plane_point_lps[m],
+            self.u_dir[m], self.v_dir[m], None if self.cov_uv is None else self.cov_uv[m],
+            None if self.candidate is None else self.candidate[m],
+        )
+
+    def with_tubes(self, tube) -> Observations:
+        """The same observations relabelled with other tube indices."""
+        return Observations(self.slice_index, np.asarray(tube, int), self.centre_lps, self.plane_point_lps,
+                            self.u_dir, self.v_dir, self.cov_uv, self.candidate)
+
+    def labels(self) -> frozenset:
+        """``{(slice, tube, candidate)}``: what was labelled, for comparing labellings."""
+        cand = self.candidate if self.candidate is not None else np.full(len(self), -1)
+        return frozenset(zip(self.slice_index.tolist(), self.tube.tolist(), cand.tolist()))
+
+
+def from_labels(planes: Mapping[int, SlicePlane], detections: Mapping, labels: Mapping[int, Sequence]) -> Observations:
+    """Observations from each slice's labels.
+
+    Parameters
+    ----------
+    planes : mapping slice -> SlicePlane
+    detections : mapping slice -> SliceDetections
+        Blobs with ``centre_rc`` (pixels) and optional ``centre_cov_rc`` (pixels^2).
+    labels : mapping slice -> sequence
+        For each model tube (model order), the index of its blob in that slice, or None.
+
+    Returns
+    -------
+    Observations
+        Rows ordered by slice, then tube.
+    """
+    rows = []
+    for k in sorted(labels):
+        blobs = detections[k].blobs
+        for ti, ci in enumerate(labels[k]):
+            if ci is not None:
+                rows.append((k, ti, int(ci), blobs[ci]))
+    n = len(rows)
+    if n == 0:
+        empty3 = np.zeros((0, 3))
+        return Observations(np.zeros(0, int), np.zeros(0, int), empty3, empty3, empty3, empty3, None,
+                            np.zeros(0, int))
+    rc = np.array([b.centre_rc for _, _, _, b in rows], float)
+    centre = np.empty((n, 3))
+    point = np.empty((n, 3))
+    u = np.empty((n, 3))
+    v = np.empty((n, 3))
+    covs = []
+    for i, (k, _, _, b) in enumerate(rows):
+        p = planes[k]
+        centre[i] = p.pixel_to_lps(rc[i])
+        point[i], u[i], v[i] = p.origin_lps, p.u_dir, p.v_dir
+        covs.append(None if b.centre_cov_rc is None else p.cov_pixel_to_uv(b.centre_cov_rc))
+    cov = None if any(c is None for c in covs) else np.array(covs, float)
+    return Observations(np.array([r[0] for r in rows], int), np.array([r[1] for r in rows], int),
+                        centre, point, u, v, cov, np.array([r[2] for r in rows], int))

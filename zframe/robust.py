@@ -1,0 +1,160 @@
+"""Outlier rejection around any pose estimator.
+
+A mislabelled slice, a vessel taken for a tube or a centre pulled by a touching blob
+throws a least-squares fit. :func:`robust_fit` wraps any estimator of
+:mod:`zframe.solving` (like scikit-image's ``ransac`` wraps any model):
+
+1. Starting poses: the estimator on every centre, and every slice's own closed-form
+   (single-image) pose; the start is the one with the smallest **median** in-plane
+   residual over all centres, which a minority of bad centres cannot move.
+2. Inliers are the centres whose residual is at most ``threshold_sigmas`` robust
+   sigmas (Rayleigh scale of the residual norms of the current inliers, from their
+   median), and never less than ``min_threshold_mm``.
+3. The estimator is refitted on the inliers, the inliers re-chosen, until they no
+   longer change (at most ``max_iterations``).
+
+:func:`plain_fit` is the same interface with no rejection, for comparisons.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .geometry import FrameModel
+from .observations import Observations
+from .solving import FailedFit, PoseFit, ResidualModel, SingleImage
+from .transform import RigidTransform
+
+__all__ = ["RobustFit", "RobustParams", "plain_fit", "robust_fit"]
+
+
+@dataclass(frozen=True)
+class RobustParams:
+    """Outlier rejection settings.
+
+    Attributes
+    ----------
+    threshold_sigmas : float
+        A centre whose in-plane residual exceeds this many robust sigmas is an outlier.
+        5: Gaussian centres practically never reach it (p < 4e-6 per centre for a 2D
+        Rayleigh norm), mislabelled ones (off by a tube spacing) always do.
+    min_threshold_mm : float
+        Never reject a centre closer than this, mm: on clean phantoms the sigma is a few
+        hundredths of a millimetre, and a tenth of a millimetre of model mismatch is not
+        a wrong label.
+    max_iterations : int
+        Refit / re-choose rounds.
+    """
+
+    threshold_sigmas: float = 5.0
+    min_threshold_mm: float = 0.5
+    max_iterations: int = 6
+
+    def __post_init__(self):
+        for name in ("threshold_sigmas", "min_threshold_mm"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+                raise ValueError(f"RobustParams.{name} must be a positive finite number, got {v!r}")
+        if not (isinstance(self.max_iterations, int) and self.max_iterations >= 1):
+            raise ValueError(f"RobustParams.max_iterations must be a positive integer, got {self.max_iterations!r}")
+
+
+@dataclass(frozen=True)
+class RobustFit:
+    """A fit and the centres it kept.
+
+    Attributes
+    ----------
+    fit : PoseFit
+    inliers : (N,) bool
+        Centres kept (all of them for :func:`plain_fit`).
+    threshold_mm : float or None
+        The final outlier threshold (None without rejection).
+    robust : bool
+    notes : tuple of str
+    """
+
+    fit: PoseFit
+    inliers: np.ndarray
+    threshold_mm: float | None
+    robust: bool
+    notes: tuple[str, ...] = ()
+
+    def __bool__(self) -> bool:
+        return True
+
+    @property
+    def pose(self) -> RigidTransform:
+        return self.fit.pose
+
+    @property
+    def method(self) -> str:
+        return self.fit.method
+
+
+def _norms(model: ResidualModel, pose: RigidTransform) -> np.ndarray:
+    return np.linalg.norm(model(pose.rotation, pose.translation), axis=1)
+
+
+def plain_fit(solver, frame: FrameModel, obs: Observations, init: RigidTransform | None = None):
+    """The estimator on every centre (no rejection). Returns RobustFit or FailedFit."""
+    fit = solver.from_estimate(frame, obs, init)
+    if not fit:
+        return fit
+    return RobustFit(fit, np.ones(len(obs), bool), None, False, fit.notes)
+
+
+def robust_fit(solver, frame: FrameModel, obs: Observations, params: RobustParams = RobustParams(),
+               init: RigidTransform | None = None):
+    """The estimator with outlier rejection (see the module docstring).
+
+    Returns :class:`RobustFit`, or the estimator's :class:`~zframe.solving.FailedFit`
+    when no subset of the centres gives it a pose.
+    """
+    model = ResidualModel(frame, obs)
+    candidates: list[RigidTransform] = []
+    first = solver.from_estimate(frame, obs, init)
+    if first:
+        candidates.append(first.pose)
+    if init is not None:
+        candidates.append(init)
+    candidates.extend(SingleImage.per_slice(frame, obs).values())
+    if not candidates:
+        return first if isinstance(first, FailedFit) else FailedFit(solver.name, "no starting pose")
+    medians = [float(np.median(_norms(model, p))) for p in candidates]
+    pose = candidates[int(np.argmin(medians))]
+    inliers = _choose(_norms(model, pose), None, params)
+    fit: PoseFit | FailedFit = first if first else PoseFit(pose, solver.name)
+    for _ in range(params.max_iterations):
+        sub = obs.select(inliers)
+        new = solver.from_estimate(frame, sub, pose)
+        if not new:
+            break
+        fit, pose = new, new.pose
+        r = _norms(model, pose)
+        nxt = _choose(r, inliers, params)
+        if np.array_equal(nxt, inliers):
+            break
+        inliers = nxt
+    if not fit:
+        return fit
+    r = _norms(model, fit.pose)
+    threshold = _threshold(r, inliers, params)
+    n_out = int((~inliers).sum())
+    notes = fit.notes
+    if n_out:
+        notes = notes + (f"{n_out} centre(s) rejected as outliers (> {threshold:.2f} mm)",)
+    return RobustFit(fit, inliers, threshold, True, notes)
+
+
+def _threshold(r: np.ndarray, inliers, params: RobustParams) -> float:
+    base = r if inliers is None or not np.any(inliers) else r[inliers]
+    # Rayleigh: the norm of a 2D isotropic Gaussian residual has median sigma sqrt(ln 4).
+    sigma = float(np.median(base)) / np.sqrt(np.log(4.0))
+    return max(params.threshold_sigmas * sigma, params.min_threshold_mm)
+
+
+def _choose(r: np.ndarray, inliers, params: RobustParams) -> np.ndarray:
+    return r <= _threshold(r, inliers, params)

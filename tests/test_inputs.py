@@ -352,7 +352,7 @@ def test_single_slice_series_single_image_method_with_warning(series, tmp_path, 
             f.unlink()
     rc, out, err, js = localize_json(capsys, tmp_path, d)
     assert rc == 0, err
-    assert "only one slice" in out and "single-image" in out
+    assert "only one slice" in out
     dt, dr = pose_error(js, ph.frame_to_lps)
     assert dt < 0.3 and dr < 0.5
 

@@ -185,7 +185,7 @@ def test_matcher_survives_extra_and_missing_points():
     extra = np.array([[150.0, 150.0], [60.0, 40.0]])
     cand = np.vstack([img[keep], extra])
     m = match_slice(cand, frame)
-    assert m.assignment[:6] == [0, 1, 2, 3, 4, 5] and m.assignment[6] is None
+    assert m.assignment[:6] == (0, 1, 2, 3, 4, 5) and m.assignment[6] is None
 
 
 # ----------------------------------------------------------------- real scans

@@ -125,4 +125,4 @@ def test_real_scan_report():
     text = html_report(vol, loc, source="CoverTemplateMasked.nrrd")
     assert loc.ok and "OK &mdash;" in text
     assert len(_pngs(text)) == 8  # slices 5-11 and the 3D view
-    assert text.count("0 candidate(s)") == 13  # the empty slices are listed with their reason
+    assert text.count("no candidate blob") == 13  # the empty slices are listed with their reason

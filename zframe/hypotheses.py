@@ -29,17 +29,17 @@ are worse by ``chi2_margin`` (in units of the noise variance). Hypotheses within
 What remains (the best and those not excluded) is decided by hints, which never
 override the images: ``z_toward`` (the patient direction frame +z points toward;
 default superior), ``x_toward`` (the same for frame +x) and ``near`` (an earlier pose
-of the same mounted frame). A hint agrees with a pose when the hinted axis is within
-``90 - hint_margin_deg`` of the hint direction, disagrees beyond ``90 +
-hint_margin_deg``, and cannot decide in between; ``near`` agrees within
-``near_max_deg`` and disagrees beyond twice that. Exactly one remaining pose must agree
-with every hint and each other must disagree with at least one, or the localization
-fails with a message naming the ambiguity and the hint that would resolve it.
+of the same mounted frame). A hint keeps the poses whose hinted
+axis is within ``2 * hint_margin_deg`` of the best-aligned one, and decides nothing when
+even that one is more than ``90 - hint_margin_deg`` away (``near``: ``near_max_deg``).
+Exactly one pose must remain, or the localization fails with a message naming the
+ambiguity and the hint that would resolve it.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -298,6 +298,20 @@ def _evaluate(symmetry, fit: RobustFit, obs: Observations, labels, volume, frame
                       _absent_crossings(volume, frame, labels, detections, params), _rss(fit, frame, obs))
 
 
+def _twin(h: Hypothesis, sym: Symmetry, pose: RigidTransform) -> Hypothesis:
+    """The hypothesis an exact symmetry makes of ``h``: the same lines, relabelled, so the
+    same labels, fit and evidence (computing them again would give exactly these)."""
+    perm = np.array(sym.mapping, int)
+    inv = np.empty_like(perm)
+    inv[perm] = np.arange(len(perm))
+    labels = {k: PoseLabels(tuple(lab.assignment[inv[t]] for t in range(len(perm))),
+                            tuple(lab.status[inv[t]] for t in range(len(perm))), lab.predicted_rc[inv])
+              for k, lab in h.labels.items()}
+    fit = dataclasses.replace(h.fit, fit=dataclasses.replace(h.fit.fit, pose=pose))
+    return Hypothesis(sym, fit, h.observations.with_tubes(perm[h.observations.tube]), labels, h.n_explained,
+                      tuple((k, int(perm[t])) for k, t in h.absent), h.rss)
+
+
 def weigh_hypotheses(
     volume,
     frame: FrameModel,
@@ -342,6 +356,9 @@ def weigh_hypotheses(
         pose = first.pose @ sym.transform.inverse()
         if any(_rotation_deg(pose, h.pose) < params.same_pose_deg for h in hyps):
             continue
+        if sym.exact and sym.error_mm < 1e-9:
+            hyps.append(_twin(hyps[0], sym, pose))
+            continue
         labels = label_by_pose(planes, detections, frame, pose, thickness, match_params)
         obs = from_labels(planes, detections, {k: lab.assignment for k, lab in labels.items()})
         fit = refit(obs, pose) if len(obs) else None
@@ -374,39 +391,43 @@ def _decide(hyps: list, frame: FrameModel, hints: PoseHints, params: HypothesisP
                             error=error, **report)
 
 
-def _verdicts(value: np.ndarray | None, axis_of, poses, margin_deg: float):
-    """+1 agree, -1 disagree, 0 undecided, per pose, for a direction hint on one axis."""
-    lo = np.cos(np.radians(90.0 - margin_deg))
-    out = []
-    for p in poses:
-        dot = float(axis_of(p) @ value)
-        out.append(1 if dot >= lo else (-1 if dot <= -lo else 0))
-    return out
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip(float(a @ b), -1.0, 1.0))))
 
 
 def _apply_hints(cands: list, frame: FrameModel, hints: PoseHints, params: HypothesisParams):
-    """Keep the poses no hint disagrees with; one left that a hint agrees with is chosen."""
-    poses = [h.pose for h in cands]
-    votes = []  # (hint name, per-pose verdicts)
+    """Keep the poses consistent with every informative hint; one left is chosen.
+
+    For each hint, each pose gets an angle: between the hinted frame axis and the hint
+    direction (``z_toward``, ``x_toward``), or the rotation to the ``near`` pose. The hint
+    is informative when the smallest angle is at most ``90 - hint_margin_deg`` (``near``:
+    ``near_max_deg``); a pose is consistent with it when its angle is within
+    ``2 * hint_margin_deg`` of the smallest. An uninformative hint excludes nothing.
+    """
+    angles = []  # (hint name, per-pose angles, informative limit)
     if hints.z_toward is not None:
-        votes.append(("z_toward", _verdicts(hints.z_toward, lambda p: p.rotation[:, 2], poses, params.hint_margin_deg)))
+        angles.append(("z_toward", [_angle_deg(h.pose.rotation[:, 2], hints.z_toward) for h in cands],
+                       90.0 - params.hint_margin_deg))
     if hints.x_toward is not None:
-        votes.append(("x_toward", _verdicts(hints.x_toward, lambda p: p.rotation[:, 0], poses, params.hint_margin_deg)))
+        angles.append(("x_toward", [_angle_deg(h.pose.rotation[:, 0], hints.x_toward) for h in cands],
+                       90.0 - params.hint_margin_deg))
     if hints.near is not None:
-        v = []
-        for p in poses:
-            a = _rotation_deg(p, hints.near)
-            v.append(1 if a <= params.near_max_deg else (-1 if a > 2 * params.near_max_deg else 0))
-        votes.append(("near", v))
-    keep = [i for i in range(len(cands)) if not any(vs[i] == -1 for _, vs in votes)]
-    if len(keep) == 1 and any(vs[keep[0]] == 1 for _, vs in votes):
-        used = [name for name, vs in votes if any(v == -1 for v in vs)]
-        return keep[0], ",".join(used), None
+        angles.append(("near", [_rotation_deg(h.pose, hints.near) for h in cands], params.near_max_deg))
+    keep = set(range(len(cands)))
+    used = []
+    for name, a, limit in angles:
+        if min(a) > limit:
+            continue  # the hint is nowhere near any pose the images allow: it decides nothing
+        ok = {i for i in range(len(cands)) if a[i] <= min(a) + 2 * params.hint_margin_deg}
+        if keep - ok:
+            used.append(name)
+        keep &= ok
+    if len(keep) == 1:
+        return keep.pop(), ",".join(used), None
     if not keep:
-        label = _hint_label(hints)
-        return None, "", (f"the hints ({label}) disagree with every pose the images allow: check them (frame +z "
-                          "and +x directions in patient coordinates, or the --near pose)")
-    return None, "", _ambiguity_message([cands[i] for i in keep], frame, hints, params)
+        return None, "", (f"the hints ({_hint_label(hints)}) point to different poses among those the images "
+                          "allow: check them (the patient directions of frame +z and +x, or the --near pose)")
+    return None, "", _ambiguity_message([cands[i] for i in sorted(keep)], frame, hints, params)
 
 
 def _hint_label(hints: PoseHints) -> str:

@@ -680,13 +680,12 @@ def localize(
     for _ in range(params.relabel_rounds):
         labels = label_by_pose(planes, detections, frame_model, fit.pose, volume.slice_thickness_mm, params.match)
         new_obs = from_labels(planes, detections, {k: lab.assignment for k, lab in labels.items()})
+        if new_obs.labels() == obs.labels():
+            break  # the labels have settled: refitting would give the same fit
         new_fit = fitter(new_obs, fit.pose) if len(new_obs) else FailedFit(method, "no centre labelled by the pose")
         if not new_fit:
             break
-        settled = new_obs.labels() == obs.labels() and np.array_equal(new_fit.inliers, getattr(fit, "inliers", None))
         obs, fit = new_obs, new_fit
-        if settled:
-            break
     if not labels or len(obs) == 0:
         labels = label_by_pose(planes, detections, frame_model, fit.pose, volume.slice_thickness_mm, params.match)
     timings["solve"] = time.perf_counter() - t0
@@ -716,6 +715,9 @@ def localize(
     if rejected_slices:
         warnings.append(f"slice(s) {', '.join(map(str, rejected_slices))} disagree with the others (all their centres "
                         "rejected): not used; the frame may have moved, or those slices show something else")
+    if len(kept.slices) == 1:
+        warnings.append(f"only one slice ({kept.slices[0]}) shows the frame: the pose rests on a single image and is "
+                        "less precise; prefer 5+ slices through the frame")
     timings["consistency"] = time.perf_counter() - t0
     stages = dataclasses.replace(stages, labels=labels, observations=obs, fit=fit, hypotheses=report, motion=motion)
     # 8. judge

@@ -4,9 +4,10 @@ A mislabelled slice, a vessel taken for a tube or a centre pulled by a touching 
 throws a least-squares fit. :func:`robust_fit` wraps any estimator of
 :mod:`zframe.solving` (like scikit-image's ``ransac`` wraps any model):
 
-1. Starting poses: the estimator on every centre, and every slice's own closed-form
-   (single-image) pose; the start is the one with the smallest **median** in-plane
-   residual over all centres, which a minority of bad centres cannot move.
+1. Starting poses: the estimator on every centre, and the given prior pose or, without
+   one, every slice's own closed-form (single-image) pose; the start is the one with
+   the smallest **median** in-plane residual over all centres, which a minority of bad
+   centres cannot move.
 2. Inliers are the centres whose residual is at most ``threshold_sigmas`` robust
    sigmas (Rayleigh scale of the residual norms of the current inliers, from their
    median), and never less than ``min_threshold_mm``.
@@ -120,28 +121,34 @@ def robust_fit(solver, frame: FrameModel, obs: Observations, params: RobustParam
         candidates.append(first.pose)
     if init is not None:
         candidates.append(init)
-    candidates.extend(SingleImage.per_slice(frame, obs).values())
+    else:
+        # No prior pose: every slice's own closed form is a start a minority of bad
+        # centres cannot move (with a prior pose, that pose is such a start).
+        candidates.extend(SingleImage.per_slice(frame, obs).values())
     if not candidates:
         return first if isinstance(first, FailedFit) else FailedFit(solver.name, "no starting pose")
     medians = [float(np.median(_norms(model, p))) for p in candidates]
-    pose = candidates[int(np.argmin(medians))]
+    best = int(np.argmin(medians))
+    pose = candidates[best]
+    # Only the estimator's own fits may be returned: a start is just a start.
+    fit: PoseFit | FailedFit = first
+    # The estimator's own fit on every centre needs no refit if every centre stays.
+    fitted_on = np.ones(len(obs), bool) if (first and best == 0) else None
     inliers = _choose(_norms(model, pose), None, params)
-    fit: PoseFit | FailedFit = first if first else PoseFit(pose, solver.name)
     for _ in range(params.max_iterations):
-        sub = obs.select(inliers)
-        new = solver.from_estimate(frame, sub, pose)
+        if fitted_on is not None and np.array_equal(inliers, fitted_on):
+            break
+        new = solver.from_estimate(frame, obs.select(inliers), pose)
         if not new:
             break
-        fit, pose = new, new.pose
-        r = _norms(model, pose)
-        nxt = _choose(r, inliers, params)
-        if np.array_equal(nxt, inliers):
-            break
-        inliers = nxt
+        fit, pose, fitted_on = new, new.pose, inliers
+        inliers = _choose(_norms(model, pose), inliers, params)
     if not fit:
         return fit
-    r = _norms(model, fit.pose)
-    threshold = _threshold(r, inliers, params)
+    # Report the centres the returned fit was made from (a last re-choice whose refit
+    # failed, or the iteration cap, must not leave the two out of step).
+    inliers = fitted_on if fitted_on is not None else np.ones(len(obs), bool)
+    threshold = _threshold(_norms(model, fit.pose), inliers, params)
     n_out = int((~inliers).sum())
     notes = fit.notes
     if n_out:

@@ -31,6 +31,8 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from functools import lru_cache
+from types import MappingProxyType
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -244,27 +246,38 @@ def _chordal_mean(rotations: np.ndarray) -> np.ndarray:
     return u @ np.diag([1.0, 1.0, d]) @ vt
 
 
+@lru_cache(maxsize=16)
+def _per_slice(frame: FrameModel, obs: Observations) -> Mapping[int, RigidTransform]:
+    # Both are immutable and hashed by identity; several stages ask for the same slices.
+    neigh = _neighbours(frame)
+    poses = {}
+    for k in np.unique(obs.slice_index):
+        m = obs.slice_index == k
+        p = _single_slice_pose(frame, obs.tube[m], obs.centre_lps[m], neigh)
+        if p is not None:
+            poses[int(k)] = p
+    return MappingProxyType(poses)
+
+
+@lru_cache(maxsize=16)
+def _neighbours(frame: FrameModel) -> dict:
+    return diagonal_neighbours(frame)
+
+
 class SingleImage:
     """The classic single-image closed form per slice, averaged over slices."""
 
     name = "single-image"
 
     @staticmethod
-    def per_slice(frame: FrameModel, obs: Observations) -> dict[int, RigidTransform]:
-        """Each slice's own closed-form pose (slices showing every diagonal of at least
-        three faces' Z with both neighbours)."""
-        neigh = diagonal_neighbours(frame)
-        poses = {}
-        for k in np.unique(obs.slice_index):
-            m = obs.slice_index == k
-            p = _single_slice_pose(frame, obs.tube[m], obs.centre_lps[m], neigh)
-            if p is not None:
-                poses[int(k)] = p
-        return poses
+    def per_slice(frame: FrameModel, obs: Observations) -> Mapping[int, RigidTransform]:
+        """Each slice's own closed-form pose (slices showing at least three diagonals,
+        each with both its neighbours). Read-only; computed once per (frame, obs)."""
+        return _per_slice(frame, obs)
 
     @classmethod
     def from_estimate(cls, frame: FrameModel, obs: Observations, init: RigidTransform | None = None):
-        if not diagonal_neighbours(frame):
+        if not _neighbours(frame):
             return FailedFit(cls.name, f"frame {frame.name} has no diagonal with parallel neighbours")
         poses = cls.per_slice(frame, obs)
         if not poses:

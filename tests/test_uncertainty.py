@@ -15,7 +15,8 @@ from synthetic_obs import crossing_observations
 
 from zframe.cli import main
 from zframe.geometry import load_frame
-from zframe.solving import solve_multi_slice
+from zframe.robust import plain_fit, robust_fit
+from zframe.solving import MultiSlice
 from zframe.transform import RigidTransform
 from zframe.uncertainty import PoseUncertainty, pose_uncertainty, tre_quantile_mm
 
@@ -38,7 +39,7 @@ def _trials(n, noise, tube_sd=0.0, seed=1, **kwargs):
     for _ in range(n):
         bias = rng.normal(0.0, tube_sd, (7, 2)) if tube_sd else None
         obs = crossing_observations(FRAME, TRUTH, PLANES, noise, rng, tube_bias_mm=bias)
-        fit = solve_multi_slice(FRAME, obs, TRUTH, outlier_mm=np.inf)
+        fit = plain_fit(MultiSlice, FRAME, obs, TRUTH)
         u = pose_uncertainty(FRAME, obs, fit.pose, fit.inliers, TARGET, **kwargs)
         errs.append(_error(fit.pose))
         preds.append(u)
@@ -89,7 +90,7 @@ def test_noise_scale_comes_from_the_residuals():
     sds = []
     for scale in (0.03, 0.3):
         obs = crossing_observations(FRAME, TRUTH, PLANES, scale, np.random.default_rng(5))
-        fit = solve_multi_slice(FRAME, obs, TRUTH, outlier_mm=np.inf)
+        fit = plain_fit(MultiSlice, FRAME, obs, TRUTH)
         u = pose_uncertainty(FRAME, obs, fit.pose, fit.inliers)
         sds.append(np.r_[u.translation_sd_mm, u.rotation_sd_deg, u.tre_95_mm])
     np.testing.assert_allclose(sds[1] / sds[0], 10.0, rtol=0.02)
@@ -100,7 +101,7 @@ def test_outliers_do_not_count():
     centres = obs.centre_lps.copy()
     centres[[3, 20]] += [4.0, -3.0, 0.0]  # two gross outliers
     bad = type(obs)(obs.slice_index, obs.tube, centres, obs.plane_point_lps, obs.u_dir, obs.v_dir, obs.cov_uv)
-    fit = solve_multi_slice(FRAME, bad, TRUTH)
+    fit = robust_fit(MultiSlice, FRAME, bad, init=TRUTH)
     assert (~fit.inliers).sum() == 2
     u = pose_uncertainty(FRAME, bad, fit.pose, fit.inliers)
     assert u.noise_sd_mm["parallel"] < 0.07 and u.n_centres == len(obs) - 2
@@ -108,7 +109,7 @@ def test_outliers_do_not_count():
 
 def test_target_and_quantile():
     obs = crossing_observations(FRAME, TRUTH, PLANES, 0.05, np.random.default_rng(7))
-    fit = solve_multi_slice(FRAME, obs, TRUTH)
+    fit = robust_fit(MultiSlice, FRAME, obs, init=TRUTH)
     u = pose_uncertainty(FRAME, obs, fit.pose, fit.inliers)
     far = pose_uncertainty(FRAME, obs, fit.pose, fit.inliers, target_frame_mm=(0, 0, 200))
     assert far.tre_rms_mm > u.tre_rms_mm

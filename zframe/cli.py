@@ -223,10 +223,8 @@ def _run_localize(args) -> int:
         check_device_name(args.igtl_name)
     target = _parse_target(args.target) if getattr(args, "target", None) else None  # issue 11
     volume, loc = _localize_any_series(args)
-    if target is not None and loc.uncertainty is not None:  # issue 11: TRE at --target
-        import dataclasses
-
-        loc = dataclasses.replace(loc, uncertainty=loc.uncertainty.at_target(target))
+    if target is not None:  # issue 11: TRE at --target
+        loc = loc.with_uncertainty_at(target)
     _emit(report.summary_text(loc, args.input))
     if args.json:
         io.write_output(args.json, report.result_json(loc, args.input), force=args.force)

@@ -6,7 +6,8 @@ slices want different poses.
 The slices are taken in order along the slice normal (acquisition order for
 sequential scans). For every split into the slices before and after a point, the
 pose is allowed to differ between the two groups. Linearised at the common fit (the
-whitened Jacobian ``J`` of the in-plane residuals ``r``), each group's own best
+whitened Jacobian ``J`` of the in-plane residuals ``r``,
+:func:`zframe.uncertainty.residual_jacobian`), each group's own best
 correction is the least-squares solution of ``J_g d = r_g``, and the fit improves by
 ``dRSS = sum_g r_g' H_g r_g`` (``H_g`` the projection onto ``J_g``'s columns). Under no
 motion and Gaussian noise of the size the residuals themselves show,
@@ -34,7 +35,8 @@ from scipy.stats import f as f_dist
 
 from .geometry import FrameModel
 from .observations import Observations
-from .solving import ResidualModel, pose_jacobian, whitening
+from .solving import ResidualModel, whitening
+from .uncertainty import residual_jacobian
 from .transform import RigidTransform
 
 __all__ = ["ConsistencyParams", "MotionTest", "detect_motion"]
@@ -120,10 +122,10 @@ def _projection_gain(j: np.ndarray, r: np.ndarray) -> tuple[float, int, np.ndarr
 
 def _effect(frame: FrameModel, pose: RigidTransform, delta: np.ndarray) -> tuple[float, float]:
     """RMS displacement (mm) of the posed tube end points and rotation (deg) of a small
-    pose change ``delta`` (rotation vector about the frame centre, rad; translation, mm)."""
+    pose change ``delta`` (rotation vector about the LPS axes through the LPS origin, rad,
+    then a shift, mm: the parameters of :mod:`zframe.uncertainty`)."""
     pts = pose.apply(np.vstack([frame.starts, frame.ends]))
-    c = pose.apply(frame.centre)
-    disp = np.cross(delta[:3], pts - c) + delta[3:]
+    disp = np.cross(delta[:3], pts) + delta[3:]
     return float(np.sqrt(np.mean(np.sum(disp**2, axis=1)))), float(np.degrees(np.linalg.norm(delta[:3])))
 
 
@@ -151,7 +153,8 @@ def detect_motion(frame: FrameModel, obs: Observations, pose: RigidTransform,
         return none
     w = whitening(pose, frame, obs)
     r = np.einsum("nij,nj->ni", w, ResidualModel(frame, obs)(pose.rotation, pose.translation)).ravel()
-    j = pose_jacobian(pose, frame, obs, w)
+    # d(measured - predicted) = -J dx; the sign does not matter for projections.
+    j = np.einsum("nij,njk->nik", w, residual_jacobian(pose, frame, obs).reshape(-1, 2, 6)).reshape(-1, 6)
     rows_slice = np.repeat(obs.slice_index, 2)
     rss0 = float(r @ r)
     n = r.size

@@ -17,7 +17,9 @@ values:
    weighed by the evidence (including tubes predicted where the image is dark), decided
    by the images or a hint, or refused;
 7. **consistency** (:mod:`zframe.consistency`): did the frame move between slices?
-8. **judge** (:mod:`zframe.verdict`): residual limits derived from the data, and each
+8. **uncertainty** (:mod:`zframe.uncertainty`): the pose's covariance and the error at a
+   target;
+9. **judge** (:mod:`zframe.verdict`): residual limits derived from the data, and each
    check's outcome.
 
 The result, :class:`Localization`, keeps the frame model, the parameters, every
@@ -56,6 +58,7 @@ from .observations import Observations, from_labels
 from .robust import RobustFit, RobustParams, plain_fit, robust_fit
 from .solving import SOLVE_METHODS, SOLVERS, FailedFit, in_plane_residuals_mm
 from .transform import RigidTransform
+from .uncertainty import DEFAULT_TARGET_FRAME_MM, pose_uncertainty, target_point
 from .verdict import Check, QualityLimits, QualityParams, Verdict, quality_limits
 from .volume import Volume
 
@@ -211,6 +214,13 @@ class Localization:
         if not self.ok:
             raise LocalizationError(self.error)
         return self
+
+    def with_uncertainty_at(self, target_frame_mm) -> Localization:
+        """The same result with the uncertainty's target errors for another target (frame mm)."""
+        u = self.stages.uncertainty
+        if u is None:
+            return self
+        return dataclasses.replace(self, stages=dataclasses.replace(self.stages, uncertainty=u.at_target(target_frame_mm)))
 
     def with_warning(self, text: str) -> Localization:
         """The same result with one more warning, first."""
@@ -580,6 +590,7 @@ def localize(
     robust: bool = True,
     max_rms_mm: float | None = None,
     params: LocalizeParams | None = None,
+    target_frame_mm=DEFAULT_TARGET_FRAME_MM,
 ) -> Localization:
     """Find the frame's pose (frame -> LPS, mm) in a volume, and judge it.
 
@@ -611,6 +622,9 @@ def localize(
         (:mod:`zframe.verdict`).
     params : LocalizeParams, optional
         Every other setting.
+    target_frame_mm : (3,) array_like
+        Where the pose's uncertainty is given as a target error, frame mm (default
+        100 mm along frame +z).
 
     Returns
     -------
@@ -635,6 +649,7 @@ def localize(
     if max_rms_mm is not None:
         params = dataclasses.replace(params, quality=dataclasses.replace(params.quality, max_rms_mm=max_rms_mm))
     hints = _hints(z_toward, x_toward, near)
+    target = target_point(target_frame_mm)
     wanted = _slice_range(slices, volume.n_slices)
     request = {"method": method, "centre_method": centre_method, "slices": tuple(wanted),
                "slices_given": slices is not None, "robust": bool(robust), **hints.labels}
@@ -719,9 +734,17 @@ def localize(
         warnings.append(f"only one slice ({kept.slices[0]}) shows the frame: the pose rests on a single image and is "
                         "less precise; prefer 5+ slices through the frame")
     timings["consistency"] = time.perf_counter() - t0
-    stages = dataclasses.replace(stages, labels=labels, observations=obs, fit=fit, hypotheses=report, motion=motion)
-    # 8. judge
-    checks, limits = _judge(frame_model, volume, fit, obs, motion, method, None, params.quality)
+    # 8. uncertainty
+    t0 = time.perf_counter()
+    try:
+        uncertainty = pose_uncertainty(frame_model, obs, fit.pose, fit.inliers, target)
+    except ValueError:  # too few centres to measure the noise, or a singular fit
+        uncertainty = None
+    timings["uncertainty"] = time.perf_counter() - t0
+    stages = dataclasses.replace(stages, labels=labels, observations=obs, fit=fit, hypotheses=report, motion=motion,
+                                 uncertainty=uncertainty)
+    # 9. judge
+    checks, limits = _judge(frame_model, volume, fit, obs, motion, method, uncertainty, params.quality)
     failed = [c for c in checks if not c.passed]
     error = None if not failed else "pose failed its quality check: " + "; ".join(c.message for c in failed)
     return result(stages, error, checks, limits)

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .figures import png_data_uri
-from .geometry import FrameModel, load_frame
+from .geometry import FrameModel
 from .localization import Localization
 from .report import slice_ranges
 from .volume import Volume

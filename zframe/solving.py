@@ -53,7 +53,6 @@ __all__ = [
     "SingleImage",
     "SolveError",
     "in_plane_residuals_mm",
-    "pose_jacobian",
     "predict_crossings_lps",
     "solve",
 ]
@@ -159,29 +158,6 @@ def params_to_pose(x, base: RigidTransform, centre_frame) -> tuple[np.ndarray, n
 def _pose(x, base: RigidTransform, centre_frame) -> RigidTransform:
     rot, t = params_to_pose(x, base, centre_frame)
     return RigidTransform(rot, t)
-
-
-def pose_jacobian(pose: RigidTransform, frame: FrameModel, obs: Observations, weights=None,
-                  step: float = 1e-6) -> np.ndarray:
-    """Jacobian ``(2N, 6)`` of the (whitened) in-plane residuals at ``pose``.
-
-    Columns: rotation vector about the frame centre (rad, LPS axes), then translation of
-    the frame centre (mm, LPS), as in :func:`params_to_pose`. Central differences; the
-    residuals are smooth in the pose.
-    """
-    model = ResidualModel(frame, obs)
-    centre = frame.centre
-    cols = []
-    for i in range(6):
-        dx = np.zeros(6)
-        dx[i] = step
-        rp = model(*params_to_pose(dx, pose, centre))
-        rm = model(*params_to_pose(-dx, pose, centre))
-        d = (rp - rm) / (2 * step)
-        if weights is not None:
-            d = np.einsum("nij,nj->ni", weights, d)
-        cols.append(d.ravel())
-    return np.stack(cols, axis=1)
 
 
 # ---------------------------------------------------------------------- single image

@@ -214,10 +214,9 @@ def residual_jacobian(pose: RigidTransform, frame: FrameModel, obs: Observations
 
 def _whitening(pose: RigidTransform, frame: FrameModel, obs: Observations) -> np.ndarray:
     """The 2x2 whitening maps the multi-slice solver used (same rule, same code)."""
-    from .solving import _noise_weights, _shape_weights  # the solver's own weighting
+    from .solving import whitening
 
-    w = _noise_weights(obs)
-    return _shape_weights(pose, frame, obs) if w is None else w
+    return whitening(pose, frame, obs)
 
 
 @lru_cache(maxsize=1)
@@ -367,7 +366,7 @@ def pose_uncertainty(
         that do not determine the pose (singular normal matrix).
     """
     frame = load_frame(frame)
-    target = _target(target_frame_mm)
+    target = target_point(target_frame_mm)
     n_all = len(observations)
     keep = np.ones(n_all, bool) if inliers is None else np.asarray(inliers, bool)
     if keep.shape != (n_all,):
@@ -428,7 +427,7 @@ class _Parts:
 
 
 def _summary(parts: _Parts, pose, target_frame_mm, noise_sd, tube_sd, n) -> PoseUncertainty:
-    target = _target(target_frame_mm)
+    target = target_point(target_frame_mm)
     cov = parts.covariance
     a = _target_jacobian(pose, target)
     cov_t = a @ cov @ a.T
@@ -464,7 +463,7 @@ def _estimated_scale_factor(dof: float, q: float = 0.95) -> float:
     return float(np.sqrt(3.0 * f.ppf(q, 3, dof) / chi2.ppf(q, 3)))
 
 
-def _target(target_frame_mm) -> np.ndarray:
+def target_point(target_frame_mm) -> np.ndarray:
     target = np.asarray(target_frame_mm, float).reshape(-1)
     if target.shape != (3,) or not np.isfinite(target).all():
         raise ValueError(f"target_frame_mm must be 3 finite numbers (frame mm), got {target_frame_mm!r}")
@@ -474,41 +473,14 @@ def _target(target_frame_mm) -> np.ndarray:
 # ---------------------------------------------------------------------- from a Localization
 
 
-def observations_from_localization(loc, volume) -> tuple[Observations, np.ndarray]:
-    """Rebuild the solver's observations from a :class:`~zframe.localization.Localization`
-    and the volume it came from: ``(observations, inliers)``.
-
-    Each fiducial's measured centre (LPS mm) lies in its slice's centre plane (point
-    ``volume.origins_lps[slice]``, in-plane axes ``volume.row_dir``, ``volume.col_dir``);
-    the centre's noise covariance is the detection's (``loc.detections``), when known.
-    """
-    frame = loc.frame_model if getattr(loc, "frame_model", None) is not None else load_frame(loc.frame)
-    index = {name: i for i, name in enumerate(frame.tube_names)}
-    fids = list(loc.fiducials)
-    n = len(fids)
-    k = np.array([f.slice for f in fids], int)
-    covs = []
-    for f in fids:
-        det = loc.detections.get(f.slice) if loc.detections else None
-        cov = None
-        if det is not None:
-            for b in det.blobs:
-                if np.allclose(b.centre_rc, f.centre_rc, atol=1e-9):
-                    cov = b.centre_cov_rc
-                    break
-        covs.append(cov)
-    from .localization import _covariances_uv  # the pixel -> (u, v) mm^2 conversion localize uses
-
-    obs = Observations(
-        k,
-        np.array([index[f.tube] for f in fids], int),
-        np.array([f.lps for f in fids], float).reshape(n, 3),
-        np.asarray(volume.origins_lps, float)[k].reshape(n, 3),
-        np.repeat(np.asarray(volume.row_dir, float)[None], n, 0),
-        np.repeat(np.asarray(volume.col_dir, float)[None], n, 0),
-        _covariances_uv(covs, volume.pixel_spacing_mm),
-    )
-    return obs, np.array([f.inlier for f in fids], bool)
+def observations_from_localization(loc, volume=None) -> tuple[Observations, np.ndarray]:
+    """The solver's observations of a :class:`~zframe.localization.Localization` and
+    which of them the fit kept: ``(observations, inliers)``. (``volume`` is not needed:
+    the result keeps its observations; accepted for callers written against the first
+    version of this function.)"""
+    if loc.observations is None or loc.inliers is None:
+        raise ValueError("the localization has no fitted observations")
+    return loc.observations, np.asarray(loc.inliers, bool)
 
 
 def localization_uncertainty(loc, volume, target_frame_mm=DEFAULT_TARGET_FRAME_MM) -> PoseUncertainty | None:
@@ -517,7 +489,7 @@ def localization_uncertainty(loc, volume, target_frame_mm=DEFAULT_TARGET_FRAME_M
     if not loc.ok or loc.pose is None or not loc.fiducials:
         return None
     obs, inliers = observations_from_localization(loc, volume)
-    frame = loc.frame_model if getattr(loc, "frame_model", None) is not None else load_frame(loc.frame)
+    frame = loc.frame_model
     try:
         return pose_uncertainty(frame, obs, loc.pose, inliers, target_frame_mm)
     except ValueError:

@@ -143,7 +143,7 @@ class Document:
             elif b[0] == "table":
                 wrap = b[3]
                 out.append("<table><tr>" + "".join(f"<th>{_inline_html(x)}</th>" for x in b[1]) + "</tr>")
-                out += ["<tr>" + "".join((f"<td class='w'>" if j in wrap else "<td>") + f"{_inline_html(x)}</td>"
+                out += ["<tr>" + "".join(("<td class='w'>" if j in wrap else "<td>") + f"{_inline_html(x)}</td>"
                                          for j, x in enumerate(r)) + "</tr>" for r in b[2]]
                 out.append("</table>")
             elif b[0] == "img":

@@ -227,7 +227,7 @@ def comparison_sentence(rows, table: Sequence[Row], column: str, label: str, uni
     def detail(other, t, p):
         if t.identical:
             return f"{other.label} {mean(other)} (exactly equal on all {t.n} trials)"
-        ptxt = f"p = {_p(p)}" if math.isfinite(p) else f"too few differ to test"
+        ptxt = f"p = {_p(p)}" if math.isfinite(p) else "too few differ to test"
         # t compares best (a) with other (b): other is higher where best is lower.
         return (f"{other.label} {mean(other)} (higher in {t.a_lower} of {t.n} paired trials, lower in "
                 f"{t.b_lower}, {ptxt})")

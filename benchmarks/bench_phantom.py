@@ -5,8 +5,10 @@ Usage::
     python benchmarks/bench_phantom.py [--runs 20] [--no-convergence]
 
 Part 1 times :func:`zframe.phantom.render` (render only, no file writing) for the default
-``paper`` scenario (7 slices, 256 x 256) and a few others: median, min and max of
-``--runs`` renders with different seeds, against the 0.3 s target.
+``paper`` scenario (7 slices, 256 x 256) and every other shipped scenario: median, min
+and max of ``--runs`` renders with different seeds (wall clock and, beside it, the
+process CPU time, which other work on the machine disturbs less), against the 0.3 s
+target for ``paper``; per slice for the others.
 
 Part 2 measures how the integrated partial-volume rendering converges with the number
 of sample lines per pixel row (``subrows``) and sub-planes per slab (``subplanes``):
@@ -32,15 +34,17 @@ from zframe import phantom as P
 TARGET_S = 0.3
 
 
-def time_render(name: str, runs: int) -> list[float]:
+def time_render(name: str, runs: int) -> tuple[list[float], list[float]]:
+    """Wall-clock and CPU seconds of ``runs`` renders (seeds 1..runs) of a scenario."""
     sc = P.load_scenario(name)
     P.render(sc, 0)  # warm-up (imports, caches)
-    times = []
+    wall, cpu = [], []
     for seed in range(1, runs + 1):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         P.render(sc, seed)
-        times.append(time.perf_counter() - t0)
-    return times
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return wall, cpu
 
 
 def _tube_errors(ph):
@@ -102,6 +106,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", type=int, default=20, help="renders per scenario (default 20)")
     ap.add_argument("--no-convergence", action="store_true", help="skip the convergence table")
+    ap.add_argument("--scenarios", default="", help="comma-separated names (default: all shipped)")
     args = ap.parse_args()
 
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
@@ -111,15 +116,20 @@ def main() -> None:
         "for 'paper'"
     )
     print(
-        f"{'scenario':<10} {'shape':>14} {'median':>8} {'min':>8} {'max':>8} {'median/target':>14}"
+        f"{'scenario':<12} {'shape':>15} {'median':>8} {'min':>8} {'max':>8} {'cpu med':>8} "
+        f"{'ms/slice':>9} {'median/target':>14}"
     )
-    for name in ("paper", "bubbles", "low-snr", "oblique", "partial", "wide"):
-        times = time_render(name, args.runs)
+    names = ["paper"] + [n for n in P.available_scenarios() if n != "paper"]
+    if args.scenarios:
+        names = [n for n in args.scenarios.split(",") if n]
+    for name in names:
+        wall, cpu = time_render(name, args.runs)
         shape = P.render(P.load_scenario(name, snr=None), 0).volume.shape
-        med = statistics.median(times)
+        med = statistics.median(wall)
         flag = "" if name != "paper" else ("  OK" if med <= TARGET_S else "  OVER TARGET")
         print(
-            f"{name:<10} {shape!s:>14} {med:8.4f} {min(times):8.4f} {max(times):8.4f} "
+            f"{name:<12} {shape!s:>15} {med:8.4f} {min(wall):8.4f} {max(wall):8.4f} "
+            f"{statistics.median(cpu):8.4f} {1000 * med / shape[0]:9.1f} "
             f"{med / TARGET_S:14.2f}{flag}"
         )
 

@@ -1,7 +1,14 @@
-"""Make docs/phantom_slices.png: the 7 slices of the default ``paper`` phantom.
+"""Make docs/phantom_slices.png (the 7 slices of the default ``paper`` phantom) and
+docs/clinical_phantom.png (eight of the 20 slices of a ``clinical`` phantom).
 
-Run from the repository root: ``python docs/make_phantom_figure.py [--seed N] [--out PATH]``.
-Crosses mark the truth crossings (tube axis through each slice's centre plane).
+Run from the repository root::
+
+    python docs/make_phantom_figure.py [--seed N] [--out PATH]        # paper
+    python docs/make_phantom_figure.py --clinical [--seed N] [--out PATH]
+
+Crosses mark the truth crossings (tube axis through each slice's centre plane); in the
+clinical figure green + marks a crossing truth.json calls visible, orange x one it does
+not (air, tube end, cut by the image edge or below the contrast-to-noise limit).
 """
 
 from __future__ import annotations
@@ -18,12 +25,16 @@ import numpy as np
 from zframe.phantom import load_scenario, render
 
 
-def make_figure(seed: int, out: Path, scenario: str = "paper") -> Path:
+def _phantom(scenario: str, seed: int):
+    """The rendered phantom, its voxels, truth crossings (pixels), slice count and
+    pixel spacing."""
     ph = render(load_scenario(scenario), seed)
-    vox = ph.volume.voxels
     _, rc = ph.crossings()
-    n = vox.shape[0]
-    sr, sc = ph.volume.pixel_spacing_mm
+    return ph, ph.volume.voxels, rc, ph.volume.n_slices, ph.volume.pixel_spacing_mm
+
+
+def make_figure(seed: int, out: Path, scenario: str = "paper") -> Path:
+    ph, vox, rc, n, (sr, sc) = _phantom(scenario, seed)
     vmax = float(np.percentile(vox, 99.9))
     ncol = 4
     nrow = -(-(n + 1) // ncol)
@@ -81,13 +92,51 @@ def make_figure(seed: int, out: Path, scenario: str = "paper") -> Path:
     return out
 
 
+def make_clinical_figure(seed: int, out: Path, scenario: str = "clinical") -> Path:
+    ph, vox, rc, n, (sr, sc) = _phantom(scenario, seed)
+    vmax = float(np.percentile(vox, 99.8))
+    picks = sorted({round(x) for x in np.linspace(0, n - 1, 8)})
+    fig, axes = plt.subplots(2, 4, figsize=(13.0, 7.0), constrained_layout=True)
+    for ax, k in zip(axes.ravel(), picks):
+        row = ph.truth["crossings"][k]
+        ax.imshow(vox[k], cmap="gray", vmin=0, vmax=vmax, interpolation="nearest", aspect=sr / sc)
+        vis = np.array([t["visible"] for t in row["tubes"]])
+        ok = np.isfinite(rc[k, :, 0])
+        ax.plot(rc[k, ok & vis, 1], rc[k, ok & vis, 0], "+", color="lime", ms=7, mew=0.9)
+        ax.plot(rc[k, ok & ~vis, 1], rc[k, ok & ~vis, 0], "x", color="orange", ms=6, mew=0.9)
+        snr = [t["snr"] for t in row["tubes"] if t["snr"] is not None]
+        snr_txt = f", tube SNR {min(snr):.0f}-{max(snr):.0f}" if snr else ""
+        ax.set_title(f"slice {k}: {len(row['visible'])} visible{snr_txt}", fontsize=9)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    counts = [len(r["visible"]) for r in ph.truth["crossings"]]
+    p = ph.truth["pose"]
+    fig.suptitle(
+        f"zframe phantom '{scenario}', seed {seed}: {n} slices {vox.shape[1]}x{vox.shape[2]}, "
+        f"{sr:g} mm pixels, {ph.volume.slice_thickness_mm:g} mm; tilt {p['tilt_deg']:.1f} deg; "
+        f"all 7 tubes visible on {counts.count(7)} of {n} slices, >= 5 on "
+        f"{sum(c >= 5 for c in counts)}.  green + visible, orange x not (truth.json)",
+        fontsize=9,
+    )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=75)
+    plt.close(fig)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--scenario", default="paper")
-    ap.add_argument("--out", type=Path, default=Path(__file__).with_name("phantom_slices.png"))
+    ap.add_argument("--scenario", default=None, help="default: paper (clinical with --clinical)")
+    ap.add_argument("--clinical", action="store_true", help="the clinical figure")
+    ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
-    make_figure(args.seed, args.out, args.scenario)
+    here = Path(__file__).parent
+    if args.clinical:
+        make_clinical_figure(args.seed, args.out or here / "clinical_phantom.png",
+                             args.scenario or "clinical")
+    else:
+        make_figure(args.seed, args.out or here / "phantom_slices.png", args.scenario or "paper")
 
 
 if __name__ == "__main__":

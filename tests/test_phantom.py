@@ -453,7 +453,12 @@ def test_same_seed_same_bytes_different_seed_different_noise(tmp_path):
     assert a.truth == b.truth
     fixed = sc.replace(frame_to_lps=a.truth["frame_to_lps"])
     x, y = P.render(fixed, 1), P.render(fixed, 2)
-    assert x.truth["crossings"] == y.truth["crossings"]  # same pose...
+    geometry = ("tube", "lps", "pixel_rc", "axial_mm", "fill", "status")
+
+    def where(ph):  # the crossings' geometry (cnr/snr follow the seed's shading direction)
+        return [[{k: t[k] for k in geometry} for t in row["tubes"]] for row in ph.truth["crossings"]]
+
+    assert where(x) == where(y)  # same pose...
     diff = x.volume.voxels - y.volume.voxels
     assert np.abs(diff).mean() > 0.5 * SIGNAL / sc.snr  # ...different noise
     # and the files: identical pixel data for the same seed
@@ -484,7 +489,7 @@ def test_random_pose_within_ranges():
 
 def test_shipped_scenarios_load_and_render():
     names = P.available_scenarios()
-    assert {"paper", "bubbles", "low-snr", "oblique", "partial", "wide"} <= set(names)
+    assert {"paper", "bubbles", "low-snr", "oblique", "partial", "wide", "clinical"} <= set(names)
     for name in names:
         sc = P.load_scenario(name, rows=64, cols=64, n_slices=2)
         ph = P.render(sc, 0)
@@ -630,3 +635,193 @@ def test_tubes_in_the_slice_plane_and_outside_the_image():
         for row in small.truth["crossings"]
         for t in row["tubes"]
     )
+
+
+# ----------------------------------------------------------------------------- clinical
+
+
+def _clinical(**kw):
+    """A smaller clinical phantom: 200 x 200 (125 mm: the thighs' medial parts in view),
+    10 slices from the inferior tube ends up; noise, falloff, shading, anatomy, air."""
+    base = {"rows": 200, "cols": 200, "n_slices": 10, "slab_offset_mm": -23.0}
+    base.update(kw)
+    return P.load_scenario("clinical", **base)
+
+
+def test_capsule_air_pocket_removes_its_volume_and_floats():
+    # A capsule (cylinder r, length L, two half-spheres) inside P1, wholly in the slab
+    # stack: the lost fluid is pi r^2 L + 4/3 pi r^3, and the fluid centroid in the
+    # slices through it moves along gravity (the air sits against the upper wall).
+    r, length = 2.2, 5.0
+    sc = clean(
+        frame_to_lps=pose_matrix((3.0, -2.0, 5.0), (0.2, 0.1, 0.3)),
+        bubbles=[{"tube": "P1", "at": 0.5, "radius_mm": r, "length_mm": length}],
+    )
+    ph = P.render(sc, 0)
+    ref = P.render(sc.replace(bubbles=[]), 0)
+    sr, sc_ = ph.volume.pixel_spacing_mm
+    t = ph.volume.slice_thickness_mm
+    lost = (ref.volume.voxels - ph.volume.voxels).sum() / SIGNAL * sr * sc_ * t
+    assert lost == pytest.approx(math.pi * r * r * length + 4 / 3 * math.pi * r**3, rel=0.005)
+    k = ph.volume.n_slices // 2
+    _, rc = ph.crossings()
+    r, c = np.round(rc[k, 0]).astype(int)  # P1: the air covers its axis here
+
+    def centroid(img):  # intensity centroid of a 10 mm window around P1
+        w = img[k, r - 10 : r + 11, c - 10 : c + 11].astype(np.float64)
+        rr, cc = np.indices(w.shape)
+        return np.array([(w * rr).sum(), (w * cc).sum()]) / w.sum()
+
+    drc = centroid(ph.volume.voxels) - centroid(ref.volume.voxels)
+    d = drc[0] * sr * ph.volume.col_dir + drc[1] * sc_ * ph.volume.row_dir
+    assert d[1] > 0.3 and abs(d[1]) > 5 * math.hypot(d[0], d[2])  # toward +y (gravity)
+    assert ph.truth["bubbles"][0]["length_mm"] == length
+
+
+@pytest.mark.parametrize("frame,end", [("z001", "bottom"), ("z001", "top"), ("z003", "top")])
+def test_end_air_pockets_touch_the_chosen_end(frame, end):
+    # z003's parallel tubes run from z = +35 down to z = -35 (start above end): "top"
+    # is then the start point. Every pocket's far tip is at the fluid's end at the
+    # chosen frame-z side, computed here from the truth geometry.
+    sc = clean(frame=frame, rows=64, cols=64, n_slices=1,
+               end_air={"end": end, "probability": 1.0, "length_mm": [2, 6]})
+    ph = P.render(sc, 4)
+    pose = np.array(ph.truth["frame_to_lps"])
+    to_frame = np.linalg.inv(pose)
+    assert len(ph.truth["bubbles"]) == len(ph.frame.tubes)
+    for b, tube in zip(ph.truth["bubbles"], ph.frame.tubes):
+        assert b["tube"] == tube.name
+        assert b["radius_mm"] < tube.radius_mm
+        c = (to_frame @ np.append(b["centre_lps"], 1.0))[:3]
+        # the two tips of the capsule's axis (it lies along the tube, off its axis)
+        tips = [c + s * (b["length_mm"] / 2 + b["radius_mm"]) * tube.direction for s in (-1, 1)]
+        tip = max(tips, key=lambda p: p[2]) if end == "top" else min(tips, key=lambda p: p[2])
+        ends = [tube.start, tube.end]
+        want = max(ends, key=lambda p: p[2]) if end == "top" else min(ends, key=lambda p: p[2])
+        w = tip - want  # the tip lies in the end's cap plane, within the tube
+        assert abs(w @ tube.direction) < 1e-9
+        assert np.linalg.norm(w) == pytest.approx(tube.radius_mm - b["radius_mm"], abs=1e-9)
+
+
+def test_clinical_visible_list_matches_a_direct_computation():
+    # The truth's visible crossings, recomputed from renders: the tube's own contrast is
+    # the largest difference between a noise-free, blur-free image and the same image
+    # without that tube (shading x falloff x peak fluid share x (tube - tissue)); the
+    # noise sigma is signal / snr; position, field of view and fill from the geometry.
+    sc = _clinical(fov_centre_lps=[29.0, 0.0, 0.0])  # the x = -30 face at the image edge
+    ph = P.render(sc, 3)
+    sigma = sc.signal / sc.snr
+    assert ph.truth["noise_sigma"] == pytest.approx(sigma)
+    clean_sc = sc.replace(snr=None, psf_fwhm_mm=0.0)
+    names = ph.frame.tube_names
+    none = P.render(clean_sc.replace(missing_tubes=names), 3).volume.voxels.astype(np.float64)
+    n_checked = n_visible = 0
+    sr, sc_ = ph.volume.pixel_spacing_mm
+    statuses = set()
+
+    def in_view_of(rec):  # cross-section inside the image (radius 3 mm)
+        r, c = rec["pixel_rc"]
+        return 3 / sr - 0.5 <= r <= sc.rows - 0.5 - 3 / sr and 3 / sc_ - 0.5 <= c <= sc.cols - 0.5 - 3 / sc_
+    for i, name in enumerate(names):
+        # this tube alone (shared corners: its own share, not the clipped sum)
+        alone = P.render(clean_sc.replace(missing_tubes=[x for x in names if x != name]), 3)
+        diff = alone.volume.voxels - none
+        tube = ph.frame.tubes[i]
+        a, e = (np.array(ph.truth["tubes"][i][k]) for k in ("start_lps", "end_lps"))
+        d = (e - a) / np.linalg.norm(e - a)
+        for k, row in enumerate(ph.truth["crossings"]):
+            rec = row["tubes"][i]
+            statuses.add(rec["status"] if rec["status"] != "ok" else "ok" if in_view_of(rec) else "cut")
+            o = ph.volume.origins_lps[k]
+            n = ph.volume.normal
+            t = (o - a) @ n / (d @ n)
+            r, c = ph.volume.lps_to_pixel(k, a + t * d)
+            lo, hi = ph.truth["tubes"][i]["fluid_range_mm"]
+            in_view = (lo <= t <= hi and tube.radius_mm / sr - 0.5 <= r <= sc.rows - 0.5 - tube.radius_mm / sr
+                       and tube.radius_mm / sc_ - 0.5 <= c <= sc.cols - 0.5 - tube.radius_mm / sc_)
+            ri, ci = int(np.clip(round(r), 0, sc.rows - 1)), int(np.clip(round(c), 0, sc.cols - 1))
+            win = diff[k, max(ri - 12, 0): ri + 13, max(ci - 12, 0): ci + 13]
+            cnr = float(win.max()) / sigma if win.size else 0.0
+            if in_view:
+                assert rec["cnr"] == pytest.approx(cnr, rel=0.03, abs=0.05), (name, k)
+            if in_view and abs(cnr - sc.visible_min_cnr) < 0.1:
+                continue  # too close to the threshold to call
+            if in_view and abs(rec["fill"] - sc.visible_min_fill) < 0.01:
+                continue
+            expect = bool(in_view and rec["fill"] >= sc.visible_min_fill and cnr >= sc.visible_min_cnr)
+            assert rec["visible"] == expect, (name, k, rec)
+            assert (name in row["visible"]) == expect
+            n_checked += 1
+            n_visible += expect
+    # the case must exercise every reason: beyond the ends, outside the image, air, visible
+    assert {"ok", "cut", "beyond_tube_end", "outside_image"} <= statuses
+    assert 0.3 * n_checked < n_visible < 0.95 * n_checked
+
+
+def test_clinical_falloff_anatomy_and_vessels():
+    sc = _clinical(snr=None, psf_fwhm_mm=0.0, coil_shading=0.0, end_air=None, slab_offset_mm=0.0,
+                   rows=256, cols=256, n_slices=5)
+    ph = P.render(sc, 2)
+    v = ph.volume.voxels.astype(np.float64)
+    _, rc = ph.crossings()
+    k_last = ph.volume.n_slices - 1
+    # falloff: a voxel deep inside parallel tube P1 goes from 1 to falloff_far over the slab
+    for k in range(ph.volume.n_slices):
+        r, c = np.round(rc[k, 0]).astype(int)
+        assert v[k, r, c] == pytest.approx(SIGNAL * sc.falloff_far ** (k / k_last), rel=1e-5)
+    # the frame sits in air between the thighs: without the tubes, nothing at the crossings
+    empty = P.render(sc.replace(missing_tubes=ph.frame.tube_names), 2).volume.voxels
+    assert all(empty[k, int(round(r)), int(round(c))] == 0.0
+               for k in range(ph.volume.n_slices) for r, c in rc[k] if np.isfinite(r))
+    # the thighs: fat rim at fat_signal (8 mm deep inside the outline of the +x thigh,
+    # along the line through its centre), muscle darker inside
+    an = sc.anatomy
+    thigh = max(ph.truth["anatomy"]["thighs"], key=lambda t: t["centre_lps"][0])
+    cx, cy, _ = thigh["centre_lps"]
+    a, _ = thigh["semi_axes_mm"]
+    for k in (0, k_last):
+        f = sc.falloff_far ** (k / k_last) * SIGNAL
+        rim = ph.volume.lps_to_pixel(k, [cx - a + an.fat_mm / 2, cy, 0.0])
+        r, c = np.round(rim).astype(int)
+        if 0 <= c < sc.cols:
+            assert empty[k, r, c] == pytest.approx(an.fat_signal * f, rel=1e-4)
+        centre_gap = ph.volume.lps_to_pixel(k, [cx - a - 3.0, cy, 0.0])  # 3 mm outside
+        r, c = np.round(centre_gap).astype(int)
+        assert empty[k, r, c] == 0.0
+    # vessels: full voxels on their axis hold their signal (in the slab's middle slice)
+    assert len(ph.truth["anatomy"]["vessels"]) == an.vessels
+    for ves in ph.truth["anatomy"]["vessels"]:
+        if ves["radius_mm"] < 2.0:
+            continue
+        q, d = np.array(ves["point_lps"]), np.array(ves["direction_lps"])
+        k = ph.volume.n_slices // 2
+        o, n = ph.volume.origins_lps[k], ph.volume.normal
+        p = q + (o - q) @ n / (d @ n) * d
+        r, c = np.round(ph.volume.lps_to_pixel(k, p)).astype(int)
+        f = sc.falloff_far ** (k / k_last) * SIGNAL
+        assert empty[k, r, c] == pytest.approx(ves["signal"] * f, rel=1e-3)
+
+
+def test_clinical_same_seed_same_image_and_anatomy_leaves_the_pose_alone():
+    a, b = P.render(_clinical(n_slices=3), 9), P.render(_clinical(n_slices=3), 9)
+    assert a.volume.voxels.tobytes() == b.volume.voxels.tobytes()
+    assert a.truth == b.truth
+    bare = P.render(_clinical(n_slices=3, anatomy=None, end_air=None), 9)
+    assert bare.truth["frame_to_lps"] == a.truth["frame_to_lps"]
+    assert bare.truth["coil_shading_direction_lps"] == a.truth["coil_shading_direction_lps"]
+    other = P.render(_clinical(n_slices=3), 10)
+    assert other.truth["anatomy"] != a.truth["anatomy"]
+
+
+def test_anatomy_and_end_air_errors_name_the_key():
+    with pytest.raises(InputError, match="anatomy has unknown key 'fat'"):
+        P.load_scenario("clinical", anatomy={"fat": 1})
+    with pytest.raises(InputError, match="end_air.end"):
+        P.load_scenario("clinical", end_air={"end": "left"})
+    with pytest.raises(InputError, match="fat_mm in"):
+        P.load_scenario("clinical", anatomy={"fat_mm": 100})
+    with pytest.raises(InputError, match="tube_signal names unknown tube 'Q1'"):
+        P.render(P.load_scenario("paper", tube_signal={"Q1": 0.5}), 0)
+    with pytest.raises(InputError, match="overlaps"):
+        P.render(P.load_scenario("paper", bubbles=[{"tube": "P1", "at_mm": 1.0, "radius_mm": 2.0}],
+                                 end_air={"end": "bottom", "length_mm": [4, 4]}), 0)

@@ -90,6 +90,11 @@ log = logging.getLogger(__name__)
 
 _FWHM_TO_SIGMA = 1.0 / (2.0 * math.sqrt(2.0 * math.log(2.0)))
 _EPS = 1e-12
+# Random streams of a seed besides the main one (pose, shading direction, noise, drawn in
+# that order): each effect draws from its own, so that turning one on leaves every
+# other draw of the seed unchanged.
+_STREAM_ANATOMY = 1
+_STREAM_END_AIR = 2
 
 # LPS (row_dir, col_dir) of the standard DICOM slice orientations.
 _ORIENTATIONS = {
@@ -118,12 +123,18 @@ class Bubble:
         length from its start point (0..1).
     at_mm : float, optional
         Same, as a distance from the start point in mm. Give exactly one of the two.
+    length_mm : float, optional
+        Straight length (mm) of an elongated air pocket: a capsule (a cylinder of
+        ``radius_mm`` and this length along the tube axis, closed by two half-spheres),
+        centred at ``at`` / ``at_mm``. 0 (default): a sphere. Its cross-sections are
+        the crescents seen where air sits in a tube.
     """
 
     tube: str
     radius_mm: float
     at: float | None = None
     at_mm: float | None = None
+    length_mm: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -149,6 +160,103 @@ class Distractor:
 
 
 @dataclass(frozen=True)
+class Anatomy:
+    """Patient tissue beside the frame: two thighs with a fat rim, texture and vessels.
+
+    The model of a clinical "cover template" scan: the frame sits between the patient's
+    thighs, which show in gradient-echo images as large textured regions of muscle
+    wrapped in a brighter rim of subcutaneous fat (about as bright as the tube fluid),
+    crossed by small bright vessels. Each thigh is an elliptic cylinder along LPS z
+    (patient superior), fixed in the patient (LPS), placed relative to the field-of-view
+    centre (``fov_centre_lps``): centres at ``x = +-(gap_mm + semi_axes_mm[0])``,
+    ``y = centre_y_mm``, so that each medial edge is ``gap_mm`` from the field-of-view
+    centre and the lateral part leaves a field of view narrower than
+    ``2 * (gap_mm + 2 * semi_axes_mm[0])``. Signals are relative to the tube fluid
+    (``Scenario.signal``); lengths in mm. Drawn from the seed (a stream of its own, so
+    that the pose and noise of a seed are unchanged): each thigh's centre moves by up to
+    ``jitter_mm`` per axis and its semi-axes by up to ``jitter_mm``; the texture; the
+    vessels.
+
+    Attributes
+    ----------
+    gap_mm : float
+        Distance (mm) from the field-of-view centre to each thigh's medial edge, along
+        LPS x. The frame must fit in between (z001 reaches about 33 mm + pose offset).
+    semi_axes_mm : (2,) tuple of float
+        Outline semi-axes (x, y), mm.
+    centre_y_mm : float
+        LPS y of the thigh centres relative to the field-of-view centre, mm.
+    muscle_signal, fat_signal : float
+        Mean signal of muscle and of fat (fat rim and fat septa), relative to the fluid.
+    fat_mm : float
+        Thickness of the fat rim, mm.
+    texture : float
+        Relative standard deviation of the muscle signal (a smooth Gaussian random field).
+    texture_mm : float
+        Correlation length of the texture: standard deviation (mm) of the Gaussian
+        kernel that smooths white noise into it.
+    septa : float
+        Share of the muscle turned into fat septa (bright streaks), 0..1: the voxels
+        where a second smooth random field is in its upper ``septa`` quantile.
+    jitter_mm : float
+        Random shift (uniform, +-, per axis) of each thigh and of its semi-axes, mm.
+    vessels : int
+        Number of vessels: straight bright cylinders through the whole slab, each inside
+        the muscle of a thigh (alternating sides) and within the field of view.
+    vessel_radius_mm : (2,) tuple of float
+        Range (uniform) of the vessel radius, mm.
+    vessel_signal : (2,) tuple of float
+        Range (uniform) of the vessel signal, relative to the fluid.
+    vessel_tilt_deg : float
+        Largest angle between a vessel and LPS z, degrees (uniform over the cone).
+
+    Notes
+    -----
+    Tissue fills every part of a voxel that holds no fluid and no distractor or vessel
+    (like ``Scenario.background``, to which it adds). Outlines are anti-aliased over one
+    pixel (fraction inside = ``clip(1/2 - d / p, 0, 1)``, ``d`` the first-order signed
+    distance to the outline, ``p`` the mean pixel size) and evaluated at the voxel centre
+    plane: the anatomy is scenery, not ground truth, and is not integrated exactly like
+    the tubes. Vessels are integrated exactly (they are cylinders like the tubes).
+    """
+
+    gap_mm: float = 50.0
+    semi_axes_mm: tuple[float, float] = (62.0, 80.0)
+    centre_y_mm: float = 5.0
+    muscle_signal: float = 0.4
+    fat_signal: float = 0.9
+    fat_mm: float = 9.0
+    texture: float = 0.2
+    texture_mm: float = 1.5
+    septa: float = 0.06
+    jitter_mm: float = 4.0
+    vessels: int = 4
+    vessel_radius_mm: tuple[float, float] = (1.2, 3.0)
+    vessel_signal: tuple[float, float] = (0.9, 1.3)
+    vessel_tilt_deg: float = 15.0
+
+
+@dataclass(frozen=True)
+class EndAir:
+    """Air pockets at one end of every tube (leaks, incomplete filling), seed-drawn.
+
+    Each tube, with probability ``probability``, holds an elongated air pocket (a
+    capsule, see :class:`Bubble` ``length_mm``) against the wall opposite to gravity,
+    its far end touching the end of the tube's fluid at ``end``: ``"top"`` is the end
+    with the larger frame z, ``"bottom"`` the one with the smaller (whichever of the
+    tube's start and end that is). Straight length uniform in ``length_mm``, radius
+    uniform in ``radius_frac`` times the tube radius. Slices through a pocket show the
+    fluid as a crescent. Drawn from a stream of the seed of its own (three numbers per
+    tube, in the frame's tube order, whatever the probability).
+    """
+
+    end: str = "bottom"
+    probability: float = 1.0
+    length_mm: tuple[float, float] = (3.0, 8.0)
+    radius_frac: tuple[float, float] = (0.6, 0.85)
+
+
+@dataclass(frozen=True)
 class Scenario:
     """Every parameter of a synthetic phantom (units: mm, degrees; spaces: frame, LPS).
 
@@ -168,10 +276,17 @@ class Scenario:
 
     Content: tube radius override, ``missing_tubes``, ``tube_limits_mm`` (name ->
     ``[from, to]`` mm from the tube's start point: the fluid-filled part of a partial
-    tube), ``bubbles``, ``distractors``, ``gravity_lps`` (default supine: +y =
-    posterior). Imaging: ``signal`` (fluid level), ``background`` (tissue level),
-    ``snr`` (signal / noise sigma; ``None`` = no noise), ``psf_fwhm_mm``,
-    ``coil_shading`` (amplitude, 0..1), ``slice_profile``, ``profile_edge_mm``.
+    tube), ``tube_signal`` (name -> fluid signal relative to ``signal``, default 1),
+    ``bubbles``, ``end_air`` (:class:`EndAir`: seed-drawn air pockets at one end of
+    every tube), ``distractors``, ``anatomy`` (:class:`Anatomy`: thighs, fat, vessels),
+    ``gravity_lps`` (default supine: +y = posterior). Imaging: ``signal`` (fluid
+    level), ``background`` (tissue level), ``snr`` (``signal`` / noise sigma; ``None``
+    = no noise), ``psf_fwhm_mm``, ``coil_shading`` (amplitude, 0..1),
+    ``falloff_far`` (receive-coil falloff along the slab: the signal of every voxel
+    is multiplied by ``falloff_far ** (j / (n_slices - 1))`` in slice ``j``, 1 in the
+    first slice, ``falloff_far`` in the last; noise is not), ``slice_profile``,
+    ``profile_edge_mm``. Visibility (truth.json, see :func:`render`):
+    ``visible_min_cnr``, ``visible_min_fill``.
     Numerical precision: ``subrows`` sample lines per pixel row, and at most
     ``subplanes`` sub-planes per slab (a tube whose cross-section moves little across
     the slab uses fewer, see ``_tube_subplanes``).
@@ -211,9 +326,16 @@ class Scenario:
     # content
     missing_tubes: tuple[str, ...] = ()
     tube_limits_mm: dict = field(default_factory=dict)
+    tube_signal: dict = field(default_factory=dict)
     bubbles: tuple[Bubble, ...] = ()
+    end_air: EndAir | None = None
     distractors: tuple[Distractor, ...] = ()
+    anatomy: Anatomy | None = None
     gravity_lps: tuple[float, float, float] = (0.0, 1.0, 0.0)
+    falloff_far: float = 1.0
+    # what truth.json calls visible
+    visible_min_cnr: float = 3.0
+    visible_min_fill: float = 0.5
     # numerical precision
     subrows: int = 16
     subplanes: int = 16
@@ -230,6 +352,9 @@ class Scenario:
         d = dataclasses.asdict(self)
         d["bubbles"] = [dataclasses.asdict(b) for b in self.bubbles]
         d["distractors"] = [dataclasses.asdict(x) for x in self.distractors]
+        for key in ("anatomy", "end_air"):
+            value = getattr(self, key)
+            d[key] = None if value is None else dataclasses.asdict(value)
         return json.loads(json.dumps(d, default=_json_default))
 
 
@@ -397,7 +522,95 @@ def scenario_from_dict(data: dict, source: str = "<dict>") -> Scenario:
             raise InputError(f"scenario {s}: tube_limits_mm[{k}] must be [from, to] with from < to")
     out["bubbles"] = tuple(_bubble(b, i, s) for i, b in enumerate(d["bubbles"] or ()))
     out["distractors"] = tuple(_distractor(x, i, s) for i, x in enumerate(d["distractors"] or ()))
+    signals = d["tube_signal"] or {}
+    if not isinstance(signals, dict):
+        raise InputError(f"scenario {s}: tube_signal must map tube names to relative signals")
+    out["tube_signal"] = {
+        str(k): _num(v, f"tube_signal[{k}]", s, lo=0, lo_open=True) for k, v in signals.items()
+    }
+    out["falloff_far"] = _num(d["falloff_far"], "falloff_far", s, lo=0, lo_open=True)
+    out["visible_min_cnr"] = _num(d["visible_min_cnr"], "visible_min_cnr", s, lo=0)
+    out["visible_min_fill"] = _num(d["visible_min_fill"], "visible_min_fill", s, lo=0, hi=1)
+    out["anatomy"] = _anatomy_params(d["anatomy"], s)
+    out["end_air"] = _end_air_params(d["end_air"], s)
     return Scenario(**out)
+
+
+def _params(cls, value, key: str, source: str) -> dict:
+    """A parameter block (``anatomy``, ``end_air``) as checked keyword arguments of
+    ``cls``: every key known, each value of its default's type (number, integer, pair
+    of numbers or string)."""
+    if dataclasses.is_dataclass(value):
+        value = dataclasses.asdict(value)
+    if not isinstance(value, dict):
+        raise InputError(f"scenario {source}: {key} must be an object (or null), got {value!r}")
+    defaults = {f.name: f.default for f in dataclasses.fields(cls)}
+    unknown = sorted(set(value) - set(defaults))
+    if unknown:
+        raise InputError(
+            f"scenario {source}: {key} has unknown key {unknown[0]!r}; "
+            f"known keys: {', '.join(defaults)}"
+        )
+    out = {}
+    for name, v in value.items():
+        default, where = defaults[name], f"{key}.{name}"
+        if isinstance(default, bool) or isinstance(default, str):
+            out[name] = str(v)
+        elif isinstance(default, int):
+            out[name] = _int(v, where, source, lo=0)
+        elif isinstance(default, tuple):
+            out[name] = _vec(v, len(default), where, source)
+        else:
+            out[name] = _num(v, where, source)
+    return out
+
+
+def _range(pair, key: str, source: str, lo: float, hi: float | None = None) -> None:
+    a, b = pair
+    if not (lo <= a <= b and (hi is None or b <= hi)):
+        top = "" if hi is None else f" and <= {hi}"
+        raise InputError(f"scenario {source}: {key} must be [low, high] with {lo} <= low <= high{top}")
+
+
+def _anatomy_params(value, source: str) -> Anatomy | None:
+    if value is None:
+        return None
+    a = Anatomy(**_params(Anatomy, value, "anatomy", source))
+    for name in ("gap_mm", "jitter_mm"):
+        if getattr(a, name) < 0:
+            raise InputError(f"scenario {source}: anatomy.{name} must be >= 0")
+    if min(a.semi_axes_mm) <= 0 or not 0 <= a.fat_mm < min(a.semi_axes_mm):
+        raise InputError(
+            f"scenario {source}: anatomy.semi_axes_mm must be positive and fat_mm in "
+            "[0, smallest semi-axis)"
+        )
+    for name in ("muscle_signal", "fat_signal", "texture", "texture_mm"):
+        if getattr(a, name) < 0:
+            raise InputError(f"scenario {source}: anatomy.{name} must be >= 0")
+    if not 0 <= a.septa <= 1:
+        raise InputError(f"scenario {source}: anatomy.septa must be in [0, 1]")
+    _range(a.vessel_radius_mm, "anatomy.vessel_radius_mm", source, 0.0)
+    if a.vessel_radius_mm[0] <= 0:
+        raise InputError(f"scenario {source}: anatomy.vessel_radius_mm must be positive")
+    _range(a.vessel_signal, "anatomy.vessel_signal", source, 0.0)
+    if not 0 <= a.vessel_tilt_deg <= 80:
+        raise InputError(f"scenario {source}: anatomy.vessel_tilt_deg must be in [0, 80]")
+    return a
+
+
+def _end_air_params(value, source: str) -> EndAir | None:
+    if value is None:
+        return None
+    e = EndAir(**_params(EndAir, value, "end_air", source))
+    if e.end not in ("top", "bottom"):
+        raise InputError(f"scenario {source}: end_air.end must be 'top' or 'bottom', got {e.end!r}")
+    if not 0 <= e.probability <= 1:
+        raise InputError(f"scenario {source}: end_air.probability must be in [0, 1]")
+    _range(e.length_mm, "end_air.length_mm", source, 0.0)
+    _range(e.radius_frac, "end_air.radius_frac", source, 0.0, 1.0)
+    if e.radius_frac[0] <= 0:
+        raise InputError(f"scenario {source}: end_air.radius_frac must be > 0")
+    return e
 
 
 def _item_dict(x, cls, where: str, allowed: set, required: tuple, source: str) -> dict:
@@ -415,7 +628,8 @@ def _item_dict(x, cls, where: str, allowed: set, required: tuple, source: str) -
 
 
 def _bubble(b, i: int, source: str) -> Bubble:
-    b = _item_dict(b, Bubble, f"bubbles[{i}]", {"tube", "radius_mm", "at", "at_mm"}, ("tube", "radius_mm"), source)
+    b = _item_dict(b, Bubble, f"bubbles[{i}]", {"tube", "radius_mm", "at", "at_mm", "length_mm"},
+                   ("tube", "radius_mm"), source)
     at, at_mm = b.get("at"), b.get("at_mm")
     if (at is None) == (at_mm is None):
         raise InputError(
@@ -426,6 +640,7 @@ def _bubble(b, i: int, source: str) -> Bubble:
         _num(b["radius_mm"], f"bubbles[{i}].radius_mm", source, lo=0, lo_open=True),
         None if at is None else _num(at, f"bubbles[{i}].at", source, lo=0, hi=1),
         None if at_mm is None else _num(at_mm, f"bubbles[{i}].at_mm", source),
+        _num(b.get("length_mm", 0.0), f"bubbles[{i}].length_mm", source, lo=0),
     )
 
 
@@ -674,6 +889,29 @@ def _sphere_intervals(p, u, centre, radius):
     return lo, hi
 
 
+def _capsule_intervals(p, u, centre, d, radius, half):
+    """Column-index interval of each line ``p + c * u`` inside a capsule (LPS mm): the
+    points within ``radius`` of the segment ``centre +- half * d``.
+
+    The capsule is convex, so a line meets it in one interval: the union of the
+    intervals of its three parts (two spheres, one capped cylinder), i.e. the smallest
+    start and the largest end among the parts the line meets.
+    """
+    parts = (
+        _sphere_intervals(p, u, centre - half * d, radius),
+        _sphere_intervals(p, u, centre + half * d, radius),
+        _cylinder_intervals(p, u, centre, d, radius, -half, half),
+    )
+    lo = np.full(np.shape(parts[0][0]), np.inf)
+    hi = np.full(np.shape(parts[0][0]), -np.inf)
+    for a, b in parts:
+        met = b > a
+        lo = np.where(met, np.minimum(lo, a), lo)
+        hi = np.where(met, np.maximum(hi, b), hi)
+    missed = ~(hi > lo)
+    return np.where(missed, 0.0, lo), np.where(missed, 0.0, hi)
+
+
 @dataclass(frozen=True)
 class _Solid:
     """One rendered object: a capped cylinder (with bubbles) or a sphere, LPS mm."""
@@ -684,7 +922,9 @@ class _Solid:
     radius: float
     t0: float = 0.0
     t1: float = 0.0
-    voids: tuple[tuple[np.ndarray, float], ...] = ()  # (centre, radius) air spheres
+    # air inside a tube: (centre, radius, half straight length) capsules along d
+    # (half length 0: a sphere)
+    voids: tuple[tuple[np.ndarray, float, float], ...] = ()
 
 
 def _bbox(solid: _Solid, geo: _SliceGeometry, k: int, s_half: float):
@@ -739,8 +979,10 @@ def _line_intervals(solid: _Solid, p, u, normal, s_half_step: float):
     delta = abs(float(d @ normal)) * s_half_step
     lo, hi = _cylinder_intervals(p, u, solid.a, d, solid.radius, solid.t0 - delta, solid.t1 + delta)
     pairs = [(lo, hi)]
-    for centre, rb in solid.voids:
+    for centre, rb, half in solid.voids:
         blo, bhi = _sphere_intervals(p, u, centre, rb)
+        if half > 0.0:
+            blo, bhi = _capsule_intervals(p, u, centre, d, rb, half)
         # Only the part of the bubble that is inside the fluid is subtracted.
         pairs.append((np.maximum(lo, blo), np.minimum(hi, bhi)))
     wd = (p - solid.a) @ d  # axial position (mm) of each line at column 0
@@ -784,6 +1026,22 @@ def _strip_overlap(solid: _Solid, pairs, ramp, c0: int, c1: int) -> np.ndarray:
             part = np.maximum(b - a, 0.0)
         ov = part if n_pair == 0 else ov - part
     return ov
+
+
+def _voids_near(solid: _Solid, geo: _SliceGeometry, k: int, s_half: float) -> _Solid:
+    """The solid with only the voids that reach slab ``k`` (``s_half``: the profile's
+    half-extent, mm): the others meet none of its sample lines, so leaving them out
+    changes nothing but the time."""
+    if not solid.voids:
+        return solid
+    n = geo.normal
+    centre_s = float(geo.origins[k] @ n)
+    dn = abs(float(solid.d @ n))
+    near = tuple(
+        v for v in solid.voids
+        if abs(float(v[0] @ n) - centre_s) <= s_half + v[1] + v[2] * dn + 1e-6
+    )
+    return solid if len(near) == len(solid.voids) else dataclasses.replace(solid, voids=near)
 
 
 def _tube_subplanes(solid: _Solid, geo: _SliceGeometry, sc: Scenario, s_half: float) -> int:
@@ -907,32 +1165,66 @@ def _check_content(sc: Scenario, frame: FrameModel) -> None:
                 f"{where}: missing_tubes names unknown tube {t!r} "
                 f"(frame {frame.name}: {', '.join(frame.tube_names)})"
             )
-    for t in sc.tube_limits_mm:
-        if t not in names:
-            raise InputError(f"{where}: tube_limits_mm names unknown tube {t!r}")
+    for key in ("tube_limits_mm", "tube_signal"):
+        for t in getattr(sc, key):
+            if t not in names:
+                raise InputError(f"{where}: {key} names unknown tube {t!r}")
+    _check_bubbles(sc.bubbles, frame, where, "bubbles")
+
+
+def _check_bubbles(bubbles, frame: FrameModel, where: str, what: str) -> None:
+    """Bubbles name real tubes, fit inside them and do not overlap one another."""
     by_name = {t.name: t for t in frame.tubes}
     placed: dict[str, list[tuple[float, float]]] = {}
-    for i, b in enumerate(sc.bubbles):
-        if b.tube not in names:
-            raise InputError(f"{where}: bubbles[{i}] names unknown tube {b.tube!r}")
+    for i, b in enumerate(bubbles):
+        if b.tube not in by_name:
+            raise InputError(f"{where}: {what}[{i}] names unknown tube {b.tube!r}")
         tube = by_name[b.tube]
         if b.radius_mm > tube.radius_mm:
             raise InputError(
-                f"{where}: bubbles[{i}] radius {b.radius_mm} mm exceeds the tube radius "
+                f"{where}: {what}[{i}] radius {b.radius_mm} mm exceeds the tube radius "
                 f"{tube.radius_mm} mm"
             )
         at = _bubble_at_mm(b, tube)
-        for other_at, other_r in placed.get(b.tube, []):
-            if abs(at - other_at) < b.radius_mm + other_r:
-                raise InputError(f"{where}: bubbles[{i}] overlaps another bubble in {b.tube}")
-        placed.setdefault(b.tube, []).append((at, b.radius_mm))
+        reach = b.radius_mm + b.length_mm / 2  # half its extent along the axis
+        for other_at, other_reach in placed.get(b.tube, []):
+            if abs(at - other_at) < reach + other_reach:
+                raise InputError(f"{where}: {what}[{i}] overlaps another bubble in {b.tube}")
+        placed.setdefault(b.tube, []).append((at, reach))
 
 
 def _bubble_at_mm(b: Bubble, tube: Tube) -> float:
     return b.at_mm if b.at_mm is not None else b.at * tube.length_mm
 
 
-def _solids(sc: Scenario, frame: FrameModel, pose: RigidTransform, gravity: np.ndarray):
+def _fluid_range(sc: Scenario, tube: Tube) -> tuple[float, float]:
+    """Axial range (mm from the tube's start point) that holds fluid."""
+    return tuple(float(v) for v in sc.tube_limits_mm.get(tube.name, (0.0, tube.length_mm)))
+
+
+def _end_air_bubbles(sc: Scenario, frame: FrameModel, seed: int) -> tuple[Bubble, ...]:
+    """The air pockets of ``sc.end_air``, drawn from the seed's end-air stream."""
+    ea = sc.end_air
+    if ea is None:
+        return ()
+    rng = np.random.default_rng([seed, _STREAM_END_AIR])
+    out = []
+    for tube in frame.tubes:
+        u_have, u_len, u_rad = rng.uniform(0.0, 1.0, 3)  # always three draws per tube
+        if tube.name in sc.missing_tubes or u_have >= ea.probability:
+            continue
+        length = ea.length_mm[0] + u_len * (ea.length_mm[1] - ea.length_mm[0])
+        radius = tube.radius_mm * (ea.radius_frac[0] + u_rad * (ea.radius_frac[1] - ea.radius_frac[0]))
+        t0, t1 = _fluid_range(sc, tube)
+        top_is_end = tube.end[2] >= tube.start[2]  # axial position grows toward the end point
+        at_far = (ea.end == "top") == top_is_end  # the pocket sits at the fluid's far end
+        reach = radius + length / 2
+        at = t1 - reach if at_far else t0 + reach
+        out.append(Bubble(tube.name, float(radius), at_mm=float(at), length_mm=float(length)))
+    return tuple(out)
+
+
+def _solids(sc: Scenario, frame: FrameModel, pose: RigidTransform, gravity: np.ndarray, bubbles):
     """LPS solids of the frame's present tubes, and the distractors; plus truth records."""
     tubes: list[_Solid | None] = []
     bubbles_truth = []
@@ -942,9 +1234,9 @@ def _solids(sc: Scenario, frame: FrameModel, pose: RigidTransform, gravity: np.n
             continue
         a = pose.apply(tube.start)
         d = pose.apply_vector(tube.direction)
-        t0, t1 = sc.tube_limits_mm.get(tube.name, (0.0, tube.length_mm))
+        t0, t1 = _fluid_range(sc, tube)
         voids = []
-        for b in sc.bubbles:
+        for b in bubbles:
             if b.tube != tube.name:
                 continue
             at = _bubble_at_mm(b, tube)
@@ -952,12 +1244,13 @@ def _solids(sc: Scenario, frame: FrameModel, pose: RigidTransform, gravity: np.n
             norm = np.linalg.norm(up)
             up = up / norm if norm > 1e-6 else np.zeros(3)
             centre = a + at * d + (tube.radius_mm - b.radius_mm) * up
-            voids.append((centre, b.radius_mm))
+            voids.append((centre, b.radius_mm, b.length_mm / 2))
             bubbles_truth.append(
                 {
                     "tube": tube.name,
                     "at_mm": at,
                     "radius_mm": b.radius_mm,
+                    "length_mm": b.length_mm,
                     "centre_lps": centre.tolist(),
                 }
             )
@@ -1030,6 +1323,177 @@ def _shading(
     return (1.0 + sc.coil_shading * np.tanh(dist / half_diag)).astype(np.float32)
 
 
+def _voxel_centres(geo: _SliceGeometry, axes=(0, 1, 2)) -> np.ndarray:
+    """LPS coordinates ``axes`` (0 = x, 1 = y, 2 = z; mm) of every voxel centre,
+    (K, rows, cols, len(axes)), float32."""
+    rows, cols = geo.shape
+    sr, sc = geo.spacing
+    ax = list(axes)
+    o = geo.origins[:, ax].astype(np.float32)
+    dr = (geo.col_dir[ax] * sr).astype(np.float32)
+    dc = (geo.row_dir[ax] * sc).astype(np.float32)
+    return (
+        o[:, None, None, :]
+        + np.arange(rows, dtype=np.float32)[None, :, None, None] * dr
+        + np.arange(cols, dtype=np.float32)[None, None, :, None] * dc
+    )
+
+
+def _smooth_field(rng, shape, sigma_mm, spacing_mm) -> np.ndarray:
+    """Gaussian random field on the voxel grid: white noise smoothed by a Gaussian of
+    ``sigma_mm`` (per-axis voxel sizes ``spacing_mm``), scaled to unit standard
+    deviation."""
+    f = rng.standard_normal(shape, dtype=np.float32)
+    sigma = [sigma_mm / max(h, _EPS) if n > 1 else 0.0 for n, h in zip(shape, spacing_mm)]
+    f = gaussian_filter(f, sigma, mode="reflect", truncate=3.0)
+    sd = float(f.std())
+    return f / sd if sd > 0 else f
+
+
+def _inside_fraction(u, v, a, b, pixel_mm):
+    """Anti-aliased share of each voxel inside the ellipse ``(u/a)^2 + (v/b)^2 <= 1``
+    (``u, v`` mm from its centre): ``clip(1/2 - d / pixel_mm, 0, 1)`` with ``d`` the
+    first-order signed distance (mm) to the outline."""
+    rho = np.sqrt((u / a) ** 2 + (v / b) ** 2)
+    grad = np.sqrt((u / (a * a)) ** 2 + (v / (b * b)) ** 2) / np.maximum(rho, 1e-6)
+    dist = (rho - 1.0) / np.maximum(grad, 1e-9)
+    return np.clip(0.5 - dist / pixel_mm, 0.0, 1.0)
+
+
+def _anatomy_tissue(an: Anatomy, geo: _SliceGeometry, fov_centre, points, rng):
+    """Tissue signal (relative to the fluid) at every voxel, the vessel solids and the
+    truth record of :class:`Anatomy` ``an``.
+
+    ``points``: (K, rows, cols, 2+) LPS x, y (mm) where each voxel's tissue is looked up. Draw
+    order: per thigh (LPS -x side, then +x) four jitters; then per thigh its texture
+    and septa fields (on the pixel box holding it); then the vessels.
+    """
+    shape = points.shape[:3]
+    px = float(np.mean(geo.spacing))
+    step = float(np.linalg.norm(geo.origins[1] - geo.origins[0])) if shape[0] > 1 else 1.0
+    voxel = (step, geo.spacing[0], geo.spacing[1])
+    thighs = []
+    for side in (-1.0, 1.0):
+        j = rng.uniform(-1.0, 1.0, 4)
+        a = an.semi_axes_mm[0] + j[2] * an.jitter_mm
+        b = an.semi_axes_mm[1] + j[3] * an.jitter_mm
+        # medial edge gap_mm .. gap_mm + jitter_mm from the field-of-view centre
+        cx = fov_centre[0] + side * (an.gap_mm + 0.5 * (j[0] + 1.0) * an.jitter_mm + a)
+        cy = fov_centre[1] + an.centre_y_mm + j[1] * an.jitter_mm
+        thighs.append((side, cx, cy, a, b))
+    from scipy.special import ndtri
+
+    # fat septa: thin sheets around the zero level of a smooth field, about `septa` of
+    # the muscle (|field| < w holds that share of a unit normal variable)
+    w = float(ndtri(0.5 + 0.5 * an.septa)) if an.septa > 0 else 0.0
+    tissue = np.zeros(shape, np.float32)
+    x, y = points[..., 0], points[..., 1]  # LPS x, y (mm)
+    for _, cx, cy, a, b in thighs:
+        u, v = x - np.float32(cx), y - np.float32(cy)
+        # the pixel box (all slices) that holds this thigh
+        near = (u / (a + 2 * px)) ** 2 + (v / (b + 2 * px)) ** 2 <= 1.0
+        rows_in, cols_in = np.flatnonzero(near.any(axis=(0, 2))), np.flatnonzero(near.any(axis=(0, 1)))
+        if rows_in.size == 0:
+            continue
+        box = (slice(None), slice(rows_in[0], rows_in[-1] + 1), slice(cols_in[0], cols_in[-1] + 1))
+        u, v = u[box], v[box]
+        texture = _smooth_field(rng, u.shape, an.texture_mm, voxel)
+        muscle = an.muscle_signal * np.maximum(1.0 + an.texture * texture, 0.0)
+        if w > 0:
+            septa_field = _smooth_field(rng, u.shape, 6.0 * an.texture_mm, voxel)
+            septa = np.clip((w - np.abs(septa_field)) / w + 0.5, 0.0, 1.0)
+            muscle = muscle * (1.0 - septa) + an.fat_signal * septa
+        outer = _inside_fraction(u, v, a, b, px)
+        core = _inside_fraction(u, v, a - an.fat_mm, b - an.fat_mm, px)
+        tissue[box] += an.fat_signal * (outer - core) + muscle * core
+    vessels, vessels_truth = [], []
+    sr, sc = geo.spacing
+    rows, cols = geo.shape
+    mid = geo.origins[len(geo.origins) // 2]
+    normal = geo.normal
+    for n in range(an.vessels):
+        side, cx, cy, a, b = thighs[n % 2]
+        radius = float(rng.uniform(*an.vessel_radius_mm))
+        signal = float(rng.uniform(*an.vessel_signal))
+        cos_t = 1.0 - rng.uniform() * (1.0 - math.cos(math.radians(an.vessel_tilt_deg)))
+        az = rng.uniform(0.0, 2.0 * math.pi)
+        sin_t = math.sqrt(max(0.0, 1.0 - cos_t * cos_t))
+        d = np.array([sin_t * math.cos(az), sin_t * math.sin(az), cos_t])
+        for _ in range(200):  # a point in the muscle, inside the field of view
+            rho, phi = math.sqrt(rng.uniform(0.0, 0.8**2)), rng.uniform(0.0, 2.0 * math.pi)
+            q = np.array([cx + rho * (a - an.fat_mm) * math.cos(phi),
+                          cy + rho * (b - an.fat_mm) * math.sin(phi), 0.0])
+            # where the vessel meets the slab's middle plane
+            dn = float(d @ normal)
+            q[2] = fov_centre[2]
+            if abs(dn) > 1e-6:
+                q = q + float((mid - q) @ normal) / dn * d
+            rel = q - mid
+            r, c = rel @ geo.col_dir / sr, rel @ geo.row_dir / sc
+            m_r, m_c = radius / sr + 2, radius / sc + 2
+            if m_r <= r <= rows - 1 - m_r and m_c <= c <= cols - 1 - m_c:
+                break
+        else:
+            continue  # no room for it in this field of view
+        half = 1000.0
+        vessels.append((_Solid("tube", q - half * d, d, radius, 0.0, 2 * half), signal))
+        vessels_truth.append(
+            {"point_lps": q.tolist(), "direction_lps": d.tolist(), "radius_mm": radius, "signal": signal}
+        )
+    truth = {
+        "thighs": [
+            {"centre_lps": [cx, cy, float(fov_centre[2])], "axis_lps": [0.0, 0.0, 1.0],
+             "semi_axes_mm": [a, b], "fat_mm": an.fat_mm}
+            for _, cx, cy, a, b in thighs
+        ],
+        "vessels": vessels_truth,
+    }
+    return tissue, vessels, truth
+
+
+def _visibility(sc: Scenario, frame, crossings, peak, contrast, modulation, noise_sigma, geo) -> None:
+    """Mark in ``crossings`` (in place) the tube crossings a reader can see.
+
+    A crossing is **visible** when (1) the tube axis crosses the slice's centre plane
+    inside its fluid and the whole cross-section (the crossing +- the tube radius)
+    is inside the image, (2) the slab holds at least ``visible_min_fill`` of a full
+    crossing's fluid (``fill``; bubbles and tube ends count), and (3) its expected
+    contrast-to-noise ratio ``cnr`` is at least ``visible_min_cnr`` (any, without
+    noise). ``cnr = contrast / sigma``: ``contrast`` the largest, over the voxels of
+    the tube's section in this slice, of ``|m * f * (S_tube - S_tissue)|`` (``m`` the
+    shading x falloff there, ``f`` the tube's fluid share of the voxel, ``S_tube`` its
+    fluid signal, ``S_tissue`` the tissue signal there: background + anatomy), i.e.
+    how far the tube moves a voxel from what it would be without it, before blur;
+    ``sigma`` the noise standard deviation. ``snr = m * S_tube / sigma`` at the
+    crossing's voxel (a full voxel); ``peak_fill`` the largest ``f``. Rician bias and
+    blur are not in these figures.
+    """
+    sr, sc_ = geo.spacing
+    rows, cols = geo.shape
+    for k, row in enumerate(crossings):
+        visible = []
+        for i, (tube, rec) in enumerate(zip(frame.tubes, row["tubes"])):
+            s_tube = sc.signal * sc.tube_signal.get(tube.name, 1.0)
+            rec["peak_fill"] = float(peak[k, i])
+            rec["snr"] = rec["cnr"] = None
+            ok = rec["status"] == "ok"
+            if ok:
+                r, c = rec["pixel_rc"]
+                mr, mc = tube.radius_mm / sr, tube.radius_mm / sc_
+                ok = mr - 0.5 <= r <= rows - 0.5 - mr and mc - 0.5 <= c <= cols - 0.5 - mc
+                ri = min(max(round(r), 0), rows - 1)
+                ci = min(max(round(c), 0), cols - 1)
+                if noise_sigma is not None:
+                    rec["snr"] = float(modulation(k, ri, ci)) * s_tube / noise_sigma
+                    rec["cnr"] = float(contrast[k, i]) / noise_sigma
+            ok = ok and rec["fill"] >= sc.visible_min_fill
+            ok = ok and (rec["cnr"] is None or rec["cnr"] >= sc.visible_min_cnr)
+            rec["visible"] = bool(ok)
+            if ok:
+                visible.append(tube.name)
+        row["visible"] = visible
+
+
 def render(scenario: Scenario | str = "paper", seed: int = 0) -> Phantom:
     """Render a phantom; deterministic given the scenario and the seed.
 
@@ -1039,12 +1503,16 @@ def render(scenario: Scenario | str = "paper", seed: int = 0) -> Phantom:
         The scenario (or a shipped scenario name / JSON path).
     seed : int
         Seed of ``numpy.random.default_rng``: pose (when random), shading direction,
-        noise, drawn in that order.
+        noise, drawn in that order. Anatomy and end air draw from streams of their own
+        (``default_rng([seed, n])``), so that they leave those draws unchanged.
 
     Returns
     -------
     Phantom
-        Image volume (LPS geometry), true pose and the ground-truth dictionary.
+        Image volume (LPS geometry), true pose and the ground-truth dictionary. Its
+        ``crossings`` list, per slice, where each tube axis crosses the centre plane
+        and whether that crossing is ``visible`` (see :func:`_visibility` for the
+        criterion; the slice's ``visible`` lists those tubes).
     """
     sc = load_scenario(scenario) if not isinstance(scenario, Scenario) else scenario
     try:
@@ -1060,7 +1528,23 @@ def render(scenario: Scenario | str = "paper", seed: int = 0) -> Phantom:
     geo = slice_geometry(sc, frame_centre)
     gravity = np.asarray(sc.gravity_lps, float)
     gravity = gravity / np.linalg.norm(gravity)
-    tubes, spheres, bubbles_truth = _solids(sc, frame, pose, gravity)
+    end_air = _end_air_bubbles(sc, frame, seed)
+    bubbles = sc.bubbles + end_air
+    if end_air:
+        _check_bubbles(bubbles, frame, f"scenario {sc.name}", "bubbles + end_air")
+    tubes, spheres, bubbles_truth = _solids(sc, frame, pose, gravity, bubbles)
+    fov_centre = np.asarray(
+        sc.fov_centre_lps if sc.fov_centre_lps is not None else sc.frame_centre_lps, float
+    )
+    anatomy_truth = None
+    anat = None
+    others = list(spheres)
+    if sc.anatomy is not None:
+        anat, vessels, anatomy_truth = _anatomy_tissue(
+            sc.anatomy, geo, fov_centre, _voxel_centres(geo, axes=(0, 1)),
+            np.random.default_rng([seed, _STREAM_ANATOMY]),
+        )
+        others += vessels
 
     profiles: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
 
@@ -1076,10 +1560,13 @@ def render(scenario: Scenario | str = "paper", seed: int = 0) -> Phantom:
     n_sub = [None if t is None else _tube_subplanes(t, geo, sc, s_half) for t in tubes]
     shape = (sc.n_slices, sc.rows, sc.cols)
     fluid = np.zeros(shape, np.float64)
-    other = np.zeros(shape, np.float64)  # distractors, already weighted by their signal
+    weighted = np.zeros(shape, np.float64) if sc.tube_signal else None  # fluid x tube signal
+    other = np.zeros(shape, np.float64)  # distractors and vessels, weighted by their signal
     other_frac = np.zeros(shape, np.float64)
     voxel_mm3 = geo.spacing[0] * geo.spacing[1] * sc.slice_thickness_mm
     tube_mm3 = np.zeros((sc.n_slices, len(tubes)))  # fluid volume of each tube in each slab
+    peak = np.zeros((sc.n_slices, len(tubes)))  # largest fluid share of a voxel, per tube
+    sections = []  # (slice, tube, box, fluid share) of every rendered tube section
     for k in range(sc.n_slices):
         for i, solid in enumerate(tubes):
             if solid is None:
@@ -1088,30 +1575,46 @@ def render(scenario: Scenario | str = "paper", seed: int = 0) -> Phantom:
             if box is not None:
                 r0, r1, c0, c1 = box
                 t_off, t_w, t_hs = profile(n_sub[i])
-                f = _render_solid(solid, geo, k, t_off, t_w, sc.subrows, box, t_hs)
+                f = _render_solid(_voids_near(solid, geo, k, s_half), geo, k, t_off, t_w,
+                                  sc.subrows, box, t_hs)
                 fluid[k, r0:r1, c0:c1] += f
+                if weighted is not None:
+                    weighted[k, r0:r1, c0:c1] += sc.tube_signal.get(frame.tubes[i].name, 1.0) * f
                 tube_mm3[k, i] = f.sum() * voxel_mm3
-        for solid, rel in spheres:
+                peak[k, i] = f.max()
+                sections.append((k, i, box, f))
+        for solid, rel in others:
             box = _bbox(solid, geo, k, s_half)
             if box is not None:
                 r0, r1, c0, c1 = box
-                f = _render_solid(solid, geo, k, s_off, s_w, sc.subrows, box, s_hs)
+                if solid.kind == "sphere":
+                    f = _render_solid(solid, geo, k, s_off, s_w, sc.subrows, box, s_hs)
+                else:
+                    t_off, t_w, t_hs = profile(_tube_subplanes(solid, geo, sc, s_half))
+                    f = _render_solid(solid, geo, k, t_off, t_w, sc.subrows, box, t_hs)
                 other[k, r0:r1, c0:c1] += rel * f
                 other_frac[k, r0:r1, c0:c1] += f
+    if weighted is not None:  # overlapping tubes: shares scaled to a full voxel at most
+        weighted /= np.maximum(fluid, 1.0)
     np.minimum(fluid, 1.0, out=fluid)  # overlapping tubes at shared frame corners
-    img = sc.signal * (fluid + other)
-    if sc.background > 0:
+    img = sc.signal * ((fluid if weighted is None else weighted) + other)
+    if anat is not None:
+        tissue_level = sc.background + sc.signal * anat
+        img += tissue_level * np.clip(1.0 - fluid - other_frac, 0.0, 1.0)
+    elif sc.background > 0:
         img += sc.background * np.clip(1.0 - fluid - other_frac, 0.0, 1.0)
     img = img.astype(np.float32)
 
-    fov_centre = np.asarray(
-        sc.fov_centre_lps if sc.fov_centre_lps is not None else sc.frame_centre_lps, float
-    )
     # Drawn even without shading, so that a seed gives the same noise either way.
     g = rng.standard_normal(3)
     g /= np.linalg.norm(g)
+    shading = falloff = None
     if sc.coil_shading > 0:
-        img *= _shading(sc, geo, fov_centre, g)
+        shading = _shading(sc, geo, fov_centre, g)
+        img *= shading
+    if sc.falloff_far != 1.0 and sc.n_slices > 1:
+        falloff = (sc.falloff_far ** (np.arange(sc.n_slices) / (sc.n_slices - 1))).astype(np.float32)
+        img *= falloff[:, None, None]
     if sc.psf_fwhm_mm > 0:
         sigma = (
             sc.psf_fwhm_mm * _FWHM_TO_SIGMA / geo.spacing[0],
@@ -1157,6 +1660,7 @@ def render(scenario: Scenario | str = "paper", seed: int = 0) -> Phantom:
         },
         "noise_sigma": noise_sigma,
         "coil_shading_direction_lps": g.tolist() if sc.coil_shading > 0 else None,
+        "falloff_per_slice": None if falloff is None else falloff.astype(float).tolist(),
         "tubes": [
             {
                 "name": t.name,
@@ -1166,6 +1670,7 @@ def render(scenario: Scenario | str = "paper", seed: int = 0) -> Phantom:
                 "start_lps": pose.apply(t.start).tolist(),
                 "end_lps": pose.apply(t.end).tolist(),
                 "fluid_range_mm": None if tubes[i] is None else [tubes[i].t0, tubes[i].t1],
+                "signal": sc.signal * sc.tube_signal.get(t.name, 1.0),
             }
             for i, t in enumerate(frame.tubes)
         ],
@@ -1173,8 +1678,31 @@ def render(scenario: Scenario | str = "paper", seed: int = 0) -> Phantom:
         "distractors": [
             {"centre_lps": s.a.tolist(), "radius_mm": s.radius, "signal": rel} for s, rel in spheres
         ],
+        "anatomy": anatomy_truth,
     }
     truth["crossings"] = _crossing_truth(frame, tubes, sc, pose, geo, vol, tube_mm3)
+
+    def modulation(k, r, c):  # shading x falloff (scalars or arrays for slices of slice k)
+        m = 1.0 if shading is None else shading[k, r, c]
+        return m * (1.0 if falloff is None else float(falloff[k]))
+
+    contrast = np.zeros_like(peak)  # largest |change| a tube's fluid makes to a voxel
+    for k, i, (r0, r1, c0, c1), f in sections:
+        rs, cs = slice(r0, r1), slice(c0, c1)
+        tissue = sc.background + (0.0 if anat is None else sc.signal * anat[k, rs, cs])
+        s_tube = sc.signal * sc.tube_signal.get(frame.tubes[i].name, 1.0)
+        contrast[k, i] = float(np.max(np.abs(modulation(k, rs, cs) * f * (s_tube - tissue))))
+    _visibility(sc, frame, truth["crossings"], peak, contrast, modulation, noise_sigma, geo)
+    truth["visibility"] = {
+        "criterion": (
+            "axis crosses the centre plane inside the fluid, cross-section inside the image; "
+            "fill >= visible_min_fill; cnr >= visible_min_cnr (cnr = the largest change the "
+            "tube makes to a voxel of the slice, |shading x falloff x fluid share x (tube "
+            "signal - tissue signal)|, before blur, over the noise sigma)"
+        ),
+        "min_cnr": sc.visible_min_cnr,
+        "min_fill": sc.visible_min_fill,
+    }
     return Phantom(vol, pose, frame, sc, seed, truth)
 
 

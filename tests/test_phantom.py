@@ -825,3 +825,159 @@ def test_anatomy_and_end_air_errors_name_the_key():
     with pytest.raises(InputError, match="overlaps"):
         P.render(P.load_scenario("paper", bubbles=[{"tube": "P1", "at_mm": 1.0, "radius_mm": 2.0}],
                                  end_air={"end": "bottom", "length_mm": [4, 4]}), 0)
+
+
+# ----------------------------------------------------------------------------- as built, gradients
+
+
+def _line_plane(a, d, o, n):
+    t = (o - a) @ n / (d @ n)
+    return a + t * d
+
+
+def test_as_built_tubes_and_crossings_match_a_direct_construction():
+    # Explicit deviations, built here by hand: faces 0.6 mm closer in x and 0.4 mm
+    # wider in y (a scale about the frame centre), P1 tilted 0.5 deg about frame y and
+    # moved 0.3 mm along x, P4 moved 0.25 mm along z (its diagonal line moves).
+    dev = {"P1": {"tilt_deg": [0.0, 0.5, 0.0], "offset_mm": [0.3, 0.0, 0.0]},
+           "P4": {"offset_mm": [0.0, 0.0, 0.25]}}
+    sc = clean(frame_to_lps=pose_matrix((4.0, -3.0, 10.0), (0.4, -0.3, 0.2)),
+               as_built={"face_spacing_mm": [-0.6, 0.4, 0.0], "tubes": dev})
+    ph = P.render(sc, 1)
+    nominal = P.render(sc.replace(as_built=None), 1)
+    pose = np.array(ph.truth["frame_to_lps"])
+    assert ph.truth["frame_to_lps"] == nominal.truth["frame_to_lps"]  # same pose
+    scale = np.array([1 - 0.6 / 60, 1 + 0.4 / 60, 1.0])
+    _, rc = ph.crossings()
+    _, rc_nom = nominal.crossings()
+    checked = []
+    for i, tube in enumerate(ph.frame.tubes):
+        a, b = np.asarray(tube.start) * scale, np.asarray(tube.end) * scale  # centre (0,0,0)
+        mid = (a + b) / 2
+        if tube.name in dev:
+            rot = Rotation.from_rotvec(np.radians(dev[tube.name].get("tilt_deg", [0, 0, 0])))
+            off = np.array(dev[tube.name].get("offset_mm", [0, 0, 0]))
+            a, b = mid + rot.apply(a - mid) + off, mid + rot.apply(b - mid) + off
+        rec = ph.truth["as_built"]["tubes"][i]
+        assert np.allclose(rec["start_mm"], a, atol=1e-9) and np.allclose(rec["end_mm"], b, atol=1e-9)
+        a_l, b_l = (pose @ np.append(a, 1))[:3], (pose @ np.append(b, 1))[:3]
+        assert np.allclose(ph.truth["tubes"][i]["start_lps"], a_l, atol=1e-9)
+        d = (b_l - a_l) / np.linalg.norm(b_l - a_l)
+        for k in range(ph.volume.n_slices):
+            p = _line_plane(a_l, d, ph.volume.origins_lps[k], ph.volume.normal)
+            assert np.allclose(ph.truth["crossings"][k]["tubes"][i]["lps"], p, atol=1e-9)
+            # and the image shows them there, not at the nominal crossings
+            got = tube_measures(ph, k, i, SIGNAL)
+            if got is not None and tube.is_parallel:
+                assert np.abs(got[0] - rc[k, i]).max() < 0.01
+                checked.append(np.abs(rc[k, i] - rc_nom[k, i]).max())
+    assert len(checked) == 4 * ph.volume.n_slices
+    assert min(checked) > 0.3  # px: every parallel tube is off its nominal place by more
+    assert ph.truth["as_built"]["rigid_fit"]["rms_mm"] > 0.1
+    assert ph.built_frame is not ph.frame and ph.frame.name == "z001"
+
+
+def test_random_as_built_frame_is_one_physical_frame_within_tolerance():
+    ab = {"random_offset_mm": 0.4, "random_tilt_deg": 0.3, "random_face_spacing_mm": 0.5, "seed": 11}
+    sc = clean(rows=64, cols=64, n_slices=1, as_built=ab)
+    a, b = P.render(sc, 1), P.render(sc, 2)  # two scans (poses) of the same frame
+    assert a.truth["as_built"] == b.truth["as_built"]
+    assert a.truth["frame_to_lps"] != b.truth["frame_to_lps"]
+    other = P.render(sc.replace(as_built={**ab, "seed": 12}), 1)
+    assert other.truth["as_built"] != a.truth["as_built"]
+    spacing = np.array(a.truth["as_built"]["face_spacing_mm"])
+    assert np.all(np.abs(spacing) <= 0.5) and np.abs(spacing).max() > 0.05
+    for rec, tube in zip(a.truth["as_built"]["tubes"], a.frame.tubes):
+        # the face scaling moves a tube by at most half the spacing error per axis
+        assert np.all(np.abs(rec["mid_offset_mm"]) <= 0.4 + 0.25 + 1e-9)
+        assert rec["angle_deg"] <= math.sqrt(3) * 0.3 + 0.5  # tilt (+ shear of diagonals)
+    # without a seed of its own the frame follows the render seed
+    c, d = (P.render(sc.replace(as_built={**ab, "seed": None}), s) for s in (1, 2))
+    assert c.truth["as_built"] != d.truth["as_built"]
+
+
+def _warp_by_hand(x, iso, s, g, R):
+    """The documented displacement, written out independently of the library."""
+    u = np.asarray(x, float) - iso
+    q = u[0] ** 2 + u[1] ** 2
+    return np.array([
+        s[0] * u[0] + g[0] * u[0] * (q - 4 * u[2] ** 2) / R**3,
+        s[1] * u[1] + g[1] * u[1] * (q - 4 * u[2] ** 2) / R**3,
+        s[2] * u[2] + g[2] * u[2] * (2 * u[2] ** 2 - 3 * q) / (2 * R**3),
+    ])
+
+
+GRAD = {"gradient_scale": [0.004, -0.003, 0.005], "gradient_nonlinearity_mm": [4.0, -3.0, 6.0],
+        "gradient_radius_mm": 150.0, "gradient_isocentre_lps": [-10.0, 5.0, -20.0]}
+
+
+@pytest.mark.parametrize("orientation", ["axial", "coronal"])
+def test_gradient_warp_moves_a_known_point_by_the_documented_amount(orientation):
+    # A capsule-free sphere fixed in LPS, 80 mm from the isocentre: its image is the
+    # same sphere moved by D(p); the intensity centroid in the slice through it gives
+    # the in-plane components (axial: x, y; coronal: x, z).
+    p = np.array([50.0, -45.0, 25.0])
+    iso = np.array(GRAD["gradient_isocentre_lps"])
+    expect = p + _warp_by_hand(p, iso, GRAD["gradient_scale"], GRAD["gradient_nonlinearity_mm"], 150.0)
+    assert np.linalg.norm(expect - p) > 0.3  # a real move (0.36 mm)
+    base = dict(frame_to_lps=pose_matrix(), orientation=orientation, n_slices=1, rows=160, cols=160,
+                fov_centre_lps=p.tolist(), missing_tubes=["P1", "P2", "P3", "P4", "P5", "P6", "P7"],
+                distractors=[{"centre_mm": p.tolist(), "radius_mm": 4.0, "space": "lps"}])
+    normal = {"axial": 2, "coronal": 1}[orientation]
+    base["slab_offset_mm"] = float(expect[normal])  # axial normal +z, coronal +y
+    ph = P.render(clean(**base, **GRAD), 0)
+    vol = ph.volume
+    img = vol.voxels[0].astype(np.float64)
+    rr, cc = np.indices(img.shape)
+    rc = np.array([(img * rr).sum(), (img * cc).sum()]) / img.sum()
+    seen = vol.pixel_to_lps(0, *rc)
+    in_plane = [ax for ax in range(3) if ax != normal]
+    assert np.abs(seen[in_plane] - expect[in_plane]).max() < 2e-3, (seen - expect)
+    assert ph.truth["distractors"][0]["centre_lps"] == pytest.approx(p.tolist())
+
+
+def test_gradient_warp_truth_crossings_are_where_the_tubes_land():
+    # Tubes under a warp: each truth crossing solves n . W(a + t d) = plane (checked
+    # here by bisection on the hand-written field), its physical source point lies on
+    # the tube, and the rendered blobs' centroids sit on the crossings.
+    sc = clean(frame_to_lps=pose_matrix((3.0, 2.0, 7.0), (0.2, 0.1, 0.3)), **GRAD)
+    ph = P.render(sc, 0)
+    plain = P.render(sc.replace(gradient_scale=[0, 0, 0], gradient_nonlinearity_mm=[0, 0, 0]), 0)
+    iso = np.array(GRAD["gradient_isocentre_lps"])
+    warp = lambda x: x + _warp_by_hand(x, iso, GRAD["gradient_scale"], GRAD["gradient_nonlinearity_mm"], 150.0)  # noqa: E731
+    n = ph.volume.normal
+    _, rc = ph.crossings()
+    for i, tube in enumerate(ph.truth["tubes"]):
+        a, e = np.array(tube["start_lps"]), np.array(tube["end_lps"])
+        d = (e - a) / np.linalg.norm(e - a)
+        for k, row in enumerate(ph.truth["crossings"]):
+            s_k = ph.volume.origins_lps[k] @ n
+            lo, hi = -20.0, 80.0
+            for _ in range(80):
+                mid = (lo + hi) / 2
+                lo, hi = (mid, hi) if (warp(a + mid * d) @ n - s_k) * (d @ n) < 0 else (lo, mid)
+            rec = row["tubes"][i]
+            assert rec["axial_mm"] == pytest.approx(lo, abs=1e-6)
+            assert np.allclose(rec["lps"], warp(a + lo * d), atol=1e-6)
+            assert np.allclose(rec["source_lps"], a + lo * d, atol=1e-6)
+            got = tube_measures(ph, k, i, SIGNAL)
+            if got is not None:
+                assert np.abs(got[0] - rc[k, i]).max() < (0.01 if ph.frame.tubes[i].is_parallel else 0.02)
+    moved = np.linalg.norm(ph.crossings()[0] - plain.crossings()[0], axis=-1)
+    assert moved.max() > 0.2  # mm: the warp is visible at the frame
+    g = ph.truth["gradient"]
+    assert g["isocentre_lps"] == GRAD["gradient_isocentre_lps"] and "R^3" in g["model"]
+
+
+def test_gradient_isocentre_defaults_to_the_volume_centre():
+    sc = clean(n_slices=4, gradient_nonlinearity_mm=[5.0, 5.0, 5.0])
+    ph = P.render(sc, 2)
+    vol = ph.volume
+    centre = np.mean([vol.pixel_to_lps(k, (sc.rows - 1) / 2, (sc.cols - 1) / 2) for k in range(4)], axis=0)
+    assert np.allclose(ph.truth["gradient"]["isocentre_lps"], centre, atol=1e-9)
+    with pytest.raises(InputError, match="as_built has unknown key 'offset'"):
+        P.load_scenario("paper", as_built={"offset": 1})
+    with pytest.raises(InputError, match="unknown tube 'Q1'"):
+        P.render(P.load_scenario("paper", as_built={"tubes": {"Q1": {"offset_mm": [0, 0, 1]}}}), 0)
+    with pytest.raises(InputError, match="gradient_scale"):
+        P.load_scenario("paper", gradient_scale=[0.5, 0, 0])

@@ -72,10 +72,15 @@ from .transform import RigidTransform
 from .volume import Volume
 
 __all__ = [
+    "Anatomy",
+    "AsBuilt",
     "Bubble",
     "Distractor",
+    "EndAir",
+    "GradientWarp",
     "Phantom",
     "Scenario",
+    "as_built_frame",
     "available_scenarios",
     "generate",
     "load_scenario",
@@ -95,6 +100,7 @@ _EPS = 1e-12
 # other draw of the seed unchanged.
 _STREAM_ANATOMY = 1
 _STREAM_END_AIR = 2
+_STREAM_AS_BUILT = 3
 
 # LPS (row_dir, col_dir) of the standard DICOM slice orientations.
 _ORIENTATIONS = {
@@ -257,6 +263,148 @@ class EndAir:
 
 
 @dataclass(frozen=True)
+class AsBuilt:
+    """How the physical frame differs from its nominal model (frame mm, degrees).
+
+    The rendered tubes are the as-built ones; the localizer is given the nominal model.
+    Applied in this order, in frame coordinates:
+
+    1. **Face spacing**: the frame's extent along frame axis ``i`` (between its
+       outermost tube axes, e.g. 60 mm between z001's x = +-30 faces) grows by
+       ``face_spacing_mm[i]`` (negative: narrower), a scale about the frame centre;
+       plus, per axis, a random error uniform in ``+-random_face_spacing_mm``.
+    2. **Per tube**, random: a tilt (rotation vector, each component uniform in
+       ``+-random_tilt_deg`` degrees, about the tube's mid-point) and an offset (each
+       component uniform in ``+-random_offset_mm``).
+    3. **Per tube**, explicit: ``tubes[name] = {"tilt_deg": [rx, ry, rz], "offset_mm":
+       [dx, dy, dz]}`` (rotation vector in degrees about the mid-point, then offset).
+
+    Random draws come from ``default_rng([seed, 3])`` with ``seed`` the render seed
+    when ``seed`` is null: give a ``seed`` to image *one* physical frame at many poses
+    (the render seed then draws the pose and noise only). Draw order: the three face
+    spacing errors, then per tube (frame order) three tilts and three offsets.
+    """
+
+    tubes: dict = field(default_factory=dict)
+    face_spacing_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    random_offset_mm: float = 0.0
+    random_tilt_deg: float = 0.0
+    random_face_spacing_mm: float = 0.0
+    seed: int | None = None
+
+
+@dataclass(frozen=True)
+class GradientWarp:
+    """Where the scanner's gradients put the signal of a point: ``x -> x + D(x)``, LPS mm.
+
+    With ``u = x - isocentre_lps`` (mm), ``s = scale`` (relative per-axis gradient
+    scale errors), ``g = nonlinearity_mm`` and ``R = radius_mm``::
+
+        D_x = s_x u_x + g_x u_x (u_x^2 + u_y^2 - 4 u_z^2) / R^3
+        D_y = s_y u_y + g_y u_y (u_x^2 + u_y^2 - 4 u_z^2) / R^3
+        D_z = s_z u_z + g_z u_z (2 u_z^2 - 3 u_x^2 - 3 u_y^2) / (2 R^3)
+
+    A point ``R`` from the isocentre along axis ``i`` moves by ``s_i R + g_i`` along
+    ``i``. The cubic terms are the leading third-order (solid harmonic) terms of each
+    gradient coil's field, the smooth pincushion / barrel distortion of real gradients;
+    the gradient axes are the LPS axes. Intensity is not modulated by the Jacobian
+    (``|det J| - 1`` is well below 1 % for realistic values).
+
+    Examples
+    --------
+    >>> w = GradientWarp(scale=(0.001, 0.0, 0.0), nonlinearity_mm=(0.0, 0.0, 2.0))
+    >>> w.displacement([[100.0, 0.0, 0.0], [0.0, 0.0, 200.0]]).round(6).tolist()
+    [[0.1, 0.0, 0.0], [0.0, 0.0, 2.0]]
+    >>> bool(np.allclose(w.inverse(w.apply([30.0, -40.0, 120.0])), [30.0, -40.0, 120.0]))
+    True
+    """
+
+    scale: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    nonlinearity_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    radius_mm: float = 200.0
+    isocentre_lps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @property
+    def is_identity(self) -> bool:
+        return not any(self.scale) and not any(self.nonlinearity_mm)
+
+    def displacement(self, points_lps) -> np.ndarray:
+        """``D(x)`` (mm, LPS) at points ``(..., 3)`` (LPS mm); float32 input stays float32."""
+        pts = np.asarray(points_lps)
+        dtype = np.float32 if pts.dtype == np.float32 else np.float64
+        u = pts.astype(dtype, copy=False) - np.asarray(self.isocentre_lps, dtype)
+        x, y, z = u[..., 0], u[..., 1], u[..., 2]
+        s, g, r3 = self.scale, self.nonlinearity_mm, self.radius_mm**3
+        q = x * x + y * y
+        out = np.empty(np.shape(u), dtype)
+        out[..., 0] = s[0] * x + g[0] * x * (q - 4 * z * z) / r3
+        out[..., 1] = s[1] * y + g[1] * y * (q - 4 * z * z) / r3
+        out[..., 2] = s[2] * z + g[2] * z * (2 * z * z - 3 * q) / (2 * r3)
+        return out
+
+    def jacobian(self, points_lps) -> np.ndarray:
+        """``d D / d x`` (dimensionless) at points ``(..., 3)``, shape ``(..., 3, 3)``."""
+        u = np.asarray(points_lps, float) - np.asarray(self.isocentre_lps, float)
+        x, y, z = u[..., 0], u[..., 1], u[..., 2]
+        s, g, r3 = self.scale, self.nonlinearity_mm, self.radius_mm**3
+        j = np.zeros(np.shape(u) + (3,))
+        j[..., 0, 0] = s[0] + g[0] * (3 * x * x + y * y - 4 * z * z) / r3
+        j[..., 0, 1] = g[0] * 2 * x * y / r3
+        j[..., 0, 2] = g[0] * -8 * x * z / r3
+        j[..., 1, 0] = g[1] * 2 * x * y / r3
+        j[..., 1, 1] = s[1] + g[1] * (x * x + 3 * y * y - 4 * z * z) / r3
+        j[..., 1, 2] = g[1] * -8 * y * z / r3
+        j[..., 2, 0] = g[2] * -3 * x * z / r3
+        j[..., 2, 1] = g[2] * -3 * y * z / r3
+        j[..., 2, 2] = s[2] + g[2] * (6 * z * z - 3 * x * x - 3 * y * y) / (2 * r3)
+        return j
+
+    def apply(self, points_lps) -> np.ndarray:
+        """Image position (LPS mm) of the signal from physical points ``(..., 3)``."""
+        p = np.asarray(points_lps, float)
+        return p + self.displacement(p)
+
+    def inverse(self, image_points_lps, iterations: int = 4) -> np.ndarray:
+        """Physical points whose signal lands at ``image_points_lps`` (fixed-point
+        iteration ``x = y - D(x)``: the error shrinks by ``|dD/dx|`` (< 0.05 for any
+        realistic warp) per iteration, from at most ``|D|`` (a few mm))."""
+        y = np.asarray(image_points_lps, float)
+        x = y - self.displacement(y)
+        for _ in range(iterations - 1):
+            x = y - self.displacement(x)
+        return x
+
+    def plane_crossing(self, a, d, plane_point, normal):
+        """Where the image of the line ``a + t d`` (physical LPS mm, unit ``d``) meets a
+        plane of the image, by Newton's method on ``t``.
+
+        Returns ``(t, q, e, stretch)``: ``t`` the physical axial position (mm from
+        ``a``), ``q`` the image point (LPS mm, on the plane), ``e`` the unit direction of
+        the image curve there and ``stretch = |J d|`` (image mm per physical mm along the
+        line); ``None`` when the image curve runs parallel to the plane.
+        """
+        a, d, n = (np.asarray(v, float) for v in (a, d, normal))
+        target = float(np.asarray(plane_point, float) @ n)
+        dn = float(d @ n)
+        if abs(dn) < 1e-9:
+            return None
+        t = (target - float(a @ n)) / dn
+        for _ in range(30):
+            x = a + t * d
+            slope = float(n @ (d + self.jacobian(x) @ d))
+            if abs(slope) < 1e-9:
+                return None
+            step = (float(self.apply(x) @ n) - target) / slope
+            t -= step
+            if abs(step) < 1e-11:
+                break
+        x = a + t * d
+        v = d + self.jacobian(x) @ d
+        stretch = float(np.linalg.norm(v))
+        return t, self.apply(x), v / stretch, stretch
+
+
+@dataclass(frozen=True)
 class Scenario:
     """Every parameter of a synthetic phantom (units: mm, degrees; spaces: frame, LPS).
 
@@ -287,6 +435,12 @@ class Scenario:
     first slice, ``falloff_far`` in the last; noise is not), ``slice_profile``,
     ``profile_edge_mm``. Visibility (truth.json, see :func:`render`):
     ``visible_min_cnr``, ``visible_min_fill``.
+
+    Physical frame and scanner: ``as_built`` (:class:`AsBuilt`: per-tube offsets and
+    tilts, face spacing errors; the rendered tubes differ from the nominal model),
+    ``gradient_scale``, ``gradient_nonlinearity_mm``, ``gradient_radius_mm`` and
+    ``gradient_isocentre_lps`` (default: the centre of the imaged volume) define a
+    :class:`GradientWarp` applied to where every signal lands.
     Numerical precision: ``subrows`` sample lines per pixel row, and at most
     ``subplanes`` sub-planes per slab (a tube whose cross-section moves little across
     the slab uses fewer, see ``_tube_subplanes``).
@@ -333,6 +487,12 @@ class Scenario:
     anatomy: Anatomy | None = None
     gravity_lps: tuple[float, float, float] = (0.0, 1.0, 0.0)
     falloff_far: float = 1.0
+    # the physical frame and the scanner's gradients
+    as_built: AsBuilt | None = None
+    gradient_scale: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gradient_nonlinearity_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gradient_radius_mm: float = 200.0
+    gradient_isocentre_lps: tuple[float, float, float] | None = None
     # what truth.json calls visible
     visible_min_cnr: float = 3.0
     visible_min_fill: float = 0.5
@@ -352,7 +512,7 @@ class Scenario:
         d = dataclasses.asdict(self)
         d["bubbles"] = [dataclasses.asdict(b) for b in self.bubbles]
         d["distractors"] = [dataclasses.asdict(x) for x in self.distractors]
-        for key in ("anatomy", "end_air"):
+        for key in ("anatomy", "end_air", "as_built"):
             value = getattr(self, key)
             d[key] = None if value is None else dataclasses.asdict(value)
         return json.loads(json.dumps(d, default=_json_default))
@@ -533,7 +693,53 @@ def scenario_from_dict(data: dict, source: str = "<dict>") -> Scenario:
     out["visible_min_fill"] = _num(d["visible_min_fill"], "visible_min_fill", s, lo=0, hi=1)
     out["anatomy"] = _anatomy_params(d["anatomy"], s)
     out["end_air"] = _end_air_params(d["end_air"], s)
+    out["as_built"] = _as_built_params(d["as_built"], s)
+    out["gradient_scale"] = _vec(d["gradient_scale"], 3, "gradient_scale", s)
+    out["gradient_nonlinearity_mm"] = _vec(d["gradient_nonlinearity_mm"], 3, "gradient_nonlinearity_mm", s)
+    out["gradient_radius_mm"] = _num(d["gradient_radius_mm"], "gradient_radius_mm", s, lo=0, lo_open=True)
+    iso = d["gradient_isocentre_lps"]
+    out["gradient_isocentre_lps"] = None if iso is None else _vec(iso, 3, "gradient_isocentre_lps", s)
+    if max(abs(v) for v in out["gradient_scale"]) > 0.1:
+        raise InputError(f"scenario {s}: gradient_scale are relative errors, each within +-0.1")
     return Scenario(**out)
+
+
+def _as_built_params(value, source: str) -> AsBuilt | None:
+    if value is None:
+        return None
+    if dataclasses.is_dataclass(value):
+        value = dataclasses.asdict(value)
+    if not isinstance(value, dict):
+        raise InputError(f"scenario {source}: as_built must be an object (or null), got {value!r}")
+    known = {f.name for f in dataclasses.fields(AsBuilt)}
+    unknown = sorted(set(value) - known)
+    if unknown:
+        raise InputError(
+            f"scenario {source}: as_built has unknown key {unknown[0]!r}; known keys: "
+            f"{', '.join(sorted(known))}"
+        )
+    tubes = value.get("tubes") or {}
+    if not isinstance(tubes, dict):
+        raise InputError(f"scenario {source}: as_built.tubes must map tube names to deviations")
+    out_tubes = {}
+    for name, dev in tubes.items():
+        where = f"as_built.tubes[{name}]"
+        if not isinstance(dev, dict) or set(dev) - {"offset_mm", "tilt_deg"}:
+            raise InputError(
+                f"scenario {source}: {where} must be an object with 'offset_mm' and/or 'tilt_deg'"
+            )
+        out_tubes[str(name)] = {k: list(_vec(v, 3, f"{where}.{k}", source)) for k, v in dev.items()}
+    seed = value.get("seed")
+    out = AsBuilt(
+        tubes=out_tubes,
+        face_spacing_mm=_vec(value.get("face_spacing_mm", (0, 0, 0)), 3, "as_built.face_spacing_mm", source),
+        random_offset_mm=_num(value.get("random_offset_mm", 0), "as_built.random_offset_mm", source, lo=0),
+        random_tilt_deg=_num(value.get("random_tilt_deg", 0), "as_built.random_tilt_deg", source, lo=0, hi=10),
+        random_face_spacing_mm=_num(value.get("random_face_spacing_mm", 0),
+                                    "as_built.random_face_spacing_mm", source, lo=0),
+        seed=None if seed is None else _int(seed, "as_built.seed", source, lo=0),
+    )
+    return out
 
 
 def _params(cls, value, key: str, source: str) -> dict:
@@ -1028,6 +1234,33 @@ def _strip_overlap(solid: _Solid, pairs, ramp, c0: int, c1: int) -> np.ndarray:
     return ov
 
 
+def _warped_solid(solid: _Solid, warp: GradientWarp, geo: _SliceGeometry, k: int) -> _Solid:
+    """The solid as the gradients image it near slice ``k``'s centre plane.
+
+    A sphere moves to the image of its centre. A tube is replaced by the tangent of its
+    image curve where that curve crosses the centre plane (:meth:`GradientWarp.
+    plane_crossing`): a straight tube through the exact image crossing, along the image
+    direction there, with axial positions stretched by ``|J d|``; its voids move with
+    it. Exact to first order in the slab: the image curve's bending over the few mm of
+    a slab and the strain of the cross-section (both of order ``|dD/dx|``, < 1 %) are
+    not rendered. A tube along the plane is linearised at the middle of its fluid.
+    """
+    if solid.kind == "sphere":
+        return dataclasses.replace(solid, a=warp.apply(solid.a))
+    hit = warp.plane_crossing(solid.a, solid.d, geo.origins[k], geo.normal)
+    if hit is None:
+        t = 0.5 * (solid.t0 + solid.t1)
+        x = solid.a + t * solid.d
+        v = solid.d + warp.jacobian(x) @ solid.d
+        stretch = float(np.linalg.norm(v))
+        q, e = warp.apply(x), v / stretch
+    else:
+        t, q, e, stretch = hit
+    voids = tuple((warp.apply(c), rb, half * stretch) for c, rb, half in solid.voids)
+    return _Solid("tube", q - t * stretch * e, e, solid.radius, solid.t0 * stretch,
+                  solid.t1 * stretch, voids)
+
+
 def _voids_near(solid: _Solid, geo: _SliceGeometry, k: int, s_half: float) -> _Solid:
     """The solid with only the voids that reach slab ``k`` (``s_half``: the profile's
     half-extent, mm): the others meet none of its sample lines, so leaving them out
@@ -1118,13 +1351,17 @@ class Phantom:
     frame_to_lps : RigidTransform
         True pose, frame -> LPS (mm).
     frame : FrameModel
-        The frame model used (with the scenario's radius override, if any).
+        The nominal frame model (with the scenario's radius override, if any): the one a
+        localizer is given.
     scenario : Scenario
         Every parameter used.
     seed : int
         Random seed.
     truth : dict
         JSON-ready ground truth (exactly what :func:`write_phantom` puts in truth.json).
+    built_frame : FrameModel
+        The tubes actually rendered, in frame coordinates: the as-built frame
+        (:class:`AsBuilt`), ``frame`` itself without one.
     """
 
     volume: Volume
@@ -1133,6 +1370,11 @@ class Phantom:
     scenario: Scenario
     seed: int
     truth: dict
+    built_frame: FrameModel | None = None
+
+    def __post_init__(self) -> None:
+        if self.built_frame is None:
+            object.__setattr__(self, "built_frame", self.frame)
 
     def crossings(self) -> tuple[np.ndarray, np.ndarray]:
         """Truth crossings as arrays: LPS ``(K, n_tubes, 3)`` mm and pixel ``(K, n_tubes, 2)``
@@ -1147,6 +1389,83 @@ class Phantom:
                     lps[k, i] = t["lps"]
                     rc[k, i] = t["pixel_rc"]
         return lps, rc
+
+
+def as_built_frame(frame: FrameModel, as_built: AsBuilt | None, seed: int = 0) -> tuple[FrameModel, dict]:
+    """The physical frame: ``frame`` (nominal) with the deviations of ``as_built``.
+
+    Parameters
+    ----------
+    frame : FrameModel
+        Nominal model (frame coordinates, mm).
+    as_built : AsBuilt or None
+        Deviations (see :class:`AsBuilt`); None: the nominal frame itself.
+    seed : int
+        Render seed, used for the random deviations when ``as_built.seed`` is null.
+
+    Returns
+    -------
+    (FrameModel, dict)
+        The as-built model (same tube names, kinds and radii; frame coordinates, mm)
+        and a JSON-ready record: the seed used, the total face spacing errors, per tube
+        the nominal and as-built end points, the mid-point offset (mm) and the angle
+        (degrees) between the nominal and the as-built axis, and the best rigid
+        alignment of the as-built end points onto the nominal ones (``rigid_fit``:
+        4x4 as-built -> nominal, and its RMS, mm).
+    """
+    if as_built is None:
+        return frame, {}
+    names = frame.tube_names
+    unknown = sorted(set(as_built.tubes) - set(names))
+    if unknown:
+        raise InputError(f"as_built.tubes names unknown tube {unknown[0]!r} (frame {frame.name}: {', '.join(names)})")
+    used_seed = int(seed if as_built.seed is None else as_built.seed)
+    rng = np.random.default_rng([used_seed, _STREAM_AS_BUILT])
+    pts = np.vstack([frame.starts, frame.ends])
+    lo, hi = pts.min(0), pts.max(0)
+    extent = hi - lo
+    spacing = np.asarray(as_built.face_spacing_mm, float) + rng.uniform(-1, 1, 3) * as_built.random_face_spacing_mm
+    for i in range(3):
+        if abs(spacing[i]) > 0 and extent[i] < 1e-9:
+            raise InputError(f"as_built.face_spacing_mm[{i}]: the frame has no extent along axis {i}")
+    scale = 1.0 + np.divide(spacing, extent, out=np.zeros(3), where=extent > 1e-9)
+    centre = (lo + hi) / 2
+    tubes, records = [], []
+    for tube in frame.tubes:
+        tilt = rng.uniform(-1, 1, 3) * as_built.random_tilt_deg
+        offset = rng.uniform(-1, 1, 3) * as_built.random_offset_mm
+        a = centre + (np.asarray(tube.start, float) - centre) * scale
+        b = centre + (np.asarray(tube.end, float) - centre) * scale
+        mid = (a + b) / 2
+        rot = Rotation.from_rotvec(np.radians(tilt))
+        a, b = mid + rot.apply(a - mid) + offset, mid + rot.apply(b - mid) + offset
+        dev = as_built.tubes.get(tube.name, {})
+        mid = (a + b) / 2
+        rot = Rotation.from_rotvec(np.radians(dev.get("tilt_deg", (0.0, 0.0, 0.0))))
+        shift = np.asarray(dev.get("offset_mm", (0.0, 0.0, 0.0)), float)
+        a, b = mid + rot.apply(a - mid) + shift, mid + rot.apply(b - mid) + shift
+        kind = "parallel" if tube.is_parallel else "diagonal"
+        tubes.append(Tube(tube.name, a, b, tube.radius_mm, kind))
+        cos = float(np.clip((b - a) @ tube.direction / np.linalg.norm(b - a), -1, 1))
+        records.append({
+            "name": tube.name,
+            "nominal_start_mm": np.asarray(tube.start, float).tolist(),
+            "nominal_end_mm": np.asarray(tube.end, float).tolist(),
+            "start_mm": a.tolist(),
+            "end_mm": b.tolist(),
+            "mid_offset_mm": ((a + b) / 2 - (np.asarray(tube.start) + np.asarray(tube.end)) / 2).tolist(),
+            "angle_deg": math.degrees(math.acos(cos)),
+        })
+    built = FrameModel(frame.name, tuple(tubes), frame.description, metadata=frame.metadata)
+    from .registration import register_points
+
+    fit = register_points(np.vstack([built.starts, built.ends]), pts)
+    return built, {
+        "seed": used_seed,
+        "face_spacing_mm": spacing.tolist(),
+        "tubes": records,
+        "rigid_fit": {"as_built_to_nominal": fit.transform.matrix.tolist(), "rms_mm": float(fit.fre_mm)},
+    }
 
 
 def _frame_with_radius(frame: FrameModel, radius: float | None) -> FrameModel:
@@ -1264,11 +1583,17 @@ def _solids(sc: Scenario, frame: FrameModel, pose: RigidTransform, gravity: np.n
 
 
 def _crossing_truth(
-    frame, tubes, sc: Scenario, pose: RigidTransform, geo: _SliceGeometry, vol: Volume, tube_mm3
+    frame, tubes, sc: Scenario, pose: RigidTransform, geo: _SliceGeometry, vol: Volume, tube_mm3,
+    warp: GradientWarp | None = None,
 ):
     """Per slice and tube: where the axis crosses the slice's centre plane (LPS mm and
     pixel ``(r, c)``), or null with the reason; ``fill`` is the tube's fluid volume in
-    the slab over that of a complete, bubble-free crossing (1 = whole cross-section)."""
+    the slab over that of a complete, bubble-free crossing (1 = whole cross-section).
+
+    ``frame`` is the geometry rendered (the as-built frame). With a gradient ``warp``
+    the crossing is where the *image* of the axis meets the plane (where its signal
+    lands), ``source_lps`` the physical axis point imaged there and ``axial_mm`` its
+    position along the physical tube."""
     out = []
     for k in range(len(geo.origins)):
         rows = []
@@ -1277,7 +1602,12 @@ def _crossing_truth(
             solid = tubes[i]
             a = pose.apply(tube.start)
             d = pose.apply_vector(tube.direction)
-            dn = float(d @ geo.normal)
+            hit = None
+            if warp is not None:
+                hit = warp.plane_crossing(a, d, geo.origins[k], geo.normal)
+                dn = 0.0 if hit is None else float(hit[2] @ geo.normal)
+            else:
+                dn = float(d @ geo.normal)
             if abs(dn) > _EPS:
                 full = math.pi * tube.radius_mm**2 * sc.slice_thickness_mm / abs(dn)
                 rec["fill"] = float(tube_mm3[k, i] / full)
@@ -1286,8 +1616,12 @@ def _crossing_truth(
             elif abs(dn) < _EPS:
                 rec["status"] = "parallel_to_plane"
             else:
-                t = float((geo.origins[k] - a) @ geo.normal) / dn
-                p = a + t * d
+                if hit is None:
+                    t = float((geo.origins[k] - a) @ geo.normal) / dn
+                    p = a + t * d
+                else:
+                    t, p = hit[0], hit[1]
+                    rec["source_lps"] = (a + t * d).tolist()
                 rc = vol.lps_to_pixel(k, p)
                 rec["axial_mm"] = t
                 if not (solid.t0 <= t <= solid.t1):
@@ -1321,6 +1655,20 @@ def _shading(
         + dc * np.arange(sc.cols)[None, None, :]
     )
     return (1.0 + sc.coil_shading * np.tanh(dist / half_diag)).astype(np.float32)
+
+
+def _gradient_warp(sc: Scenario, geo: _SliceGeometry) -> GradientWarp | None:
+    """The scenario's :class:`GradientWarp` (None when it moves nothing); the isocentre
+    defaults to the centre of the imaged volume (LPS mm)."""
+    if not any(sc.gradient_scale) and not any(sc.gradient_nonlinearity_mm):
+        return None
+    iso = sc.gradient_isocentre_lps
+    if iso is None:
+        sr, sc_ = geo.spacing
+        rows, cols = geo.shape
+        centres = geo.origins + (cols - 1) / 2 * sc_ * geo.row_dir + (rows - 1) / 2 * sr * geo.col_dir
+        iso = tuple(float(v) for v in centres.mean(axis=0))
+    return GradientWarp(sc.gradient_scale, sc.gradient_nonlinearity_mm, sc.gradient_radius_mm, iso)
 
 
 def _voxel_centres(geo: _SliceGeometry, axes=(0, 1, 2)) -> np.ndarray:
@@ -1522,27 +1870,36 @@ def render(scenario: Scenario | str = "paper", seed: int = 0) -> Phantom:
     frame = _frame_with_radius(frame, sc.tube_radius_mm)
     _check_content(sc, frame)
     seed = int(seed)
+    try:
+        built, as_built_truth = as_built_frame(frame, sc.as_built, seed)  # what is rendered
+    except InputError as exc:
+        raise InputError(f"scenario {sc.name}: {exc}") from None
     rng = np.random.default_rng(seed)
     pose, pose_info = random_pose(sc, frame, rng)
     frame_centre = pose.apply(frame.centre)
     geo = slice_geometry(sc, frame_centre)
     gravity = np.asarray(sc.gravity_lps, float)
     gravity = gravity / np.linalg.norm(gravity)
-    end_air = _end_air_bubbles(sc, frame, seed)
+    end_air = _end_air_bubbles(sc, built, seed)
     bubbles = sc.bubbles + end_air
     if end_air:
-        _check_bubbles(bubbles, frame, f"scenario {sc.name}", "bubbles + end_air")
-    tubes, spheres, bubbles_truth = _solids(sc, frame, pose, gravity, bubbles)
+        _check_bubbles(bubbles, built, f"scenario {sc.name}", "bubbles + end_air")
+    tubes, spheres, bubbles_truth = _solids(sc, built, pose, gravity, bubbles)
     fov_centre = np.asarray(
         sc.fov_centre_lps if sc.fov_centre_lps is not None else sc.frame_centre_lps, float
     )
+    warp = _gradient_warp(sc, geo)
     anatomy_truth = None
     anat = None
     others = list(spheres)
     if sc.anatomy is not None:
+        if warp is None:
+            looked_up = _voxel_centres(geo, axes=(0, 1))
+        else:  # the tissue whose signal lands at each voxel: x - D(x), first order (scenery)
+            centres = _voxel_centres(geo)
+            looked_up = centres - warp.displacement(centres)
         anat, vessels, anatomy_truth = _anatomy_tissue(
-            sc.anatomy, geo, fov_centre, _voxel_centres(geo, axes=(0, 1)),
-            np.random.default_rng([seed, _STREAM_ANATOMY]),
+            sc.anatomy, geo, fov_centre, looked_up, np.random.default_rng([seed, _STREAM_ANATOMY]),
         )
         others += vessels
 
@@ -1568,7 +1925,11 @@ def render(scenario: Scenario | str = "paper", seed: int = 0) -> Phantom:
     peak = np.zeros((sc.n_slices, len(tubes)))  # largest fluid share of a voxel, per tube
     sections = []  # (slice, tube, box, fluid share) of every rendered tube section
     for k in range(sc.n_slices):
-        for i, solid in enumerate(tubes):
+        tubes_k, others_k = tubes, others
+        if warp is not None:  # the solids as imaged near this slice
+            tubes_k = [None if t is None else _warped_solid(t, warp, geo, k) for t in tubes]
+            others_k = [(_warped_solid(o, warp, geo, k), rel) for o, rel in others]
+        for i, solid in enumerate(tubes_k):
             if solid is None:
                 continue
             box = _bbox(solid, geo, k, s_half)
@@ -1579,11 +1940,11 @@ def render(scenario: Scenario | str = "paper", seed: int = 0) -> Phantom:
                                   sc.subrows, box, t_hs)
                 fluid[k, r0:r1, c0:c1] += f
                 if weighted is not None:
-                    weighted[k, r0:r1, c0:c1] += sc.tube_signal.get(frame.tubes[i].name, 1.0) * f
+                    weighted[k, r0:r1, c0:c1] += sc.tube_signal.get(built.tubes[i].name, 1.0) * f
                 tube_mm3[k, i] = f.sum() * voxel_mm3
                 peak[k, i] = f.max()
                 sections.append((k, i, box, f))
-        for solid, rel in others:
+        for solid, rel in others_k:
             box = _bbox(solid, geo, k, s_half)
             if box is not None:
                 r0, r1, c0, c1 = box
@@ -1671,16 +2032,30 @@ def render(scenario: Scenario | str = "paper", seed: int = 0) -> Phantom:
                 "end_lps": pose.apply(t.end).tolist(),
                 "fluid_range_mm": None if tubes[i] is None else [tubes[i].t0, tubes[i].t1],
                 "signal": sc.signal * sc.tube_signal.get(t.name, 1.0),
+                **({} if sc.as_built is None else {
+                    "nominal_start_lps": pose.apply(frame.tubes[i].start).tolist(),
+                    "nominal_end_lps": pose.apply(frame.tubes[i].end).tolist(),
+                }),
             }
-            for i, t in enumerate(frame.tubes)
+            for i, t in enumerate(built.tubes)
         ],
+        "as_built": as_built_truth or None,
+        "gradient": None if warp is None else {
+            "scale": list(warp.scale),
+            "nonlinearity_mm": list(warp.nonlinearity_mm),
+            "radius_mm": warp.radius_mm,
+            "isocentre_lps": list(warp.isocentre_lps),
+            "model": "x_image = x + D(x), u = x - isocentre: D_x = s_x u_x + g_x u_x (u_x^2 + "
+                     "u_y^2 - 4 u_z^2) / R^3, D_y = s_y u_y + g_y u_y (u_x^2 + u_y^2 - 4 u_z^2) "
+                     "/ R^3, D_z = s_z u_z + g_z u_z (2 u_z^2 - 3 u_x^2 - 3 u_y^2) / (2 R^3)",
+        },
         "bubbles": bubbles_truth,
         "distractors": [
             {"centre_lps": s.a.tolist(), "radius_mm": s.radius, "signal": rel} for s, rel in spheres
         ],
         "anatomy": anatomy_truth,
     }
-    truth["crossings"] = _crossing_truth(frame, tubes, sc, pose, geo, vol, tube_mm3)
+    truth["crossings"] = _crossing_truth(built, tubes, sc, pose, geo, vol, tube_mm3, warp)
 
     def modulation(k, r, c):  # shading x falloff (scalars or arrays for slices of slice k)
         m = 1.0 if shading is None else shading[k, r, c]
@@ -1703,7 +2078,7 @@ def render(scenario: Scenario | str = "paper", seed: int = 0) -> Phantom:
         "min_cnr": sc.visible_min_cnr,
         "min_fill": sc.visible_min_fill,
     }
-    return Phantom(vol, pose, frame, sc, seed, truth)
+    return Phantom(vol, pose, frame, sc, seed, truth, built)
 
 
 #: Package-level name (``zframe.render_phantom``) of :func:`render`.

@@ -442,3 +442,31 @@ def test_report_figures_leave_the_plotting_state_alone(tmp_path):
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          cwd=str(Path(__file__).parent.parent))
     assert res.returncode == 0, res.stderr
+
+
+# ------------------------------------------------------------------- Dask
+def test_a_dask_localcluster_gives_the_numbers_of_a_local_run():
+    pytest.importorskip("distributed", reason="Dask distributed not installed: pip install -e \".[distributed]\"")
+    base = dict(studies=("methods", "relative-motion"), trials=1, seed=9, study_spec="methods,relative-motion")
+    local = bench.run_trials(BenchConfig(workers=1, **base))
+    info: list = []
+    dask = bench.run_trials(BenchConfig(workers=2, scheduler="local", **base), info=info)
+    _same(local, dask)
+    assert len(local) == len(bench.grid()) + 4 * len(bench.grid(centre_method="flip"))
+    assert info[0].n_workers == 2 and "LocalCluster" in info[0].executor and not info[0].worker_mismatch
+
+
+def test_dask_errors_are_clear(monkeypatch):
+    import sys
+
+    from zframe.bench.executors import DaskExecutor
+    from zframe.errors import InputError
+
+    pytest.importorskip("distributed", reason="Dask distributed not installed: pip install -e \".[distributed]\"")
+    with pytest.raises(InputError, match="cannot reach a Dask scheduler there"):
+        with DaskExecutor("tcp://127.0.0.1:9", timeout_s=1.0):
+            pass
+    monkeypatch.setitem(sys.modules, "distributed", None)  # as if not installed
+    with pytest.raises(InputError, match=r'pip install "zframe\[distributed\]"'):
+        with DaskExecutor("local"):
+            pass

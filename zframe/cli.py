@@ -341,6 +341,15 @@ def _run_bench(args) -> int:
             target = ()
         if len(target) != 3:
             raise InputError(f"--target must be three numbers X,Y,Z (mm), got {args.target!r}")
+    if args.scheduler and not args.verbose:
+        # Dask logs every worker start and stop at INFO (its loggers get their levels when
+        # distributed is imported); zframe's own messages say what matters.
+        try:
+            import distributed  # noqa: F401
+        except ImportError:
+            pass  # the executor says how to install it
+        for name in [n for n in logging.root.manager.loggerDict if n.split(".")[0] == "distributed"]:
+            logging.getLogger(name).setLevel(logging.ERROR)
     studies = tuple(s.name for s in bench.resolve_studies(args.study))
     config = bench.BenchConfig(
         scenario=args.scenario, studies=studies, trials=args.trials, seed=args.seed, workers=args.workers,

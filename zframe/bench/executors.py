@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import logging
+import time
 from typing import Any, Callable, Iterable, Iterator, Sequence
 
 from ..errors import InputError
@@ -45,6 +46,13 @@ def environment() -> dict[str, str]:
     return out
 
 
+def warm_up() -> bool:
+    """Import the modules a trial needs (run once per worker before timing starts)."""
+    from .. import localization, phantom  # noqa: F401
+
+    return True
+
+
 class SerialExecutor:
     """Run every item in this process, in order."""
 
@@ -54,6 +62,7 @@ class SerialExecutor:
         self.n_workers = 1
 
     def __enter__(self):
+        warm_up()
         return self
 
     def __exit__(self, *exc):
@@ -62,6 +71,10 @@ class SerialExecutor:
     def describe(self) -> str:
         """One line for the report."""
         return "in-process (1 worker)"
+
+    def cpu_seconds(self) -> float | None:
+        """CPU time used so far by the processes that run the trials, s (``None``: unknown)."""
+        return time.process_time()
 
     def imap_unordered(self, fn: Callable, items: Iterable) -> Iterator[Any]:
         """``fn(item)`` for each item, yielded as each finishes."""
@@ -82,8 +95,7 @@ class ProcessExecutor:
 
     def __enter__(self):
         # Import the heavy modules once, before the workers fork, so each does not redo it.
-        from .. import localization, phantom  # noqa: F401
-
+        warm_up()
         self._pool = concurrent.futures.ProcessPoolExecutor(max_workers=self.n_workers)
         return self
 
@@ -95,6 +107,9 @@ class ProcessExecutor:
 
     def describe(self) -> str:
         return f"local process pool ({self.n_workers} workers)"
+
+    def cpu_seconds(self) -> float | None:
+        return None  # the pool's processes are not observable from here
 
     def imap_unordered(self, fn: Callable, items: Iterable) -> Iterator[Any]:
         futures = [self._pool.submit(fn, it) for it in items]
@@ -129,7 +144,7 @@ class DaskExecutor:
 
     name = "dask"
 
-    def __init__(self, scheduler: str, n_workers: int = 1, timeout_s: float = 20.0):
+    def __init__(self, scheduler: str, n_workers: int = 1, timeout_s: float = 10.0):
         if n_workers < 1:
             raise InputError(f"--workers must be >= 1, got {n_workers}")
         self.scheduler = scheduler
@@ -143,9 +158,12 @@ class DaskExecutor:
         distributed = _import_distributed()
         try:
             if self.scheduler == "local":
+                # Loopback only; no dashboard, and the scheduler's HTTP routes on a free port
+                # (not the fixed 8787, which a concurrent run may hold).
                 self._cluster = distributed.LocalCluster(
                     n_workers=self.n_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                    dashboard_address=None, silence_logs=logging.ERROR)
+                    dashboard_address=None, scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+                    silence_logs=logging.ERROR)
                 self._client = distributed.Client(self._cluster, timeout=f"{self.timeout_s}s")
             else:
                 self._client = distributed.Client(self.scheduler, timeout=f"{self.timeout_s}s")
@@ -160,6 +178,12 @@ class DaskExecutor:
             self.__exit__(None, None, None)
             raise InputError(f"--scheduler {self.scheduler}: the Dask workers cannot run zframe ({exc}); "
                              "install the same zframe in the workers' environment") from None
+        try:
+            self._client.run(warm_up)
+        except Exception as exc:  # noqa: BLE001
+            self.__exit__(None, None, None)
+            raise InputError(f"--scheduler {self.scheduler}: the Dask workers cannot import zframe's "
+                             f"localization ({exc})") from None
         if not self.worker_environments:
             self.__exit__(None, None, None)
             raise InputError(f"--scheduler {self.scheduler}: the cluster has no workers")
@@ -187,6 +211,10 @@ class DaskExecutor:
         where = "a LocalCluster started for this run" if self.scheduler == "local" else self.scheduler
         return f"Dask distributed on {where} ({self.n_workers} workers)"
 
+    def cpu_seconds(self) -> float | None:
+        """CPU time used so far by all worker processes, s (their ``time.process_time``)."""
+        return float(sum(self._client.run(time.process_time).values()))
+
     def mismatched_workers(self) -> dict[str, dict]:
         """Workers whose package versions differ from this process's, with their versions."""
         here = environment()
@@ -199,8 +227,9 @@ class DaskExecutor:
             for fut in distributed.as_completed(futures):
                 yield fut.result()
         finally:
-            for fut in futures:
-                fut.cancel()
+            pending = [f for f in futures if not f.done()]
+            if pending:  # an error or Ctrl-C: do not leave work on a shared cluster
+                self._client.cancel(pending)
 
 
 def make_executor(workers: int = 1, scheduler: str | None = None):

@@ -411,6 +411,9 @@ def _parameter_sentences(rows, study: Study, gs: Sequence[Group], labels: Sequen
         elif math.isfinite(t.p) and t.p < ALPHA:
             verdict = (f"{'lower' if t.a_lower > t.b_lower else 'higher'} at {conds[-1].label} in "
                        f"{max(t.a_lower, t.b_lower)} of {t.n} trials paired by seed, Wilcoxon p = {_p(t.p)}")
+        elif not math.isfinite(t.p):
+            verdict = (f"lower at {conds[-1].label} in {t.a_lower} of {t.n} trials paired by seed, too few "
+                       "to test")
         else:
             verdict = (f"not significantly different (lower at {conds[-1].label} in {t.a_lower} of {t.n} "
                        f"trials paired by seed, p = {_p(t.p)})")

@@ -102,11 +102,16 @@ class RunInfo:
         One line, e.g. ``"local process pool (2 workers)"``.
     n_workers : int
     elapsed_s : float
-        Wall time of the trials, s.
+        Wall time of the trials, s (from the first task sent to the last row back).
     n_tasks : int
         Trials run (each localizes every variant of its condition).
     worker_mismatch : dict
         Dask workers whose package versions differ from this process's.
+    startup_s : float
+        Wall time to start the executor (process pool, cluster, worker imports), s.
+    cpu_s : float, optional
+        CPU time the trial-running processes used during the trials, s (``None`` when
+        the executor cannot tell: the process pool).
     """
 
     executor: str
@@ -114,6 +119,8 @@ class RunInfo:
     elapsed_s: float
     n_tasks: int
     worker_mismatch: dict = dataclasses.field(default_factory=dict)
+    startup_s: float = 0.0
+    cpu_s: float | None = None
 
 
 def run_trials(config: BenchConfig, progress: bool = False, studies: Sequence[Study] | None = None,
@@ -145,24 +152,29 @@ def run_trials(config: BenchConfig, progress: bool = False, studies: Sequence[St
     executor = make_executor(config.workers, config.scheduler)
     rows: list[dict] = []
     bar = tqdm(total=len(tasks), desc="zframe bench", unit="trial", disable=not progress, file=sys.stderr)
-    t0 = time.perf_counter()
+    t_start = time.perf_counter()
     try:
         with executor:
+            t0 = time.perf_counter()  # the trials' wall time leaves out starting the workers
+            cpu0 = executor.cpu_seconds()
             # Dask pays a round trip per future: send a few trials per future.
             max_size = 8 if executor.name == "dask" else 1
             for batch_rows in executor.imap_unordered(run_tasks, batches(tasks, executor.n_workers,
                                                                           max_size=max_size)):
                 rows.extend(batch_rows)
                 bar.update(len({(r["study"], r["condition"], r["trial"]) for r in batch_rows}))
+            elapsed = time.perf_counter() - t0
+            cpu1 = executor.cpu_seconds()
             mismatch = executor.mismatched_workers() if hasattr(executor, "mismatched_workers") else {}
             description = executor.describe()
     finally:
         bar.close()
-    elapsed = time.perf_counter() - t0
+    startup = t0 - t_start
     conds = {(s.name, c.label): i for s in studies for i, c in enumerate(s.conditions)}
     sort_rows(rows, [s.name for s in studies], conds)
     if info is not None:
-        info.append(RunInfo(description, executor.n_workers, elapsed, len(tasks), mismatch))
+        cpu = cpu1 - cpu0 if cpu0 is not None and cpu1 is not None else None
+        info.append(RunInfo(description, executor.n_workers, elapsed, len(tasks), mismatch, startup, cpu))
     return rows
 
 

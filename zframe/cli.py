@@ -119,7 +119,16 @@ def _add_localize_parser(sub) -> None:
                    help="blob centre method (default flip)")
     p.add_argument("--slices", metavar="START:END", help="slices to use, 0-based, END exclusive (default: automatic)")
     p.add_argument("--z-toward", default="S", metavar="{L,R,A,P,S,I}",
-                   help="patient direction frame +z points toward (default S)")
+                   help="patient direction frame +z points toward (default S); decides between the frame "
+                   "and its 180-degree twin")
+    p.add_argument("--x-toward", metavar="{L,R,A,P,S,I}",
+                   help="patient direction frame +x points toward; decides turns about the frame's z axis "
+                   "that the images cannot (a tube empty or out of view)")
+    p.add_argument("--near", metavar="POSE.json",
+                   help="an earlier zframe result (--json) for the same mounted frame: among poses the "
+                   "images cannot tell apart, keep the one within 30 deg of it")
+    p.add_argument("--plain", action="store_true",
+                   help="no outlier rejection around the solver (for comparisons; default: robust)")
     p.add_argument("--series", metavar="UID", help="SeriesInstanceUID, when the folder holds several series")
     p.add_argument("--json", metavar="OUT", help="write the result as JSON")
     p.add_argument("--tfm", metavar="OUT", help="write the pose as an ITK transform file (3D Slicer)")
@@ -161,7 +170,10 @@ def _localize_any_series(args):
     from . import io
 
     kwargs = {"frame": args.frame, "method": args.method, "centre_method": args.centre_method,
-                  "slices": args.slices, "z_toward": args.z_toward}
+              "slices": args.slices, "z_toward": args.z_toward, "x_toward": args.x_toward, "near": args.near,
+              "robust": not args.plain}
+    if getattr(args, "target", None):
+        kwargs["target_frame_mm"] = _parse_target(args.target)
     try:
         volume = io.load(args.input, series=args.series)
     except io.MultipleSeriesError as multi:
@@ -221,10 +233,7 @@ def _run_localize(args) -> int:
 
         igtl_target = parse_host_port(args.igtl)
         check_device_name(args.igtl_name)
-    target = _parse_target(args.target) if getattr(args, "target", None) else None  # issue 11
     volume, loc = _localize_any_series(args)
-    if target is not None:  # issue 11: TRE at --target
-        loc = loc.with_uncertainty_at(target)
     _emit(report.summary_text(loc, args.input))
     if args.json:
         io.write_output(args.json, report.result_json(loc, args.input), force=args.force)

@@ -39,7 +39,7 @@ from .solving import ResidualModel, whitening
 from .uncertainty import residual_jacobian
 from .transform import RigidTransform
 
-__all__ = ["ConsistencyParams", "MotionTest", "detect_motion"]
+__all__ = ["ConsistencyParams", "MotionTest", "detect_motion", "pose_difference"]
 
 
 @dataclass(frozen=True)
@@ -127,6 +127,16 @@ def _effect(frame: FrameModel, pose: RigidTransform, delta: np.ndarray) -> tuple
     pts = pose.apply(np.vstack([frame.starts, frame.ends]))
     disp = np.cross(delta[:3], pts) + delta[3:]
     return float(np.sqrt(np.mean(np.sum(disp**2, axis=1)))), float(np.degrees(np.linalg.norm(delta[:3])))
+
+
+def pose_difference(frame: FrameModel, a: RigidTransform, b: RigidTransform) -> tuple[float, float]:
+    """How far apart two poses of a frame are: RMS distance (mm) between the tube end
+    points as each pose places them (LPS), and the rotation between them (degrees)."""
+    pts = np.vstack([frame.starts, frame.ends])
+    d = a.apply(pts) - b.apply(pts)
+    r = a.rotation.T @ b.rotation
+    angle = float(np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))
+    return float(np.sqrt(np.mean(np.sum(d**2, axis=1)))), angle
 
 
 def detect_motion(frame: FrameModel, obs: Observations, pose: RigidTransform,

@@ -210,6 +210,9 @@ class HypothesisReport:
         Why no hypothesis was chosen.
     penalties : tuple of int
         Unexplained blobs + absent crossings of each hypothesis.
+    undecided : tuple of int
+        When undecided: the poses neither the images nor the hints exclude (the first is
+        the one shown as the rejected pose).
     """
 
     hypotheses: tuple
@@ -219,6 +222,7 @@ class HypothesisReport:
     decided_by: str
     error: str | None
     penalties: tuple
+    undecided: tuple = ()
 
     @property
     def chosen_hypothesis(self) -> Hypothesis | None:
@@ -386,9 +390,9 @@ def _decide(hyps: list, frame: FrameModel, hints: PoseHints, params: HypothesisP
     report = dict(hypotheses=tuple(hyps), best=best, remaining=tuple(remaining), penalties=tuple(penalty))
     if len(remaining) == 1:
         return HypothesisReport(chosen=best, decided_by="images", error=None, **report)
-    chosen, decided_by, error = _apply_hints([hyps[i] for i in remaining], frame, hints, params)
+    chosen, decided_by, error, keep = _apply_hints([hyps[i] for i in remaining], frame, hints, params)
     return HypothesisReport(chosen=None if chosen is None else remaining[chosen], decided_by=decided_by,
-                            error=error, **report)
+                            error=error, undecided=tuple(remaining[i] for i in keep), **report)
 
 
 def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
@@ -422,12 +426,14 @@ def _apply_hints(cands: list, frame: FrameModel, hints: PoseHints, params: Hypot
         if keep - ok:
             used.append(name)
         keep &= ok
+    # Poses in order of agreement with the hints (the first is shown when undecided).
+    order = sorted(keep or range(len(cands)), key=lambda i: [a[i] for _, a, _ in angles])
     if len(keep) == 1:
-        return keep.pop(), ",".join(used), None
+        return keep.pop(), ",".join(used), None, order
     if not keep:
         return None, "", (f"the hints ({_hint_label(hints)}) point to different poses among those the images "
-                          "allow: check them (the patient directions of frame +z and +x, or the --near pose)")
-    return None, "", _ambiguity_message([cands[i] for i in sorted(keep)], frame, hints, params)
+                          "allow: check them (the patient directions of frame +z and +x, or the --near pose)"), order
+    return None, "", _ambiguity_message([cands[i] for i in order], frame, hints, params), order
 
 
 def _hint_label(hints: PoseHints) -> str:

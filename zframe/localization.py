@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .consistency import ConsistencyParams, MotionTest, detect_motion
+from .consistency import ConsistencyParams, MotionTest, detect_motion, pose_difference
 from .detection import CENTRE_METHODS, SliceDetections, detect_slice
 from .errors import InputError, LocalizationError
 from .geometry import FrameModel, load_frame
@@ -525,6 +525,31 @@ def _not_found_message(detections: Mapping, frame: FrameModel, n_searched: int, 
     )
 
 
+def _span_text(idx) -> str:
+    idx = sorted(idx)
+    runs, start = [], idx[0]
+    for a, b in zip(idx, idx[1:] + [None]):
+        if b != a + 1:
+            runs.append(f"{start}" if start == a else f"{start}-{a}")
+            start = b
+    return ", ".join(runs)
+
+
+def _rejected_group_note(frame, fitter, obs: Observations, fit: RobustFit, rejected, kept) -> str:
+    """Say how far the slices whose centres were all rejected are from the others' pose:
+    a group of slices that wants its own pose means the frame moved between them."""
+    text = f"slice(s) {_span_text(rejected)} disagree with slice(s) {_span_text(kept)} (all their centres rejected)"
+    sub = obs.select(np.isin(obs.slice_index, rejected))
+    own = fitter(sub, fit.pose) if len(sub) >= 4 else None
+    if own and np.count_nonzero(own.inliers) >= 0.7 * len(sub):
+        mm, deg = pose_difference(frame, own.pose, fit.pose)
+        text += f": alone they give a pose {mm:.2f} mm / {deg:.2f} deg away"
+        if max(rejected) < min(kept) or min(rejected) > max(kept):
+            a, b = (max(rejected), min(kept)) if max(rejected) < min(kept) else (max(kept), min(rejected))
+            text += f", as if the frame moved between slices {a} and {b}"
+    return text
+
+
 def _judge(frame: FrameModel, volume: Volume, fit: RobustFit, obs: Observations, motion: MotionTest | None,
            method: str, uncertainty, params: QualityParams) -> tuple[list[Check], QualityLimits]:
     inl = fit.inliers
@@ -578,6 +603,31 @@ def _agreement_check(frame: FrameModel, obs: Observations, pose: RigidTransform,
 # ====================================================================== localize
 
 
+def _shipped_names() -> set:
+    from .geometry import available_frames
+
+    return set(available_frames())
+
+
+def _suggest_other_frame(volume: Volume, frame_model: FrameModel, kwargs: dict) -> str | None:
+    """When a shipped model fails, try the other shipped ones: the one that localizes
+    (the images decide it, with the same settings) is named in the error."""
+    from .geometry import _load_shipped_frame, available_frames
+
+    fits = []
+    for name in available_frames():
+        if name == frame_model.name:
+            continue
+        other = _load_shipped_frame(name)
+        loc = localize(volume, frame=other, _suggest=False, **kwargs)
+        if loc.ok:
+            fits.append((loc.residual_rms_mm, name))
+    if not fits:
+        return None
+    name = min(fits)[1]
+    return f"this looks like {name}: pass --frame {name}"
+
+
 def localize(
     volume: Volume,
     frame: str | FrameModel = "z001",
@@ -591,6 +641,7 @@ def localize(
     max_rms_mm: float | None = None,
     params: LocalizeParams | None = None,
     target_frame_mm=DEFAULT_TARGET_FRAME_MM,
+    _suggest: bool = True,
 ) -> Localization:
     """Find the frame's pose (frame -> LPS, mm) in a volume, and judge it.
 
@@ -657,8 +708,15 @@ def localize(
     timings: dict[str, float] = {}
 
     def result(stages: Stages, error: str | None, checks=(), limits=None) -> Localization:
-        timings["total"] = time.perf_counter() - t_start
         ok = error is None
+        shipped = frame_model.name in _shipped_names() and not isinstance(frame, FrameModel)
+        if not ok and _suggest and shipped and not error.startswith(("cannot decide", "cannot tell", "the hints")):
+            hint = _suggest_other_frame(volume, frame_model, dict(
+                method=method, centre_method=centre_method, slices=slices, z_toward=z_toward, x_toward=x_toward,
+                near=near, robust=robust, max_rms_mm=max_rms_mm, params=params, target_frame_mm=target_frame_mm))
+            if hint:
+                error = f"{error}; {hint}"
+        timings["total"] = time.perf_counter() - t_start
         verdict = Verdict(ok, error, tuple(checks), limits, tuple(warnings))
         return Localization(frame_model, params, request, dataclasses.replace(stages, timings_s=dict(timings)),
                             verdict)
@@ -712,7 +770,7 @@ def localize(
     timings["hypotheses"] = time.perf_counter() - t0
     chosen = report.chosen_hypothesis
     if chosen is None:
-        best = report.hypotheses[report.best]
+        best = report.hypotheses[report.undecided[0] if report.undecided else report.best]
         stages = dataclasses.replace(stages, labels=best.labels, observations=best.observations, fit=best.fit,
                                      hypotheses=report)
         return result(stages, report.error)
@@ -727,9 +785,10 @@ def localize(
     kept = obs.select(fit.inliers)
     motion = detect_motion(frame_model, kept, fit.pose, params.consistency)
     rejected_slices = sorted(set(obs.slices) - set(kept.slices))
+    group_note = None
     if rejected_slices:
-        warnings.append(f"slice(s) {', '.join(map(str, rejected_slices))} disagree with the others (all their centres "
-                        "rejected): not used; the frame may have moved, or those slices show something else")
+        group_note = _rejected_group_note(frame_model, fitter, obs, fit, rejected_slices, kept.slices)
+        warnings.append(group_note + "; they were not used")
     if len(kept.slices) == 1:
         warnings.append(f"only one slice ({kept.slices[0]}) shows the frame: the pose rests on a single image and is "
                         "less precise; prefer 5+ slices through the frame")
@@ -747,4 +806,6 @@ def localize(
     checks, limits = _judge(frame_model, volume, fit, obs, motion, method, uncertainty, params.quality)
     failed = [c for c in checks if not c.passed]
     error = None if not failed else "pose failed its quality check: " + "; ".join(c.message for c in failed)
+    if failed and group_note and any(c.name == "agreeing fraction" for c in failed):
+        error += f" ({group_note})"
     return result(stages, error, checks, limits)

@@ -6,6 +6,7 @@ Last stage of the pipeline; nothing here changes a result.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -132,7 +133,45 @@ def result_dict(loc: Localization, source: str = "") -> dict:
         ],
         "warnings": list(loc.warnings),
         "uncertainty": _uncertainty_dict(loc),
+        "checks": [{"name": c.name, "passed": bool(c.passed), "value": _num(c.value), "limit": _num(c.limit)}
+                   for c in loc.verdict.checks],
+        "limits": None if loc.limits is None else {k: _num(v) if not isinstance(v, bool) else v
+                                                   for k, v in dataclasses.asdict(loc.limits).items()},
+        "hypotheses": _hypotheses_dict(loc),
+        "motion": None if loc.motion is None else {
+            "moved": bool(loc.motion.moved), "split_after": loc.motion.split_after,
+            "p_value": _num(loc.motion.p_value), "threshold_p": _num(loc.motion.threshold_p),
+            "effect_mm": _num(loc.motion.effect_mm), "effect_deg": _num(loc.motion.effect_deg)},
+        "request": {k: list(v) if isinstance(v, tuple) else v for k, v in loc.request.items()},
+        "params": loc.params.to_dict(),
     }
+
+
+def _num(v):
+    if v is None:
+        return None
+    v = float(v)
+    return round(v, 6) if np.isfinite(v) else None
+
+
+def _hypotheses_dict(loc: Localization) -> dict | None:
+    """Every pose the frame's symmetries allowed, with its evidence (JSON)."""
+    rep = loc.hypotheses
+    if rep is None:
+        return None
+    ref = rep.hypotheses[rep.chosen if rep.chosen is not None else rep.best].pose
+    out = []
+    for i, h in enumerate(rep.hypotheses):
+        rel = ref.inverse() @ h.pose
+        out.append({
+            "symmetry": "as fitted" if h.symmetry is None else h.symmetry.describe(),
+            "rotation_from_reported_deg": _num(rel.rotation_angle_deg),
+            "explained_centres": h.n_explained,
+            "absent_crossings": h.n_absent,
+            "penalty": rep.penalties[i],
+            "excluded_by_images": i not in rep.remaining,
+        })
+    return {"decided_by": rep.decided_by or None, "chosen": rep.chosen, "alternatives": out}
 
 
 def _uncertainty_dict(loc: Localization) -> dict | None:

@@ -1,0 +1,47 @@
+"""The never-wrong property at scale: N random cases (default 500) of tests/test_never_wrong.py.
+
+Prints how many were localized right, refused, and wrong (must be 0), and the time.
+
+    python benchmarks/never_wrong.py [N]
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+from hypothesis import HealthCheck, given, settings
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from test_never_wrong import cases, check  # noqa: E402
+
+
+def main(n: int) -> int:
+    counts: Counter = Counter()
+    failures: list[str] = []
+
+    @settings(max_examples=n, deadline=None, derandomize=True, database=None,
+              suppress_health_check=list(HealthCheck))
+    @given(cases())
+    def run(c):
+        try:
+            counts[check(c)] += 1
+        except AssertionError as exc:
+            counts["wrong"] += 1
+            failures.append(str(exc))
+
+    t0 = time.perf_counter()
+    run()
+    dt = time.perf_counter() - t0
+    total = sum(counts.values())
+    print(f"{total} cases in {dt:.0f} s ({dt / max(total, 1):.2f} s each): right {counts['right']}, "
+          f"refused {counts['refused']}, wrong {counts['wrong']}")
+    for f in failures[:10]:
+        print("  WRONG:", f)
+    return 1 if counts["wrong"] else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(int(sys.argv[1]) if len(sys.argv) > 1 else 500))

@@ -1,0 +1,115 @@
+"""Never a confidently wrong pose: a property over random poses, missing and empty tubes,
+field-of-view clips and motion between slices.
+
+``localize`` either returns ok with the true pose (within 0.1 mm / 0.1 deg; with motion,
+the pose of one of the two groups of slices), or fails. Never anything else.
+
+CI runs a few dozen examples; the full run (the issue asks for at least 500) is
+``ZFRAME_PROPERTY_EXAMPLES=500 python -m pytest tests/test_never_wrong.py -q -s``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from zframe import phantom
+from zframe.geometry import load_frame
+from zframe.localization import localize
+from zframe.transform import RigidTransform, rotation_error_deg
+
+EXAMPLES = int(os.environ.get("ZFRAME_PROPERTY_EXAMPLES", "24"))
+TUBES = ["P1", "P2", "P3", "P4", "P5", "P6", "P7"]
+TOL_MM, TOL_DEG = 0.1, 0.1
+
+
+@st.composite
+def cases(draw):
+    seed = draw(st.integers(0, 2**31 - 1))
+    n_missing = draw(st.integers(0, 2))
+    missing = draw(st.lists(st.sampled_from(TUBES), min_size=n_missing, max_size=n_missing, unique=True))
+    # Half-filled tubes: fluid along only part of the tube (a leak, an air pocket).
+    partial = draw(st.lists(st.sampled_from([t for t in TUBES if t not in missing]), max_size=1, unique=True))
+    limits = {t: [0.0, draw(st.floats(10.0, 55.0))] for t in partial}
+    clip = draw(st.booleans())
+    rows = draw(st.integers(90, 256)) if clip else 256
+    cols = draw(st.integers(90, 256)) if clip else 256
+    fov = [draw(st.floats(-30, 30)), draw(st.floats(-30, 30)), 0.0] if clip else [0.0, 0.0, 0.0]
+    tilt = draw(st.floats(0.0, 25.0))
+    moved = draw(st.booleans()) and draw(st.booleans())  # a quarter of the cases
+    split = draw(st.integers(1, 6))
+    move = [draw(st.floats(-1.5, 1.5)) for _ in range(3)] + [draw(st.floats(-2.0, 2.0)) for _ in range(3)]
+    if not moved:
+        move = [0.0] * 6
+    return dict(seed=seed, missing=missing, limits=limits, rows=rows, cols=cols, fov=fov, tilt=tilt, split=split,
+                move=move)
+
+
+def render_case(c):
+    sc = phantom.load_scenario("paper", missing_tubes=c["missing"], tube_limits_mm=c["limits"], rows=c["rows"],
+                               cols=c["cols"], fov_centre_lps=c["fov"], max_tilt_deg=c["tilt"],
+                               inplane_rotation_deg=[-180.0, 180.0])
+    a = phantom.render(sc, c["seed"])
+    truths = [a.frame_to_lps]
+    vol = a.volume
+    if any(c["move"]):
+        second = RigidTransform.from_rotvec_deg(c["move"][:3], c["move"][3:]) @ a.frame_to_lps
+        # The generator centres the slab on the frame: shift it back so both renders
+        # share the same slice planes, as one scan of a frame that moved would.
+        n = a.volume.normal
+        centre = np.asarray(load_frame(sc.frame).centre)
+        offset = float((a.frame_to_lps.apply(centre) - second.apply(centre)) @ n) + sc.slab_offset_mm
+        b = phantom.render(sc.replace(frame_to_lps=tuple(map(tuple, second.matrix)), slab_offset_mm=offset),
+                           c["seed"] + 1)
+        assert np.allclose(b.volume.origins_lps, a.volume.origins_lps, atol=1e-6)
+        vox = np.concatenate([a.volume.voxels[: c["split"]], b.volume.voxels[c["split"]:]])
+        vol = dataclasses.replace(a.volume, voxels=vox)
+        truths.append(second)
+    return vol, truths
+
+
+def _letter(v) -> str:
+    """The patient direction letter nearest an LPS vector."""
+    i = int(np.argmax(np.abs(v)))
+    return ("LR", "PA", "SI")[i][int(v[i] < 0)]
+
+
+def check(c) -> str:
+    vol, truths = render_case(c)
+    loc = localize(vol)
+    if not loc.ok:
+        return "refused"
+    errs = [(float(np.linalg.norm(loc.pose.translation - t.translation)), rotation_error_deg(loc.pose, t))
+            for t in truths]
+    assert any(dt <= TOL_MM and dr <= TOL_DEG for dt, dr in errs), (
+        f"confidently wrong: errors {errs} for {c}; warnings {loc.warnings}")
+    return "right"
+
+
+@settings(max_examples=EXAMPLES, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
+@given(cases())
+def test_localize_is_right_or_refuses(c):
+    check(c)
+
+
+def test_the_gravest_cases_are_refused_not_turned():
+    """The issue's examples: one diagonal empty, one side clipped."""
+    for tube in ("P2", "P4", "P6"):
+        ph = phantom.render(phantom.load_scenario("paper", missing_tubes=[tube]), 1)
+        loc = localize(ph.volume)
+        if loc.ok:
+            assert rotation_error_deg(loc.pose, ph.frame_to_lps) < TOL_DEG
+        else:
+            assert "--x-toward" in loc.error and "--near" in loc.error
+        # The hint that names frame +x resolves it, to the true pose.
+        hinted = localize(ph.volume, x_toward=_letter(ph.frame_to_lps.rotation[:, 0]))
+        assert hinted.ok and rotation_error_deg(hinted.pose, ph.frame_to_lps) < TOL_DEG
+        near = localize(ph.volume, near=RigidTransform.from_rotvec_deg([0, 0, 8.0]) @ ph.frame_to_lps)
+        assert near.ok and rotation_error_deg(near.pose, ph.frame_to_lps) < TOL_DEG
+    ph = phantom.render(phantom.load_scenario("paper", rows=200, cols=140, fov_centre_lps=[-15, 0, 0]), 3)
+    loc = localize(ph.volume)
+    assert not loc.ok or rotation_error_deg(loc.pose, ph.frame_to_lps) < TOL_DEG

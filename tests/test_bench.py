@@ -4,6 +4,7 @@ executors (serial, process pool, Dask), report text."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 from pathlib import Path
 
@@ -470,3 +471,26 @@ def test_dask_errors_are_clear(monkeypatch):
     with pytest.raises(InputError, match=r'pip install "zframe\[distributed\]"'):
         with DaskExecutor("local"):
             pass
+
+def test_ambiguity_measure_counts_a_refusal_and_a_right_pose_never_a_wrong_one(tmp_path):
+    """The ambiguity study's measure and report on two of its conditions (one trial)."""
+    from zframe.bench.studies import ambiguity as amb
+
+    study = bench.get_study("ambiguity")
+    conds = tuple(dataclasses.replace(c, variants=bench.grid(method="multi-slice", centre_method="flip"))
+                  for c in study.conditions if c.label in ("P2 empty", "shift 1.5 mm after slice 3", "all tubes"))
+
+    @bench.register_study
+    def small() -> bench.Study:
+        return dataclasses.replace(study, name="test-ambiguity", conditions=conds, groups=())
+
+    try:
+        cfg = BenchConfig(studies=("test-ambiguity",), trials=1, seed=2, study_spec="test-ambiguity")
+        rows = bench.run_trials(cfg)
+        got = {r["condition"]: amb.outcome(r) for r in rows}
+        assert got == {"all tubes": "right", "P2 empty": "refused", "shift 1.5 mm after slice 3": "refused"}, got
+        written = bench.run_benchmark(cfg, tmp_path / "b")
+        text = (tmp_path / "b" / "report.md").read_text()
+        assert "3 localizations: 1 right, 2 refused, 0 wrong: no wrong pose." in text, written
+    finally:
+        bench.unregister_study("test-ambiguity")

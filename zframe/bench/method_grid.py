@@ -108,8 +108,10 @@ class Variant:
 
     @classmethod
     def from_row(cls, row: Mapping) -> Variant:
-        """The variant of a ``results.csv`` row (its axis columns)."""
-        return cls(tuple((k, row[k]) for k in axis_keywords()))
+        """The variant of a ``results.csv`` row (its axis columns). A column missing from
+        a file written before its axis existed takes the axis's first value (the
+        ``localize`` default)."""
+        return cls(tuple((a.keyword, row.get(a.keyword, a.values[0])) for a in METHOD_GRID))
 
 
 def grid(**fixed) -> tuple[Variant, ...]:

@@ -466,6 +466,17 @@ def _section_relative(doc: Document, study: Study, rows, groups, figures: dict) 
 _LAYOUTS = {"compare": _section_compare, "parameter": _section_parameter, "relative": _section_relative}
 
 
+def register_layout(name: str):
+    """Decorator registering ``fn(doc, study, rows, groups, figures)`` as the report layout
+    ``name`` (a study module may bring its own way of showing its results)."""
+    def deco(fn):
+        if name in _LAYOUTS:
+            raise ValueError(f"a layout named {name!r} is already registered")
+        _LAYOUTS[name] = fn
+        return fn
+    return deco
+
+
 def _figure(doc: Document, figures: dict, name: str, png: bytes, caption: str) -> None:
     figures[name] = png
     doc.image(name, png, caption)

@@ -5,4 +5,5 @@ To add studies, write a module here that calls :func:`zframe.bench.register_stud
 and add its name to the import line below (see the :mod:`zframe.bench` docstring).
 """
 
-from . import paper, sweeps  # noqa: F401  (modules register their studies on import)
+from . import paper, sweeps  # noqa: F401, I001  (modules register their studies on import, in report order)
+from . import ambiguity  # noqa: F401, E402

@@ -5,6 +5,10 @@ Run from the repository root::
 
     python docs/make_phantom_figure.py [--seed N] [--out PATH]        # paper
     python docs/make_phantom_figure.py --clinical [--seed N] [--out PATH]
+    python docs/make_phantom_figure.py --z003-real [--seed N] [--out PATH]
+
+The last sets slices of the shared real z003 scan (``../shared/data/real/``, when
+present) above the same slices of a ``z003-real`` phantom (docs/z003_real_phantom.png).
 
 Crosses mark the truth crossings (tube axis through each slice's centre plane); in the
 clinical figure green + marks a crossing truth.json calls visible, orange x one it does
@@ -111,17 +115,52 @@ def make_clinical_figure(seed: int, out: Path, scenario: str = "clinical") -> Pa
         ax.set_yticks([])
     counts = [len(r["visible"]) for r in ph.truth["crossings"]]
     p = ph.truth["pose"]
-    fig.suptitle(
+    n_tubes = len(ph.frame.tubes)
+    return _finish(
+        fig, out,
         f"zframe phantom '{scenario}', seed {seed}: {n} slices {vox.shape[1]}x{vox.shape[2]}, "
         f"{sr:g} mm pixels, {ph.volume.slice_thickness_mm:g} mm; tilt {p['tilt_deg']:.1f} deg; "
-        f"all 7 tubes visible on {counts.count(7)} of {n} slices, >= 5 on "
+        f"all {n_tubes} tubes visible on {counts.count(n_tubes)} of {n} slices, >= 5 on "
         f"{sum(c >= 5 for c in counts)}.  green + visible, orange x not (truth.json)",
-        fontsize=9,
     )
+
+
+def _finish(fig, out: Path, title: str) -> Path:
+    fig.suptitle(title, fontsize=9)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=75)
     plt.close(fig)
     return out
+
+
+REAL_Z003 = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / (
+    "BRP2021_2_AX_TSE_T2_COVER_TEMPLATE_z003.nrrd"
+)
+
+
+def make_z003_figure(seed: int, out: Path, scenario: str = "z003-real") -> Path:
+    from zframe import io
+
+    ph, vox, rc, n, (sr, sc) = _phantom(scenario, seed)
+    picks = [2, 4, 7, 10, 13, 16]
+    rows = [(f"phantom {scenario} seed {seed}", vox, ph)]
+    if REAL_Z003.is_file():
+        rows.insert(0, ("real z003 scan", io.load(REAL_Z003).voxels, None))
+    fig, axes = plt.subplots(len(rows), len(picks), figsize=(2.6 * len(picks), 2.8 * len(rows)),
+                             constrained_layout=True, squeeze=False)
+    for (label, v, p), line in zip(rows, axes):
+        vmax = float(np.percentile(v, 99.9))
+        for ax, k in zip(line, picks):
+            ax.imshow(v[k], cmap="gray", vmin=0, vmax=vmax, interpolation="nearest", aspect=sr / sc)
+            extra = "" if p is None else f", {len(p.truth['crossings'][k]['visible'])} visible"
+            ax.set_title(f"{'real' if p is None else 'phantom'}: slice {k}{extra}", fontsize=8)
+            ax.set_xticks([])
+            ax.set_yticks([])
+    return _finish(
+        fig, out,
+        f"z003 (nine tubes): {' above, '.join(r[0] for r in rows)}; {n} slices of "
+        f"{ph.volume.slice_thickness_mm:g} mm, {vox.shape[1]}x{vox.shape[2]} at {sr:g} mm",
+    )
 
 
 def main() -> None:
@@ -129,10 +168,14 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--scenario", default=None, help="default: paper (clinical with --clinical)")
     ap.add_argument("--clinical", action="store_true", help="the clinical figure")
+    ap.add_argument("--z003-real", action="store_true", help="real z003 scan beside its phantom")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     here = Path(__file__).parent
-    if args.clinical:
+    if args.z003_real:
+        make_z003_figure(args.seed, args.out or here / "z003_real_phantom.png",
+                         args.scenario or "z003-real")
+    elif args.clinical:
         make_clinical_figure(args.seed, args.out or here / "clinical_phantom.png",
                              args.scenario or "clinical")
     else:

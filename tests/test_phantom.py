@@ -981,3 +981,66 @@ def test_gradient_isocentre_defaults_to_the_volume_centre():
         P.render(P.load_scenario("paper", as_built={"tubes": {"Q1": {"offset_mm": [0, 0, 1]}}}), 0)
     with pytest.raises(InputError, match="gradient_scale"):
         P.load_scenario("paper", gradient_scale=[0.5, 0, 0])
+
+
+# ----------------------------------------------------------------------------- nine-tube frames
+
+
+def _frame_json(name):
+    path = Path(__file__).resolve().parents[1] / "phantoms" / "frames" / f"{name}.json"
+    return json.loads(path.read_text())
+
+
+@pytest.mark.parametrize("frame", ["z002", "z003"])
+def test_nine_tube_frames_render_where_their_model_says(frame):
+    # Three separate Z's (no shared corners; z003's parallel tubes run from z = +35
+    # down to z = -35): every tube crosses every slice where the model's line does,
+    # and each blob stands alone with its centroid on that crossing.
+    ph = P.render(clean(f"{frame}-paper", n_slices=3), 6)
+    model = _frame_json(frame)
+    pose = np.array(ph.truth["frame_to_lps"])
+    _, rc = ph.crossings()
+    assert len(model["tubes"]) == 9
+    for i, t in enumerate(model["tubes"]):
+        a = (pose @ np.append(t["start"], 1.0))[:3]
+        b = (pose @ np.append(t["end"], 1.0))[:3]
+        d = (b - a) / np.linalg.norm(b - a)
+        for k in range(ph.volume.n_slices):
+            rec = ph.truth["crossings"][k]["tubes"][i]
+            assert rec["tube"] == t["name"] and rec["visible"]
+            assert np.allclose(rec["lps"], _line_plane(a, d, ph.volume.origins_lps[k], ph.volume.normal), atol=1e-9)
+            got = tube_measures(ph, k, i, SIGNAL)
+            assert got is not None  # no neighbour touches it
+            tol = 0.01 if t["kind"] == "parallel" else 0.02
+            assert np.abs(got[0] - rc[k, i]).max() < tol, (t["name"], k)
+            assert got[1] * 0.25 * 3.0 == pytest.approx(expected_volume_mm3(ph.truth, ph.frame.tubes[i], 3.0), rel=0.01)
+
+
+def test_fluid_z_range_follows_frame_z_whichever_way_a_tube_runs():
+    lo, hi = -9.0, 23.0
+    sc = clean("z003-paper", n_slices=1, rows=64, cols=64, fluid_z_mm=[lo, hi])
+    ph = P.render(sc, 0)
+    for t, rec in zip(_frame_json("z003")["tubes"], ph.truth["tubes"]):
+        a, b = np.array(t["start"], float), np.array(t["end"], float)
+        length = np.linalg.norm(b - a)
+        dz = (b[2] - a[2]) / length  # z003: -1 for T1, T3, ... (start above end)
+        ta, tb = sorted(((lo - a[2]) / dz, (hi - a[2]) / dz))
+        assert rec["fluid_range_mm"] == pytest.approx([max(ta, 0.0), min(tb, length)], abs=1e-9)
+    # in the image (frame axes = LPS axes): a slab above the fluid holds none, one
+    # through its middle a full crossing of all 9 tubes
+    pose = pose_matrix((0, 0, 0), (0.1, 40.2, 0.3))  # frame centre (0, -40, 0) near LPS 0
+    # (the caps are perpendicular to the axis: a diagonal's fluid reaches R sin 45 deg
+    # = 2.1 mm above hi; the slab above starts 3 mm above it)
+    for z, n_full in ((hi + 3.0 + 1.5, 0), (hi - 1.5 - 0.01, 9), (0.5 * (lo + hi), 9)):
+        img = P.render(clean("z003-paper", n_slices=1, fluid_z_mm=[lo, hi], frame_to_lps=pose,
+                             slab_offset_mm=z - 0.3), 0)  # slab centre at frame z
+        fills = [t["fill"] for t in img.truth["crossings"][0]["tubes"]]
+        if z < 0.5 * (lo + hi) + 1:
+            assert all(f == pytest.approx(1.0, abs=1e-3) for f in fills)
+        elif n_full:  # slab just below hi: the parallel tubes' flat caps are just above it
+            assert all(f == pytest.approx(1.0, abs=1e-3) for f, t in zip(fills, img.frame.tubes) if t.is_parallel)
+            assert all(0.5 < f < 1.0 for f, t in zip(fills, img.frame.tubes) if not t.is_parallel)
+        else:
+            assert img.volume.voxels.max() == 0.0
+    with pytest.raises(InputError, match="T1 holds no fluid"):
+        P.render(clean("z003-paper", fluid_z_mm=[40.0, 50.0]), 0)

@@ -424,7 +424,10 @@ class Scenario:
 
     Content: tube radius override, ``missing_tubes``, ``tube_limits_mm`` (name ->
     ``[from, to]`` mm from the tube's start point: the fluid-filled part of a partial
-    tube), ``tube_signal`` (name -> fluid signal relative to ``signal``, default 1),
+    tube), ``fluid_z_mm`` (``[low, high]`` frame z, mm: every tube holds fluid only
+    where its axis is within it, ending in caps perpendicular to the axis; e.g. tubes
+    filled over part of their length),
+    ``tube_signal`` (name -> fluid signal relative to ``signal``, default 1),
     ``bubbles``, ``end_air`` (:class:`EndAir`: seed-drawn air pockets at one end of
     every tube), ``distractors``, ``anatomy`` (:class:`Anatomy`: thighs, fat, vessels),
     ``gravity_lps`` (default supine: +y = posterior). Imaging: ``signal`` (fluid
@@ -480,6 +483,7 @@ class Scenario:
     # content
     missing_tubes: tuple[str, ...] = ()
     tube_limits_mm: dict = field(default_factory=dict)
+    fluid_z_mm: tuple[float, float] | None = None
     tube_signal: dict = field(default_factory=dict)
     bubbles: tuple[Bubble, ...] = ()
     end_air: EndAir | None = None
@@ -688,6 +692,10 @@ def scenario_from_dict(data: dict, source: str = "<dict>") -> Scenario:
     out["tube_signal"] = {
         str(k): _num(v, f"tube_signal[{k}]", s, lo=0, lo_open=True) for k, v in signals.items()
     }
+    fz = d["fluid_z_mm"]
+    out["fluid_z_mm"] = None if fz is None else _vec(fz, 2, "fluid_z_mm", s)
+    if out["fluid_z_mm"] is not None and not out["fluid_z_mm"][0] < out["fluid_z_mm"][1]:
+        raise InputError(f"scenario {s}: fluid_z_mm must be [low, high] frame z (mm), low < high")
     out["falloff_far"] = _num(d["falloff_far"], "falloff_far", s, lo=0, lo_open=True)
     out["visible_min_cnr"] = _num(d["visible_min_cnr"], "visible_min_cnr", s, lo=0)
     out["visible_min_fill"] = _num(d["visible_min_fill"], "visible_min_fill", s, lo=0, hi=1)
@@ -1517,8 +1525,23 @@ def _bubble_at_mm(b: Bubble, tube: Tube) -> float:
 
 
 def _fluid_range(sc: Scenario, tube: Tube) -> tuple[float, float]:
-    """Axial range (mm from the tube's start point) that holds fluid."""
-    return tuple(float(v) for v in sc.tube_limits_mm.get(tube.name, (0.0, tube.length_mm)))
+    """Axial range (mm from the tube's start point) that holds fluid: ``tube_limits_mm``
+    (default the whole tube), cut to where the axis has frame z within ``fluid_z_mm``."""
+    t0, t1 = (float(v) for v in sc.tube_limits_mm.get(tube.name, (0.0, tube.length_mm)))
+    if sc.fluid_z_mm is not None:
+        lo, hi = sc.fluid_z_mm
+        z0, dz = float(tube.start[2]), float(tube.direction[2])
+        if abs(dz) > 1e-12:  # z(t) = z0 + t dz, in either direction
+            ta, tb = sorted(((lo - z0) / dz, (hi - z0) / dz))
+            t0, t1 = max(t0, ta), min(t1, tb)
+        elif not lo <= z0 <= hi:
+            t1 = t0
+    if not t1 > t0:
+        raise InputError(
+            f"scenario {sc.name}: tube {tube.name} holds no fluid (tube_limits_mm / "
+            "fluid_z_mm); list it in missing_tubes instead"
+        )
+    return t0, t1
 
 
 def _end_air_bubbles(sc: Scenario, frame: FrameModel, seed: int) -> tuple[Bubble, ...]:

@@ -4,6 +4,7 @@ Poses map **frame** coordinates to DICOM patient coordinates (**LPS**), in mm, u
 name says otherwise (``frame_to_ras``).
 """
 
+from .calibration import CalibrationResult, calibrate
 from .errors import InputError, LocalizationError, SolveError, ZframeError
 from .geometry import FrameModel, Tube, available_frames, load_frame
 from .igtl import IgtlError, parse_host_port, send_transform
@@ -24,6 +25,8 @@ from .volume import Volume
 __version__ = "0.1.0"
 
 __all__ = [
+    "CalibrationResult",
+    "calibrate",
     "FrameModel",
     "InputError",
     "LocalizationError",

@@ -1,5 +1,5 @@
 """The ``zframe`` command line: ``zframe localize``, ``zframe phantom``, ``zframe bench``,
-``zframe demo``.
+``zframe demo``, ``zframe calibrate``.
 
 Exit codes: 0 success; 1 input read but no valid pose found; 2 unusable input or
 arguments. Every error is one clear message on stderr, never a traceback.
@@ -371,6 +371,80 @@ def _run_bench(args) -> int:
     return EXIT_OK
 
 
+# ----------------------------------------------------------------- zframe calibrate (issue 11)
+def _add_calibrate_parser(sub) -> None:
+    p = sub.add_parser(
+        "calibrate",
+        help="calibrate the as-built frame (its tube axes) from scans of it; write a frame model JSON",
+        description="Fit the physical frame's tube axes jointly with every scan's pose (bundle "
+        "adjustment with a manufacturing-tolerance prior) and write a frame model usable with "
+        "--frame, with a calibration block (sources and hashes, residuals, deviations). Exit 0: "
+        "written; 2: unusable input (a scan that does not localize, too few slices, scans of "
+        "different frames) or arguments.",
+    )
+    p.add_argument("scans", nargs="+", metavar="SCAN", help="scans of one physical frame (DICOM folder, "
+                   "NIfTI, NRRD); several scans at different poses calibrate best")
+    p.add_argument("--frame", default="z001", help="nominal frame model name or JSON file (default z001)")
+    p.add_argument("--slices", metavar="START:END", help="slices to use in every scan (default: automatic)")
+    p.add_argument("--z-toward", default="S", metavar="{L,R,A,P,S,I}",
+                   help="patient direction frame +z points toward (default S)")
+    p.add_argument("--name", help="name of the calibrated model (default NOMINAL-calibrated)")
+    p.add_argument("--out", required=True, metavar="FRAME.json", help="calibrated frame model to write")
+    p.add_argument("--force", action="store_true", help="replace an existing --out file")
+    p.set_defaults(func=_run_calibrate)
+
+
+def _run_calibrate(args) -> int:
+    from pathlib import Path
+
+    from . import io
+    from .calibration import calibrate, calibrated_frame_json
+
+    out = Path(args.out)
+    parent = out.parent if str(out.parent) else Path(".")
+    if not parent.is_dir():
+        raise InputError(f"--out {out}: folder {parent} does not exist; create it first")
+    if out.exists() and not args.force:
+        raise InputError(f"--out {out}: already exists; use --force to replace it")
+    scans = [str(s) for s in args.scans]
+    resolved = [Path(s).resolve() for s in scans]
+    if out.resolve() in resolved:
+        raise InputError(f"--out {out}: is one of the input scans; inputs are never overwritten")
+    if len(set(resolved)) < len(resolved):
+        raise InputError("the same scan is given twice; a calibration needs distinct scans")
+    volumes = [io.load(s) for s in scans]
+    try:
+        result = calibrate(volumes, frame=args.frame, slices=args.slices, z_toward=args.z_toward,
+                           sources=scans, name=args.name)
+    except ValueError as exc:  # InputError is a ValueError too: argument values, frame file
+        raise InputError(str(exc)) from None
+    io.write_output(out, calibrated_frame_json(result), force=args.force)
+    _emit(_calibration_summary(result, out))
+    return EXIT_OK
+
+
+def _calibration_summary(result, out) -> str:
+    b = [r["rms_mm"] for r in result.residuals_before]
+    a = [r["rms_mm"] for r in result.residuals_after]
+    mb = [r["median_mm"] for r in result.residuals_before]
+    ma = [r["median_mm"] for r in result.residuals_after]
+    lines = [f"zframe calibrate: {result.nominal.name} as built, from {len(result.poses)} scan(s) -> {out}",
+             "  in-plane residuals (in-sample, inlier centres), per scan: RMS "
+             + ", ".join(f"{x:.3f} -> {y:.3f}" for x, y in zip(b, a)) + " mm; median "
+             + ", ".join(f"{x:.3f} -> {y:.3f}" for x, y in zip(mb, ma)) + " mm",
+             "  tube deviations from nominal (offset of the midpoint, mm +- SE; tilt, deg +- SE):"]
+    for d in result.deviations:
+        axes = d.to_dict()["axes"]
+        lines.append(
+            f"    {d.name:>4} ({d.kind}): {axes[0]} {d.offset_mm[0]:+.3f} +- {d.offset_se_mm[0]:.3f}, "
+            f"{axes[1]} {d.offset_mm[1]:+.3f} +- {d.offset_se_mm[1]:.3f}; tilt {d.tilt_deg[0]:+.2f} +- "
+            f"{d.tilt_se_deg[0]:.2f}, {d.tilt_deg[1]:+.2f} +- {d.tilt_se_deg[1]:.2f} "
+            f"[{', '.join(d.status)}]")
+    lines.append("  fitted = determined by the scans; prior = kept near nominal by the manufacturing-tolerance "
+                 "prior; fixed = nominal. Cross-validate: zframe localize OTHER_SCAN --frame " + str(out))
+    return "\n".join(lines)
+
+
 # Each entry adds one subcommand parser and sets ``func`` (args -> exit code) on it.
 # --- subcommands: begin ---
 _SUBCOMMANDS: list = [
@@ -378,6 +452,7 @@ _SUBCOMMANDS: list = [
     _add_demo_parser,
     _add_phantom_parser,
     _add_bench_parser,
+    _add_calibrate_parser,  # issue 11
 ]
 # --- subcommands: end ---
 

@@ -42,7 +42,11 @@ uncalibrated frame), but the part of it that mimics a rigid motion (the whole fr
 shifted or turned against its nominal model), a scale or gradient non-linearity
 error of the scanner, a slice position error, a common shift of every centre
 (intensity shading across the whole frame moves every centroid the same way), or a
-wrong tube labelling are not in the bound. The bound is first order (valid
+wrong tube labelling are not in the bound. A frame calibrated by ``zframe calibrate``
+carries its own parameter covariance; that error is shared by every scan localized
+with the model (it is not in the residuals either) and is propagated into the pose
+covariance as a known term, for the parameters the calibration determined (tube
+parameters left near nominal by its prior are, as in a nominal model, not covered). The bound is first order (valid
 while the errors are small compared with the frame) and is the covariance of the
 multi-slice least-squares pose; line-fit and single-image poses are less efficient
 estimates of the same centres, so for them it is optimistic.
@@ -402,7 +406,56 @@ def pose_uncertainty(
             wg = w if name == "all" else w[kind == name]
             gain2 = float(np.mean(np.einsum("nij,nij->n", wg, wg)) / 2.0)
             noise_sd[name] = float(np.sqrt(sc / gain2))
+    model = _model_covariance(frame, obs, pose, w, jac, jtj_inv)
+    if model is not None:  # a calibrated frame's own error: known, not estimated here
+        parts = np.concatenate([parts, model[None]])
+        scales = np.r_[scales, 1.0]
+        scale_cov = np.pad(scale_cov, ((0, 1), (0, 1)))
     return _summary(_Parts(scales, scale_cov, parts), pose, target, noise_sd, tube_sd, n)
+
+
+def _model_covariance(frame, obs, pose, w, jac, jtj_inv) -> np.ndarray | None:
+    """Pose covariance (6x6) caused by the error of a calibrated frame model.
+
+    A frame written by ``zframe calibrate`` carries the covariance of its tube
+    parameters (``metadata["calibration"]["parameter_covariance"]``: per tube
+    ``(o1, o2, a1, a2)``, mm and rad, see :mod:`zframe.calibration`). That error is the
+    same for every scan localized with the model, so it is not in the residuals; it
+    reaches the pose through the least-squares fit, ``dx = (J^T J)^-1 J^T J_model
+    dtheta``. Only the parameters the calibration scans determined ("fitted") count:
+    those it left near nominal by the manufacturing-tolerance prior (typically tube
+    tilts, from a thin slab) are as unknown as in the nominal model, and, as there, not
+    in the bound. ``None`` for a model without a calibration covariance.
+    """
+    calib = frame.metadata.get("calibration") if isinstance(frame.metadata, dict) else None
+    cov = None if not isinstance(calib, dict) else calib.get("parameter_covariance")
+    if cov is None:
+        return None
+    from .calibration import deviated_frame
+
+    cov = np.asarray(cov, float)
+    n_p = 4 * len(frame.tubes)
+    if cov.shape != (n_p, n_p) or not np.isfinite(cov).all():
+        return None
+    status = calib.get("parameter_status")
+    if isinstance(status, list) and len(status) == n_p:
+        free = np.flatnonzero([st == "fitted" for st in status])
+    else:
+        free = np.flatnonzero(np.diag(cov) > 0)
+    if not len(free):
+        return None
+    n = len(obs)
+    cols = np.zeros((2 * n, len(free)))
+    steps = np.where(free % 4 < 2, 1e-4, 1e-6)  # mm for offsets, rad for tilts
+    for j, (k, h) in enumerate(zip(free, steps)):
+        d = np.zeros(n_p)
+        d[k] = h
+        rp = in_plane_residuals_mm(pose, deviated_frame(frame, d, metadata=frame.metadata), obs)
+        rm = in_plane_residuals_mm(pose, deviated_frame(frame, -d, metadata=frame.metadata), obs)
+        cols[:, j] = np.einsum("nij,nj->ni", w, (rp - rm) / (2.0 * h)).ravel()
+    b = jtj_inv @ jac.T @ cols
+    out = b @ cov[np.ix_(free, free)] @ b.T
+    return 0.5 * (out + out.T)
 
 
 @dataclass(frozen=True, eq=False)

@@ -10,7 +10,8 @@ uncertainty beside the disagreement of slice subsets.
 2. For each scan and model: localize two disjoint slice subsets (odd / even slices,
    lower / upper half) and set the difference of their poses (frame origin and the
    target 100 mm along frame +z) beside the predicted SD of that difference from
-   both poses' uncertainties.
+   both poses' uncertainties (for the calibrated model without its calibration
+   covariance, which both subsets share).
 
 Every figure is computed in this run:
 
@@ -28,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from zframe import io
-from zframe.calibration import calibrate, calibrated_frame_json
+from zframe.calibration import calibrate, calibrated_frame_json, deviated_frame
 from zframe.geometry import load_frame
 from zframe.localization import localize
 
@@ -74,6 +75,12 @@ def cross_validation(data: Path) -> list[dict]:
 
 
 def subset_disagreement(vol, frame) -> list[dict]:
+    # Both subsets share the model: its error (a calibrated model's own covariance, or
+    # a nominal model's per-tube mismatch) is common to both and cancels in their
+    # difference. The calibration covariance is left out here so the prediction is that
+    # of the difference; the nominal model's shared per-tube term cannot be separated.
+    if not isinstance(frame, str):
+        frame = deviated_frame(frame, np.zeros((len(frame.tubes), 4)), name=frame.name, metadata={})
     rows = []
     for label, a, b in (("odd / even", [5, 7, 9, 11], [6, 8, 10]), ("5-8 / 8-11", [5, 6, 7, 8], [8, 9, 10, 11])):
         la, lb = localize(vol, frame=frame, slices=a), localize(vol, frame=frame, slices=b)

@@ -171,14 +171,6 @@ def _end_deviations(nominal: FrameModel, frame: FrameModel) -> tuple[np.ndarray,
     return np.array(xs), np.array(vs)
 
 
-def _gauge_rows(nominal: FrameModel, frame: FrameModel) -> np.ndarray:
-    """The 6 gauge conditions (mm; zero at the gauge): sum and moment of the end
-    deviations."""
-    x, v = _end_deviations(nominal, frame)
-    c = nominal.centre
-    return np.r_[v.sum(0), np.cross(x - c, v).sum(0)] / len(x)
-
-
 def align_to_nominal(frame: FrameModel, nominal: FrameModel) -> RigidTransform:
     """The rigid motion ``G`` (frame -> frame, mm) that best aligns ``frame``'s tubes onto
     the nominal ones: least squares of the distances from the nominal tube end points
@@ -338,54 +330,135 @@ def _residual_stats(norms: np.ndarray) -> dict:
 # ---------------------------------------------------------------------- the joint fit
 
 
-def _pose_from(x6, base: RigidTransform, centre) -> RigidTransform:
-    # Small update about the frame centre: R = exp(w) R0; the centre moves by dt.
-    rot = Rotation.from_rotvec(x6[:3]).as_matrix() @ base.rotation
-    c_lps = base.rotation @ centre + base.translation
-    return RigidTransform(rot, c_lps + x6[3:] - rot @ centre)
-
-
 class _Problem:
-    """Parameters: the free tube parameters (scaled by their prior SDs), then 6 per scan."""
+    """The joint fit on raw arrays (the optimizer evaluates it hundreds of times).
+
+    Parameters ``x``: the free tube parameters divided by their prior SDs, then 6 per
+    scan (rotation vector about LPS, rad, and shift of the frame centre, mm, applied to
+    the scan's initial pose). Rows: the data (2 per centre, in noise SDs), the prior
+    (one per free tube parameter), the 6 gauge conditions.
+    """
+
+    _H = 1e-6  # finite-difference step, in prior SDs (tube) and rad / mm (pose)
 
     def __init__(self, nominal: FrameModel, obs_list, init_poses, free: np.ndarray):
         self.nominal = nominal
-        self.obs = obs_list
-        self.init = list(init_poses)
-        self.free = free  # (n_tubes, 4) bool
-        self.prior_sd = np.tile([PRIOR_OFFSET_MM, PRIOR_OFFSET_MM, np.radians(PRIOR_TILT_DEG),
-                                 np.radians(PRIOR_TILT_DEG)], (len(nominal.tubes), 1))
-        self.n_tube = int(free.sum())
+        ax = [tube_axes(t) for t in nominal.tubes]
+        self.mid = np.array([a[0] for a in ax])
+        self.d0 = np.array([a[1] for a in ax])
+        self.e1 = np.array([a[2] for a in ax])
+        self.e2 = np.array([a[3] for a in ax])
+        self.ends_nom = np.stack([nominal.starts, nominal.ends], axis=1)  # (n_t, 2, 3)
         self.centre = nominal.centre
-        self.kinds = [np.array([_kind(nominal.tubes[int(t)]) for t in o.tube]) for o in obs_list]
+        self.free = free
+        self.free_idx = np.argwhere(free)  # (n_free, 2): tube, parameter
+        self.n_tube = len(self.free_idx)
+        self.prior_sd = np.array([PRIOR_OFFSET_MM, PRIOR_OFFSET_MM, np.radians(PRIOR_TILT_DEG),
+                                  np.radians(PRIOR_TILT_DEG)])
+        self.n_scans = len(obs_list)
+        self.scan = np.concatenate([np.full(len(o), s) for s, o in enumerate(obs_list)])
+        self.tube = np.concatenate([o.tube for o in obs_list]).astype(int)
+        self.centres = np.concatenate([o.centre_lps for o in obs_list])
+        self.planes = np.concatenate([o.plane_point_lps for o in obs_list])
+        self.normals = np.concatenate([o.normal for o in obs_list])
+        self.uv = np.concatenate([np.stack([o.u_dir, o.v_dir], axis=1) for o in obs_list])
+        self.kind = np.array([_kind(nominal.tubes[t]) for t in self.tube])
+        self.rot0 = np.array([p.rotation for p in init_poses])
+        self.t0 = np.array([p.translation for p in init_poses])
+        self.n_x = self.n_tube + 6 * self.n_scans
 
-    def unpack(self, x):
-        params = np.zeros(self.free.shape)
-        params[self.free] = x[: self.n_tube] * self.prior_sd[self.free]
-        poses = [_pose_from(x[self.n_tube + 6 * s: self.n_tube + 6 * s + 6], p, self.centre)
-                 for s, p in enumerate(self.init)]
-        return params, poses
+    # -- model
+    def params(self, x) -> np.ndarray:
+        p = np.zeros((len(self.mid), 4))
+        p[self.free_idx[:, 0], self.free_idx[:, 1]] = x[: self.n_tube] * self.prior_sd[self.free_idx[:, 1]]
+        return p
 
-    def residuals(self, x, masks, sd):
-        """Data rows (per scan, inlier centres, 2 per centre, in noise SDs), then prior
-        rows (one per free parameter), then the 6 gauge rows."""
-        params, poses = self.unpack(x)
-        frame = deviated_frame(self.nominal, params)
-        rows = [self.data_rows(frame, poses, masks, sd)]
-        rows.append(x[: self.n_tube])
-        rows.append(_GAUGE_WEIGHT * _gauge_rows(self.nominal, frame))
-        return np.concatenate(rows)
+    def lines(self, p):
+        d = self.d0 + p[:, 2:3] * self.e1 + p[:, 3:4] * self.e2
+        d = d / np.linalg.norm(d, axis=1, keepdims=True)
+        return self.mid + p[:, 0:1] * self.e1 + p[:, 1:2] * self.e2, d
 
-    def data_rows(self, frame, poses, masks, sd):
-        out = []
-        for o, pose, m, kinds in zip(self.obs, poses, masks, self.kinds):
-            r = in_plane_residuals_mm(pose, frame, o.select(m))
-            s = np.array([sd[k] for k in kinds[m]])
-            out.append((r / s[:, None]).ravel())
-        return np.concatenate(out)
+    def pose_arrays(self, x):
+        xp = x[self.n_tube:].reshape(self.n_scans, 6)
+        dr = Rotation.from_rotvec(xp[:, :3]).as_matrix()
+        rot = dr @ self.rot0
+        c_lps = np.einsum("sij,j->si", self.rot0, self.centre) + self.t0
+        return rot, c_lps + xp[:, 3:] - np.einsum("sij,j->si", rot, self.centre)
 
-    def n_data(self, masks) -> int:
-        return 2 * int(sum(m.sum() for m in masks))
+    def raw(self, p, rot, t) -> np.ndarray:
+        """In-plane residuals (N, 2), mm, of every centre (the solver's measure)."""
+        m, d = self.lines(p)
+        r_rows = rot[self.scan]
+        pts = np.einsum("nij,nj->ni", r_rows, m[self.tube]) + t[self.scan]
+        dirs = np.einsum("nij,nj->ni", r_rows, d[self.tube])
+        lam = ((self.planes - pts) * self.normals).sum(1) / (dirs * self.normals).sum(1)
+        return np.einsum("nij,nj->ni", self.uv, self.centres - (pts + lam[:, None] * dirs))
+
+    def gauge(self, p) -> np.ndarray:
+        m, d = self.lines(p)
+        x = self.ends_nom
+        rel = x - m[:, None]
+        v = m[:, None] + (rel * d[:, None]).sum(-1, keepdims=True) * d[:, None] - x
+        n = x.shape[0] * x.shape[1]
+        return np.r_[v.sum((0, 1)), np.cross(x - self.centre, v).sum((0, 1))] / n
+
+    def poses(self, x) -> list:
+        rot, t = self.pose_arrays(x)
+        return [RigidTransform(r, tt) for r, tt in zip(rot, t)]
+
+    # -- least squares
+    def fun(self, x, mask, sd_row):
+        p = self.params(x)
+        r = self.raw(p, *self.pose_arrays(x))[mask] / sd_row[mask, None]
+        return np.concatenate([r.ravel(), x[: self.n_tube], _GAUGE_WEIGHT * self.gauge(p)])
+
+    def jac(self, x, mask, sd_row):
+        """Grouped central differences: a tube parameter moves only its tube's rows and a
+        pose parameter only its scan's, so one evaluation serves every tube (scan)."""
+        sel = np.flatnonzero(mask)
+        n_data = 2 * len(sel)
+        jac = np.zeros((n_data + self.n_tube + 6, self.n_x))
+        p = self.params(x)
+        rot, t = self.pose_arrays(x)
+        h = self._H
+        col_of = {(int(k), int(j)): c for c, (k, j) in enumerate(self.free_idx)}
+        tube_sel, scan_sel = self.tube[sel], self.scan[sel]
+        for j in range(4):
+            ks = np.flatnonzero(self.free[:, j])
+            if not len(ks):
+                continue
+            dp = np.zeros_like(p)
+            dp[ks, j] = h * self.prior_sd[j]
+            diff = ((self.raw(p + dp, rot, t) - self.raw(p - dp, rot, t))[sel] / (2 * h)) / sd_row[sel, None]
+            for k in ks:
+                rows = np.flatnonzero(tube_sel == k)
+                c = col_of[(int(k), j)]
+                jac[2 * rows, c] = diff[rows, 0]
+                jac[2 * rows + 1, c] = diff[rows, 1]
+                gp, gm = self.gauge(p + _only(dp, k, j)), self.gauge(p - _only(dp, k, j))
+                jac[n_data + self.n_tube:, c] = _GAUGE_WEIGHT * (gp - gm) / (2 * h)
+        jac[n_data: n_data + self.n_tube, : self.n_tube] = np.eye(self.n_tube)
+        for j in range(6):
+            xp, xm = x.copy(), x.copy()
+            xp[self.n_tube + j:: 6] += h
+            xm[self.n_tube + j:: 6] -= h
+            diff = ((self.raw(p, *self.pose_arrays(xp)) - self.raw(p, *self.pose_arrays(xm)))[sel] / (2 * h)) \
+                / sd_row[sel, None]
+            for s in range(self.n_scans):
+                rows = np.flatnonzero(scan_sel == s)
+                c = self.n_tube + 6 * s + j
+                jac[2 * rows, c] = diff[rows, 0]
+                jac[2 * rows + 1, c] = diff[rows, 1]
+        return jac
+
+    def n_data(self, mask) -> int:
+        return 2 * int(np.count_nonzero(mask))
+
+
+def _only(dp: np.ndarray, k: int, j: int) -> np.ndarray:
+    out = np.zeros_like(dp)
+    out[k, j] = dp[k, j]
+    return out
 
 
 def _kind(tube: Tube) -> str:
@@ -409,35 +482,49 @@ def _mixed_loss(n_data: int, c: float):
     return loss
 
 
-def _noise_by_kind(problem: _Problem, frame, poses, masks, dof_share: float) -> dict:
-    """RMS per in-plane axis of the residuals by tube kind, over the residual degrees of
-    freedom (``dof_share`` of the rows)."""
+def _by_kind(kind: np.ndarray, values_by_kind) -> np.ndarray:
+    return np.array([values_by_kind[k] for k in kind])
+
+
+def _noise_by_kind(r: np.ndarray, kind: np.ndarray, mask: np.ndarray, leverage: np.ndarray) -> dict:
+    """RMS per in-plane axis of the inlier residuals by tube kind, over their residual
+    degrees of freedom ``sum (1 - h_ii)`` (``leverage``: (N, 2) hat-matrix diagonal of
+    the data rows; a parameter held by its prior absorbs less than one), mm."""
     out = {}
-    for kind in ("parallel", "diagonal"):
-        r = []
-        for o, pose, m, kinds in zip(problem.obs, poses, masks, problem.kinds):
-            sel = m & (kinds == kind)
-            if sel.any():
-                r.append(in_plane_residuals_mm(pose, frame, o.select(sel)).ravel())
-        if r:
-            r = np.concatenate(r)
-            out[kind] = float(np.sqrt(np.sum(r**2) / max(dof_share * len(r), 1.0)))
-    if len(out) == 1:
-        out = {k: next(iter(out.values())) for k in ("parallel", "diagonal")}
+    for k in ("parallel", "diagonal"):
+        sel = mask & (kind == k)
+        if sel.any():
+            dof = max(float(np.sum(1.0 - leverage[sel])), 1.0)
+            out[k] = max(float(np.sqrt(np.sum(r[sel] ** 2) / dof)), 1e-6)
+    return _both(out)
+
+
+def _leverage(jac: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(N, 2) hat-matrix diagonal of the data rows of ``jac`` (rows of the masked centres,
+    then prior and gauge rows); 0 for centres outside the mask."""
+    inv = np.linalg.pinv(jac.T @ jac, rcond=1e-12)
+    n_data = 2 * int(np.count_nonzero(mask))
+    jd = jac[:n_data]
+    h = np.einsum("ij,jk,ik->i", jd, inv, jd)
+    out = np.zeros((len(mask), 2))
+    out[mask] = h.reshape(-1, 2)
     return out
 
 
-def _robust_sd_by_kind(problem: _Problem, frame, poses) -> dict:
+def _robust_sd_by_kind(r: np.ndarray, kind: np.ndarray) -> dict:
     """Robust SD per in-plane axis by tube kind (1.4826 x median |component|), mm: the
     outlier yardstick, which a few gross outliers cannot inflate."""
     out = {}
-    for kind in ("parallel", "diagonal"):
-        r = [in_plane_residuals_mm(p, frame, o.select(k == kind)).ravel()
-             for o, p, k in zip(problem.obs, poses, problem.kinds) if (k == kind).any()]
-        if r:
-            out[kind] = max(1.4826 * float(np.median(np.abs(np.concatenate(r)))), 1e-6)
+    for k in ("parallel", "diagonal"):
+        sel = kind == k
+        if sel.any():
+            out[k] = max(1.4826 * float(np.median(np.abs(r[sel]))), 1e-6)
+    return _both(out)
+
+
+def _both(out: dict) -> dict:
     if len(out) == 1:
-        out = {k: next(iter(out.values())) for k in ("parallel", "diagonal")}
+        return {k: next(iter(out.values())) for k in ("parallel", "diagonal")}
     return out
 
 
@@ -491,80 +578,61 @@ def _fit(nominal, observations, initial_poses, fit_tilts, refuse_thin=True) -> C
     free[seen >= MIN_SLICES_PER_TUBE, :2] = True
     if fit_tilts:
         free[seen >= MIN_SLICES_PER_TUBE, 2:] = True
-    problem = _Problem(nominal, observations, initial_poses, free)
-    masks = [np.ones(len(o), bool) for o in observations]
-    n_params = problem.n_tube + 6 * len(observations)
-    if refuse_thin and problem.n_data(masks) < n_params + 6:
-        raise InputError(f"{problem.n_data(masks) // 2} centres cannot calibrate {n_params} parameters; "
+    pb = _Problem(nominal, observations, initial_poses, free)
+    mask = np.ones(len(pb.tube), bool)
+    if refuse_thin and pb.n_data(mask) < pb.n_x + 6:
+        raise InputError(f"{pb.n_data(mask) // 2} centres cannot calibrate {pb.n_x} parameters; "
                          "scan more slices or add scans")
-    # Residuals before: nominal model, nominal poses.
-    before_norms = [np.linalg.norm(in_plane_residuals_mm(p, nominal, o), axis=1)
-                    for o, p in zip(observations, initial_poses)]
-    sd0 = float(np.median(np.concatenate(before_norms))) / np.sqrt(np.log(4.0))  # Rayleigh median
-    sd = {"parallel": max(sd0, 1e-6), "diagonal": max(sd0, 1e-6)}
-    x = np.zeros(n_params)
-    # Pass 1: robust (soft-L1) fit; then outliers; then two plain fits, the noise
-    # re-estimated by tube kind before each.
-    sol = least_squares(problem.residuals, x, args=(masks, sd), loss=_mixed_loss(problem.n_data(masks),
-                        ROBUST_SCALE_SIGMAS), x_scale="jac", xtol=1e-10, ftol=1e-10)
+    x = np.zeros(pb.n_x)
+    before = pb.raw(pb.params(x), pb.rot0, pb.t0)  # nominal model, nominal poses
+    sd = _robust_sd_by_kind(before, pb.kind)
+    # Pass 1: robust (soft-L1); then outliers by the robust SD and plain least squares,
+    # the noise re-estimated by tube kind before each refit.
+    sol = least_squares(pb.fun, x, jac=pb.jac, args=(mask, _by_kind(pb.kind, sd)),
+                        loss=_mixed_loss(pb.n_data(mask), ROBUST_SCALE_SIGMAS), xtol=1e-10, ftol=1e-10)
     x = sol.x
-    for _ in range(2):
-        params, poses = problem.unpack(x)
-        frame = deviated_frame(nominal, params)
-        share = max(1.0 - n_params / max(problem.n_data(masks), 1), 0.05)
-        robust = _robust_sd_by_kind(problem, frame, poses)
-        masks = []
-        for o, pose, kinds in zip(observations, poses, problem.kinds):
-            r = in_plane_residuals_mm(pose, frame, o)
-            s = np.array([robust[k] for k in kinds])
-            masks.append(np.abs(r / s[:, None]).max(axis=1) <= OUTLIER_SIGMAS)
-        sd = _noise_by_kind(problem, frame, poses, masks, share)
-        sol = least_squares(problem.residuals, x, args=(masks, sd), method="trf", x_scale="jac",
+    for _ in range(3):
+        r = pb.raw(pb.params(x), *pb.pose_arrays(x))
+        robust = _robust_sd_by_kind(r, pb.kind)
+        mask = (np.abs(r) / _by_kind(pb.kind, robust)[:, None]).max(axis=1) <= OUTLIER_SIGMAS
+        lev = _leverage(pb.jac(x, mask, _by_kind(pb.kind, sd)), mask)
+        sd = _noise_by_kind(r, pb.kind, mask, lev)
+        sol = least_squares(pb.fun, x, jac=pb.jac, args=(mask, _by_kind(pb.kind, sd)), method="trf",
                             xtol=1e-12, ftol=1e-12)
         x = sol.x
-    params, poses = problem.unpack(x)
-    share = max(1.0 - n_params / max(problem.n_data(masks), 1), 0.05)
-    sd = _noise_by_kind(problem, deviated_frame(nominal, params), poses, masks, share)
-    sol = least_squares(problem.residuals, x, args=(masks, sd), method="trf", x_scale="jac", xtol=1e-12,
-                        ftol=1e-12)
-    x = sol.x
-    params, poses = problem.unpack(x)
-    # Posterior covariance of the free tube parameters (rows already in noise SDs).
-    jac = sol.jac
-    info = jac.T @ jac
-    cov_x = np.linalg.pinv(info, rcond=1e-12)
-    scale = np.zeros(problem.free.shape)
-    scale[problem.free] = problem.prior_sd[problem.free]
-    flat_scale = scale[problem.free]
-    cov_free = cov_x[: problem.n_tube, : problem.n_tube] * np.outer(flat_scale, flat_scale)
+    params, poses = pb.params(x), pb.poses(x)
+    # Posterior covariance of the free tube parameters (rows in noise SDs, prior rows,
+    # gauge rows with a weight that makes them constraints).
+    jac = pb.jac(x, mask, _by_kind(pb.kind, sd))
+    cov_x = np.linalg.pinv(jac.T @ jac, rcond=1e-12)
+    scale = pb.prior_sd[pb.free_idx[:, 1]]
+    idx = pb.free_idx[:, 0] * 4 + pb.free_idx[:, 1]
     covariance = np.zeros((n_t * 4, n_t * 4))
-    idx = np.flatnonzero(problem.free.ravel())
-    covariance[np.ix_(idx, idx)] = cov_free
+    covariance[np.ix_(idx, idx)] = cov_x[: pb.n_tube, : pb.n_tube] * np.outer(scale, scale)
     se = np.sqrt(np.clip(np.diag(covariance), 0.0, None)).reshape(n_t, 4)
     frame = deviated_frame(nominal, params)
     g = align_to_nominal(frame, nominal)
     gauge_error = (float(np.linalg.norm(g.translation)), float(g.rotation_angle_deg))
     deviations = []
     for i, tube in enumerate(nominal.tubes):
-        _, _, e1, e2 = tube_axes(tube)
         status = []
         for j in range(4):
-            if not problem.free[i, j]:
+            if not free[i, j]:
                 status.append("fixed")
             else:
-                share_data = 1.0 - (se[i, j] / problem.prior_sd[i, j]) ** 2
+                share_data = 1.0 - (se[i, j] / pb.prior_sd[j]) ** 2
                 status.append("fitted" if share_data >= FITTED_INFORMATION else "prior")
         deviations.append(TubeDeviation(
-            tube.name, _kind(tube), np.array([e1, e2]), params[i, :2].copy(), se[i, :2].copy(),
+            tube.name, _kind(tube), np.array([pb.e1[i], pb.e2[i]]), params[i, :2].copy(), se[i, :2].copy(),
             np.degrees(params[i, 2:]), np.degrees(se[i, 2:]), tuple(status)))
-    after_norms = [np.linalg.norm(in_plane_residuals_mm(p, frame, o.select(m)), axis=1)
-                   for o, p, m in zip(observations, poses, masks)]
-    before_in = [b[m] for b, m in zip(before_norms, masks)]
+    after = np.linalg.norm(pb.raw(params, *pb.pose_arrays(x)), axis=1)
+    before_n = np.linalg.norm(before, axis=1)
+    per_scan = [pb.scan == s for s in range(pb.n_scans)]
     return CalibrationResult(
         frame=frame, nominal=nominal, poses=poses, deviations=tuple(deviations), params=params,
-        covariance=covariance, residuals_before=[_residual_stats(b) for b in before_in],
-        residuals_after=[_residual_stats(a) for a in after_norms], noise_sd_mm=sd, inliers=masks,
-        gauge_error=gauge_error,
+        covariance=covariance, residuals_before=[_residual_stats(before_n[m & mask]) for m in per_scan],
+        residuals_after=[_residual_stats(after[m & mask]) for m in per_scan], noise_sd_mm=sd,
+        inliers=[mask[m] for m in per_scan], gauge_error=gauge_error,
     )
 
 

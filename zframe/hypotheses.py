@@ -373,8 +373,15 @@ def weigh_hypotheses(
 
 
 def _decide(hyps: list, frame: FrameModel, hints: PoseHints, params: HypothesisParams) -> HypothesisReport:
-    n_max = max(h.n_explained for h in hyps)
-    penalty = [(n_max - h.n_explained) + h.n_absent for h in hyps]
+    # --- issue 11 (calib): one yardstick for "explained" across hypotheses. Each fit's own
+    # outlier threshold scales with its own residuals, so a worse-fitting pose (the twin of
+    # an as-built, calibrated frame, ~0.5 mm off everywhere) kept more centres than the
+    # right pose (0.1 mm fit, its few bad centres rejected) and won on the count: a
+    # confidently flipped pose. A centre now counts as explained by a hypothesis when its
+    # residual is within the most lenient of the hypotheses' thresholds. ---
+    explained = _explained_counts(hyps, frame)
+    n_max = max(explained)
+    penalty = [(n_max - e) + h.n_absent for e, h in zip(explained, hyps)]
     best = min(range(len(hyps)), key=lambda i: (penalty[i], hyps[i].rss))
     b = hyps[best]
     dof = max(2 * b.n_explained - 6, 1)
@@ -393,6 +400,22 @@ def _decide(hyps: list, frame: FrameModel, hints: PoseHints, params: HypothesisP
     chosen, decided_by, error, keep = _apply_hints([hyps[i] for i in remaining], frame, hints, params)
     return HypothesisReport(chosen=None if chosen is None else remaining[chosen], decided_by=decided_by,
                             error=error, undecided=tuple(remaining[i] for i in keep), **report)
+
+
+def _explained_counts(hyps: list, frame: FrameModel) -> list[int]:
+    """Per hypothesis, its labelled centres within the most lenient hypothesis's outlier
+    threshold (its own inlier count when no fit has a threshold). Issue 11 (calib)."""
+    from .solving import in_plane_residuals_mm
+
+    limits = [h.fit.threshold_mm for h in hyps if h.fit.threshold_mm is not None]
+    if not limits or len(hyps) == 1:
+        return [h.n_explained for h in hyps]
+    limit = max(limits)
+    out = []
+    for h in hyps:
+        r = np.linalg.norm(in_plane_residuals_mm(h.pose, frame, h.observations), axis=1)
+        out.append(int(np.count_nonzero(r <= limit)))
+    return out
 
 
 def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:

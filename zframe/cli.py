@@ -15,6 +15,7 @@ import sys
 import numpy as np
 
 from .errors import InputError, LocalizationError
+from .io import MAX_VOXELS_ENV
 
 __all__ = ["main"]
 
@@ -22,14 +23,31 @@ EXIT_OK, EXIT_NO_POSE, EXIT_BAD_INPUT = 0, 1, 2
 
 
 def _emit(text: str) -> None:
-    """Print to stdout; a reader that left early (``| head``) does not change the outcome."""
+    """Print to stdout; a reader that left early (``| head``) does not change the outcome,
+    and a file name that is not UTF-8 is shown escaped instead of crashing the print."""
+    from .io import printable
+
     try:
-        print(text, flush=True)
+        try:
+            print(text, flush=True)
+        except UnicodeEncodeError:
+            enc = getattr(sys.stdout, "encoding", None) or "utf-8"
+            print(printable(text).encode(enc, "backslashreplace").decode(enc), flush=True)
     except BrokenPipeError:
         try:
             sys.stdout = open(os.devnull, "w")
         except OSError:
             pass
+
+
+def _error_line(text: str) -> None:
+    """One message on stderr (escaped where the terminal cannot show it)."""
+    from .io import printable
+
+    try:
+        print(printable(text), file=sys.stderr, flush=True)
+    except (UnicodeEncodeError, BrokenPipeError, OSError):
+        pass
 
 
 class _Parser(argparse.ArgumentParser):
@@ -143,19 +161,42 @@ def _add_localize_parser(sub) -> None:
     p.set_defaults(func=_run_localize)
 
 
+_OUTPUT_FLAGS = ("json", "tfm", "txt", "report")
+
+
 def _check_outputs(args) -> None:
-    """Refuse before any work when an output cannot be written (nothing is changed)."""
+    """Refuse before any work when an output cannot be written (nothing is changed).
+
+    An output is refused when its folder is missing, when it is a folder, when it
+    exists and ``--force`` was not given, when two outputs name the same file, and,
+    even with ``--force``, when it is one of the inputs or lies inside the input folder
+    (after resolving symlinks; also the same file through a hard link): zframe never
+    writes over what it reads.
+    """
     from pathlib import Path
 
-    seen = set()
-    for flag in ("json", "tfm", "txt", "report"):
+    inputs = _input_paths(args)
+    seen = {}
+    for flag in _OUTPUT_FLAGS:
         value = getattr(args, flag, None)
         if not value:
             continue
         path = Path(value)
-        if path.resolve() in seen:
-            raise InputError(f"--{flag} {path}: the same file is given for two outputs")
-        seen.add(path.resolve())
+        resolved = path.resolve()
+        if resolved in seen:
+            raise InputError(f"--{flag} {path}: the same file is given for --{seen[resolved]}")
+        seen[resolved] = flag
+        for what, inp in inputs:
+            if inp.is_dir() and (resolved == inp or inp in resolved.parents):
+                raise InputError(
+                    f"--{flag} {path}: is inside the input folder {inp}; zframe never writes into its input "
+                    "(not even with --force): write the outputs elsewhere"
+                )
+            if resolved == inp or (path.exists() and inp.exists() and _same_file(path, inp)):
+                raise InputError(
+                    f"--{flag} {path}: is the input {what} {inp}; zframe never writes over an input "
+                    "(not even with --force): choose another output file"
+                )
         parent = path.parent if str(path.parent) else Path(".")
         if not parent.is_dir():
             raise InputError(f"--{flag} {path}: folder {parent} does not exist; create it first")
@@ -163,6 +204,36 @@ def _check_outputs(args) -> None:
             raise InputError(f"--{flag} {path}: is a folder, not a file")
         if path.exists() and not args.force:
             raise InputError(f"--{flag} {path}: already exists; use --force to replace it")
+
+
+def _input_paths(args) -> list:
+    """(description, resolved path) of everything the command reads: INPUT (with an
+    NRRD's detached data file) and every other argument naming an existing file
+    (``--frame model.json``, a prior pose, ...)."""
+    from pathlib import Path
+
+    from . import io
+
+    out = []
+    if getattr(args, "input", None):
+        out.extend(("file", p) for p in io.input_paths(args.input))
+    for name, value in sorted(vars(args).items()):
+        if name in _OUTPUT_FLAGS or name == "input" or not isinstance(value, str) or not value:
+            continue
+        try:
+            p = Path(value)
+            if p.is_file():
+                out.append((f"--{name.replace('_', '-')}", p.resolve()))
+        except (OSError, ValueError):
+            continue
+    return out
+
+
+def _same_file(a, b) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
 
 
 def _localize_any_series(args):
@@ -189,7 +260,7 @@ def _localize_any_series(args):
         if len(found) == 1:
             info, vol, loc = found[0]
             others = len(multi.series) - 1
-            loc = loc.with_warning(f"{args.input}: picked series {info.uid} ({info.description!r}), the only one "
+            loc = loc.with_warning(f"{io.printable(args.input)}: picked series {info.uid} ({info.description!r}), the only one "
                                    f"of {len(multi.series)} in which the frame was found ({others} other(s) ignored)")
             return vol, loc
         if not found:
@@ -234,27 +305,39 @@ def _run_localize(args) -> int:
         igtl_target = parse_host_port(args.igtl)
         check_device_name(args.igtl_name)
     volume, loc = _localize_any_series(args)
-    _emit(report.summary_text(loc, args.input))
+    source = io.printable(args.input)
+    _emit(report.summary_text(loc, source))
+    # Every output is computed before the first is written, so a failure on the way
+    # leaves no file claiming success; each file is then written atomically.
+    outputs = []
     if args.json:
-        io.write_output(args.json, report.result_json(loc, args.input), force=args.force)
+        outputs.append((args.json, report.result_json(loc, source)))
     if args.report:
         from .qa import html_report
 
-        io.write_output(args.report, html_report(volume, loc, source=args.input), force=args.force)
-    if not loc.ok:
-        return EXIT_NO_POSE
-    if args.txt:
-        io.write_output(args.txt, report.matrix_text(loc.pose.matrix), force=args.force)
-    if args.tfm:
+        outputs.append((args.report, html_report(volume, loc, source=source)))
+    if loc.ok and args.txt:
+        outputs.append((args.txt, report.matrix_text(loc.pose.matrix)))
+    if loc.ok and args.tfm:
         from .transform import itk_tfm_text
 
-        io.write_output(args.tfm, itk_tfm_text(loc.frame_to_ras), force=args.force)
-    if igtl_target is not None:
+        outputs.append((args.tfm, itk_tfm_text(loc.frame_to_ras)))
+    if loc.ok and igtl_target is not None:
         from .igtl import send_transform
 
         send_transform(igtl_target[0], igtl_target[1], loc.frame_to_ras.matrix, name=args.igtl_name)
+    for path, content in outputs:
+        io.write_output(path, content, force=args.force)
+    if not loc.ok:
+        _error_line(f"zframe: FAILED: {_one_line(loc.error)}")
+        return EXIT_NO_POSE
+    if igtl_target is not None:
         _emit(f"  sent {args.igtl_name} (frame_to_ras) to OpenIGTLink server {args.igtl}")
     return EXIT_OK
+
+
+def _one_line(text) -> str:
+    return " ".join(str(text or "no pose").split())
 
 
 # ----------------------------------------------------------------- zframe demo
@@ -286,11 +369,14 @@ def _run_demo(args) -> int:
     volume = io.load(dicom_dir)
     loc = localize(volume)
     _emit(report.summary_text(loc, str(dicom_dir)))
-    io.write_output(out / "result.json", report.result_json(loc, str(dicom_dir)), force=True)
     from .qa import html_report
 
-    io.write_output(out / "report.html", html_report(volume, loc, source=str(dicom_dir)), force=True)
+    outputs = [(out / "result.json", report.result_json(loc, str(dicom_dir))),
+               (out / "report.html", html_report(volume, loc, source=str(dicom_dir)))]
+    for path, content in outputs:
+        io.write_output(path, content, force=True)
     if not loc.ok:
+        _error_line(f"zframe: FAILED: {_one_line(loc.error)}")
         return EXIT_NO_POSE
     truth = ph.frame_to_lps
     dt = float(np.linalg.norm(loc.pose.translation - truth.translation))
@@ -470,18 +556,23 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args))
     except InputError as exc:
-        print(f"zframe: error: {exc}", file=sys.stderr)
+        _error_line(f"zframe: error: {exc}")
         return EXIT_BAD_INPUT
     except LocalizationError as exc:
-        print(f"zframe: FAILED: {exc}", file=sys.stderr)
+        _error_line(f"zframe: FAILED: {exc}")
         return EXIT_NO_POSE
     except KeyboardInterrupt:
-        print("zframe: interrupted", file=sys.stderr)
+        _error_line("zframe: interrupted")
         return 130
+    except MemoryError:
+        logging.getLogger("zframe").debug("out of memory", exc_info=True)
+        _error_line("zframe: error: out of memory: the input needs more memory than is available "
+                    f"(zframe's size limit is set by {MAX_VOXELS_ENV}); pass fewer slices")
+        return EXIT_BAD_INPUT
     except Exception as exc:  # never a traceback for the user; -v logs it
         logging.getLogger("zframe").debug("unexpected error", exc_info=True)
-        print(f"zframe: error: unexpected {type(exc).__name__}: {exc} (the input could not be "
-              "processed; run with -v for details and report it if the input looks valid)", file=sys.stderr)
+        _error_line(f"zframe: error: unexpected {type(exc).__name__}: {exc} (the input could not be "
+                    "processed; run with -v for details and report it if the input looks valid)")
         return EXIT_BAD_INPUT
 
 

@@ -33,6 +33,7 @@ Conventions stated once:
 from __future__ import annotations
 
 import math
+import numbers
 import os
 from dataclasses import dataclass
 
@@ -43,6 +44,7 @@ from .errors import InputError
 
 __all__ = [
     "LPS_TO_RAS",
+    "MAX_MATRIX_TOL",
     "RigidTransform",
     "itk_tfm_text",
     "read_itk_tfm",
@@ -56,9 +58,57 @@ LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
 
 _ORTHO_TOL = 1e-6
 
+#: Largest ``tol`` :meth:`RigidTransform.from_matrix` accepts: beyond it a matrix far
+#: from any rotation would be "repaired" into one (0.1 is about 6 degrees of skew).
+MAX_MATRIX_TOL = 0.1
+
+
+def _real_array(value, name: str) -> np.ndarray:
+    """``value`` as a float array; ``TypeError`` naming ``name`` unless every element is
+    a real number (not complex, text, bool, None or an object numpy cannot read)."""
+    if isinstance(value, RigidTransform):
+        raise TypeError(f"{name} must be numbers, got a RigidTransform (use its .matrix)")
+    try:
+        a = np.asarray(value)
+    except (TypeError, ValueError) as exc:  # ragged nested lists
+        raise TypeError(f"{name} must be an array of real numbers, got {type(value).__name__} ({exc})") from None
+    if a.dtype.kind == "O":
+        flat = a.reshape(-1)
+        if not all(isinstance(v, numbers.Real) and not isinstance(v, (bool, np.bool_)) for v in flat):
+            bad = next(v for v in flat if not isinstance(v, numbers.Real) or isinstance(v, (bool, np.bool_)))
+            raise TypeError(f"{name} must hold real numbers, got {type(bad).__name__} {bad!r}")
+        return np.array([float(v) for v in flat], float).reshape(a.shape)
+    if a.dtype.kind not in "iuf":
+        what = "complex numbers" if a.dtype.kind == "c" else f"dtype {a.dtype}"
+        raise TypeError(f"{name} must hold real numbers, got {what}")
+    return a.astype(float)
+
+
+def _tolerance(value, name: str, upper: float | None = None) -> float:
+    """A tolerance argument: a finite real number >= 0 (and <= ``upper``)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be a real number, got {value!r}")
+    v = float(value)
+    if not np.isfinite(v) or v < 0 or (upper is not None and v > upper):
+        limit = f" and at most {upper:g}" if upper is not None else ""
+        raise ValueError(f"{name} must be a finite number >= 0{limit}, got {value!r}")
+    return v
+
+
+def _flag(value, name: str) -> bool:
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be True or False, got {value!r}")
+    return bool(value)
+
+
+def _check_transform(value, name: str) -> RigidTransform:
+    if not isinstance(value, RigidTransform):
+        raise TypeError(f"{name} must be a RigidTransform, got {type(value).__name__}")
+    return value
+
 
 def _validate_rotation(rotation: np.ndarray, tol: float) -> np.ndarray:
-    rotation = np.asarray(rotation, dtype=float)
+    rotation = _real_array(rotation, "rotation")
     if rotation.shape != (3, 3):
         raise ValueError(f"rotation must be 3x3, got shape {rotation.shape}")
     if not np.all(np.isfinite(rotation)):
@@ -151,9 +201,13 @@ class RigidTransform:
     source: str | None = None
     target: str | None = None
 
+    # numpy defers to Python's operators, so ``transform @ array`` (and the reverse) is a
+    # TypeError instead of a confusing broadcast error.
+    __array_ufunc__ = None
+
     def __post_init__(self) -> None:
         rotation = _validate_rotation(self.rotation, _ORTHO_TOL * 1e3)
-        translation = np.asarray(self.translation, dtype=float).reshape(-1)
+        translation = _real_array(self.translation, "translation").reshape(-1)
         if translation.shape != (3,) or not np.all(np.isfinite(translation)):
             raise ValueError(f"translation must be 3 finite numbers, got {self.translation!r}")
         for label in (self.source, self.target):
@@ -198,22 +252,27 @@ class RigidTransform:
 
         Raises ``ValueError`` naming the defect when the matrix is not a proper rigid
         transform: wrong shape, bottom row not ``[0 0 0 1]``, non-orthonormal rotation
-        (beyond ``tol``), or a reflection (determinant -1).
+        (beyond ``tol``), or a reflection (determinant -1); ``TypeError`` when it does
+        not hold real numbers (complex, text, None). ``tol`` (dimensionless, max
+        ``|R^T R - I|`` and bottom-row deviation) must be in [0, ``MAX_MATRIX_TOL``]; a
+        rotation accepted within it is re-orthonormalized.
 
         >>> RigidTransform.from_matrix(np.diag([1.0, 1.0, -1.0, 1.0]))
         Traceback (most recent call last):
         ...
         ValueError: rotation has determinant -1.000000: it is a reflection, not a rotation
         """
-        m = np.asarray(matrix, dtype=float)
+        tol = _tolerance(tol, "tol", MAX_MATRIX_TOL)
+        m = _real_array(matrix, "matrix")
         if m.shape != (4, 4):
             raise ValueError(f"matrix must be 4x4, got shape {m.shape}")
         if not np.all(np.isfinite(m)):
             raise ValueError("matrix contains NaN or infinite values")
         if np.abs(m[3] - [0, 0, 0, 1]).max() > tol:
             raise ValueError(f"bottom row must be [0 0 0 1], got {m[3].tolist()}")
-        _validate_rotation(m[:3, :3], tol)
-        return cls(m[:3, :3], m[:3, 3], source, target)
+        rotation = _validate_rotation(m[:3, :3], tol)
+        u, _, vt = np.linalg.svd(rotation)  # the nearest rotation (det +1 was checked)
+        return cls(u @ vt, m[:3, 3], source, target)
 
     @classmethod
     def from_quaternion(
@@ -238,10 +297,10 @@ class RigidTransform:
         >>> round(wxyz.rotation_angle_deg, 9)
         90.0
         """
-        q = np.asarray(quat_xyzw, dtype=float)
+        q = _real_array(quat_xyzw, "quaternion")
         if q.shape != (4,) or not np.isfinite(q).all() or np.linalg.norm(q) < 1e-12:
             raise ValueError(f"quaternion must be 4 finite numbers, not all zero: {quat_xyzw!r}")
-        if scalar_first:
+        if _flag(scalar_first, "scalar_first"):
             q = np.roll(q, -1)  # (w, x, y, z) -> (x, y, z, w), scipy's order
         return cls(Rotation.from_quat(q).as_matrix(), translation, source, target)
 
@@ -259,7 +318,7 @@ class RigidTransform:
         >>> round(RigidTransform.from_rotvec([0, 0, np.pi / 2]).rotation_angle_deg, 9)
         90.0
         """
-        v = np.asarray(rotvec_rad, dtype=float)
+        v = _real_array(rotvec_rad, "rotation vector")
         if v.shape != (3,) or not np.isfinite(v).all():
             raise ValueError(f"rotation vector must be 3 finite numbers, got {rotvec_rad!r}")
         return cls(Rotation.from_rotvec(v).as_matrix(), translation, source, target)
@@ -278,7 +337,7 @@ class RigidTransform:
         >>> round(RigidTransform.from_rotvec_deg([0, 30, 0]).rotation_angle_deg, 9)
         30.0
         """
-        v = np.asarray(rotvec_deg, dtype=float)
+        v = _real_array(rotvec_deg, "rotation vector")
         if v.shape != (3,) or not np.isfinite(v).all():
             raise ValueError(f"rotation vector must be 3 finite numbers, got {rotvec_deg!r}")
         return cls.from_rotvec(np.radians(v), translation, source=source, target=target)
@@ -320,11 +379,11 @@ class RigidTransform:
         True
         """
         seq = _check_euler_axes(axes)
-        ang = np.asarray(angles_deg, dtype=float)
+        ang = _real_array(angles_deg, "angles_deg")
         if ang.shape != (3,) or not np.isfinite(ang).all():
             raise ValueError(f"angles_deg must be 3 finite numbers, got {angles_deg!r}")
         # scipy: upper-case sequence = intrinsic, lower-case = extrinsic.
-        seq = seq.upper() if intrinsic else seq
+        seq = seq.upper() if _flag(intrinsic, "intrinsic") else seq
         return cls(Rotation.from_euler(seq, ang, degrees=True).as_matrix(), translation,
                    source, target)
 
@@ -349,7 +408,7 @@ class RigidTransform:
         """
         q = Rotation.from_matrix(self.rotation).as_quat()
         q = q if q[3] >= 0 else -q
-        return np.roll(q, 1) if scalar_first else q
+        return np.roll(q, 1) if _flag(scalar_first, "scalar_first") else q
 
     def as_rotvec(self) -> np.ndarray:
         """Rotation vector in **radians** (axis times angle, angle in [0, pi])."""
@@ -374,7 +433,7 @@ class RigidTransform:
         [30.0, -20.0, 10.0]
         """
         seq = _check_euler_axes(axes)
-        seq = seq.upper() if intrinsic else seq
+        seq = seq.upper() if _flag(intrinsic, "intrinsic") else seq
         return Rotation.from_matrix(self.rotation).as_euler(seq, degrees=True)
 
     @property
@@ -399,7 +458,8 @@ class RigidTransform:
         (``b.target != a.source``).
         """
         if not isinstance(other, RigidTransform):
-            return NotImplemented
+            raise TypeError(f"cannot compose a RigidTransform with {type(other).__name__}: wrap a matrix with "
+                            "RigidTransform.from_matrix, or map points with .apply")
         if self.source is not None and other.target is not None and self.source != other.target:
             raise ValueError(
                 f"cannot compose {self.name} @ {other.name}: inner spaces differ "
@@ -419,17 +479,21 @@ class RigidTransform:
 
     def apply(self, points) -> np.ndarray:
         """Map points (shape ``(3,)`` or ``(N, 3)``, mm) from source to target space."""
-        p = np.asarray(points, dtype=float)
-        if p.shape[-1] != 3:
-            raise ValueError(f"points must have 3 coordinates in the last axis, got {p.shape}")
+        p = _real_array(points, "points")
+        if p.ndim == 0 or p.shape[-1] != 3:
+            raise ValueError(f"points must have 3 coordinates in the last axis, got shape {p.shape}")
         return p @ self.rotation.T + self.translation
 
     def apply_vector(self, vectors) -> np.ndarray:
-        """Rotate direction vectors (no translation)."""
-        return np.asarray(vectors, dtype=float) @ self.rotation.T
+        """Rotate direction vectors (shape ``(3,)`` or ``(N, 3)``; no translation)."""
+        v = _real_array(vectors, "vectors")
+        if v.ndim == 0 or v.shape[-1] != 3:
+            raise ValueError(f"vectors must have 3 coordinates in the last axis, got shape {v.shape}")
+        return v @ self.rotation.T
 
     def is_identity(self, tol_mm: float = 1e-9, tol_deg: float = 1e-7) -> bool:
         """True when translation and rotation angle are both below the tolerances."""
+        tol_mm, tol_deg = _tolerance(tol_mm, "tol_mm"), _tolerance(tol_deg, "tol_deg")
         return bool(
             np.linalg.norm(self.translation) <= tol_mm and self.rotation_angle_deg <= tol_deg
         )
@@ -438,6 +502,8 @@ class RigidTransform:
                  tol_deg: float = 1e-6) -> bool:
         """True when ``self`` and ``other`` differ by less than ``tol_mm`` in translation
         and ``tol_deg`` in rotation (names are ignored)."""
+        _check_transform(other, "other")
+        tol_mm, tol_deg = _tolerance(tol_mm, "tol_mm"), _tolerance(tol_deg, "tol_deg")
         d = self.with_names(None, None).inverse() @ other.with_names(None, None)
         return bool(
             np.linalg.norm(self.translation - other.translation) <= tol_mm
@@ -539,12 +605,18 @@ def rotation_angle_deg(rotation) -> float:
 
 
 def rotation_error_deg(a: RigidTransform, b: RigidTransform) -> float:
-    """Angle (deg) of the rotation ``a^-1 b``: how far apart two orientations are."""
+    """Angle (deg) of the rotation ``a^-1 b``: how far apart two orientations are.
+
+    Raises ``TypeError`` unless both are :class:`RigidTransform`.
+    """
+    _check_transform(a, "a")
+    _check_transform(b, "b")
     return (a.with_names(None, None).inverse() @ b.with_names(None, None)).rotation_angle_deg
 
 
 # --------------------------------------------------------------------- ITK files
 _ITK_HEADER = "#Insight Transform File V1.0"
+_MAX_TFM_BYTES = 2**20  # a linear transform file holds a few hundred bytes
 _ITK_LINEAR_TYPES = (
     "AffineTransform_double_3_3",
     "AffineTransform_float_3_3",
@@ -603,6 +675,8 @@ def write_itk_tfm(path: str | os.PathLike, to_parent_ras: RigidTransform) -> Non
     True
     """
     text = itk_tfm_text(to_parent_ras)
+    if not isinstance(path, (str, bytes, os.PathLike)):
+        raise TypeError(f"path must be a file path, got {type(path).__name__}")
     with open(path, "w", encoding="ascii", newline="\n") as fh:
         fh.write(text)
 
@@ -617,6 +691,15 @@ def read_itk_tfm(path: str | os.PathLike, tol: float = 1e-4) -> RigidTransform:
     naming the file for anything else (composite/non-linear transforms, a non-rigid
     matrix, unreadable numbers).
     """
+    if not isinstance(path, (str, bytes, os.PathLike)):
+        raise TypeError(f"path must be a file path, got {type(path).__name__}")
+    tol = _tolerance(tol, "tol", MAX_MATRIX_TOL)
+    try:
+        if os.path.getsize(path) > _MAX_TFM_BYTES:
+            raise InputError(f"{path}: {os.path.getsize(path):,} bytes is not an ITK transform file "
+                             f"(at most {_MAX_TFM_BYTES:,})")
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read ITK transform file: {exc}") from exc
     try:
         with open(path, encoding="utf-8") as fh:
             lines = [ln.strip() for ln in fh]

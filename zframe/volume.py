@@ -26,7 +26,72 @@ import numpy as np
 
 from .plane import SlicePlane
 
-__all__ = ["Volume"]
+__all__ = [
+    "DIRECTION_TOLERANCE",
+    "MAX_SPACING_MM",
+    "MIN_SPACING_MM",
+    "Volume",
+    "direction_problem",
+    "spacing_problem",
+]
+
+#: Largest accepted deviation of a direction cosine vector from unit length, and of the
+#: cosine between the row and column directions from 0 (dimensionless). 1e-3 is 0.057
+#: degrees from perpendicular: ten times the rounding of a 6-digit DICOM DS value, and
+#: small enough that treating the grid as orthogonal moves a point 128 mm from the
+#: image origin by at most 0.13 mm. The loaders (DICOM ImageOrientationPatient, NIfTI
+#: and NRRD affines) and :class:`Volume` use this one value, so an image is either
+#: refused by the loader with the tag named, or accepted everywhere.
+DIRECTION_TOLERANCE = 1e-3
+
+#: Plausible range of a pixel spacing, slice thickness or slice spacing, mm. An MR image
+#: of a Z-frame has sub-millimetre to few-millimetre pixels and slices; a value outside
+#: 0.01-50 mm is a broken or unit-confused header (metres or micrometres written as mm),
+#: and would make every size-dependent kernel of detection degenerate or enormous.
+MIN_SPACING_MM = 0.01
+MAX_SPACING_MM = 50.0
+
+
+def spacing_problem(value_mm) -> str | None:
+    """Why ``value_mm`` is not a plausible pixel spacing / slice thickness (mm), or None.
+
+    >>> spacing_problem(0.5) is None, spacing_problem(2e-5)
+    (True, '2e-05 mm is outside the plausible range 0.01 to 50 mm')
+    """
+    try:
+        v = float(value_mm)
+    except (TypeError, ValueError):
+        return f"{value_mm!r} is not a number"
+    if not np.isfinite(v):
+        return f"{v} is not a finite number"
+    if not MIN_SPACING_MM <= v <= MAX_SPACING_MM:
+        return f"{v:.4g} mm is outside the plausible range {MIN_SPACING_MM:g} to {MAX_SPACING_MM:g} mm"
+    return None
+
+
+def direction_problem(row_dir, col_dir) -> str | None:
+    """Why two direction cosine vectors are not an orthonormal pair within
+    :data:`DIRECTION_TOLERANCE`, or None.
+
+    >>> direction_problem([1, 0, 0], [0, 1, 0]) is None
+    True
+    >>> direction_problem([1, 0, 0], [np.sin(np.radians(0.3)), np.cos(np.radians(0.3)), 0])
+    'the row and column directions are 89.700 degrees apart (|cos| = 0.00524 > 0.001 tolerated), not perpendicular'
+    """
+    row = np.asarray(row_dir, float).reshape(-1)
+    col = np.asarray(col_dir, float).reshape(-1)
+    for name, v in (("row", row), ("column", col)):
+        if v.shape != (3,) or not np.isfinite(v).all():
+            return f"the {name} direction must be 3 finite numbers, got {v.tolist()}"
+        n = float(np.linalg.norm(v))
+        if abs(n - 1.0) > DIRECTION_TOLERANCE:
+            return f"the {name} direction has length {n:.6g}, not 1 (tolerance {DIRECTION_TOLERANCE:g})"
+    cos = float(row @ col) / float(np.linalg.norm(row) * np.linalg.norm(col))
+    if abs(cos) > DIRECTION_TOLERANCE:
+        angle = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+        return (f"the row and column directions are {angle:.3f} degrees apart (|cos| = {abs(cos):.3g} > "
+                f"{DIRECTION_TOLERANCE:g} tolerated), not perpendicular")
+    return None
 
 
 @dataclass(frozen=True, eq=False)
@@ -57,27 +122,46 @@ class Volume:
     warnings: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
-        vox = np.asarray(self.voxels)
-        if vox.ndim != 3:
-            raise ValueError(f"{self.source}: voxels must be 3D (slices, rows, cols), got {vox.shape}")
-        origins = np.asarray(self.origins_lps, float).reshape(-1, 3)
-        if origins.shape[0] != vox.shape[0]:
+        if not isinstance(self.source, str):
+            raise TypeError(f"Volume source must be a str, got {type(self.source).__name__}")
+        if not isinstance(self.voxels, np.ndarray):
+            raise TypeError(f"{self.source}: voxels must be a numpy array, got {type(self.voxels).__name__}")
+        vox = self.voxels
+        if vox.dtype.kind not in "iuf":
+            raise TypeError(f"{self.source}: voxels must hold real numbers (integer or float), got dtype {vox.dtype}")
+        if vox.ndim != 3 or min(vox.shape) < 1:
+            raise ValueError(f"{self.source}: voxels must be 3D (slices, rows, cols), none empty, got {vox.shape}")
+        origins = _real_array(self.origins_lps, "origins_lps", self.source)
+        if origins.size % 3 or origins.reshape(-1, 3).shape[0] != vox.shape[0]:
             raise ValueError(
-                f"{self.source}: {origins.shape[0]} slice origins for {vox.shape[0]} slices"
+                f"{self.source}: origins_lps must be one LPS point per slice, shape ({vox.shape[0]}, 3); "
+                f"got shape {origins.shape}"
             )
-        row = np.asarray(self.row_dir, float)
-        col = np.asarray(self.col_dir, float)
-        for name, v in (("row_dir", row), ("col_dir", col)):
-            if v.shape != (3,) or not np.isfinite(v).all() or abs(np.linalg.norm(v) - 1) > 1e-3:
-                raise ValueError(f"{self.source}: {name} must be a unit 3-vector, got {v.tolist()}")
-        if abs(row @ col) > 1e-3:
-            raise ValueError(
-                f"{self.source}: image rows and columns are not perpendicular "
-                f"(cos = {row @ col:.4f}); sheared in-plane grids are not supported"
-            )
-        sr, sc = (float(s) for s in self.pixel_spacing_mm)
-        if not (sr > 0 and sc > 0 and np.isfinite(sr) and np.isfinite(sc)):
-            raise ValueError(f"{self.source}: pixel spacing must be positive, got {self.pixel_spacing_mm}")
+        origins = origins.reshape(-1, 3)
+        if not np.isfinite(origins).all():
+            raise ValueError(f"{self.source}: origins_lps must be finite")
+        row = _real_array(self.row_dir, "row_dir", self.source)
+        col = _real_array(self.col_dir, "col_dir", self.source)
+        problem = direction_problem(row, col)
+        if problem is not None:
+            raise ValueError(f"{self.source}: row_dir / col_dir: {problem}; sheared grids are not supported")
+        spacing = _real_array(self.pixel_spacing_mm, "pixel_spacing_mm", self.source).reshape(-1)
+        if spacing.shape != (2,):
+            raise ValueError(f"{self.source}: pixel_spacing_mm must be (row, column) spacing, got {self.pixel_spacing_mm!r}")
+        for name, value in (("pixel_spacing_mm[0] (row)", spacing[0]), ("pixel_spacing_mm[1] (column)", spacing[1]),
+                            ("slice_thickness_mm", _real_scalar(self.slice_thickness_mm, "slice_thickness_mm",
+                                                                 self.source))):
+            problem = spacing_problem(value)
+            if problem is not None:
+                raise ValueError(f"{self.source}: {name}: {problem}")
+        sr, sc = float(spacing[0]), float(spacing[1])
+        if not isinstance(self.meta, dict):
+            raise TypeError(f"{self.source}: meta must be a dict, got {type(self.meta).__name__}")
+        warnings = self.warnings if self.warnings is not None else ()
+        warnings = (warnings,) if isinstance(warnings, str) else tuple(warnings)
+        if not all(isinstance(w, str) for w in warnings):
+            raise TypeError(f"{self.source}: warnings must be strings")
+        object.__setattr__(self, "warnings", warnings)
         object.__setattr__(self, "origins_lps", origins)
         object.__setattr__(self, "row_dir", row / np.linalg.norm(row))
         object.__setattr__(self, "col_dir", col / np.linalg.norm(col))
@@ -179,3 +263,18 @@ class Volume:
             dict(self.meta),
             self.warnings,
         )
+
+
+def _real_array(value, name: str, source: str) -> np.ndarray:
+    """``value`` as a float array; TypeError naming ``name`` for anything but real numbers
+    (complex, text, booleans, None)."""
+    a = np.asarray(value)
+    if a.dtype.kind not in "iuf":
+        raise TypeError(f"{source}: {name} must be real numbers, got {value!r}")
+    return a.astype(float)
+
+
+def _real_scalar(value, name: str, source: str) -> float:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise TypeError(f"{source}: {name} must be a real number (mm), got {value!r}")
+    return float(value)

@@ -595,3 +595,313 @@ def test_subprocess_real_scan_with_report(tmp_path):
     p = _cli("localize", REAL / "CoverTemplateMasked.nrrd", "--report", rep)
     assert p.returncode == 0, p.stderr
     assert rep.exists() and rep.read_text().count("data:image/png;base64,") >= 8
+
+
+# ================================================================= issue 9: geometry that is not there
+def _nifti_coded(path, data_ijk, affine_lps, sform_code, qform_code, units="mm"):
+    import nibabel as nib
+
+    ras = np.diag([-1.0, -1.0, 1.0, 1.0]) @ affine_lps
+    img = nib.Nifti1Image(np.asarray(data_ijk, np.float32), ras)
+    img.set_sform(ras, code=sform_code)
+    img.set_qform(ras, code=qform_code)
+    img.header.set_xyzt_units(units)
+    nib.save(img, str(path))
+    return path
+
+
+def test_nifti_without_qform_or_sform_is_refused_not_guessed(nifti_ref, tmp_path, capsys):
+    """nibabel would build an affine from pixdim (a pose 37 mm off in the issue)."""
+    ph, data, aff, ref = nifti_ref
+    path = _nifti_coded(tmp_path / "nocodes.nii.gz", data, aff, 0, 0)
+    rc, out, err, js = localize_json(capsys, tmp_path, path)
+    assert rc == 2 and not js.exists()
+    assert "nocodes.nii.gz: no patient coordinates: qform_code and sform_code are both 0" in err
+    assert "will not invent one" in err
+
+
+@pytest.mark.parametrize("sform, qform", [(1, 0), (0, 1), (1, 1)], ids=["sform-only", "qform-only", "both"])
+def test_nifti_scanner_coordinates_from_either_form(nifti_ref, tmp_path, capsys, sform, qform):
+    ph, data, aff, ref = nifti_ref
+    path = _nifti_coded(tmp_path / "coded.nii.gz", data, aff, sform, qform)
+    rc, out, err, js = localize_json(capsys, tmp_path, path)
+    assert rc == 0, err
+    _same_pose(js, ref)
+
+
+def test_nifti_template_space_refused_aligned_warned(nifti_ref, tmp_path, capsys):
+    ph, data, aff, ref = nifti_ref
+    rc, out, err = run(capsys, "localize", _nifti_coded(tmp_path / "mni.nii.gz", data, aff, 4, 3))
+    assert rc == 2 and "template space (sform mni_152 (code 4), qform talairach (code 3))" in err
+    rc, out, err, js = localize_json(capsys, tmp_path, _nifti_coded(tmp_path / "al.nii.gz", data, aff, 2, 0))
+    assert rc == 0 and "'aligned_anat' coordinates (code 2)" in out
+    _same_pose(js, ref)
+
+
+def test_nifti_in_metres_is_converted_to_mm(nifti_ref, tmp_path, capsys):
+    ph, data, aff, ref = nifti_ref
+    metres = np.diag([1e-3, 1e-3, 1e-3, 1.0]) @ aff
+    rc, out, err, js = localize_json(capsys, tmp_path, _nifti_coded(tmp_path / "m.nii.gz", data, metres, 1, 1,
+                                                                    units="meter"))
+    assert rc == 0, err
+    assert "coordinates are in meters; converted to mm" in out
+    _same_pose(js, ref)
+
+
+def test_analyze_header_refused_nifti_pair_read(nifti_ref, tmp_path, capsys):
+    import nibabel as nib
+
+    ph, data, aff, ref = nifti_ref
+    ras = np.diag([-1.0, -1.0, 1.0, 1.0]) @ aff
+    nib.save(nib.AnalyzeImage(np.asarray(data, np.float32), ras), str(tmp_path / "an.hdr"))
+    rc, out, err = run(capsys, "localize", tmp_path / "an.hdr")
+    assert rc == 2 and "an.hdr: an ANALYZE 7.5 header (no NIfTI magic): it has no patient coordinates" in err
+    pair = nib.Nifti1Pair(np.asarray(data, np.float32), ras)
+    pair.set_sform(ras, code=1)
+    nib.save(pair, str(tmp_path / "pair.hdr"))
+    for name in ("pair.hdr", "pair.img"):
+        rc, out, err, js = localize_json(capsys, tmp_path, tmp_path / name, name=f"{name}.json")
+        assert rc == 0, err
+        _same_pose(js, ref)
+
+
+def _nrrd_text(vol, extra_lines=(), drop=()):
+    """An attached raw NRRD of ``vol`` (LPS), with header lines dropped or added."""
+    a = vol.affine_kji_to_lps
+    dirs = " ".join("(" + ",".join(repr(float(x)) for x in a[:3, c]) + ")" for c in (2, 1, 0))
+    lines = {
+        "type": "float", "dimension": "3", "space": "left-posterior-superior",
+        "sizes": f"{vol.shape[2]} {vol.shape[1]} {vol.shape[0]}", "space directions": dirs,
+        "space origin": "(" + ",".join(repr(float(x)) for x in a[:3, 3]) + ")",
+        "endian": "little", "encoding": "raw",
+    }
+    head = "NRRD0004\n" + "".join(f"{k}: {v}\n" for k, v in lines.items() if k not in drop)
+    head += "".join(f"{line}\n" for line in extra_lines) + "\n"
+    return head.encode() + np.ascontiguousarray(vol.voxels, "<f4").tobytes()
+
+
+@pytest.mark.parametrize("drop, words", [
+    (("space",), "NRRD 'space' field is 'missing'"),
+    (("space directions",), "lacks 'space directions'"),
+    (("space origin",), "lacks 'space origin'"),
+    (("space directions", "space origin"), "lacks 'space directions' and 'space origin'"),
+], ids=["no-space", "no-directions", "no-origin", "neither"])
+def test_nrrd_without_patient_geometry_is_refused(paper, tmp_path, capsys, drop, words):
+    ph, _ = paper
+    p = tmp_path / "g.nrrd"
+    extra = ("space dimension: 3", "spacings: 0.5 0.5 3") if "space" in drop else ("spacings: 0.5 0.5 3",) \
+        if "space directions" in drop else ()
+    p.write_bytes(_nrrd_text(ph.volume, extra, drop))
+    rc, out, err = run(capsys, "localize", p)
+    assert rc == 2 and words in err and "g.nrrd" in err
+
+
+def test_nrrd_complete_header_localizes_and_detached_data_read(paper, tmp_path, capsys):
+    ph, _ = paper
+    p = tmp_path / "ok.nrrd"
+    p.write_bytes(_nrrd_text(ph.volume))
+    rc, out, err, js = localize_json(capsys, tmp_path, p)
+    assert rc == 0, err
+    dt, dr = pose_error(js, ph.frame_to_lps)
+    assert dt < 0.05 and dr < 0.1
+    text = _nrrd_text(ph.volume, ["data file: ok.raw"])
+    head, data = text.split(b"\n\n", 1)
+    (tmp_path / "ok.nhdr").write_bytes(head + b"\n\n")
+    (tmp_path / "ok.raw").write_bytes(data)
+    vol = io.load(tmp_path / "ok.nhdr")
+    assert np.array_equal(vol.voxels, io.load(p).voxels)
+    assert (tmp_path / "ok.raw").resolve() in io.input_paths(tmp_path / "ok.nhdr")
+
+
+@pytest.mark.parametrize("tag", ["ImagePositionPatient", "ImageOrientationPatient", "PixelSpacing"])
+def test_dicom_without_placement_tags_is_refused(series, capsys, tag):
+    ph, d = series
+    bad = files(d)[2]
+    rewrite(bad, lambda ds: delattr(ds, tag))
+    rc, out, err = run(capsys, "localize", d)
+    assert rc == 2 and f"{bad}: required tag {tag} is missing; cannot place the image in space" in err
+
+
+def test_same_position_different_images_is_refused(series, capsys):
+    """Made-up positions (every slice at one IPP) or repeated acquisitions: one position,
+    several images. Keeping one of them silently would be a guess."""
+    ph, d = series
+    for f in files(d):
+        rewrite(f, lambda ds: setattr(ds, "ImagePositionPatient", ["0", "0", "0"]))
+    rc, out, err = run(capsys, "localize", d)
+    assert rc == 2 and "IM0002.dcm: at the same position as IM0001.dcm" in err
+    assert "holds a different image" in err and "export one image per position" in err
+
+
+# ================================================================= issue 9: plausible spacings
+@pytest.mark.parametrize("tag, value, words", [
+    ("PixelSpacing", ["2e-5", "2e-5"], "PixelSpacing (0028,0030) row spacing 2e-05 mm is outside"),
+    ("PixelSpacing", ["1e-9", "0.5"], "PixelSpacing (0028,0030) row spacing 1e-09 mm is outside"),
+    ("PixelSpacing", ["0.5", "80"], "PixelSpacing (0028,0030) column spacing 80 mm is outside"),
+    ("SliceThickness", "0", "SliceThickness (0018,0050) 0 mm is outside"),
+    ("SliceThickness", "1e-6", "SliceThickness (0018,0050) 1e-06 mm is outside"),
+    ("SliceThickness", "500", "SliceThickness (0018,0050) 500 mm is outside"),
+    ("SpacingBetweenSlices", "0", "SpacingBetweenSlices (0018,0088) 0 mm is outside"),
+    ("SpacingBetweenSlices", "1e4", "SpacingBetweenSlices (0018,0088) 1e+04 mm is outside"),
+], ids=["pixel-2e-5", "pixel-1e-9", "pixel-80", "thick-0", "thick-1e-6", "thick-500", "gap-0", "gap-1e4"])
+def test_implausible_spacing_refused_naming_the_tag(series, capsys, tag, value, words):
+    ph, d = series
+    for f in files(d):
+        rewrite(f, lambda ds: setattr(ds, tag, value))
+    rc, out, err = run(capsys, "localize", d)
+    assert rc == 2 and words in err and "the plausible range 0.01 to 50 mm" in err
+    assert "IM0001.dcm" in err
+
+
+def test_implausible_voxel_size_refused_in_nifti(nifti_ref, tmp_path, capsys):
+    ph, data, aff, ref = nifti_ref
+    tiny = aff.copy()
+    tiny[:3, :3] *= 1e-5
+    rc, out, err = run(capsys, "localize", _nifti(tmp_path / "tiny.nii.gz", data, tiny))
+    assert rc == 2 and "tiny.nii.gz: the voxel size along axis i (columns) 5e-06 mm is outside" in err
+
+
+# ================================================================= issue 9: one direction tolerance
+def _oblique_columns(deg):
+    a = np.radians(deg)
+    return lambda ds: setattr(ds, "ImageOrientationPatient",
+                              ["1", "0", "0", io.format_ds(np.sin(a)), io.format_ds(np.cos(a)), "0"])
+
+
+def test_axes_off_perpendicular_refused_by_the_shared_tolerance(series, capsys):
+    """0.3 degrees from perpendicular: the loader accepted it (0.01) and the Volume
+    refused it through the catch-all (0.001). One tolerance, one message."""
+    from zframe.volume import DIRECTION_TOLERANCE, Volume
+
+    ph, d = series
+    for f in files(d):
+        rewrite(f, _oblique_columns(0.3))
+    rc, out, err = run(capsys, "localize", d)
+    assert rc == 2 and "ImageOrientationPatient (0020,0037): the row and column directions are 89.700 degrees " \
+                       f"apart (|cos| = 0.00524 > {DIRECTION_TOLERANCE:g} tolerated)" in err
+    v = ph.volume
+    a = np.radians(0.3)
+    with pytest.raises(ValueError, match=r"89.700 degrees apart \(\|cos\| = 0.00524 > 0.001 tolerated\)"):
+        Volume(v.voxels, v.origins_lps, [1, 0, 0], [np.sin(a), np.cos(a), 0], v.pixel_spacing_mm, 3.0)
+
+
+def test_axes_within_the_tolerance_localize(series, tmp_path, capsys):
+    ph, d = series
+    for f in files(d):
+        rewrite(f, _oblique_columns(0.02))  # |cos| = 3.5e-4, rounding-level
+    rc, out, err, js = localize_json(capsys, tmp_path, d)
+    assert rc == 0, err
+    dt, dr = pose_error(js, ph.frame_to_lps)
+    assert dt < 0.1 and dr < 0.2
+
+
+# ================================================================= issue 9: clear messages
+def test_not_a_dicom_file_never_suggests_force(tmp_path, capsys):
+    p = tmp_path / "scan.dcm"
+    p.write_bytes(b"this is not an image\n" * 20)
+    rc, out, err = run(capsys, "localize", p)
+    assert rc == 2 and "scan.dcm: not a DICOM file (no 'DICM' preamble)" in err
+    assert "force" not in err.lower()
+
+
+def test_folder_with_only_nifti_and_nrrd_names_them(nifti_ref, paper, tmp_path, capsys):
+    ph, data, aff, ref = nifti_ref
+    d = tmp_path / "exports"
+    d.mkdir()
+    _nifti(d / "scan.nii.gz", data, aff)
+    (d / "scan.nrrd").write_bytes(_nrrd_text(paper[0].volume))
+    (d / "notes.txt").write_text("exported\n")
+    rc, out, err = run(capsys, "localize", d)
+    assert rc == 2
+    assert "no DICOM images, but 2 other image file(s): scan.nii.gz, scan.nrrd; pass one directly" in err
+    assert f"zframe localize {d / 'scan.nii.gz'}" in err
+
+
+def test_exit_1_reason_on_stderr_summary_on_stdout(paper, tmp_path):
+    ph, _ = paper
+    d = tmp_path / "noise"
+    io.write_dicom_series(_noise_volume(ph), d, uid_seed=1)
+    p = _cli("localize", d)
+    assert p.returncode == 1
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("zframe: FAILED: no frame found: searched 7 slice(s)")
+    assert "FAILED: no frame found" in p.stdout and "slices used: none" in p.stdout
+
+
+# ================================================================= issue 9: outputs
+def _non_utf8_copy(paper, tmp_path):
+    ph, d = paper
+    top = Path(os.fsdecode(bytes(tmp_path) + b"/scan-\xff\xfe-caf\xe9"))
+    shutil.copytree(d, top / "dicom")
+    (top / "dicom" / "notes.txt").write_text("export notes")  # a warning that names the folder
+    return ph, top / "dicom"
+
+
+def test_non_utf8_folder_name_with_report_and_json(paper, tmp_path):
+    ph, d = _non_utf8_copy(paper, tmp_path)
+    js, rep = tmp_path / "r.json", tmp_path / "r.html"
+    env = {**os.environ, "PYTHONIOENCODING": "utf-8", "LC_ALL": "C.UTF-8"}  # a strict UTF-8 terminal
+    code = "import sys; from zframe.cli import main; sys.exit(main(sys.argv[1:]))"
+    p = subprocess.run([sys.executable, "-c", code, "localize", d, "--json", js, "--report", rep],
+                       capture_output=True, env=env, timeout=120)
+    assert p.returncode == 0, p.stderr
+    shown = "scan-\\xff\\xfe-caf\\xe9"
+    assert shown in p.stdout.decode("utf-8")
+    res = json.loads(js.read_bytes().decode("utf-8"))  # valid UTF-8, no lone surrogates
+    assert res["status"] == "ok" and shown in res["input"]
+    assert any(shown in w for w in res["warnings"])
+    assert "\\udc" not in js.read_text()
+    html = rep.read_bytes().decode("utf-8")
+    assert shown in html
+    dt, dr = pose_error(js, ph.frame_to_lps)
+    assert dt < 0.05 and dr < 0.1
+
+
+def test_nothing_written_when_a_later_output_fails(series, tmp_path, capsys, monkeypatch):
+    """A failure while producing the report must not leave a JSON that says ok."""
+    import zframe.qa
+
+    ph, d = series
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("report renderer broke")
+
+    monkeypatch.setattr(zframe.qa, "html_report", broken)
+    js, rep = tmp_path / "r.json", tmp_path / "r.html"
+    rc = main(["localize", str(d), "--json", str(js), "--report", str(rep)])
+    capsys.readouterr()
+    assert rc == 2 and not js.exists() and not rep.exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_outputs_never_overwrite_an_input_even_with_force(paper, tmp_path, capsys):
+    ph, d = paper
+    scan = tmp_path / "scan.nrrd"
+    scan.write_bytes(_nrrd_text(ph.volume))
+    before = scan.read_bytes()
+    (tmp_path / "link.nrrd").symlink_to(scan)
+    os.link(scan, tmp_path / "hard.nrrd")
+    folder = tmp_path / "series"
+    shutil.copytree(d, folder)
+    frame = tmp_path / "z001.json"
+    from zframe.geometry import load_frame
+
+    frame.write_text(json.dumps(json.loads((Path(__file__).parents[1] / "phantoms" / "frames" / "z001.json")
+                                           .read_text())))
+    assert load_frame(str(frame)).name
+    cases = [
+        (scan, "--json", scan, "is the input file"),
+        (scan, "--report", tmp_path / "link.nrrd", "is the input file"),
+        (scan, "--txt", tmp_path / "hard.nrrd", "is the input file"),
+        (tmp_path / "link.nrrd", "--tfm", scan, "is the input file"),
+        (folder, "--json", folder / "IM0001.dcm", "is inside the input folder"),
+        (folder, "--report", folder / "new-report.html", "is inside the input folder"),
+        (scan, "--json", frame, "is the input --frame"),
+    ]
+    for inp, flag, out, words in cases:
+        extra = ["--frame", frame] if "--frame" in words else []
+        rc, o, err = run(capsys, "localize", inp, flag, out, "--force", *extra)
+        assert rc == 2 and words in err and "never" in err and "not even with --force" in err, (flag, out, err)
+    assert scan.read_bytes() == before and files(folder) == [folder / f.name for f in files(d)]
+    assert not (folder / "new-report.html").exists()
+    assert [f.read_bytes() for f in files(folder)] == [f.read_bytes() for f in files(d)]

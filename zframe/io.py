@@ -664,7 +664,7 @@ def _load_dicom_files(files, source, series=None, headers=None, budget=None) -> 
                 raise InputError(
                     f"{slices[i][2]}{_frame_name(slices[i])}: at the same position as {first[2].name}"
                     f"{_frame_name(first)} "
-                    f"({positions[i]:.3f} mm along the slice normal) but hold different images: the series "
+                    f"({positions[i]:.3f} mm along the slice normal) but holds a different image: the series "
                     "holds repeated acquisitions (dynamics, echoes, averages) or made-up positions; export "
                     "one image per position"
                 )

@@ -422,6 +422,9 @@ def _dcmread(path: Path, limit_bytes: int, stop_before_pixels: bool = False):
     from pydicom.filereader import read_preamble
 
     with open(path, "rb") as fp:
+        if fp.read(132)[128:132] != b"DICM":  # cheap: a folder of many small files costs little
+            raise _NotDicom(f"{path}: not a DICOM file (no 'DICM' preamble)")
+        fp.seek(0)
         try:
             read_preamble(fp, False)
         except InvalidDicomError:
@@ -443,7 +446,7 @@ def _dcmread(path: Path, limit_bytes: int, stop_before_pixels: bool = False):
 def _scan_folder(folder: Path, budget: _VoxelBudget | None = None) -> _Scan:
     budget = budget or _VoxelBudget(_voxel_limit(None))
     scan = _Scan()
-    files = sorted(f for f in folder.rglob("*") if f.is_file())
+    files = _files_below(folder)
     for f in files:
         try:
             ds = _dcmread(f, budget.max_bytes, stop_before_pixels=True)
@@ -468,6 +471,18 @@ def _scan_folder(folder: Path, budget: _VoxelBudget | None = None) -> _Scan:
         uid = str(ds.get("SeriesInstanceUID", "") or "(no SeriesInstanceUID)")
         scan.series.setdefault(uid, []).append((f, ds))
     return scan
+
+
+def _files_below(folder: Path) -> list[Path]:
+    """Regular files below ``folder`` (recursive, symlinked folders not followed), sorted
+    by path; plain strings while walking, so a folder of many files stays cheap."""
+    out = []
+    for root, _dirs, names in os.walk(folder):
+        for name in names:
+            full = os.path.join(root, name)
+            if os.path.isfile(full):
+                out.append(full)
+    return [Path(f) for f in sorted(out)]
 
 
 def _is_image_sop_class(ds) -> bool:

@@ -1034,12 +1034,21 @@ def test_fluid_z_range_follows_frame_z_whichever_way_a_tube_runs():
     for z, n_full in ((hi + 3.0 + 1.5, 0), (hi - 1.5 - 0.01, 9), (0.5 * (lo + hi), 9)):
         img = P.render(clean("z003-paper", n_slices=1, fluid_z_mm=[lo, hi], frame_to_lps=pose,
                              slab_offset_mm=z - 0.3), 0)  # slab centre at frame z
-        fills = [t["fill"] for t in img.truth["crossings"][0]["tubes"]]
+        recs = img.truth["crossings"][0]["tubes"]
+        fills = [t["fill"] for t in recs]
         if z < 0.5 * (lo + hi) + 1:
             assert all(f == pytest.approx(1.0, abs=1e-3) for f in fills)
+            assert all(t["complete"] and t["visible"] for t in recs)
         elif n_full:  # slab just below hi: the parallel tubes' flat caps are just above it
-            assert all(f == pytest.approx(1.0, abs=1e-3) for f, t in zip(fills, img.frame.tubes) if t.is_parallel)
-            assert all(0.5 < f < 1.0 for f, t in zip(fills, img.frame.tubes) if not t.is_parallel)
+            for i, (rec, tube) in enumerate(zip(recs, img.frame.tubes)):
+                if tube.is_parallel:
+                    assert rec["fill"] == pytest.approx(1.0, abs=1e-3) and rec["complete"]
+                    centroid, _ = tube_measures(img, 0, i, SIGNAL)
+                    assert np.abs(centroid - rec["pixel_rc"]).max() < 0.01
+                else:  # a diagonal's cap cuts its section: seen, but off the crossing
+                    assert 0.5 < rec["fill"] < 0.99 and rec["visible"] and not rec["complete"]
+                    centroid, _ = tube_measures(img, 0, i, SIGNAL)
+                    assert np.abs(centroid - rec["pixel_rc"]).max() > 0.5
         else:
             assert img.volume.voxels.max() == 0.0
     with pytest.raises(InputError, match="T1 holds no fluid"):

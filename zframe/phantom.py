@@ -101,6 +101,9 @@ _EPS = 1e-12
 _STREAM_ANATOMY = 1
 _STREAM_END_AIR = 2
 _STREAM_AS_BUILT = 3
+# A crossing is "complete" (truth.json) when the slab holds its whole section to within
+# this share of a full one (1 % ~ the integration's volume accuracy).
+_COMPLETE_FILL_TOL = 0.01
 
 # LPS (row_dir, col_dir) of the standard DICOM slice orientations.
 _ORIENTATIONS = {
@@ -1838,6 +1841,12 @@ def _visibility(sc: Scenario, frame, crossings, peak, contrast, modulation, nois
     ``sigma`` the noise standard deviation. ``snr = m * S_tube / sigma`` at the
     crossing's voxel (a full voxel); ``peak_fill`` the largest ``f``. Rician bias and
     blur are not in these figures.
+
+    A crossing is **complete** when it is in view (1) and the slab holds a whole
+    section (``|fill - 1| <= 0.01``: no tube end, air or image edge takes part of it):
+    only there is the section's intensity centroid the crossing itself. A visible
+    crossing that is not complete (a tube ending in the slab, a crescent) is seen, but
+    its blob is off the crossing.
     """
     sr, sc_ = geo.spacing
     rows, cols = geo.shape
@@ -1857,9 +1866,12 @@ def _visibility(sc: Scenario, frame, crossings, peak, contrast, modulation, nois
                 if noise_sigma is not None:
                     rec["snr"] = float(modulation(k, ri, ci)) * s_tube / noise_sigma
                     rec["cnr"] = float(contrast[k, i]) / noise_sigma
+            in_view = ok
             ok = ok and rec["fill"] >= sc.visible_min_fill
             ok = ok and (rec["cnr"] is None or rec["cnr"] >= sc.visible_min_cnr)
             rec["visible"] = bool(ok)
+            # the whole section, no tube end or air in the slab: its centroid is the crossing
+            rec["complete"] = bool(in_view and abs(rec["fill"] - 1.0) <= _COMPLETE_FILL_TOL)
             if ok:
                 visible.append(tube.name)
         row["visible"] = visible
@@ -2096,7 +2108,8 @@ def render(scenario: Scenario | str = "paper", seed: int = 0) -> Phantom:
             "axis crosses the centre plane inside the fluid, cross-section inside the image; "
             "fill >= visible_min_fill; cnr >= visible_min_cnr (cnr = the largest change the "
             "tube makes to a voxel of the slice, |shading x falloff x fluid share x (tube "
-            "signal - tissue signal)|, before blur, over the noise sigma)"
+            "signal - tissue signal)|, before blur, over the noise sigma). complete: in view "
+            "and |fill - 1| <= 0.01 (no tube end, air or edge in the slab: centroid = crossing)"
         ),
         "min_cnr": sc.visible_min_cnr,
         "min_fill": sc.visible_min_fill,

@@ -588,7 +588,11 @@ def test_cli_phantom_writes_and_refuses_to_overwrite(tmp_path, capsys):
 def test_any_pose_and_plane_centroid_and_volume(rotvec, shift, oblique, pixel, thickness, profile):
     # Parallel tubes in any pose, any oblique plane, any pixel / slice size: the
     # intensity centroid is the centre-plane crossing and the volume pi R^2 T / |cos|.
+    # The diagonals are left out: at the largest combined tilts (about 27 deg) and 5 mm
+    # slices their sections reach the corner tubes' (e.g. rotvec (-10, -12, 0), oblique
+    # (7, 15, 0)), and a blob holding two tubes cannot be measured alone.
     sc = clean(
+        missing_tubes=["P2", "P4", "P6"],
         frame_to_lps=pose_matrix(rotvec, shift),
         oblique_deg=oblique,
         pixel_spacing_mm=pixel,

@@ -5,13 +5,13 @@ Usage::
 
     python benchmarks/bench_scaleout.py [--trials 2] [--workers 1,2] [--seed 0]
                                         [--out docs/benchmark-scaleout] [--force]
-    python benchmarks/bench_scaleout.py --full-trials 1000 --scheduler tcp://HOST:PORT --out sweep/
+    python benchmarks/bench_scaleout.py --full-trials 500 --scheduler tcp://HOST:PORT --out sweep/
 
 The sweep (:func:`frame_design_study`) crosses the four shipped frame models with five
 tube radii: 20 conditions, each trial rendering one phantom and localizing it with
-every variant of the method grid (6 today), so ``T`` trials per condition are
-``120 T`` localizations; 1,000 trials per condition are 1.2 x 10^5 localizations and
-10,000 are 1.2 x 10^6.
+every variant of the method grid (12: three solvers x plain / robust x flip /
+centroid), so ``T`` trials per condition are ``240 T`` localizations; 500 trials per
+condition are 1.2 x 10^5 localizations and 5,000 are 1.2 x 10^6.
 
 Measurement (the default): the same sample of the sweep (``--trials`` per condition,
 seed ``--seed``) runs in this process (serial) and on a Dask ``LocalCluster`` of each
@@ -226,7 +226,7 @@ def measure(args) -> int:
         "To run the sweep itself on a cluster (the numbers equal a local run's for the same seed):", "",
         "```", "dask scheduler                             # on one machine",
         "dask worker tcp://HOST:8786 --nthreads 1   # on each worker machine, with zframe[distributed] installed",
-        "python benchmarks/bench_scaleout.py --full-trials 1000 --scheduler tcp://HOST:8786 --out sweep/", "```", "",
+        "python benchmarks/bench_scaleout.py --full-trials 500 --scheduler tcp://HOST:8786 --out sweep/", "```", "",
     ]
     (out / "report.md").write_text("\n".join(lines), encoding="utf-8")
     print(f"speed-up 1 -> 2 workers {speedup:.2f}x; {loc_per_cpu_s:.2f} localizations per CPU s; "

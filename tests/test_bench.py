@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -183,7 +184,8 @@ def test_csv_schema_and_outputs(tmp_path):
         raw = list(reader)
     assert set(REQUIRED) <= set(bench.CSV_COLUMNS)
     assert len(raw) == 2 * len(bench.grid())
-    assert {(r["method"], r["centre_method"]) for r in raw} == {(v["method"], v["centre_method"]) for v in bench.grid()}
+    assert {(r["method"], r["robust"], r["centre_method"]) for r in raw} == {
+        (v["method"], str(v["robust"]).lower(), v["centre_method"]) for v in bench.grid()}
     assert [int(r["trial"]) for r in raw] == sorted(int(r["trial"]) for r in raw)
     for r in raw:
         assert r["ok"] in ("true", "false") and r["scenario"] == "paper" and int(r["n_slices"]) == 7
@@ -200,8 +202,15 @@ def test_csv_schema_and_outputs(tmp_path):
     assert "zframe bench --study methods --scenario paper --trials 2 --seed 3 --workers 1" in md
     assert "numpy" in md and "scipy" in md
     # Identical variants are one row, and the report says so and why.
-    assert "flip = centroid on all 2 trials for multi-slice, line-fit, single-image (flipping fired on 0 of 588 centres)" in md
-    assert "| multi-slice/flip = centroid |" in md and "| multi-slice/flip |" not in md
+    # Flipping never fires on intact blobs, so flip = centroid for every solver, plain and robust.
+    notes = re.findall(r"^- (.*flip = centroid on all 2 trials for .*): one row for each\.$", md, re.M)
+    assert notes and all(re.search(r"flipping fired on 0 of \d+ centres", n) for n in notes)
+    for r in raw:  # the numbers behind it: each flip row equals its centroid twin
+        if r["centre_method"] == "flip":
+            twin = next(t for t in raw if t["centre_method"] == "centroid" and
+                        (t["trial"], t["method"], t["robust"]) == (r["trial"], r["method"], r["robust"]))
+            assert r["translation_error_mm"] == twin["translation_error_mm"] and r["tre_mm"] == twin["tre_mm"]
+    assert not re.search(r"^\| [a-z-]+/(plain|robust)/(flip|centroid) \|", md, re.M)
     # Results first, then how to reproduce.
     assert md.index("## Methods") < md.index("## Failures") < md.index("## Reproduce") < md.index("## Software")
 
@@ -227,7 +236,7 @@ def _fake_rows(errors: dict) -> list[dict]:
             rows.append({
                 "study": "methods", "condition": "all slices", "parameter": "", "value": float("nan"),
                 "scenario": "paper", "trial": i, "seed": i, "seed_after": -1, "method": method,
-                "centre_method": centre, "n_slices": 7, "n_slices_used": 7, "error_kind": "absolute",
+                "robust": True, "centre_method": centre, "n_slices": 7, "n_slices_used": 7, "error_kind": "absolute",
                 "translation_error_mm": v, "rotation_error_deg": v, "tre_mm": v,
                 "displacement_error_mm": float("nan"), "angle_error_deg": float("nan"),
                 "residual_rms_mm": 0.1, "ok": True, "error": "", "seconds": 0.1,
@@ -248,8 +257,8 @@ def test_report_names_the_lower_variant_only_when_the_paired_test_is_significant
     rng = np.random.default_rng(0)
     base = rng.uniform(0.1, 0.3, 20)
     text = _sentence({(winner, "flip"): list(base), (loser, "flip"): list(base + rng.uniform(0.01, 0.05, 20))})
-    assert text.startswith(f"**Translation error**: lowest **{winner}/flip**, mean {base.mean():.4g} mm")
-    assert "higher in 20 of 20 paired trials, lower in 0, p = " in text
+    assert text.startswith(f"**Translation error**: lowest **{winner}/robust/flip**, mean {base.mean():.4g} mm")
+    assert "higher in 20/20 paired trials, p = " in text
 
 
 def test_report_calls_a_non_significant_difference_a_tie():
@@ -267,14 +276,14 @@ def test_report_calls_equal_errors_exactly_tied_and_identical_rows_one_row():
 
     table = collapse(rows, bench.aggregate(rows))
     # Not a product of axis values: the members are named in full.
-    assert [r.label for r in table] == ["multi-slice/flip = multi-slice/centroid = line-fit/flip"]
+    assert [r.label for r in table] == ["multi-slice/robust/flip = multi-slice/robust/centroid = line-fit/robust/flip"]
     rows = _fake_rows({("multi-slice", "flip"): a, ("multi-slice", "centroid"): a,
                        ("line-fit", "flip"): [x + 0.01 for x in a]})
     table = collapse(rows, bench.aggregate(rows))
-    assert [r.label for r in table] == ["multi-slice/flip = centroid", "line-fit/flip"]
-    assert identity_note(table) == ["flip = centroid on all 7 trials for multi-slice: one row for each."]
+    assert [r.label for r in table] == ["multi-slice/robust/flip = centroid", "line-fit/robust/flip"]
+    assert identity_note(table) == ["flip = centroid on all 7 trials for multi-slice/robust: one row for each."]
     assert _sentence({("multi-slice", "flip"): a, ("line-fit", "flip"): list(a)}).startswith(
-        "**Translation error**: exactly tied: multi-slice = line-fit/flip (the same errors on all 7 trials)")
+        "**Translation error**: exactly tied: multi-slice = line-fit/robust/flip (the same errors on all 7 trials)")
     # Equal translation errors, different rotation errors: two rows, an exact tie in translation.
     rows = _fake_rows({("multi-slice", "flip"): a, ("line-fit", "flip"): a})
     for r in rows:
@@ -285,7 +294,7 @@ def test_report_calls_equal_errors_exactly_tied_and_identical_rows_one_row():
     table = collapse(rows, bench.aggregate(rows))
     assert len(table) == 2
     text = comparison_sentence(rows, table, "translation_error_mm", "translation", "mm")
-    assert text.startswith("**Translation error**: exactly tied: multi-slice/flip, line-fit/flip")
+    assert text.startswith("**Translation error**: exactly tied: multi-slice/robust/flip, line-fit/robust/flip")
 
 
 # --------------------------------------------------------------------- CLI
@@ -316,27 +325,44 @@ def test_an_exception_in_localize_is_a_recorded_failure_not_the_end_of_the_run(t
     bench.run_benchmark(BenchConfig(studies=("methods",), trials=1, seed=2, study_spec="methods"), out)
     rows = bench.read_csv(out / "results.csv")
     lf = [r for r in rows if r["method"] == "line-fit"]
-    assert len(lf) == 2 and all(not r["ok"] and r["error"] == "exception: RuntimeError: synthetic crash" for r in lf)
+    assert len(lf) == 4 and all(not r["ok"] and r["error"] == "exception: RuntimeError: synthetic crash" for r in lf)
     assert all(r["ok"] for r in rows if r["method"] != "line-fit")
     md = (out / "report.md").read_text()
-    assert "2 of 6 rows failed, 2 of them because `localize` raised an exception" in md
+    assert "4 of 12 rows failed, 4 of them because `localize` raised an exception" in md
 
 
 # ------------------------------------------------------- grid and registry
 def test_a_new_grid_dimension_is_one_axis(monkeypatch):
     from zframe.bench import method_grid as grid_mod
 
-    extra = grid_mod.Axis("robust", (False, True), ("plain", "robust"))
-    monkeypatch.setattr(grid_mod, "METHOD_GRID", grid_mod.METHOD_GRID[:1] + (extra,) + grid_mod.METHOD_GRID[1:])
+    extra = grid_mod.Axis("z_toward", ("S", "A"), ("toS", "toA"))
+    monkeypatch.setattr(grid_mod, "METHOD_GRID", grid_mod.METHOD_GRID + (extra,))
     full = grid_mod.grid()
-    assert len(full) == 3 * 2 * 2
-    assert full[0].name == "multi-slice/plain/flip" and full[0].kwargs == {
-        "method": "multi-slice", "robust": False, "centre_method": "flip"}
-    assert [v.name for v in grid_mod.grid(method="line-fit", centre_method="flip")] == [
-        "line-fit/plain/flip", "line-fit/robust/flip"]
-    assert grid_mod.axis_keywords() == ("method", "robust", "centre_method")
-    with pytest.raises(ValueError, match="no value 'sometimes'"):
-        grid_mod.grid(robust="sometimes")
+    assert len(full) == 3 * 2 * 2 * 2
+    assert full[0].name == "multi-slice/plain/flip/toS" and full[0].kwargs == {
+        "method": "multi-slice", "robust": False, "centre_method": "flip", "z_toward": "S"}
+    assert [v.name for v in grid_mod.grid(method="line-fit", robust=True, centre_method="flip")] == [
+        "line-fit/robust/flip/toS", "line-fit/robust/flip/toA"]
+    assert grid_mod.axis_keywords() == ("method", "robust", "centre_method", "z_toward")
+    with pytest.raises(ValueError, match="no value 'up'"):
+        grid_mod.grid(z_toward="up")
+
+
+def test_the_robust_axis_reaches_localize(monkeypatch):
+    from zframe import localization
+
+    seen = []
+    real = localization.localize
+
+    def spy(volume, frame, **kw):
+        seen.append((kw["method"], kw["robust"], kw["centre_method"]))
+        return real(volume, frame, **kw)
+
+    monkeypatch.setattr(localization, "localize", spy)
+    rows = bench.run_trials(BenchConfig(studies=("methods",), trials=1, seed=2, study_spec="methods"))
+    assert sorted(seen) == sorted((v["method"], v["robust"], v["centre_method"]) for v in bench.grid())
+    assert [(r["method"], r["robust"], r["centre_method"]) for r in rows] == [
+        (v["method"], v["robust"], v["centre_method"]) for v in bench.grid()]
 
 
 def test_grid_rejects_unknown_axes_and_values():
@@ -350,7 +376,7 @@ def test_register_study_runs_through_the_runner_and_groups():
     @bench.register_study
     def tiny() -> bench.Study:
         return bench.Study("test-tiny", "Tiny", "One condition, one variant.",
-                           (bench.Condition("snr=30", bench.grid(method="multi-slice", centre_method="flip"),
+                           (bench.Condition("snr=30", bench.grid(method="multi-slice", robust=True, centre_method="flip"),
                                             "paper", {"snr": 30.0}, "snr", 30.0),),
                            groups=("test-group",))
 
@@ -420,7 +446,7 @@ def test_failure_messages_are_grouped_and_shown_in_full(tmp_path):
     assert ("pose failed its quality check: in-plane residual RMS N mm exceeds N mm; slices N and N reach past the "
             "tube ends and tube PN is missing in slices N, N and N; rescan through the frame middle or leave the end "
             "slices out with --slices A:B |") in md
-    assert "methods / all slices: multi-slice/flip 2, line-fit/flip 2" in md
+    assert "methods / all slices: multi-slice/robust/flip 2, line-fit/robust/flip 2" in md
 
 
 def test_report_figures_leave_the_plotting_state_alone(tmp_path):
@@ -453,7 +479,7 @@ def test_a_dask_localcluster_gives_the_numbers_of_a_local_run():
     info: list = []
     dask = bench.run_trials(BenchConfig(workers=2, scheduler="local", **base), info=info)
     _same(local, dask)
-    assert len(local) == len(bench.grid()) + 4 * len(bench.grid(centre_method="flip"))
+    assert len(local) == len(bench.grid()) + 4 * len(bench.grid(robust=True, centre_method="flip"))
     assert info[0].n_workers == 2 and "LocalCluster" in info[0].executor and not info[0].worker_mismatch
 
 

@@ -38,7 +38,7 @@ that returns a :class:`Study` with :func:`register_study`::
         return Study(
             "ambiguity", "Twin ambiguity against tilt",
             "What the study does, in one paragraph (the report prints it).",
-            tuple(Condition(f"tilt={t:g}", grid(centre_method="flip"), "paper",
+            tuple(Condition(f"tilt={t:g}", grid(robust=True, centre_method="flip"), "paper",
                             {"max_tilt_deg": t}, "max_tilt_deg", float(t)) for t in (0, 30, 60)),
             layout="parameter", figures=("parameter",), groups=("robustness",),
             x_label="maximum tilt (deg)")

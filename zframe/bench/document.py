@@ -23,20 +23,27 @@ CHAR_PX = 7.5
 CELL_PAD_PX = 14
 
 
-def table_width_px(header: Sequence[str], rows: Sequence[Sequence[str]], wrap_chars: int = 60) -> float:
-    """Estimated rendered width of a table, px (cells wrap at ``wrap_chars`` characters).
+def table_width_px(header: Sequence[str], rows: Sequence[Sequence[str]], wrap: Sequence[int] = (),
+                   wrap_chars: int = 24) -> float:
+    """Estimated rendered width of a table, px.
 
-    Each column is as wide as its longest cell, or its longest word when the cell is
-    longer than ``wrap_chars`` (the HTML lets such cells wrap).
+    A header wraps between words; a body cell does not, except in the columns listed
+    in ``wrap`` (long text), which wrap at about ``wrap_chars`` characters (never
+    narrower than their longest word).
     """
+    def text(c: str) -> str:
+        return c.replace("**", "").replace("`", "")
+
+    def longest_word(c: str) -> int:
+        return max((len(w) for w in text(c).split()), default=0)
+
     width = 0.0
     for j in range(len(header)):
-        cells = [header[j]] + [r[j] for r in rows if j < len(r)]
-        need = 0
-        for c in cells:
-            text = c.replace("**", "").replace("`", "")
-            longest_word = max((len(w) for w in text.split()), default=0)
-            need = max(need, len(text) if len(text) <= wrap_chars else max(wrap_chars, longest_word))
+        body = [r[j] for r in rows if j < len(r)]
+        need = longest_word(header[j])
+        for c in body:
+            n = len(text(c))
+            need = max(need, max(min(n, wrap_chars), longest_word(c)) if j in wrap else n)
         width += need * CHAR_PX + CELL_PAD_PX
     return width
 
@@ -95,7 +102,7 @@ class Document:
         ValueError
             The table would not fit :data:`PAGE_WIDTH_PX` (split it).
         """
-        width = table_width_px(header, rows)
+        width = table_width_px(header, rows, wrap)
         if width > PAGE_WIDTH_PX:
             raise ValueError(f"table {list(header)} is about {width:.0f} px wide, more than {PAGE_WIDTH_PX} px")
         self.blocks.append(("table", list(header), [list(r) for r in rows], tuple(wrap)))

@@ -6,13 +6,13 @@ The grid is the product of a few *axes*, each a ``localize`` keyword with the va
 compared. :data:`METHOD_GRID` is the whole grid; a study's condition takes all of it
 (:func:`grid`) or a slice of it (``grid(centre_method="flip")``).
 
-Adding a dimension is one line in :data:`METHOD_GRID`, e.g. once ``localize`` takes a
-``robust`` keyword::
+Adding a dimension is one line in :data:`METHOD_GRID`; the ``robust`` axis (the
+outlier-rejecting wrapper around the solver, ``localize(robust=...)``) was added as::
 
     Axis("robust", (False, True), ("plain", "robust")),
 
-Every study that uses :func:`grid` then runs it, ``results.csv`` gains a ``robust``
-column, and the report names the variants ``multi-slice/robust/flip`` and so on.
+Every study that uses :func:`grid` then runs it, ``results.csv`` gains a column named
+for the keyword, and the report names the variants ``multi-slice/robust/flip`` and so on.
 """
 
 from __future__ import annotations
@@ -59,6 +59,7 @@ class Axis:
 #: The dimensions of the method grid, in naming order.
 METHOD_GRID: tuple[Axis, ...] = (
     Axis("method", ("multi-slice", "line-fit", "single-image")),
+    Axis("robust", (False, True), ("plain", "robust")),
     Axis("centre_method", ("flip", "centroid")),
 )
 
@@ -86,9 +87,9 @@ class Variant:
 
     Examples
     --------
-    >>> v = grid(method="line-fit", centre_method="flip")[0]
+    >>> v = grid(method="line-fit", robust=True, centre_method="flip")[0]
     >>> v.name, v.kwargs
-    ('line-fit/flip', {'method': 'line-fit', 'centre_method': 'flip'})
+    ('line-fit/robust/flip', {'method': 'line-fit', 'robust': True, 'centre_method': 'flip'})
     """
 
     settings: tuple[tuple[str, Any], ...]
@@ -103,7 +104,7 @@ class Variant:
 
     @property
     def name(self) -> str:
-        """The values' labels joined by ``/`` (``"multi-slice/flip"``)."""
+        """The values' labels joined by ``/`` (``"multi-slice/robust/flip"``)."""
         return "/".join(_axis(k).label(v) for k, v in self.settings)
 
     @classmethod
@@ -135,10 +136,10 @@ def grid(**fixed) -> tuple[Variant, ...]:
 
     Examples
     --------
-    >>> [v.name for v in grid(centre_method="flip")]
-    ['multi-slice/flip', 'line-fit/flip', 'single-image/flip']
+    >>> [v.name for v in grid(robust=True, centre_method="flip")]
+    ['multi-slice/robust/flip', 'line-fit/robust/flip', 'single-image/robust/flip']
     >>> len(grid())
-    6
+    12
     """
     choices = []
     for key in fixed:

@@ -41,6 +41,7 @@ _IDENTITY_COLUMNS = ("ok",) + tuple(m[0] for m in METRICS + REL_METRICS) + ("res
 #: members and the sum of ``n_fiducials``.
 AXIS_REASONS = {
     "centre_method": ("n_flipped", "flipping fired on {n} of {total} centres"),
+    "robust": ("n_outliers", "the robust fit left out {n} of {total} centres"),
 }
 
 
@@ -229,8 +230,7 @@ def comparison_sentence(rows, table: Sequence[Row], column: str, label: str, uni
             return f"{other.label} {mean(other)} (exactly equal on all {t.n} trials)"
         ptxt = f"p = {_p(p)}" if math.isfinite(p) else "too few differ to test"
         # t compares best (a) with other (b): other is higher where best is lower.
-        return (f"{other.label} {mean(other)} (higher in {t.a_lower} of {t.n} paired trials, lower in "
-                f"{t.b_lower}, {ptxt})")
+        return f"{other.label} {mean(other)} (higher in {t.a_lower}/{t.n} paired trials, {ptxt})"
 
     name = noun[0].upper() + noun[1:]
     if not ties:
@@ -282,12 +282,13 @@ def _accuracy_table(doc: Document, lead: Sequence[str], table: Sequence[tuple[li
         g = row.g
         body.append(list(first) + [_success(g)] + [_pm(g, c) for c, _, _ in cols] + [_centres(g)]
                     + ([f"{g.median_seconds:.3f}"] if time else []))
-    doc.table(header, body)
+    doc.table(header, body, wrap=range(len(lead)))
 
 
 def _tails_table(doc: Document, lead: Sequence[str], table: Sequence[tuple[list[str], Row]], cols=METRICS) -> None:
     header = list(lead) + [f"{label} RMS / 95% / max ({unit})" for _, label, unit in cols]
-    doc.table(header, [list(first) + [_tails(row.g, c) for c, _, _ in cols] for first, row in table])
+    doc.table(header, [list(first) + [_tails(row.g, c) for c, _, _ in cols] for first, row in table],
+              wrap=range(len(lead)))
 
 
 # ------------------------------------------------------------------ sections

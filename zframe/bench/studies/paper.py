@@ -8,6 +8,8 @@ import numpy as np
 from ..method_grid import grid
 from ..registry import Condition, Study, register_study
 
+#: Each solver with ``localize``'s default robust fit and flipping centre method.
+DEFAULT_FLIP = grid(robust=True, centre_method="flip")
 #: Slice counts of the ``n-slices`` study, chosen from one scan of ``max(N_SLICES)`` slices.
 N_SLICES = (3, 4, 5, 6, 7, 9)
 
@@ -27,8 +29,9 @@ def evenly(n: int, total: int) -> tuple[int, ...]:
 def methods() -> Study:
     return Study(
         "methods", "Methods (paper Table 2)",
-        "`multi-slice`, `line-fit` and `single-image` localized on the same images, each with the "
-        "flipping (`flip`) and plain intensity-centroid (`centroid`) centre methods.",
+        "`multi-slice`, `line-fit` and `single-image` localized on the same images, each with and "
+        "without the robust outlier-rejecting wrapper (`robust` / `plain`) and with the flipping (`flip`) "
+        "and plain intensity-centroid (`centroid`) centre methods.",
         (Condition("all slices", grid()),),
         layout="compare", figures=("box", "cdf"), groups=("paper",), headline=True,
     )
@@ -38,7 +41,8 @@ def methods() -> Study:
 def flipping() -> Study:
     return Study(
         "flipping", "Flipping centre method (paper Table 3)",
-        "Each method with and without the flipping centre method on scans whose blobs are damaged: "
+        "Each method, plain and robust, with and without the flipping centre method on scans whose "
+        "blobs are damaged: "
         "the `bubbles` scenario (air bubbles in tubes P1 and P4) and the `partial` scenario (a slab "
         "reaching past the tube ends, a partly filled and a missing tube).",
         (Condition("bubbles", grid(), "bubbles"), Condition("partial", grid(), "partial")),
@@ -53,9 +57,9 @@ def n_slices() -> Study:
         "n-slices", "Number of images (paper Fig. 6)",
         f"One {total}-slice scan per trial; the localization uses n = {', '.join(map(str, N_SLICES))} "
         f"slices spread evenly over it (indices `round(linspace(0, {total - 1}, n))`), so every n is "
-        "compared on the same images. Flipping centre method.",
+        "compared on the same images. Robust fit, flipping centre method (`localize`'s defaults).",
         tuple(
-            Condition(f"n={n}", grid(centre_method="flip"), None, {"n_slices": total}, "n_slices", float(n),
+            Condition(f"n={n}", DEFAULT_FLIP, None, {"n_slices": total}, "n_slices", float(n),
                       evenly(n, total))
             for n in N_SLICES
         ),
@@ -65,7 +69,7 @@ def n_slices() -> Study:
 
 @register_study
 def relative_motion() -> Study:
-    flip = grid(centre_method="flip")
+    flip = DEFAULT_FLIP
     return Study(
         "relative-motion", "Relative motion (paper Table 1)",
         "The same frame scanned at a random base pose B and after a known move M given in the frame's "
@@ -74,7 +78,7 @@ def relative_motion() -> Study:
         "recovered move is M_est = B_est^-1 A_est. Errors: translation |t(M_est) - t(M)|, rotation "
         "angle of R(M)^T R(M_est), TRE |M_est(p) - M(p)|, and the paper's scalar errors "
         "(manufacturing parameter minus registration result): displacement | |t(M_est)| - |t(M)| | "
-        "and angle | angle(M_est) - angle(M) |.",
+        "and angle | angle(M_est) - angle(M) |. Robust fit, flipping centre method.",
         (
             Condition("translate 85 mm", flip, measure="relative", move=((85.0, 0.0, 0.0), 0.0)),
             Condition("rotate 5 deg", flip, measure="relative", move=((0.0, 0.0, 0.0), 5.0)),
@@ -89,8 +93,8 @@ def relative_motion() -> Study:
 def distribution() -> Study:
     return Study(
         "distribution", "Error distribution (paper Fig. 5)",
-        "Distribution (cumulative distribution) of the errors of each method with the flipping centre "
-        "method.",
-        (Condition("all slices", grid(centre_method="flip")),),
+        "Cumulative distribution of the errors of each method with the robust fit and the flipping "
+        "centre method (`localize`'s defaults).",
+        (Condition("all slices", DEFAULT_FLIP),),
         layout="compare", figures=("cdf",),
     )

@@ -10,7 +10,8 @@ from ..registry import Condition, Study, register_study
 
 def sweep(name: str, title: str, parameter: str, unit: str, values, make: Callable[[float], dict],
           scenario: str | None = None, note: str = "", log_x: bool = False) -> Study:
-    """A study that varies one scenario parameter, each method with the flipping centre method.
+    """A study that varies one scenario parameter, each method with the robust fit and the
+    flipping centre method (``localize``'s defaults).
 
     Parameters
     ----------
@@ -29,13 +30,13 @@ def sweep(name: str, title: str, parameter: str, unit: str, values, make: Callab
     log_x : bool
         Logarithmic parameter axis in the figure.
     """
-    conds = tuple(Condition(f"{parameter}={v:g}", grid(centre_method="flip"), scenario, make(v), parameter,
-                            float(v)) for v in values)
+    variants = grid(robust=True, centre_method="flip")
+    conds = tuple(Condition(f"{parameter}={v:g}", variants, scenario, make(v), parameter, float(v)) for v in values)
     vals = ", ".join(f"{v:g}" for v in values)
     return Study(
         name, title,
-        f"Error against {title.lower()} ({parameter} = {vals} {unit}), each method with the flipping centre "
-        f"method, on the {'`' + scenario + '`' if scenario else 'run'} scenario otherwise unchanged. {note}".strip(),
+        f"Error against {title.lower()} ({parameter} = {vals} {unit}), each method with the robust fit and "
+        f"the flipping centre method, on the {'`' + scenario + '`' if scenario else 'run'} scenario otherwise unchanged. {note}".strip(),
         conds, layout="parameter", figures=("parameter",), groups=("sweeps",), x_label=parameter, log_x=log_x,
     )
 

@@ -39,7 +39,6 @@ import math
 import os
 import platform
 import sys
-from pathlib import Path
 
 import numpy as np
 

@@ -29,7 +29,16 @@ from .document import Document
 from .method_grid import METHOD_GRID, Variant
 from .registry import Study
 from .results import METRICS, REL_METRICS
-from .stats import ALPHA, Group, aggregate, holm, identical_classes, paired_comparison, trial_values
+from .stats import (
+    ALPHA,
+    Group,
+    aggregate,
+    holm,
+    identical_classes,
+    paired_comparison,
+    summarize,
+    trial_values,
+)
 
 __all__ = ["build_report", "write_report", "comparison_sentence", "collapse", "Row"]
 
@@ -439,8 +448,6 @@ def _section_relative(doc: Document, study: Study, rows, groups, figures: dict) 
     _accuracy_table(doc, ["move", "variant"], table, time=False)
     _tails_table(doc, ["move", "variant"], table)
     items = []
-    from .stats import summarize
-
     for lab in dict.fromkeys(labels):
         mine = [g for g, n in zip(gs, labels) if n == lab]
         keys = {(g.condition, g.variant) for g in mine}

@@ -339,8 +339,8 @@ def test_a_new_grid_dimension_is_one_axis(monkeypatch):
     monkeypatch.setattr(grid_mod, "METHOD_GRID", grid_mod.METHOD_GRID + (extra,))
     full = grid_mod.grid()
     assert len(full) == 3 * 2 * 2 * 2
-    assert full[0].name == "multi-slice/plain/flip/toS" and full[0].kwargs == {
-        "method": "multi-slice", "robust": False, "centre_method": "flip", "z_toward": "S"}
+    assert full[0].name == "multi-slice/robust/flip/toS" and full[0].kwargs == {
+        "method": "multi-slice", "robust": True, "centre_method": "flip", "z_toward": "S"}
     assert [v.name for v in grid_mod.grid(method="line-fit", robust=True, centre_method="flip")] == [
         "line-fit/robust/flip/toS", "line-fit/robust/flip/toA"]
     assert grid_mod.axis_keywords() == ("method", "robust", "centre_method", "z_toward")
@@ -498,12 +498,13 @@ def test_dask_errors_are_clear(monkeypatch):
         with DaskExecutor("local"):
             pass
 
+
 def test_ambiguity_measure_counts_a_refusal_and_a_right_pose_never_a_wrong_one(tmp_path):
     """The ambiguity study's measure and report on two of its conditions (one trial)."""
     from zframe.bench.studies import ambiguity as amb
 
     study = bench.get_study("ambiguity")
-    conds = tuple(dataclasses.replace(c, variants=bench.grid(method="multi-slice", centre_method="flip"))
+    conds = tuple(dataclasses.replace(c, variants=bench.grid(method="multi-slice", robust=True, centre_method="flip"))
                   for c in study.conditions if c.label in ("P2 empty", "shift 1.5 mm after slice 3", "all tubes"))
 
     @bench.register_study

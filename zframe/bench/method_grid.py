@@ -9,7 +9,7 @@ compared. :data:`METHOD_GRID` is the whole grid; a study's condition takes all o
 Adding a dimension is one line in :data:`METHOD_GRID`; the ``robust`` axis (the
 outlier-rejecting wrapper around the solver, ``localize(robust=...)``) was added as::
 
-    Axis("robust", (False, True), ("plain", "robust")),
+    Axis("robust", (True, False), ("robust", "plain")),
 
 Every study that uses :func:`grid` then runs it, ``results.csv`` gains a column named
 for the keyword, and the report names the variants ``multi-slice/robust/flip`` and so on.
@@ -34,7 +34,8 @@ class Axis:
         The :func:`zframe.localization.localize` keyword this axis sets; also the
         ``results.csv`` column that records it.
     values : tuple
-        The values compared, in report order.
+        The values compared, in report order; the first is ``localize``'s default (a
+        ``results.csv`` written before the axis existed reads as that value).
     labels : tuple of str, optional
         How each value is named in tables (default: ``str(value)``).
     """
@@ -59,7 +60,7 @@ class Axis:
 #: The dimensions of the method grid, in naming order.
 METHOD_GRID: tuple[Axis, ...] = (
     Axis("method", ("multi-slice", "line-fit", "single-image")),
-    Axis("robust", (False, True), ("plain", "robust")),
+    Axis("robust", (True, False), ("robust", "plain")),
     Axis("centre_method", ("flip", "centroid")),
 )
 

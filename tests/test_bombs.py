@@ -158,6 +158,18 @@ def nifti_gz_extension(out: Path) -> Path:
     return p
 
 
+def nifti_gz_at_the_cap(out: Path) -> Path:
+    """The largest accepted image: one float64 slice of io.MAX_VOXELS zeros (4096 x 4096
+    by default) in 0.13 MB of gzip. Accepted, read and searched: the worst any small
+    file may legitimately cost."""
+    import math
+
+    side = math.isqrt(io.MAX_VOXELS)
+    p = out / "at-cap.nii.gz"
+    p.write_bytes(_zero_chunks("gzip", side * side * 8, _nifti1_header((side, side, 1)).binaryblock + bytes(4)))
+    return p
+
+
 # ----------------------------------------------------------------- NRRD
 def _nrrd_header(sizes, encoding, type_="float"):
     return (
@@ -271,6 +283,7 @@ BOMBS = {
     "nifti-gz-0.5MB-inflates-0.5GB-as-claimed": (nifti_gz_over_cap, 2, "claims 134,217,728 voxels"),
     "nifti-gz-0.5MB-inflates-0.5GB-small-claim": (nifti_gz_trailing, 1, "no frame found"),
     "nifti-gz-extension-claims-2GB": (nifti_gz_extension, 2, "extension at byte 352 claims 2,147,483,632 bytes"),
+    "nifti-gz-0.13MB-at-the-cap-accepted": (nifti_gz_at_the_cap, 1, "no frame found: searched 1 slice(s)"),
     "nrrd-gzip-inflates-0.5GB-small-claim": (nrrd_gzip_trailing, 1, "no frame found"),
     "nrrd-gzip-claims-over-cap": (nrrd_gzip_over_cap, 2, "claims 67,108,864 voxels"),
     "nrrd-raw-claims-27e9": (nrrd_claiming_huge, 2, "claims 27,000,000,000 voxels"),

@@ -897,13 +897,14 @@ def test_outputs_never_overwrite_an_input_even_with_force(paper, tmp_path, capsy
         (folder, "--json", folder / "IM0001.dcm", "is inside the input folder"),
         (folder, "--report", folder / "new-report.html", "is inside the input folder"),
         (scan, "--json", frame, "is the input --frame"),
+        (scan, "--report", frame, "is the input --near"),  # an earlier pose given as a hint
         (tmp_path / "d.nhdr", "--json", tmp_path / "d.raw", "is the input file"),  # a detached data file
     ]
     head, data = _nrrd_text(ph.volume, ["data file: d.raw"]).split(b"\n\n", 1)
     (tmp_path / "d.nhdr").write_bytes(head + b"\n\n")
     (tmp_path / "d.raw").write_bytes(data)
     for inp, flag, out, words in cases:
-        extra = ["--frame", frame] if "--frame" in words else []
+        extra = ["--frame", frame] if "--frame" in words else ["--near", frame] if "--near" in words else []
         rc, o, err = run(capsys, "localize", inp, flag, out, "--force", *extra)
         assert rc == 2 and words in err and "never" in err and "not even with --force" in err, (flag, out, err)
     assert scan.read_bytes() == before and (tmp_path / "d.raw").read_bytes() == data

@@ -2,7 +2,9 @@
 ``zframe demo``, ``zframe calibrate``.
 
 Exit codes: 0 success; 1 input read but no valid pose found; 2 unusable input or
-arguments. Every error is one clear message on stderr, never a traceback.
+arguments. Every error is one clear message on stderr, never a traceback: exit 2 prints
+``zframe: error: ...``; exit 1 prints the full summary on stdout and the one line
+``zframe: FAILED: reason`` on stderr.
 """
 
 from __future__ import annotations

@@ -59,11 +59,12 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 #: Default largest image :func:`load` accepts, in voxels (slices x rows x columns, all
-#: files of a series together): 2**25 = 33.5 million, 128 MiB as float32, e.g. 128
-#: slices of 512 x 512. Z-frame scans are a few slices; the limit keeps load and
-#: localization of the largest accepted image under about 1 GB of memory. Every header's
-#: claim is checked against it before any pixel data is read or decompressed.
-MAX_VOXELS = 2**25
+#: files of a series together): 2**24 = 16.8 million, 64 MiB as float32, e.g. 64 slices
+#: of 512 x 512 or a 3D scan of 256 x 256 x 256. Z-frame scans are a few slices. The
+#: limit bounds what any file, however small, can make zframe do: at the limit a load and
+#: localization stays well under 1 GB of memory and about 10 s. Every header's claim is
+#: checked against it before any pixel data is read or decompressed.
+MAX_VOXELS = 2**24
 
 #: Environment variable that overrides :data:`MAX_VOXELS` (a positive whole number).
 MAX_VOXELS_ENV = "ZFRAME_MAX_VOXELS"

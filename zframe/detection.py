@@ -1,19 +1,51 @@
-"""Find bright tube cross-sections in one 2D slice and give each a sub-pixel centre.
+"""Find bright tube cross-sections in MR slices and give each a sub-pixel centre.
 
-Stage 2 of the pipeline: images -> :class:`Blob` candidates (pixel coordinates of one
-slice; the caller maps them to LPS with the slice geometry).
+Stage 2 of the pipeline: images -> :class:`Blob` candidates (pixel coordinates ``(row,
+col)`` of one slice; the caller maps them to LPS with the slice geometry), ranked by how
+likely each is a tube section.
 
-Preprocessing is chosen from the data, in millimetres, so it does not depend on pixel
-size: the background level and noise come from robust statistics of the slice, the
-denoising kernel and the size limits are in mm, and the binarization is a hysteresis
-threshold between "clearly above noise" and "a good fraction of the brightest signal".
+What is a candidate does not depend on one global intensity level (the brightest pixel
+of a slice may be a hot pixel, a marker or the patient's thigh), and every size is in
+millimetres, so it does not depend on the pixel size either. All thresholds are fields
+of :class:`DetectionParams` (unit and reason on each). For one slice
+(:func:`detect_slice`):
+
+1. **Impulses.** A pixel brighter than all eight neighbours by ``impulse_snr`` noise
+   sigmas is a hot pixel (a blurred image cannot do that) and takes the brightest
+   neighbour's value.
+2. **Local background.** A grey-level opening of the lightly denoised slice by a square
+   wider than any tube section keeps everything a tube section cannot be (anatomy,
+   shading, signal falloff); the white top-hat (slice minus opening) is the local
+   contrast.
+3. **Local noise.** Robust quantile statistics of the contrast (and of a matched filter
+   of it) in blocks of ``noise_block_mm``, interpolated over the slice: the thresholds
+   are multiples of the noise where the candidate is.
+4. **Seeds and support.** A candidate's matched-filter peak must stand ``seed_snr`` local
+   sigmas above its surroundings; it extends over connected pixels ``support_snr`` sigmas
+   above, then is re-cut at ``support_fraction`` of its *own* peak, which parts
+   neighbours joined by a faint bridge.
+5. **Shape.** Each candidate's half-maximum core is compared with a tube section: a
+   tube of radius ``r`` crossing the slice at angle ``theta`` from the normal is an
+   ellipse of semi-axes ``r`` and ``r / cos(theta)``. Sections that run into each other
+   (a diagonal next to its corner tube) are parted along the valley of their distance
+   transform; fragments of one section (a diagonal split by a dark band) are joined when
+   together they make one section.
+6. **Score.** ``Blob.score`` in [0, 1] from size, elongation, solidity and contrast;
+   blobs are sorted by it, at most ``max_candidates`` kept; every rejection is listed
+   with its reason in ``SliceDetections.rejected``.
+
+Across slices, :func:`continuity_scores` says for every blob whether it continues in the
+neighbouring slices as a straight line would (a tube is a 3D line; a vessel or a fat fold
+rarely is one over three slices with a section that fits its own direction), and
+:func:`rank_detections` / :func:`detect_volume` re-rank by both (``Blob.likelihood``).
 
 Two centre methods, selectable so they can be compared:
 
 ``"centroid"``
-    Background-subtracted intensity moments inside a dilated blob mask. Unbiased on
-    intact blobs (partial volume and blur are symmetric about the tube axis' crossing
-    of the slice centre plane), and about five times less noisy than a binary centroid.
+    Background-subtracted intensity moments inside a dilated blob mask (background: the
+    median of a ring around the blob). Unbiased on intact blobs (partial volume and blur
+    are symmetric about the tube axis' crossing of the slice centre plane), and about five
+    times less noisy than a binary centroid.
 ``"flip"``
     The seed paper's flipping method with an ellipse model: when a blob is damaged (a
     bubble bites into it, or it is cut short), the damaged part is found as the
@@ -21,19 +53,233 @@ Two centre methods, selectable so they can be compared:
     boundary, the intact intensities are mirrored through that centre onto the damaged
     pixels, and the moments of the repaired blob give the centre. Intact blobs are left
     alone, so on them ``flip`` equals ``centroid``.
+
+Every kernel and window is clamped to ``DetectionParams.max_kernel_px`` pixels and to the
+image size, so an implausible pixel spacing cannot make a giant kernel (the loaders
+refuse such spacings before this stage; this is the stage's own bound).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 
 import numpy as np
 from scipy import ndimage as ndi
 
-__all__ = ["CENTRE_METHODS", "Blob", "SliceDetections", "detect_slice"]
+__all__ = [
+    "CENTRE_METHODS",
+    "Blob",
+    "DetectionParams",
+    "SliceDetections",
+    "continuity_scores",
+    "detect_slice",
+    "detect_volume",
+    "rank_detections",
+]
 
 CENTRE_METHODS = ("centroid", "flip")
+
+
+@dataclass(frozen=True)
+class DetectionParams:
+    """Every threshold of blob detection, with its unit and the reason for its value.
+
+    Sizes are in mm and turned into pixels for each slice's pixel spacing; sizes tied to
+    the tube are multiples of the tube radius ``r`` passed to :func:`detect_slice`.
+
+    Attributes
+    ----------
+    smooth_mm : float
+        Gaussian sigma (mm) of the light denoising used to binarize and to score
+        (centres use the raw data). 0.4 mm halves white noise at 0.5 mm pixels and
+        blurs a 3 mm section's edge by less than its partial-volume rim.
+    matched_fraction : float
+        Sigma of the matched (detection) filter as a fraction of ``r``. 0.5 r integrates
+        most of a section: about 10x the single-pixel SNR at r = 3 mm, 0.5 mm pixels, so
+        a tube at SNR 3 is still found.
+    background_margin_mm : float
+        The background opening's square is ``2 (r + margin)`` wide: wider than a section
+        (minor diameter 2r at any crossing angle) plus its blur and partial-volume rim
+        on both sides, so no tube section survives the opening; anything that contains
+        such a square (anatomy, shading) is background.
+    noise_block_mm : float
+        Side of the blocks in which the local noise is measured (mm). 24 mm holds about
+        20 tube areas, so one or two sections move the block's quantiles little.
+    noise_quantile : float
+        The local noise sigma is ``q50 - q(noise_quantile)`` of the block (0.1587 is one
+        sigma below the median of a Gaussian): the lower half of the distribution is
+        noise even where bright structures cover up to a third of the block.
+    noise_floor_fraction : float
+        Local sigma never below this fraction of the white-noise sigma expected from the
+        slice's pixel-difference noise (masked regions of exact zeros have none).
+    relative_floor : float
+        Nor below this fraction of the slice's robust intensity scale (noise-free
+        images).
+    scale_quantile : float
+        Quantile of the local contrast that is the slice's robust intensity scale (not
+        the maximum: one hot pixel or marker must not set it). 0.999 lands inside the
+        tubes when they cover a few thousand pixels.
+    impulse_snr : float
+        A pixel above all 8 neighbours by this many raw-noise sigmas is an impulse (a
+        blurred image cannot make one; Gaussian noise does so with p < 1e-20).
+    seed_snr : float
+        A candidate's matched-filter peak must exceed its local median by this many
+        local sigmas of that filter (white noise gives fewer than 0.01 such peaks per
+        256x256 slice).
+    support_snr : float
+        A candidate extends over connected pixels whose contrast exceeds the local median
+        by this many local sigmas ...
+    support_fraction : float
+        ... and this fraction of the candidate's own peak contrast, whichever is higher:
+        the blob mask follows each blob's own level, not the slice's brightest.
+    core_fraction : float
+        The section outline used for shape is the candidate's half maximum (0.5): for a
+        blurred, partial-volume section it is the section's edge in the slab centre.
+    max_crossing_deg : float
+        Largest angle (degrees) between a tube and the slice normal that scores fully:
+        its section has semi-axes ``r`` and ``r / cos``. 55 deg covers z001's 45 deg
+        diagonals with 10 deg of tilt.
+    max_accept_deg : float
+        Largest crossing angle accepted at all (degrees): sections more elongated than
+        ``1 / cos`` of it are rejected as bands (a fat fold, a vessel along the slice).
+        78 deg keeps a 45 deg diagonal under 30 deg of tilt (elongation 3.9) and the
+        reach of :func:`continuity_scores` follows it.
+    min_area_fraction : float
+        Cores smaller than this fraction of ``pi r^2`` are rejected (noise, hot spots, a
+        tube's very end). 0.2 keeps a section half bitten away or cut by the slab end.
+    max_area_fraction : float
+        Supports larger than this multiple of ``pi r^2`` are rejected (anatomy) unless
+        split into sections; 8 holds a section crossing at 78 deg with its blur rim.
+    split_fraction : float
+        A core larger than this multiple of the section area for ``max_crossing_deg``,
+        or longer than this multiple of its major semi-axis (or elongated with concave
+        sides), is tried as sections run together ...
+    neck_ratio : float
+        ... and parted only where the distance transform's pass between two parts is
+        below this fraction of the thinner part's maximum (a neck; along an ellipse's
+        ridge the ratio is 1; two blurred sections 2r apart give about 0.75) ...
+    saddle_ratio : float
+        ... or where the contrast's pass between them is below this fraction of the
+        dimmer part's peak (a valley between two blurred sections; within one section
+        noise at SNR 5 after denoising dips by under 0.1) ...
+    split_min_area : float
+        ... when the whole core holds at least this many ``pi r^2`` (two sections' cores;
+        one section's half-maximum core is about 0.75 pi r^2, so a bitten section is
+        never parted) and every part at least ``0.4 pi r^2``.
+    merge_gap_mm : float
+        Two fragments whose supports come within this gap (mm) are tried as one section
+        split by a dark band (each at least half ``min_area_fraction``, peaks within a
+        factor of two).
+    faint_fraction : float
+        A candidate whose peak contrast is below this fraction of the slice's typical
+        tube-like candidate (the median peak of those scoring >= 0.5, when there are at
+        least 3) is rejected as faint: ghosts and ringing next to bright sections. The
+        typical candidate, not the brightest pixel: a marker or a hot spot does not set
+        it, and within one slice the sections differ by coil shading and partial volume
+        only (0.2 keeps a section 5x dimmer than its neighbours).
+    size_log_sd, elongation_log_sd : float
+        Widths of the score's size term ``exp(-(ln(b/r) / sd)^2 / 2)`` and of the term for
+        elongation beyond ``1 / cos(max_crossing_deg)``; 0.3 gives 0.55 at b = 0.7 r, a
+        bitten section; 0.5 gives 0.56 at a 75 deg crossing.
+    solidity_ref : float
+        Solidity (area / convex hull area) at which the score's shape term is 1; crescents
+        (about 0.6) keep half the score, they are tube sections too.
+    continuity_weight : float
+        Weight of cross-slice continuity in ``Blob.likelihood``:
+        ``score * (1 - w + w * continuity)``.
+    continuity_tolerance_mm : float
+        A blob in the next slice continues this one if it lies within ``d tan(theta) +
+        tolerance`` (d: slice distance, theta: ``max_accept_deg``); the straightness of
+        three consecutive centres is judged on the same scale.
+    max_candidates : int
+        At most this many blobs per slice are returned, the most tube-like (the matcher's
+        work grows with the cube of the count).
+    max_components : int
+        At most this many connected components per slice are examined, the strongest
+        (bounds the work on textured anatomy).
+    max_rejected : int
+        At most this many rejections are listed per slice.
+    max_kernel_px : int
+        Every kernel, window and margin is clamped to this many pixels (and to the image):
+        a pixel spacing of 2e-5 mm would otherwise ask for kernels of 10^5 pixels.
+    flip_defect_ratio : float
+        Flip screen: deepest convexity defect of the pixel outline / sqrt(area) below which
+        a blob is intact. Measured on the shipped scenarios: intact sections 95% below
+        0.11 (digitization and noise), bitten ones all above 0.17.
+    flip_solidity : float
+        Flip screen: sub-pixel outline solidity above which a blob is intact (intact
+        sections: median 0.9998, 5th percentile 0.96 at SNR 8; bitten ones <= 0.96).
+    flip_min_deficit : float
+        Flip: a convex-hull deficit below this fraction of the hull is not damage.
+    flip_min_area_px : int
+        Flip: blobs smaller than this (pixels) are too small to fit an ellipse to.
+    """
+
+    smooth_mm: float = 0.4
+    matched_fraction: float = 0.5
+    background_margin_mm: float = 1.5
+    noise_block_mm: float = 24.0
+    noise_quantile: float = 0.1587
+    noise_floor_fraction: float = 1.0
+    relative_floor: float = 1e-3
+    scale_quantile: float = 0.999
+    impulse_snr: float = 10.0
+    seed_snr: float = 6.0
+    support_snr: float = 2.5
+    support_fraction: float = 0.15
+    core_fraction: float = 0.5
+    max_crossing_deg: float = 55.0
+    max_accept_deg: float = 78.0
+    min_area_fraction: float = 0.2
+    max_area_fraction: float = 8.0
+    split_fraction: float = 1.3
+    neck_ratio: float = 0.85
+    saddle_ratio: float = 0.8
+    split_min_area: float = 1.25
+    merge_gap_mm: float = 1.5
+    faint_fraction: float = 0.2
+    size_log_sd: float = 0.3
+    elongation_log_sd: float = 0.5
+    solidity_ref: float = 0.9
+    continuity_weight: float = 0.5
+    continuity_tolerance_mm: float = 1.5
+    max_candidates: int = 24
+    max_components: int = 256
+    max_rejected: int = 64
+    max_kernel_px: int = 64
+    flip_defect_ratio: float = 0.10
+    flip_solidity: float = 0.985
+    flip_min_deficit: float = 0.04
+    flip_min_area_px: int = 12
+
+    def __post_init__(self) -> None:
+        for f in self.__dataclass_fields__:
+            v = getattr(self, f)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"DetectionParams.{f} must be a finite number >= 0, got {v!r}")
+        if not 0 < self.max_crossing_deg <= self.max_accept_deg < 85:
+            raise ValueError("DetectionParams: need 0 < max_crossing_deg <= max_accept_deg < 85, got "
+                             f"{self.max_crossing_deg} and {self.max_accept_deg}")
+        if not 0 < self.noise_quantile < 0.5 or not 0.5 < self.scale_quantile < 1:
+            raise ValueError("DetectionParams.noise_quantile must be in (0, 0.5) and scale_quantile in (0.5, 1)")
+        if not 0 < self.support_fraction < self.core_fraction < 1:
+            raise ValueError("DetectionParams: need 0 < support_fraction < core_fraction < 1")
+        for f in ("max_candidates", "max_components", "max_kernel_px"):
+            if int(getattr(self, f)) < 1:
+                raise ValueError(f"DetectionParams.{f} must be >= 1")
+
+    @property
+    def max_elongation(self) -> float:
+        """Largest section axis ratio that scores fully, ``1 / cos(max_crossing_deg)``."""
+        return 1.0 / math.cos(math.radians(self.max_crossing_deg))
+
+    @property
+    def max_accept_elongation(self) -> float:
+        """Largest section axis ratio accepted, ``1 / cos(max_accept_deg)``."""
+        return 1.0 / math.cos(math.radians(self.max_accept_deg))
 
 
 @dataclass(frozen=True)
@@ -47,7 +293,7 @@ class Blob:
     centroid_rc : (2,) ndarray
         Plain background-subtracted intensity centroid (always computed, for QA).
     area_mm2 : float
-        Area of the binarized blob, mm^2.
+        Area of the binarized blob (its support), mm^2.
     signal : float
         Integrated background-subtracted intensity, intensity x mm^2.
     peak : float
@@ -67,6 +313,27 @@ class Blob:
         order: ``sigma^2 sum (p - c)(p - c)^T / mass^2`` over the measuring mask. It
         says how far each centre can be trusted, and in which direction (elongated
         sections are less certain along their long axis).
+    score : float
+        How much this blob looks like a tube section in its own slice, 0..1: size and
+        elongation of its half-maximum core against the tube radius, solidity, contrast
+        over the local noise (see :class:`DetectionParams`).
+    continuity : float
+        Cross-slice continuity, 0..1 (:func:`continuity_scores`); NaN until computed.
+    snr : float
+        Matched-filter peak over the local noise of that filter, in sigmas.
+    core_axes_mm : (2,) ndarray
+        Semi-axes (major, minor) of the half-maximum core, mm (from its binary moments).
+    solidity : float
+        Core area over its convex hull's area.
+    split : bool
+        Parted from a neighbouring section it ran into: its centre is less certain on the
+        side of the cut.
+    merged : bool
+        Joined from fragments of one section split by a dark band.
+    likelihood : float
+        The ranking key: ``score`` from :func:`detect_slice`; ``score * (1 - w + w *
+        continuity)`` after :func:`rank_detections` (``w``:
+        ``DetectionParams.continuity_weight``).
     """
 
     centre_rc: np.ndarray
@@ -80,11 +347,42 @@ class Blob:
     damage_fraction: float = 0.0
     bbox: tuple = ()
     centre_cov_rc: np.ndarray | None = None
+    score: float = 1.0
+    continuity: float = float("nan")
+    snr: float = float("inf")
+    core_axes_mm: np.ndarray | None = None
+    solidity: float = 1.0
+    split: bool = False
+    merged: bool = False
+    likelihood: float = 1.0
+
 
 
 @dataclass(frozen=True)
 class SliceDetections:
-    """All candidates of one slice and the statistics that chose them."""
+    """All candidates of one slice and the statistics that chose them.
+
+    Attributes
+    ----------
+    blobs : list of Blob
+        Candidates, most tube-like first (``score``, or ``likelihood`` once ranked across
+        slices).
+    background : float
+        Median intensity of the slice (a robust global level, for reports).
+    noise_sigma : float
+        Raw image noise sigma from pixel differences (robust to smooth structure).
+    threshold_low, threshold_high : float
+        Median over the slice of the local support and seed levels, in contrast above the
+        local background (intensity units of the denoised and matched-filtered slices).
+    rejected : list of (centre_rc, reason)
+        Candidates seen and not kept, with why.
+    scale : float
+        Robust intensity scale of the slice's local contrast (``scale_quantile``).
+    n_impulses : int
+        Hot pixels replaced before detection.
+    params : DetectionParams or None
+        The parameters used.
+    """
 
     blobs: list[Blob]
     background: float
@@ -92,30 +390,181 @@ class SliceDetections:
     threshold_low: float
     threshold_high: float
     rejected: list[tuple[np.ndarray, str]] = field(default_factory=list)  # (centre_rc, reason)
+    scale: float = float("nan")
+    n_impulses: int = 0
+    params: DetectionParams | None = None
+
+
+# ============================================================================ statistics
+def _subsample(image: np.ndarray, n: int = 4096) -> np.ndarray:
+    step = max(1, int(np.sqrt(image.size / n)))
+    return image[::step, ::step]
 
 
 def _robust_background(image: np.ndarray) -> tuple[float, float]:
-    """Background level and noise sigma from robust statistics of the slice.
+    """Background level (median) and raw noise sigma of one slice.
 
-    Masked images (many exact zeros outside a region) would give a zero MAD; the
-    noise is then measured on the non-zero pixels, and failing that on the
-    pixel-to-pixel differences.
+    The noise comes from differences of horizontal neighbours (white noise survives
+    differencing, smooth structure and anatomy mostly do not): ``1.4826 MAD / sqrt 2``.
+    Pairs that both sit on a masked level (many exact repeats of the median value) are
+    left out, so a masked image does not give a zero noise.
     """
-    # A sparser grid (still >= 4096 pixels) keeps the statistics robust at a fraction
-    # of the cost.
     step = max(1, int(np.sqrt(image.size / 4096)))
-    flat = image[::step, ::step].ravel()
-    bg = float(np.median(flat))
-    sigma = 1.4826 * float(np.median(np.abs(flat - bg)))
+    a, b = image[::step, 0:-1:step], image[::step, 1::step]
+    bg = _median(a.ravel())
+    d = b - a
+    masked = a == bg
+    if np.count_nonzero(masked) > 0.2 * masked.size:
+        d = d[~(masked & (b == bg))]
+    else:
+        d = d.ravel()
+    if d.size < 16:
+        return bg, 0.0
+    return bg, 1.4826 * _median(np.abs(d - _median(d))) / np.sqrt(2.0)
+
+
+def _block_stats(a: np.ndarray, block: int, quantile: float, floor: float, k: float):
+    """Local median and noise sigma (``q50 - q(quantile)``, at least ``floor``) of ``a`` in
+    blocks of about ``block`` pixels, bilinearly interpolated to full size (float32 maps),
+    and the median over the blocks of ``median + k sigma`` (the slice's typical level)."""
+    import cv2
+
+    rows, cols = a.shape
+    nr, nc = max(1, rows // block), max(1, cols // block)
+    step = max(1, int(np.ceil(np.sqrt((rows // nr) * (cols // nc) / 256))))  # <= ~256 samples per block
+    sub = a[::step, ::step]
+    br, bc = sub.shape[0] // nr, sub.shape[1] // nc
+    tiles = sub[: nr * br, : nc * bc].reshape(nr, br, nc, bc).transpose(0, 2, 1, 3).reshape(nr * nc, -1)
+    n = tiles.shape[1]
+    kq, km = int(quantile * (n - 1)), (n - 1) // 2
+    part = np.partition(tiles, (kq, km), axis=1)
+    med = part[:, km].reshape(nr, nc).astype(np.float32)
+    sig = np.maximum(part[:, km] - part[:, kq], floor).reshape(nr, nc).astype(np.float32)
+    level = _median((med + k * sig).ravel())
+    if nr * nc == 1:
+        return np.full(a.shape, med[0, 0], np.float32), np.full(a.shape, sig[0, 0], np.float32), level
+    return (cv2.resize(med, (cols, rows), interpolation=cv2.INTER_LINEAR),
+            cv2.resize(sig, (cols, rows), interpolation=cv2.INTER_LINEAR), level)
+
+
+# ============================================================================ filters
+def _clamp_px(value: float, hi: int, lo: float = 0.0) -> float:
+    return float(min(max(value, lo), hi))
+
+
+def _gaussian(img: np.ndarray, sigma_r: float, sigma_c: float, max_px: int = 64) -> np.ndarray:
+    """Gaussian smoothing (sigmas in pixels, edge pixels repeated); OpenCV for speed.
+    Kernels are at most ``2 max_px + 1`` pixels wide (sigmas clamped accordingly)."""
+    import cv2
+
+    sigma_r, sigma_c = _clamp_px(sigma_r, max_px / 4, 1e-3), _clamp_px(sigma_c, max_px / 4, 1e-3)
+    kr = 2 * int(np.ceil(4 * sigma_r)) + 1
+    kc = 2 * int(np.ceil(4 * sigma_c)) + 1
+    return cv2.GaussianBlur(img, (kc, kr), sigmaX=sigma_c, sigmaY=sigma_r, borderType=cv2.BORDER_REPLICATE)
+
+
+def _gaussian_gain(sigma_r: float, sigma_c: float, max_px: int = 64) -> float:
+    """Factor by which :func:`_gaussian` scales white noise's sigma (exact, from its kernel)."""
+    import cv2
+
+    g = 1.0
+    for s in (sigma_r, sigma_c):
+        s = _clamp_px(s, max_px / 4, 1e-3)
+        w = cv2.getGaussianKernel(2 * int(np.ceil(4 * s)) + 1, s)
+        g *= float(np.sqrt((w**2).sum()))
+    return g
+
+
+def _dilate(mask: np.ndarray, ar: int, ac: int) -> np.ndarray:
+    """Binary dilation by an elliptical element of semi-axes (ar, ac) pixels (OpenCV: fast)."""
+    import cv2
+
+    kernel = _ellipse_struct(ar, ac).astype(np.uint8)
+    return cv2.dilate(mask.astype(np.uint8), kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0) > 0
+
+
+@lru_cache(maxsize=64)
+def _ellipse_struct(ar: int, ac: int) -> np.ndarray:
+    y, x = np.ogrid[-ar : ar + 1, -ac : ac + 1]
+    return (y / max(ar, 1e-9)) ** 2 + (x / max(ac, 1e-9)) ** 2 <= 1.0 + 1e-9
+
+
+_RING8 = np.array([[1, 1, 1], [1, 0, 1], [1, 1, 1]], np.uint8)
+
+
+def _remove_impulses(img: np.ndarray, sigma: float, k: float) -> tuple[np.ndarray, int]:
+    """Replace pixels brighter than all 8 neighbours by ``k sigma`` with the brightest
+    neighbour. Returns the cleaned image (a copy only when something changed) and the count."""
+    import cv2
+
     if sigma <= 0:
-        # Pixel-to-pixel differences between neighbours that are both off the masked
-        # level: white noise survives differencing, smooth structure mostly does not.
-        a, b = image[:, :-1], image[:, 1:]
-        keep = (a != bg) & (b != bg)
-        if keep.sum() > 16:
-            d = (b - a)[keep]
-            sigma = 1.4826 * float(np.median(np.abs(d - np.median(d)))) / np.sqrt(2)
-    return bg, sigma
+        return img, 0
+    img32 = img.astype(np.float32)
+    nb = cv2.dilate(img32, _RING8, borderType=cv2.BORDER_REPLICATE)
+    hot = img32 - nb > k * sigma
+    n = int(np.count_nonzero(hot))
+    if n == 0:
+        return img, 0
+    out = img.copy()
+    out[hot] = nb[hot]
+    return out, n
+
+
+# ============================================================================ one slice
+@dataclass
+class _Geometry:
+    """Pixel sizes derived from the parameters for one slice (all clamped)."""
+
+    sr: float
+    sc: float
+    r: float  # tube radius, mm
+    smooth_px: tuple[float, float]
+    matched_px: tuple[float, float]
+    open_px: tuple[int, int]
+    block_px: int
+    ring_px: tuple[int, int]
+    section_area: float  # pi r^2, mm^2
+    max_section_area: float  # pi r^2 / cos, mm^2
+
+
+def _geometry(shape, spacing, r: float, p: DetectionParams) -> _Geometry:
+    sr, sc = spacing
+    kmax = int(p.max_kernel_px)
+    half_open = r + p.background_margin_mm  # half-width of the opening square, mm
+    open_px = (2 * int(_clamp_px(np.ceil(half_open / sr), min(kmax, shape[0] // 2), 1)) + 1,
+               2 * int(_clamp_px(np.ceil(half_open / sc), min(kmax, shape[1] // 2), 1)) + 1)
+    block = int(_clamp_px(round(p.noise_block_mm / min(sr, sc)), max(shape), 16))
+    return _Geometry(
+        sr, sc, r,
+        (p.smooth_mm / sr, p.smooth_mm / sc),
+        (p.matched_fraction * r / sr, p.matched_fraction * r / sc),
+        open_px, block,
+        (int(_clamp_px(np.ceil(2.5 / sr), kmax, 2)), int(_clamp_px(np.ceil(2.5 / sc), kmax, 2))),
+        np.pi * r * r, np.pi * r * r * p.max_elongation,
+    )
+
+
+def _check_inputs(image, pixel_spacing_mm, tube_radius_mm, centre_method):
+    if centre_method not in CENTRE_METHODS:
+        raise ValueError(f"centre_method must be one of {CENTRE_METHODS}, got {centre_method!r}")
+    img = np.asarray(image)
+    if img.ndim != 2 or min(img.shape) < 3:
+        raise ValueError(f"image must be a 2D array of at least 3x3 pixels, got shape {img.shape}")
+    if not np.issubdtype(img.dtype, np.number) or np.iscomplexobj(img):
+        raise TypeError(f"image must hold real numbers, got dtype {img.dtype}")
+    try:
+        sr, sc = (float(s) for s in pixel_spacing_mm)
+    except (TypeError, ValueError):
+        raise ValueError(f"pixel_spacing_mm must be two numbers (row, col) in mm, got {pixel_spacing_mm!r}") from None
+    if not (math.isfinite(sr) and math.isfinite(sc) and sr > 0 and sc > 0):
+        raise ValueError(f"pixel_spacing_mm must be two finite positive numbers (mm), got {pixel_spacing_mm!r}")
+    r = float(tube_radius_mm)
+    if not (math.isfinite(r) and r > 0):
+        raise ValueError(f"tube_radius_mm must be a finite positive number (mm), got {tube_radius_mm!r}")
+    img = img.astype(np.float64, copy=False)
+    if not np.isfinite(img).all():
+        raise ValueError(f"image holds {int((~np.isfinite(img)).sum())} NaN or infinite pixel value(s)")
+    return img, (sr, sc), r
 
 
 def detect_slice(
@@ -123,76 +572,332 @@ def detect_slice(
     pixel_spacing_mm: tuple[float, float],
     tube_radius_mm: float = 3.0,
     centre_method: str = "centroid",
+    *,
+    params: DetectionParams | None = None,
 ) -> SliceDetections:
     """Detect tube cross-sections in one slice.
 
     Parameters
     ----------
     image : (rows, cols) ndarray
-        One slice, real-world intensities.
+        One slice, real-world intensities (finite).
     pixel_spacing_mm : (row_spacing, col_spacing)
         DICOM PixelSpacing order, mm.
     tube_radius_mm : float
-        Nominal fluid radius of the frame's tubes (size prior for the candidates).
+        Nominal fluid radius of the frame's tubes (size prior for the candidates), mm.
     centre_method : {"centroid", "flip"}
         How each blob's centre is measured (see module docstring).
+    params : DetectionParams, optional
+        Thresholds (defaults: ``DetectionParams()``).
 
     Returns
     -------
     SliceDetections
-        Candidates sorted by decreasing integrated signal.
+        Candidates in pixel coordinates of this slice, most tube-like first (``score``).
+
+    Examples
+    --------
+    A disc of radius 3 mm (6 pixels of 0.5 mm) with a soft edge, centred at (40.3, 52.7):
+
+    >>> rr, cc = np.mgrid[0:96, 0:112]
+    >>> img = 5.0 + 100.0 / (1.0 + np.exp((np.hypot(rr - 40.3, cc - 52.7) - 6.0) / 0.6))
+    >>> det = detect_slice(img, (0.5, 0.5), tube_radius_mm=3.0)
+    >>> len(det.blobs), np.round(det.blobs[0].centre_rc, 2).tolist()
+    (1, [40.3, 52.7])
     """
-    if centre_method not in CENTRE_METHODS:
-        raise ValueError(f"centre_method must be one of {CENTRE_METHODS}, got {centre_method!r}")
-    img = np.asarray(image, np.float64)
-    sr, sc = (float(s) for s in pixel_spacing_mm)
-    pix_area = sr * sc
+    import cv2
+
+    img, spacing, r = _check_inputs(image, pixel_spacing_mm, tube_radius_mm, centre_method)
+    p = params if params is not None else DetectionParams()
+    g = _geometry(img.shape, spacing, r, p)
     bg, sigma = _robust_background(img)
-    # Denoise for binarization only (centres use the raw data): 0.4 mm Gaussian.
-    smooth = _gaussian(img, 0.4 / sr, 0.4 / sc)
-    sigma_s = sigma * 0.5 if sigma > 0 else 0.0  # the kernel roughly halves white noise
-    peak = float(smooth.max())
-    span = peak - bg
-    if span <= 0:
-        return SliceDetections([], bg, sigma, np.inf, np.inf)
-    high = bg + max(8.0 * sigma_s, 0.35 * span)
-    low = bg + max(4.0 * sigma_s, 0.15 * span)
-    strong = smooth > high
-    weak = smooth > low
-    lab_weak, n_weak = ndi.label(weak, structure=np.ones((3, 3)))
-    if n_weak == 0:
-        return SliceDetections([], bg, sigma, low, high)
-    keep_labels = np.unique(lab_weak[strong])
-    keep_labels = keep_labels[keep_labels > 0]
-    tube_area = np.pi * tube_radius_mm**2
-    min_area, max_area = 0.2 * tube_area, 8.0 * tube_area
-    blobs: list[Blob] = []
+    img, n_imp = _remove_impulses(img, sigma, p.impulse_snr)
+    img32 = img.astype(np.float32)
+    smooth32 = _gaussian(img32, *g.smooth_px, p.max_kernel_px)
+    square = cv2.getStructuringElement(cv2.MORPH_RECT, g.open_px[::-1])
+    contrast = smooth32 - cv2.morphologyEx(smooth32, cv2.MORPH_OPEN, square, borderType=cv2.BORDER_REPLICATE)
+    matched = _gaussian(contrast, *g.matched_px, p.max_kernel_px)
+    sub = _subsample(contrast).ravel()
+    scale = float(np.partition(sub, int(p.scale_quantile * (sub.size - 1)))[int(p.scale_quantile * (sub.size - 1))])
+    if not scale > 0:
+        return SliceDetections([], bg, sigma, np.inf, np.inf, [], 0.0, n_imp, p)
+    # Local noise of both maps, with floors from the raw noise and the intensity scale.
+    gs = _gaussian_gain(*g.smooth_px, p.max_kernel_px)
+    gm = gs * _gaussian_gain(*g.matched_px, p.max_kernel_px)
+    floor = p.relative_floor * scale + 1e-9 * float(np.abs(img32).max())
+    floor_c = max(p.noise_floor_fraction * sigma * gs, floor)
+    floor_m = max(p.noise_floor_fraction * sigma * gm, floor * gm / gs)
+    med_c, sig_c, lvl_c = _block_stats(contrast, g.block_px, p.noise_quantile, floor_c, p.support_snr)
+    med_m, sig_m, lvl_m = _block_stats(matched, g.block_px, p.noise_quantile, floor_m, p.seed_snr)
+    cmap = contrast - med_c  # contrast above the local background
+    zc = cmap / sig_c
+    zm = (matched - med_m) / sig_m
+    # Seeds: local maxima of the matched filter above seed_snr inside the support (its
+    # halo around a bright section must not seed the noise specks of the section's rim).
+    canvas = (zc > p.support_snr).astype(np.float32)  # 1 = support, later -id = component id
+    seeds = (zm > p.seed_snr) & (zm >= cv2.dilate(zm, np.ones((3, 3), np.uint8))) & (canvas > 0)
+    sy, sx = np.nonzero(seeds)
+    order = np.argsort(-zm[sy, sx], kind="stable")
     rejected: list[tuple[np.ndarray, str]] = []
-    objects = ndi.find_objects(lab_weak)
-    ring_px = (max(2, int(np.ceil(2.5 / sr))), max(2, int(np.ceil(2.5 / sc))))
-    for lab in keep_labels:
-        sl = objects[lab - 1]
-        mask_small = lab_weak[sl] == lab
-        area = float(mask_small.sum()) * pix_area
-        centre_guess = np.array(
-            [(sl[0].start + sl[0].stop - 1) / 2.0, (sl[1].start + sl[1].stop - 1) / 2.0]
-        )
-        if area < min_area:
-            rejected.append((centre_guess, f"too small ({area:.1f} mm2)"))
+    comps = []
+    for y, x in zip(sy[order], sx[order]):
+        if canvas[y, x] != 1.0:
+            continue  # already part of a stronger seed's component
+        if len(comps) >= p.max_components:
+            if len(rejected) < p.max_rejected:
+                rejected.append((np.array([y, x], float), f"beyond the {p.max_components} strongest components"))
             continue
-        if area > max_area:
-            rejected.append((centre_guess, f"too large ({area:.1f} mm2)"))
+        cid = len(comps) + 1
+        _, _, _, (x0, y0, w, h) = cv2.floodFill(canvas, None, (int(x), int(y)), -float(cid), 0, 0, 8)
+        comps.append((cid, (slice(y0, y0 + h), slice(x0, x0 + w))))
+    regions = []
+    for cid, sl in comps:
+        regions += _regions_of(canvas[sl] == -cid, sl, cmap[sl], zm[sl], g, p)
+    regions = _merge_fragments(regions, g, p)
+    final = np.zeros(img.shape, np.int32)
+    for j, reg in enumerate(regions, start=1):
+        final[reg.sl][reg.mask] = j
+    scores = [_score(reg, g, p) for reg in regions]
+    typical = [reg.peak for reg, s in zip(regions, scores) if s >= 0.5]
+    faint = p.faint_fraction * _median(np.array(typical)) if len(typical) >= 3 else -np.inf
+    blobs: list[Blob] = []
+    for j, (reg, score) in enumerate(zip(regions, scores), start=1):
+        why = _reject_reason(reg, g, p)
+        if why is None and reg.peak < faint:
+            why = f"faint (peak {reg.peak:.3g} < {p.faint_fraction} x {faint / p.faint_fraction:.3g}, the typical candidate)"
+        if why is None:
+            blob = _measure_blob(img, smooth32, final, j, reg.sl, g.ring_px, spacing, bg, sigma, centre_method, p)
+            why = "touches the image border" if blob is None else None
+        if why is not None:
+            if len(rejected) < p.max_rejected:
+                rejected.append((reg.centre_guess(), why))
             continue
-        blob = _measure_blob(img, smooth, lab_weak, lab, sl, ring_px, (sr, sc), bg, sigma, centre_method)
-        if blob is None:
-            rejected.append((centre_guess, "touches the image border"))
-            continue
-        blobs.append(blob)
-    blobs.sort(key=lambda b: -b.signal)
-    return SliceDetections(blobs, bg, sigma, low, high, rejected)
+        blobs.append(replace(blob, score=score, likelihood=score, snr=float(reg.snr), core_axes_mm=reg.axes,
+                             solidity=float(reg.solidity), split=reg.split, merged=reg.merged))
+    blobs.sort(key=lambda b: (-b.likelihood, -b.signal))
+    for b in blobs[int(p.max_candidates):]:
+        if len(rejected) < p.max_rejected:
+            rejected.append((b.centre_rc, f"ranked below the {p.max_candidates} most tube-like candidates"))
+    return SliceDetections(blobs[: int(p.max_candidates)], bg, sigma, lvl_c, lvl_m, rejected, scale, n_imp, p)
 
 
-def _measure_blob(img, smooth, labels, lab, sl, ring_px, spacing, bg_global, sigma, centre_method):
+@dataclass
+class _Region:
+    """One candidate before measurement: its support mask inside the slice ``sl``."""
+
+    sl: tuple
+    mask: np.ndarray  # support, bool, shape of sl
+    core: np.ndarray  # half-maximum core, bool
+    peak: float  # contrast above the local median
+    snr: float  # matched-filter z at its peak
+    axes: np.ndarray  # core semi-axes (major, minor), mm
+    solidity: float
+    area: float  # core area, mm^2
+    support_area: float  # mm^2
+    split: bool = False
+    merged: bool = False
+
+    def centre_guess(self) -> np.ndarray:
+        rr, cc = np.nonzero(self.mask)
+        return np.array([self.sl[0].start + rr.mean(), self.sl[1].start + cc.mean()])
+
+
+def _core_shape(core: np.ndarray, sr: float, sc: float) -> tuple[np.ndarray, float, float]:
+    """Semi-axes (major, minor) in mm, solidity and area (mm^2) of a binary core."""
+    import cv2
+
+    rr, cc = np.nonzero(core)
+    n = rr.size
+    if n == 0:
+        return np.zeros(2), 0.0, 0.0
+    y, x = (rr - rr.mean()) * sr, (cc - cc.mean()) * sc
+    # Second moments; a pixel is a square, not a point (+ s^2 / 12).
+    axes, _ = _ellipse_axes(y @ y / n + sr * sr / 12.0, x @ x / n + sc * sc / 12.0, x @ y / n)
+    pts = np.stack([cc, rr], axis=1).astype(np.int32)
+    hull = cv2.convexHull(pts)
+    # Pixel-centre hull grown by half a pixel all round approximates the covered area.
+    hull_area = cv2.contourArea(hull) + 0.5 * cv2.arcLength(hull, True) + 1.0
+    return axes, float(min(1.0, n / max(hull_area, 1.0))), float(n * sr * sc)
+
+
+def _make_region(sl, mask, cvals, zm_patch, g, p, split=False) -> _Region | None:
+    if not mask.any():
+        return None
+    peak = float(cvals[mask].max())
+    core = mask & (cvals >= p.core_fraction * peak)
+    axes, solidity, area = _core_shape(core, g.sr, g.sc)
+    return _Region(sl, mask, core, peak, float(zm_patch[mask].max()), axes, solidity, area,
+                   float(mask.sum()) * g.sr * g.sc, split)
+
+
+def _regions_of(comp, sl, cvals, zpatch, g: _Geometry, p: DetectionParams) -> list[_Region]:
+    """Candidates inside one support component (``comp``: its mask in the box ``sl``):
+    re-cut at the fraction of their own peak, seeded, and parted when sections ran
+    together. ``cvals``: contrast above the local background; ``zpatch``: matched z."""
+    import cv2
+
+    peak = float(cvals[comp].max())
+    sub = comp & (cvals >= p.support_fraction * peak)
+    m, sub_lab = cv2.connectedComponents(sub.view(np.uint8), connectivity=8, ltype=cv2.CV_32S)
+    m -= 1
+    out = []
+    for j in range(1, m + 1):
+        mask = sub_lab == j if m > 1 else sub
+        if m > 1:
+            if zpatch[mask].max() <= p.seed_snr:
+                continue  # a faint fringe of a brighter neighbour, not a seed of its own
+            # Its own level, now that it is apart from the brighter one.
+            own = float(cvals[mask].max())
+            mask = mask | (comp & (cvals >= p.support_fraction * own) & _dilate(mask, 1, 1) & (sub_lab == 0))
+        reg = _make_region(sl, mask, cvals, zpatch, g, p)
+        if reg is not None:
+            out += _split_if_merged(reg, cvals, zpatch, g, p)
+    return out
+
+
+def _too_big(reg: _Region, g: _Geometry, p: DetectionParams) -> bool:
+    return (reg.area > p.split_fraction * g.max_section_area
+            or reg.axes[0] > p.split_fraction * g.r * p.max_elongation)
+
+
+def _maybe_merged(reg: _Region, g: _Geometry, p: DetectionParams) -> bool:
+    """Larger or longer than one section, or elongated with concave sides (a peanut)."""
+    return _too_big(reg, g, p) or (reg.solidity < p.solidity_ref and reg.axes[0] > 1.3 * reg.axes[1])
+
+
+def _split_if_merged(reg: _Region, cvals, zpatch, g: _Geometry, p: DetectionParams) -> list[_Region]:
+    """Part a core that looks like sections run together: watershed of the contrast from
+    the maxima of the core's distance transform, then neighbouring parts are joined
+    again unless the straight line between their maxima crosses a neck of the core
+    (``neck_ratio``) or a valley of the contrast (``saddle_ratio``); an ellipse's ridge
+    has neither. Returned whole unless every final part is a plausible section."""
+    if (not _maybe_merged(reg, g, p) or reg.area < p.split_min_area * g.section_area
+            or reg.support_area > p.max_area_fraction * g.section_area):
+        return [reg]
+    from skimage.feature import peak_local_max
+    from skimage.segmentation import watershed
+
+    dt = ndi.distance_transform_edt(reg.core, sampling=(g.sr, g.sc))
+    min_px = max(1, int(round(0.8 * g.r / max(g.sr, g.sc))))
+    peaks = peak_local_max(dt, min_distance=min_px, threshold_abs=0.5 * g.r, exclude_border=False)
+    if len(peaks) < 2:
+        return [reg]
+    markers = np.zeros(reg.mask.shape, np.int32)
+    markers[peaks[:, 0], peaks[:, 1]] = np.arange(1, len(peaks) + 1)
+    # Grow over the whole support by the intensity valleys (the cut between two touching
+    # sections is where their blurred profiles meet).
+    parts = watershed(-cvals, markers, mask=reg.mask)
+    grown = ndi.grey_dilation(parts, size=(3, 3))
+    boundary = (grown != parts) & (parts > 0)
+    group = list(range(len(peaks) + 1))  # union-find over parts
+
+    def root(i):
+        while group[i] != i:
+            i = group[i]
+        return i
+
+    for k1, k2 in {(int(a), int(b)) for a, b in zip(parts[boundary], grown[boundary])}:
+        # The pass along the straight line between the two maxima: a neck of the core
+        # (distance transform) or a valley of the contrast (3-sample running mean).
+        a, b = peaks[k1 - 1].astype(float), peaks[k2 - 1].astype(float)
+        n = max(3, int(2 * np.abs(b - a).max()) + 1)
+        line = a[:, None] + (b - a)[:, None] * np.linspace(0.0, 1.0, n)[None]
+        d_line = ndi.map_coordinates(dt, line, order=1)
+        c_line = np.convolve(ndi.map_coordinates(cvals, line, order=1), np.ones(3) / 3.0, mode="valid")
+        end = max(1, len(c_line) // 5)
+        neck = d_line.min() < p.neck_ratio * min(d_line[0], d_line[-1])
+        valley = c_line.min() < p.saddle_ratio * min(c_line[:end].max(), c_line[-end:].max())
+        if not (neck or valley):
+            group[root(k2)] = root(k1)  # neither a neck nor a valley: one section
+    roots = sorted({root(k) for k in range(1, len(peaks) + 1)})
+    if len(roots) < 2:
+        return [reg]
+    labels = np.array([0] + [root(k) for k in range(1, len(peaks) + 1)])[parts]
+    out = []
+    for k in roots:
+        part = _make_region(reg.sl, labels == k, cvals, zpatch, g, p, split=True)
+        if part is None or part.area < 0.4 * g.section_area or _too_big(part, g, p):
+            return [reg]
+        out.append(part)
+    return out
+
+
+def _merge_fragments(regions: list[_Region], g: _Geometry, p: DetectionParams) -> list[_Region]:
+    """Join pairs of fragments that together make one tube section (a diagonal section
+    split by a dark band): both smaller than a section, within ``merge_gap_mm``, and the
+    union's core fits a section better than either part."""
+    small = [k for k, reg in enumerate(regions) if 0.5 * p.min_area_fraction * g.section_area <= reg.area
+             < 0.8 * g.section_area and not reg.split]
+    if len(small) < 2:
+        return regions
+    gap_px = (max(1, int(np.ceil(p.merge_gap_mm / g.sr))), max(1, int(np.ceil(p.merge_gap_mm / g.sc))))
+    used: set[int] = set()
+    out = list(regions)
+    for ia, a in enumerate(small):
+        for b in small[ia + 1:]:
+            if a in used or b in used:
+                continue
+            ra, rb = regions[a], regions[b]
+            if max(ra.peak, rb.peak) > 2.0 * min(ra.peak, rb.peak):
+                continue
+            if (ra.sl[0].start > rb.sl[0].stop + gap_px[0] or rb.sl[0].start > ra.sl[0].stop + gap_px[0]
+                    or ra.sl[1].start > rb.sl[1].stop + gap_px[1] or rb.sl[1].start > ra.sl[1].stop + gap_px[1]):
+                continue
+            union = _union(ra, rb, gap_px, g, p)
+            if union is None:
+                continue
+            if _score(union, g, p) > max(_score(ra, g, p), _score(rb, g, p)):
+                out[a], out[b] = union, None
+                used.update((a, b))
+    return [r for r in out if r is not None]
+
+
+def _union(ra: _Region, rb: _Region, gap_px, g: _Geometry, p: DetectionParams) -> _Region | None:
+    sl = tuple(slice(min(x.start, y.start), max(x.stop, y.stop)) for x, y in zip(ra.sl, rb.sl))
+    shape = (sl[0].stop - sl[0].start, sl[1].stop - sl[1].start)
+    ma, mb = np.zeros(shape, bool), np.zeros(shape, bool)
+    ma[ra.sl[0].start - sl[0].start: ra.sl[0].stop - sl[0].start, ra.sl[1].start - sl[1].start: ra.sl[1].stop - sl[1].start] = ra.mask
+    mb[rb.sl[0].start - sl[0].start: rb.sl[0].stop - sl[0].start, rb.sl[1].start - sl[1].start: rb.sl[1].stop - sl[1].start] = rb.mask
+    if not (_dilate(ma, *gap_px) & mb).any():
+        return None
+    core = np.zeros(shape, bool)
+    for reg, m in ((ra, ma), (rb, mb)):
+        c = np.zeros(shape, bool)
+        c[reg.sl[0].start - sl[0].start: reg.sl[0].stop - sl[0].start, reg.sl[1].start - sl[1].start: reg.sl[1].stop - sl[1].start] = reg.core
+        core |= c
+    axes, solidity, area = _core_shape(core, g.sr, g.sc)
+    if axes[1] > 1.3 * g.r or axes[0] > 1.3 * g.r * p.max_elongation:
+        return None
+    # The band between the fragments belongs to the section: close the gap in the mask.
+    mask = ndi.binary_closing(ma | mb, structure=_ellipse_struct(*gap_px), border_value=0) | ma | mb
+    return _Region(sl, mask, core, max(ra.peak, rb.peak), max(ra.snr, rb.snr), axes, solidity, area,
+                   float(mask.sum()) * g.sr * g.sc, merged=True)
+
+
+def _reject_reason(reg: _Region, g: _Geometry, p: DetectionParams) -> str | None:
+    if reg.area < p.min_area_fraction * g.section_area:
+        return f"too small ({reg.area:.1f} mm2 < {p.min_area_fraction * g.section_area:.1f} mm2)"
+    if reg.support_area > p.max_area_fraction * g.section_area:
+        return f"too large ({reg.support_area:.0f} mm2 > {p.max_area_fraction * g.section_area:.0f} mm2)"
+    elong = reg.axes[0] / max(reg.axes[1], 1e-9)
+    if elong > p.max_accept_elongation:
+        return f"too elongated for a tube section (axes {reg.axes[0]:.1f} x {reg.axes[1]:.1f} mm)"
+    return None
+
+
+def _score(reg: _Region, g: _Geometry, p: DetectionParams) -> float:
+    """Tube-likeness of one candidate in [0, 1] (see :class:`DetectionParams`)."""
+    a, b = float(reg.axes[0]), max(float(reg.axes[1]), 1e-9)
+    s_size = math.exp(-0.5 * (math.log(b / g.r) / p.size_log_sd) ** 2)
+    over = max(0.0, math.log(a / b) - math.log(p.max_elongation))
+    s_elong = math.exp(-0.5 * (over / p.elongation_log_sd) ** 2)
+    s_sol = min(1.0, reg.solidity / p.solidity_ref) ** 2
+    s_snr = 1.0 - math.exp(-0.5 * (reg.snr / p.seed_snr) ** 2)
+    return s_size * s_elong * s_sol * s_snr
+
+
+# ============================================================================ centres
+def _measure_blob(img, smooth, labels, lab, sl, ring_px, spacing, bg_global, sigma, centre_method, p):
     sr, sc = spacing
     rows, cols = img.shape
     pr, pc = ring_px
@@ -207,11 +912,14 @@ def _measure_blob(img, smooth, labels, lab, sl, ring_px, spacing, bg_global, sig
     spatch = smooth[r0:r1, c0:c1]
     lab_patch = labels[r0:r1, c0:c1]
     mask = lab_patch == lab
-    # Dilated measuring mask: catches the blurred, partial-volume rim of the section.
-    inner = _dilate(mask, max(1, pr // 2), max(1, pc // 2))
+    # Dilated measuring mask: catches the blurred, partial-volume rim of the section,
+    # but never a neighbouring candidate's pixels.
+    free = (lab_patch == 0) | mask
+    inner = _dilate(mask, max(1, pr // 2), max(1, pc // 2)) & free
     outer = _dilate(inner, pr, pc)
     ring = outer & ~inner & (lab_patch == 0)
-    local_bg = float(np.median(patch[ring])) if ring.sum() >= 8 else bg_global
+    ring_vals = patch[ring]
+    local_bg = _median(ring_vals) if ring_vals.size >= 8 else bg_global
     w = patch - local_bg
     pix_r, pix_c = np.nonzero(inner)
     centroid, mass, cov = _moments(w[pix_r, pix_c], pix_r + r0, pix_c + c0)
@@ -224,16 +932,12 @@ def _measure_blob(img, smooth, labels, lab, sl, ring_px, spacing, bg_global, sig
     damaged, damage = False, 0.0
     if centre_method == "flip":
         level = local_bg + 0.5 * (float(spatch[mask].max()) - local_bg)
-        flipped = _flip_centre(patch, spatch, level, local_bg, inner, (r0, c0))
+        flipped = _flip_centre(patch, spatch, level, local_bg, inner, (r0, c0), p)
         if flipped is not None:
             centre, damage = flipped
             damaged = True
-    evals, evecs = np.linalg.eigh(cov * np.array([[sr * sr, sr * sc], [sr * sc, sc * sc]]))
-    evals = np.clip(evals, 0, None)
-    # Semi-axes of a uniform ellipse with these second moments: a = 2 sqrt(lambda).
-    axes = 2.0 * np.sqrt(evals[::-1])
-    major = evecs[:, 1]
-    angle = float(np.degrees(np.arctan2(major[0], major[1])))
+    # Semi-axes of a uniform ellipse with these second moments (mm): a = 2 sqrt(lambda).
+    axes, angle = _ellipse_axes(cov[0, 0] * sr * sr, cov[1, 1] * sc * sc, cov[0, 1] * sr * sc)
     ys, xs = np.nonzero(mask)
     return Blob(
         centre_rc=np.asarray(centre, float),
@@ -250,27 +954,22 @@ def _measure_blob(img, smooth, labels, lab, sl, ring_px, spacing, bg_global, sig
     )
 
 
-def _gaussian(img: np.ndarray, sigma_r: float, sigma_c: float) -> np.ndarray:
-    """Gaussian smoothing (sigmas in pixels, edge pixels repeated); OpenCV for speed."""
-    import cv2
-
-    kr = 2 * int(np.ceil(4 * sigma_r)) + 1
-    kc = 2 * int(np.ceil(4 * sigma_c)) + 1
-    return cv2.GaussianBlur(img, (kc, kr), sigmaX=sigma_c, sigmaY=sigma_r, borderType=cv2.BORDER_REPLICATE)
-
-
-def _dilate(mask: np.ndarray, ar: int, ac: int) -> np.ndarray:
-    """Binary dilation by an elliptical element of semi-axes (ar, ac) pixels (OpenCV: fast)."""
-    import cv2
-
-    kernel = _ellipse_struct(ar, ac).astype(np.uint8)
-    return cv2.dilate(mask.astype(np.uint8), kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0) > 0
+def _ellipse_axes(vyy: float, vxx: float, vxy: float) -> tuple[np.ndarray, float]:
+    """Semi-axes (major, minor) ``2 sqrt(lambda)`` of the second moments (row variance
+    ``vyy``, column variance ``vxx``, covariance ``vxy``) and the major axis' angle,
+    degrees from the column axis toward rows."""
+    half_tr, det = 0.5 * (vyy + vxx), vyy * vxx - vxy * vxy
+    root = math.sqrt(max(half_tr * half_tr - det, 0.0))
+    l1, l2 = max(half_tr + root, 0.0), max(half_tr - root, 0.0)
+    angle = 0.5 * math.degrees(math.atan2(2.0 * vxy, vxx - vyy))
+    return np.array([2.0 * math.sqrt(l1), 2.0 * math.sqrt(l2)]), angle
 
 
-@lru_cache(maxsize=64)
-def _ellipse_struct(ar: int, ac: int) -> np.ndarray:
-    y, x = np.ogrid[-ar : ar + 1, -ac : ac + 1]
-    return (y / max(ar, 1e-9)) ** 2 + (x / max(ac, 1e-9)) ** 2 <= 1.0 + 1e-9
+def _median(v: np.ndarray) -> float:
+    """Median of a 1D array (np.partition; a fraction of np.median's overhead)."""
+    n = v.size
+    part = np.partition(v, ((n - 1) // 2, n // 2))
+    return 0.5 * float(part[(n - 1) // 2] + part[n // 2])
 
 
 def _moments(values, rows, cols):
@@ -290,7 +989,7 @@ def _moments(values, rows, cols):
     return np.array([cr, ccn]), mass, cov
 
 
-def _flip_centre(patch, spatch, level, local_bg, inner, origin):
+def _flip_centre(patch, spatch, level, local_bg, inner, origin, p: DetectionParams):
     """The flipping method. Returns ``(centre_rc, damage_fraction)`` or ``None`` if intact.
 
     Written here (not a library call) because it is the seed paper's own idea: find the
@@ -301,10 +1000,12 @@ def _flip_centre(patch, spatch, level, local_bg, inner, origin):
     import cv2
     from skimage.measure import find_contours
 
+    # Only this blob's own measuring pixels: a neighbouring section in the patch must not
+    # look like part of it (on isolated blobs nothing above the half level lies outside).
+    spatch = np.where(inner, spatch, local_bg)
     above = (spatch > level).astype(np.uint8)
     # Quickest screen: the deepest convexity defect of the pixel outline, relative to
-    # the blob's size. Measured on the shipped scenarios: intact sections 95% below
-    # 0.11 (digitization and noise), bitten ones all above 0.17.
+    # the blob's size (DetectionParams.flip_defect_ratio).
     outer, _ = cv2.findContours(above, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not outer:
         return None
@@ -318,17 +1019,16 @@ def _flip_centre(patch, spatch, level, local_bg, inner, origin):
         else:
             defects = np.zeros((0, 4)) if defects is None else np.asarray(defects).reshape(-1, 4)
             depth = float(defects[:, 3].max()) / 256.0 if len(defects) else 0.0  # fixed point, 1/256 px
-        if depth / np.sqrt(max(int(above.sum()), 1)) < 0.10:
+        if depth / np.sqrt(max(int(above.sum()), 1)) < p.flip_defect_ratio:
             return None
     # Finer screen (most blobs are intact): solidity of the longest sub-pixel
-    # iso-contour at the binarization level. Measured on the shipped scenarios, intact
-    # sections give a median of 0.9998 (5th percentile 0.96 at SNR 8), bitten ones <= 0.96.
+    # iso-contour at the binarization level (DetectionParams.flip_solidity).
     contours = find_contours(spatch, level)
     if not contours:
         return None
     outline = max(contours, key=len).astype(np.float32)
     hull_area = cv2.contourArea(cv2.convexHull(outline))
-    if hull_area > 0 and cv2.contourArea(outline) / hull_area > 0.985:
+    if hull_area > 0 and cv2.contourArea(outline) / hull_area > p.flip_solidity:
         return None
     hull_pts = cv2.convexHull(cnt)
     binary = ndi.binary_fill_holes(above.astype(bool))
@@ -339,7 +1039,7 @@ def _flip_centre(patch, spatch, level, local_bg, inner, origin):
         sizes = ndi.sum(binary, lab, range(1, n + 1))
         binary = lab == (1 + int(np.argmax(sizes)))
     area = int(binary.sum())
-    if area < 12:
+    if area < p.flip_min_area_px:
         return None
     # Pixels whose centres lie in the convex hull of the blob's pixel centres.
     hull = cv2.fillConvexPoly(np.zeros(binary.shape, np.uint8), hull_pts, 1).astype(bool) | binary
@@ -347,7 +1047,7 @@ def _flip_centre(patch, spatch, level, local_bg, inner, origin):
     # A one-pixel staircase along a straight or convex edge is not damage: open it away.
     deficit = ndi.binary_opening(deficit, structure=np.ones((2, 2)))
     frac = float(deficit.sum()) / float(hull.sum())
-    if frac < 0.04:
+    if frac < p.flip_min_deficit:
         return None
     # Boundary pixels of the blob that do not touch the deficit are the intact outline.
     edge = binary & ~ndi.binary_erosion(binary)
@@ -385,3 +1085,182 @@ def _flip_centre(patch, spatch, level, local_bg, inner, origin):
             break
         c = cen
     return c + np.array(origin, float), frac
+
+
+# ============================================================================ across slices
+def continuity_scores(
+    detections: Mapping[int, SliceDetections],
+    volume,
+    tube_radius_mm: float = 3.0,
+    params: DetectionParams | None = None,
+) -> dict[int, np.ndarray]:
+    """How well each blob continues in the neighbouring slices as a straight tube would.
+
+    A tube is a 3D line: its section in slice ``k +- 1`` lies within ``d tan(theta)`` of
+    its section in slice ``k`` (``d``: distance between the slices along the normal,
+    ``theta`` up to ``max_accept_deg``), moves along the section's own long axis by
+    ``d tan(theta)`` where the section's elongation is ``1 / cos(theta)``, keeps its
+    size, and three consecutive sections are collinear.
+
+    Parameters
+    ----------
+    detections : mapping slice index -> SliceDetections
+        Detections of (some) slices of ``volume``; neighbours are the slices ``k - 1`` and
+        ``k + 1`` when present in the mapping.
+    volume : zframe.volume.Volume
+        Slice geometry (``pixel_to_lps``, ``normal``); only read.
+    tube_radius_mm : float
+        Tube radius, mm.
+    params : DetectionParams, optional
+
+    Returns
+    -------
+    dict slice index -> (n_blobs,) ndarray
+        Continuity in [0, 1] for each blob of that slice, in ``blobs`` order: the mean
+        over the neighbouring slices that exist of the best link's quality (1 = a
+        section of the same size exactly where a straight tube would put it), times
+        a straightness factor when both neighbours are linked. NaN for a slice without
+        detected neighbour slices (a single slice).
+
+    Examples
+    --------
+    Three slices 3 mm apart with one blob each on a line tilted 20 degrees, and a stray
+    blob in the middle slice:
+
+    >>> from zframe.volume import Volume
+    >>> vol = Volume(np.zeros((3, 64, 64), np.float32), np.array([[0, 0, z] for z in (0., 3., 6.)]),
+    ...              np.array([1., 0, 0]), np.array([0, 1., 0]), (0.5, 0.5), 3.0)
+    >>> step = 3.0 * np.tan(np.radians(20)) / 0.5            # pixels per slice along columns
+    >>> def blob(rc): return Blob(np.array(rc), np.array(rc), 28.3, 1.0, 1.0, np.array([3.2, 3.0]), 0.0)
+    >>> dets = {k: SliceDetections([blob([30.0, 20 + k * step])], 0.0, 1.0, 0.0, 0.0) for k in range(3)}
+    >>> dets[1] = replace(dets[1], blobs=dets[1].blobs + [blob([50.0, 50.0])])
+    >>> s = continuity_scores(dets, vol)
+    >>> [bool(s[k][0] > 0.9) for k in range(3)], bool(s[1][1] == 0)
+    ([True, True, True], True)
+    """
+    p = params if params is not None else DetectionParams()
+    tan_max = math.tan(math.radians(p.max_accept_deg))
+    tol = float(p.continuity_tolerance_mm)
+    normal = np.asarray(volume.normal, float)
+    level = np.asarray(volume.origins_lps, float) @ normal  # slice positions along the normal, mm
+    row_dir, col_dir = np.asarray(volume.row_dir, float), np.asarray(volume.col_dir, float)
+    keys = sorted(int(k) for k in detections)
+    pts, elong, areas, dirs = {}, {}, {}, {}
+    for k in keys:
+        blobs = detections[k].blobs
+        rc = np.array([b.centre_rc for b in blobs], float).reshape(-1, 2)
+        pts[k] = np.asarray(volume.pixel_to_lps(k, rc[:, 0], rc[:, 1]), float).reshape(-1, 3)
+        ax = np.array([b.core_axes_mm if b.core_axes_mm is not None else b.axes_mm for b in blobs],
+                      float).reshape(-1, 2)
+        elong[k] = ax[:, 0] / np.maximum(ax[:, 1], 1e-9)
+        areas[k] = np.maximum(np.array([b.area_mm2 for b in blobs], float), 1e-9)
+        # Major-axis direction in LPS (angle_deg: from the column axis toward rows).
+        ang = np.radians([b.angle_deg for b in blobs])
+        dirs[k] = (np.cos(ang)[:, None] * row_dir + np.sin(ang)[:, None] * col_dir).reshape(-1, 3)
+    out: dict[int, np.ndarray] = {}
+    for k in keys:
+        n = len(pts[k])
+        nbrs = [j for j in (k - 1, k + 1) if j in pts]
+        if not nbrs:
+            out[k] = np.full(n, np.nan)
+            continue
+        links = []  # per neighbour: quality (n,) and in-plane offset to the best partner (n, 3)
+        for j in nbrs:
+            d = abs(float(level[j] - level[k]))
+            q, off = np.zeros(n), np.zeros((n, 3))
+            if n and len(pts[j]):
+                delta = pts[j][None, :, :] - pts[k][:, None, :]
+                delta = delta - (delta @ normal)[..., None] * normal  # in-plane offsets (n, m, 3)
+                dist = np.linalg.norm(delta, axis=-1)
+                # Within reach of a tube crossing at up to max_accept_deg ...
+                q_reach = np.clip((d * tan_max + tol - dist) / tol, 0.0, 1.0)
+                # ... with the elongation that crossing angle gives, 1 / cos(atan(dist / d)) ...
+                e_exp = np.sqrt(1.0 + (np.maximum(dist - tol, 0.0) / max(d, 1e-6)) ** 2)
+                e_mean = np.sqrt(elong[k][:, None] * elong[j][None, :])
+                q_el = np.exp(-0.5 * (np.log(e_mean / e_exp) / 0.25) ** 2)
+                # ... stepping along the section's long axis once the step is long enough to show ...
+                cosang = np.abs(np.einsum("nmc,nc->nm", delta, dirs[k])) / np.maximum(dist, 1e-9)
+                shows = np.clip((dist - tol) / tol, 0.0, 1.0)
+                q_dir = 1.0 - shows * (1.0 - cosang**2)
+                # ... and of about the same size.
+                q_area = np.exp(-0.5 * (np.log(areas[k][:, None] / areas[j][None, :]) / 0.5) ** 2)
+                qual = q_reach * q_el * q_dir * q_area
+                best = np.argmax(qual, axis=1)
+                q = qual[np.arange(n), best]
+                off = delta[np.arange(n), best]
+            links.append((q, off, d))
+        qual = np.mean([lk[0] for lk in links], axis=0)
+        if len(links) == 2 and n:
+            # Straightness: the section lies on the chord between its two partners.
+            (q1, o1, d1), (q2, o2, d2) = links
+            w = d2 / max(d1 + d2, 1e-9)
+            dev = np.linalg.norm(w * o1 + (1.0 - w) * o2, axis=1)
+            both = (q1 > 0) & (q2 > 0)
+            qual = np.where(both, qual * np.exp(-0.5 * (dev / tol) ** 2), qual)
+        out[k] = np.clip(qual, 0.0, 1.0)
+    return out
+
+
+def rank_detections(
+    detections: Mapping[int, SliceDetections],
+    continuity: Mapping[int, np.ndarray],
+    max_candidates: int | None = None,
+    weight: float | None = None,
+) -> dict[int, SliceDetections]:
+    """New detections whose blobs carry their ``continuity`` and are sorted by
+    ``Blob.likelihood = score * (1 - w + w * continuity)`` (most tube-like first; ``w``:
+    ``weight``, default each slice's ``params.continuity_weight``); a NaN continuity
+    leaves ``likelihood = score``. At most ``max_candidates`` per slice, the rest listed
+    in ``rejected``. The inputs are not changed."""
+    out = {}
+    for k, det in detections.items():
+        c = np.asarray(continuity.get(k, np.full(len(det.blobs), np.nan)), float)
+        if c.shape != (len(det.blobs),):
+            raise ValueError(f"slice {k}: {c.size} continuity values for {len(det.blobs)} blobs")
+        w = float(weight if weight is not None else (det.params or DetectionParams()).continuity_weight)
+        blobs = [replace(b, continuity=float(ci), likelihood=b.score * (1.0 - w + w * float(ci))
+                         if np.isfinite(ci) else b.score) for b, ci in zip(det.blobs, c)]
+        blobs.sort(key=lambda b: (-b.likelihood, -b.signal))
+        rejected = list(det.rejected)
+        if max_candidates is not None and len(blobs) > max_candidates:
+            rejected += [(b.centre_rc, f"ranked below the {max_candidates} most tube-like candidates (with continuity)")
+                         for b in blobs[max_candidates:]]
+            blobs = blobs[:max_candidates]
+        out[k] = replace(det, blobs=blobs, rejected=rejected)
+    return out
+
+
+def detect_volume(
+    volume,
+    tube_radius_mm: float = 3.0,
+    centre_method: str = "centroid",
+    *,
+    slices=None,
+    params: DetectionParams | None = None,
+) -> dict[int, SliceDetections]:
+    """Detect every slice, then rank the blobs by score and cross-slice continuity.
+
+    Each slice keeps up to twice ``max_candidates`` until continuity is known, then the
+    ``max_candidates`` most likely (``Blob.likelihood``).
+
+    Parameters
+    ----------
+    volume : zframe.volume.Volume
+    tube_radius_mm : float
+    centre_method : {"centroid", "flip"}
+    slices : iterable of int, optional
+        Slice indices (0-based) to detect; default all.
+    params : DetectionParams, optional
+
+    Returns
+    -------
+    dict slice index -> SliceDetections
+        Pixel coordinates of each slice; ``Blob.continuity`` filled in.
+    """
+    p = params if params is not None else DetectionParams()
+    wide = replace(p, max_candidates=2 * int(p.max_candidates))
+    ks = range(volume.n_slices) if slices is None else [int(k) for k in slices]
+    dets = {k: detect_slice(volume.voxels[k], volume.pixel_spacing_mm, tube_radius_mm, centre_method, params=wide)
+            for k in ks}
+    dets = {k: replace(d, params=p) for k, d in dets.items()}
+    return rank_detections(dets, continuity_scores(dets, volume, tube_radius_mm, p), int(p.max_candidates))

@@ -23,9 +23,9 @@ Printed, every figure measured in this run:
 Clinical-like volumes (until the phantom generator's own ``clinical`` scenario is used):
 the noise-free ``paper`` geometry at 0.625 mm, 20 slices of 2 mm with the slab running
 3-5 mm past the tube ends, then, in numpy: two large bright textured regions (the
-thighs, level 0.7-0.9 of the tube fluid, with a 4 mm fat rim at 1.1) left and right of
-the frame and partly outside the field of view, three vessel-like bright discs that
-drift across slices, a 3x falloff of all signal from the first slice to the last, an
+thighs, level 0.7-0.9 of the tube fluid, texture changing over ~4 mm along the slab,
+with a 4 mm fat rim at 1.1) left and right of the frame and partly outside the field of
+view, three vessel-like bright discs winding across slices, a 3x falloff of all signal from the first slice to the last, an
 in-plane coil gradient, crescent-shaped sections in the first two slices (an air pocket
 bites 40 % of each section), one hot pixel at 10x and one 3 mm marker at 3x the tube
 signal, then Rician noise at SNR 15 of the tube signal (5 at the dim end).
@@ -80,22 +80,23 @@ def clinical_like(seed: int = 0, snr: float = 15.0, falloff: float = 3.0):
     S = float(sc.signal)
     rr, cc = np.mgrid[0:R, 0:C].astype(np.float64)
     centre = np.nanmean(truth_rc.reshape(-1, 2), axis=0)
-    # Thighs: ellipses left and right of the frame, partly outside the field of view.
-    anatomy = np.zeros((R, C))
+    # Thighs: ellipses left and right of the frame, partly outside the field of view,
+    # with a texture that changes over about 4 mm along the slab.
+    anatomy = np.zeros((K, R, C))
     for side in (-1, 1):
         cy = centre[0] + rng.uniform(-10, 10)
         cx = centre[1] + side * (38.0 + rng.uniform(0, 6)) / scol + side * 40.0 / scol
         ay, ax = rng.uniform(45, 60) / sr, rng.uniform(32, 40) / scol
         d = np.hypot((rr - cy) / ay, (cc - cx) / ax)
-        tex = ndi.gaussian_filter(rng.normal(size=(R, C)), 3.0 / sr)
+        tex = ndi.gaussian_filter(rng.normal(size=(K, R, C)), (4.0 / sc.slice_thickness_mm, 3.0 / sr, 3.0 / scol))
         tex /= tex.std()
         inside = d <= 1.0
         rim = inside & (d > 1.0 - 4.0 / (ax * scol))
         anatomy += np.where(inside, S * (rng.uniform(0.7, 0.9) + 0.12 * tex), 0.0)
-        anatomy[rim] = S * 1.1
-    anatomy = ndi.gaussian_filter(anatomy, 0.5)
-    vox = vol.voxels.astype(np.float64) + anatomy[None]
-    # Vessels: bright discs of 1.5-2.5 mm radius drifting across slices, two in the thighs.
+        anatomy[:, rim] = S * 1.1
+    anatomy = ndi.gaussian_filter(anatomy, (0, 0.5, 0.5))
+    vox = vol.voxels.astype(np.float64) + anatomy
+    # Vessels: bright discs of 1.5-2.5 mm radius winding across slices, two in the thighs.
     for i in range(3):
         side = -1 if i == 0 else 1
         y0 = centre[0] + rng.uniform(-30, 30) / sr
@@ -103,9 +104,10 @@ def clinical_like(seed: int = 0, snr: float = 15.0, falloff: float = 3.0):
         if i == 2:
             y0 = centre[0] + side * 42.0 / sr
         rad = rng.uniform(1.5, 2.5) / sr
-        step = rng.normal(size=2) * 0.6
+        amp, period, phase = rng.uniform(2.0, 4.0) / sr, rng.uniform(8, 14), rng.uniform(0, 2 * np.pi)
         for k in range(K):
-            d = np.hypot(rr - (y0 + k * step[0]), cc - (x0 + k * step[1]))
+            wy, wx = amp * np.sin(2 * np.pi * k / period + phase), amp * np.cos(2 * np.pi * k / period + phase)
+            d = np.hypot(rr - (y0 + wy), cc - (x0 + wx))
             vox[k] += S * 1.2 * np.clip(rad + 0.5 - d, 0.0, 1.0)
     # Crescents in the first two slices: an air pocket bites each visible section.
     for k in (0, 1):

@@ -168,7 +168,9 @@ class DetectionParams:
     split_min_area : float
         ... when the whole core holds at least this many ``pi r^2`` (two sections' cores;
         one section's half-maximum core is about 0.75 pi r^2, so a bitten section is
-        never parted) and every part at least ``0.4 pi r^2``.
+        never parted), every part at least ``0.4 pi r^2``, and, unless the whole is longer
+        than any fully scoring section, every part scores higher than the whole (a
+        section cut in two by a dark band stays one).
     merge_gap_mm : float
         Two fragments whose supports come within this gap (mm) are tried as one section
         split by a dark band (each at least half ``min_area_fraction``, peaks within a
@@ -239,7 +241,7 @@ class DetectionParams:
     neck_ratio: float = 0.85
     saddle_ratio: float = 0.8
     split_min_area: float = 1.25
-    merge_gap_mm: float = 1.5
+    merge_gap_mm: float = 2.5
     faint_fraction: float = 0.2
     size_log_sd: float = 0.3
     elongation_log_sd: float = 0.5
@@ -624,7 +626,7 @@ def detect_slice(
     # Local noise of both maps, with floors from the raw noise and the intensity scale.
     gs = _gaussian_gain(*g.smooth_px, p.max_kernel_px)
     gm = gs * _gaussian_gain(*g.matched_px, p.max_kernel_px)
-    floor = p.relative_floor * scale + 1e-9 * float(np.abs(img32).max())
+    floor = p.relative_floor * scale
     floor_c = max(p.noise_floor_fraction * sigma * gs, floor)
     floor_m = max(p.noise_floor_fraction * sigma * gm, floor * gm / gs)
     med_c, sig_c, lvl_c = _block_stats(contrast, g.block_px, p.noise_quantile, floor_c, p.support_snr)
@@ -706,15 +708,15 @@ def _core_shape(core: np.ndarray, sr: float, sc: float) -> tuple[np.ndarray, flo
     """Semi-axes (major, minor) in mm, solidity and area (mm^2) of a binary core."""
     import cv2
 
-    rr, cc = np.nonzero(core)
-    n = rr.size
+    u8 = core.view(np.uint8)
+    m = cv2.moments(u8, binaryImage=True)
+    n = m["m00"]
     if n == 0:
         return np.zeros(2), 0.0, 0.0
-    y, x = (rr - rr.mean()) * sr, (cc - cc.mean()) * sc
-    # Second moments; a pixel is a square, not a point (+ s^2 / 12).
-    axes, _ = _ellipse_axes(y @ y / n + sr * sr / 12.0, x @ x / n + sc * sc / 12.0, x @ y / n)
-    pts = np.stack([cc, rr], axis=1).astype(np.int32)
-    hull = cv2.convexHull(pts)
+    # Central second moments; a pixel is a square, not a point (+ s^2 / 12).
+    axes, _ = _ellipse_axes(m["mu02"] / n * sr * sr + sr * sr / 12.0, m["mu20"] / n * sc * sc + sc * sc / 12.0,
+                            m["mu11"] / n * sr * sc)
+    hull = cv2.convexHull(cv2.findNonZero(u8))
     # Pixel-centre hull grown by half a pixel all round approximates the covered area.
     hull_area = cv2.contourArea(hull) + 0.5 * cv2.arcLength(hull, True) + 1.0
     return axes, float(min(1.0, n / max(hull_area, 1.0))), float(n * sr * sc)
@@ -814,9 +816,14 @@ def _split_if_merged(reg: _Region, cvals, zpatch, g: _Geometry, p: DetectionPara
         return [reg]
     labels = np.array([0] + [root(k) for k in range(1, len(peaks) + 1)])[parts]
     out = []
+    whole = _score(reg, g, p)
+    one_too_long = reg.axes[0] > 1.1 * p.max_elongation * reg.axes[1]  # longer than any section scoring fully
     for k in roots:
         part = _make_region(reg.sl, labels == k, cvals, zpatch, g, p, split=True)
-        if part is None or part.area < 0.4 * g.section_area or _too_big(part, g, p):
+        # Each part must be a section, and look more like one than the whole does (a
+        # section cut by a dark band is one section: its halves score lower than it).
+        if (part is None or part.area < 0.4 * g.section_area or _too_big(part, g, p)
+                or (not one_too_long and _score(part, g, p) <= whole)):
             return [reg]
         out.append(part)
     return out
@@ -898,6 +905,8 @@ def _score(reg: _Region, g: _Geometry, p: DetectionParams) -> float:
 
 # ============================================================================ centres
 def _measure_blob(img, smooth, labels, lab, sl, ring_px, spacing, bg_global, sigma, centre_method, p):
+    import cv2
+
     sr, sc = spacing
     rows, cols = img.shape
     pr, pc = ring_px
@@ -920,36 +929,49 @@ def _measure_blob(img, smooth, labels, lab, sl, ring_px, spacing, bg_global, sig
     ring = outer & ~inner & (lab_patch == 0)
     ring_vals = patch[ring]
     local_bg = _median(ring_vals) if ring_vals.size >= 8 else bg_global
-    w = patch - local_bg
-    pix_r, pix_c = np.nonzero(inner)
-    centroid, mass, cov = _moments(w[pix_r, pix_c], pix_r + r0, pix_c + c0)
-    if centroid is None:
+    # Intensity moments of the background-subtracted measuring mask (OpenCV, in double).
+    w = np.where(inner, patch - local_bg, 0.0)
+    mw = cv2.moments(w)
+    mass = mw["m00"]
+    if not np.isfinite(mass) or mass <= 0:
         return None
-    dr, dc = pix_r + r0 - centroid[0], pix_c + c0 - centroid[1]
-    spread = np.array([[dr @ dr, dr @ dc], [dr @ dc, dc @ dc]])
+    cy, cx = mw["m01"] / mass, mw["m10"] / mass  # patch (row, col)
+    centroid = np.array([cy + r0, cx + c0])
+    # Noise covariance of the centroid: sigma^2 sum over the mask of (p - c)(p - c)^T / mass^2.
+    mb = cv2.moments(inner.view(np.uint8), binaryImage=True)
+    n = mb["m00"]
+    dy, dx = mb["m01"] / n - cy, mb["m10"] / n - cx
+    spread = np.array([[mb["mu02"] + n * dy * dy, mb["mu11"] + n * dx * dy],
+                       [mb["mu11"] + n * dx * dy, mb["mu20"] + n * dx * dx]])
     centre_cov = (sigma**2) * spread / mass**2
+    # Second moments of the positive part about the centroid (the blob's extent, pixels^2).
+    mp = cv2.moments(np.maximum(w, 0.0))
+    pm = mp["m00"]
+    py, px = mp["m01"] / pm - cy, mp["m10"] / pm - cx
+    vyy, vxx, vxy = (mp["mu02"] / pm + py * py, mp["mu20"] / pm + px * px, mp["mu11"] / pm + px * py)
     centre = centroid
     damaged, damage = False, 0.0
+    peak = float(spatch[mask].max())
     if centre_method == "flip":
-        level = local_bg + 0.5 * (float(spatch[mask].max()) - local_bg)
+        level = local_bg + 0.5 * (peak - local_bg)
         flipped = _flip_centre(patch, spatch, level, local_bg, inner, (r0, c0), p)
         if flipped is not None:
             centre, damage = flipped
             damaged = True
     # Semi-axes of a uniform ellipse with these second moments (mm): a = 2 sqrt(lambda).
-    axes, angle = _ellipse_axes(cov[0, 0] * sr * sr, cov[1, 1] * sc * sc, cov[0, 1] * sr * sc)
-    ys, xs = np.nonzero(mask)
+    axes, angle = _ellipse_axes(vyy * sr * sr, vxx * sc * sc, vxy * sr * sc)
+    bx, by, bw, bh = cv2.boundingRect(mask.view(np.uint8))
     return Blob(
         centre_rc=np.asarray(centre, float),
-        centroid_rc=np.asarray(centroid, float),
-        area_mm2=float(mask.sum()) * sr * sc,
+        centroid_rc=centroid,
+        area_mm2=float(np.count_nonzero(mask)) * sr * sc,
         signal=float(mass) * sr * sc,
-        peak=float(spatch[mask].max()) - local_bg,
+        peak=peak - local_bg,
         axes_mm=axes,
         angle_deg=angle,
         damaged=damaged,
         damage_fraction=float(damage),
-        bbox=(r0 + int(ys.min()), c0 + int(xs.min()), r0 + int(ys.max()) + 1, c0 + int(xs.max()) + 1),
+        bbox=(r0 + by, c0 + bx, r0 + by + bh, c0 + bx + bw),
         centre_cov_rc=centre_cov,
     )
 
@@ -1100,7 +1122,8 @@ def continuity_scores(
     its section in slice ``k`` (``d``: distance between the slices along the normal,
     ``theta`` up to ``max_accept_deg``), moves along the section's own long axis by
     ``d tan(theta)`` where the section's elongation is ``1 / cos(theta)``, keeps its
-    size, and three consecutive sections are collinear.
+    size, three consecutive sections are collinear, and in slice ``k +- 2`` the section
+    is where the first step points (a winding vessel or a changing fold is not).
 
     Parameters
     ----------
@@ -1117,10 +1140,10 @@ def continuity_scores(
     -------
     dict slice index -> (n_blobs,) ndarray
         Continuity in [0, 1] for each blob of that slice, in ``blobs`` order: the mean
-        over the neighbouring slices that exist of the best link's quality (1 = a
-        section of the same size exactly where a straight tube would put it), times
-        a straightness factor when both neighbours are linked. NaN for a slice without
-        detected neighbour slices (a single slice).
+        over the slices ``k +- 1`` and ``k +- 2`` that exist of the best link's quality
+        (1 = a section of the same size exactly where a straight tube would put it),
+        times a straightness factor when both neighbours are linked. NaN for a slice
+        without detected neighbour slices (a single slice).
 
     Examples
     --------
@@ -1148,11 +1171,14 @@ def continuity_scores(
     pts, elong, areas, dirs = {}, {}, {}, {}
     for k in keys:
         blobs = detections[k].blobs
+        # Elongation and direction say nothing for a damaged section (crescent, bite):
+        # those blobs get NaN, which the link treats as "no evidence either way".
         rc = np.array([b.centre_rc for b in blobs], float).reshape(-1, 2)
         pts[k] = np.asarray(volume.pixel_to_lps(k, rc[:, 0], rc[:, 1]), float).reshape(-1, 3)
         ax = np.array([b.core_axes_mm if b.core_axes_mm is not None else b.axes_mm for b in blobs],
                       float).reshape(-1, 2)
-        elong[k] = ax[:, 0] / np.maximum(ax[:, 1], 1e-9)
+        intact = np.array([b.solidity >= p.solidity_ref and not b.damaged for b in blobs], bool)
+        elong[k] = np.where(intact, ax[:, 0] / np.maximum(ax[:, 1], 1e-9), np.nan)
         areas[k] = np.maximum(np.array([b.area_mm2 for b in blobs], float), 1e-9)
         # Major-axis direction in LPS (angle_deg: from the column axis toward rows).
         ang = np.radians([b.angle_deg for b in blobs])
@@ -1160,45 +1186,70 @@ def continuity_scores(
     out: dict[int, np.ndarray] = {}
     for k in keys:
         n = len(pts[k])
-        nbrs = [j for j in (k - 1, k + 1) if j in pts]
-        if not nbrs:
+        if not any(j in pts for j in (k - 1, k + 1)):
             out[k] = np.full(n, np.nan)
             continue
-        links = []  # per neighbour: quality (n,) and in-plane offset to the best partner (n, 3)
-        for j in nbrs:
-            d = abs(float(level[j] - level[k]))
-            q, off = np.zeros(n), np.zeros((n, 3))
-            if n and len(pts[j]):
-                delta = pts[j][None, :, :] - pts[k][:, None, :]
-                delta = delta - (delta @ normal)[..., None] * normal  # in-plane offsets (n, m, 3)
-                dist = np.linalg.norm(delta, axis=-1)
-                # Within reach of a tube crossing at up to max_accept_deg ...
-                q_reach = np.clip((d * tan_max + tol - dist) / tol, 0.0, 1.0)
-                # ... with the elongation that crossing angle gives, 1 / cos(atan(dist / d)) ...
-                e_exp = np.sqrt(1.0 + (np.maximum(dist - tol, 0.0) / max(d, 1e-6)) ** 2)
-                e_mean = np.sqrt(elong[k][:, None] * elong[j][None, :])
-                q_el = np.exp(-0.5 * (np.log(e_mean / e_exp) / 0.25) ** 2)
-                # ... stepping along the section's long axis once the step is long enough to show ...
-                cosang = np.abs(np.einsum("nmc,nc->nm", delta, dirs[k])) / np.maximum(dist, 1e-9)
-                shows = np.clip((dist - tol) / tol, 0.0, 1.0)
-                q_dir = 1.0 - shows * (1.0 - cosang**2)
-                # ... and of about the same size.
-                q_area = np.exp(-0.5 * (np.log(areas[k][:, None] / areas[j][None, :]) / 0.5) ** 2)
-                qual = q_reach * q_el * q_dir * q_area
-                best = np.argmax(qual, axis=1)
-                q = qual[np.arange(n), best]
-                off = delta[np.arange(n), best]
-            links.append((q, off, d))
-        qual = np.mean([lk[0] for lk in links], axis=0)
+        terms = []  # one quality (n,) per neighbour slice that exists
+        links = {}
+        for s in (-1, 1):
+            j1, j2 = k + s, k + 2 * s
+            if j1 not in pts:
+                continue
+            q1, off1 = _link(k, j1, pts, elong, areas, dirs, level, normal, tan_max, tol)
+            terms.append(q1)
+            links[s] = (q1, off1, abs(float(level[j1] - level[k])))
+            if j2 in pts:
+                # Two slices away, a straight line is where the first step points.
+                d1, d2 = abs(float(level[j1] - level[k])), abs(float(level[j2] - level[k]))
+                pred = off1 * (d2 / max(d1, 1e-9))
+                q2 = np.zeros(n)
+                if n and len(pts[j2]):
+                    delta = pts[j2][None, :, :] - pts[k][:, None, :]
+                    delta = delta - (delta @ normal)[..., None] * normal
+                    dev = np.linalg.norm(delta - pred[:, None, :], axis=-1)
+                    q_area = np.exp(-0.5 * (np.log(areas[k][:, None] / areas[j2][None, :]) / 0.5) ** 2)
+                    q2 = q1 * (np.exp(-0.5 * (dev / tol) ** 2) * q_area).max(axis=1)
+                terms.append(q2)
+        qual = np.mean(terms, axis=0)
         if len(links) == 2 and n:
             # Straightness: the section lies on the chord between its two partners.
-            (q1, o1, d1), (q2, o2, d2) = links
+            (q1, o1, d1), (q2, o2, d2) = links[-1], links[1]
             w = d2 / max(d1 + d2, 1e-9)
             dev = np.linalg.norm(w * o1 + (1.0 - w) * o2, axis=1)
             both = (q1 > 0) & (q2 > 0)
             qual = np.where(both, qual * np.exp(-0.5 * (dev / tol) ** 2), qual)
         out[k] = np.clip(qual, 0.0, 1.0)
     return out
+
+
+def _link(k, j, pts, elong, areas, dirs, level, normal, tan_max, tol):
+    """Best partner in slice ``j`` of each blob of slice ``k``: quality (n,) and the
+    in-plane offset to it (n, 3), LPS mm (see :func:`continuity_scores`)."""
+    n = len(pts[k])
+    q, off = np.zeros(n), np.zeros((n, 3))
+    if not n or not len(pts[j]):
+        return q, off
+    d = abs(float(level[j] - level[k]))
+    delta = pts[j][None, :, :] - pts[k][:, None, :]
+    delta = delta - (delta @ normal)[..., None] * normal  # in-plane offsets (n, m, 3)
+    dist = np.linalg.norm(delta, axis=-1)
+    # Within reach of a tube crossing at up to max_accept_deg ...
+    q_reach = np.clip((d * tan_max + tol - dist) / tol, 0.0, 1.0)
+    # ... with the elongation that crossing angle gives, 1 / cos(atan(dist / d)) ...
+    e_exp = np.sqrt(1.0 + (dist / max(d, 1e-6)) ** 2)
+    e_mean = np.sqrt(elong[k][:, None] * elong[j][None, :])
+    q_el = np.exp(-0.5 * (np.log(e_mean / e_exp) / 0.25) ** 2)
+    # ... stepping along the section's long axis once the step is long enough to show ...
+    cosang = np.abs(np.einsum("nmc,nc->nm", delta, dirs[k])) / np.maximum(dist, 1e-9)
+    shows = np.clip((dist - tol) / tol, 0.0, 1.0)
+    q_dir = 1.0 - shows * (1.0 - cosang**2)
+    unknown = ~np.isfinite(e_mean)  # a damaged section on either side
+    q_el, q_dir = np.where(unknown, 1.0, q_el), np.where(np.isfinite(elong[k])[:, None], q_dir, 1.0)
+    # ... and of about the same size.
+    q_area = np.exp(-0.5 * (np.log(areas[k][:, None] / areas[j][None, :]) / 0.5) ** 2)
+    qual = q_reach * q_el * q_dir * q_area
+    best = np.argmax(qual, axis=1)
+    return qual[np.arange(n), best], delta[np.arange(n), best]
 
 
 def rank_detections(

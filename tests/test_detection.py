@@ -1,0 +1,406 @@
+"""Blob detection (zframe.detection): centres, flipping, robustness to intensity, shape
+scores, split and joined sections, cross-slice continuity, bounds, bad input.
+
+Expected centres come from the geometry the images are drawn from (supersampled discs
+of known centre, the phantom's truth crossings), never from the detector itself.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import ndimage as ndi
+
+from zframe import io, phantom
+from zframe.detection import (
+    Blob,
+    DetectionParams,
+    SliceDetections,
+    continuity_scores,
+    detect_slice,
+    detect_volume,
+    rank_detections,
+)
+from zframe.localization import localize
+from zframe.transform import rotation_error_deg
+
+ROOT = Path(__file__).resolve().parents[1]
+REAL = ROOT.parent / "shared" / "data" / "real"
+if not REAL.is_dir():
+    REAL = Path("/work/shared/data/real")
+
+
+def _bench():
+    """benchmarks/bench_detection.py as a module (its clinical-like volume builder)."""
+    spec = importlib.util.spec_from_file_location("bench_detection", ROOT / "benchmarks" / "bench_detection.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def disc_image(shape, centre_rc, radius_px, bite=None, ellipse=(1.0, 1.0), sub=8, psf_px=0.6, signal=1000.0):
+    """Fluid share of each pixel of a disc (or an ellipse with semi-axes
+    ``radius * ellipse`` along rows, cols), supersampled ``sub`` x ``sub``, minus an
+    optional ``bite = (centre_rc, radius_px)`` disc; Gaussian PSF ``psf_px`` (sigma)."""
+    rr = (np.arange(shape[0] * sub) + 0.5) / sub - 0.5
+    cc = (np.arange(shape[1] * sub) + 0.5) / sub - 0.5
+    y, x = np.meshgrid(rr, cc, indexing="ij")
+    inside = ((y - centre_rc[0]) / ellipse[0]) ** 2 + ((x - centre_rc[1]) / ellipse[1]) ** 2 <= radius_px**2
+    if bite is not None:
+        inside &= np.hypot(y - bite[0][0], x - bite[0][1]) > bite[1]
+    frac = inside.reshape(shape[0], sub, shape[1], sub).mean(axis=(1, 3))
+    return signal * ndi.gaussian_filter(frac, psf_px) if psf_px else signal * frac
+
+
+def rician(img, sigma, rng):
+    return np.hypot(img + rng.normal(0, sigma, img.shape), rng.normal(0, sigma, img.shape))
+
+
+# ----------------------------------------------------------------- flipping (issue 13)
+def test_flip_centre_on_a_bitten_disc_of_known_centre():
+    """A bubble bites 1.6-1.8 mm into a 3 mm section: the centroid is pulled about one
+    pixel away from the bite; the flipping method puts the centre back within 0.35 px
+    (measured: 0.11-0.30 px at SNR 20 over these bites and noise seeds)."""
+    centre = np.array([40.37, 51.81])  # pixels; 0.5 mm pixels, r = 6 px
+    flip_err, cen_err = [], []
+    for offset, radius in (((-4.6, 0.8), 3.2), ((4.2, -2.9), 3.4)):
+        img = disc_image((96, 104), centre, 6.0, bite=(centre + np.array(offset), radius))
+        for seed in range(3):
+            det = detect_slice(rician(img, 50.0, np.random.default_rng(seed)), (0.5, 0.5), 3.0, "flip")
+            assert len(det.blobs) == 1
+            b = det.blobs[0]
+            assert b.damaged and b.damage_fraction > 0.04
+            flip_err.append(np.linalg.norm(b.centre_rc - centre))
+            cen_err.append(np.linalg.norm(b.centroid_rc - centre))
+    assert min(cen_err) > 0.8, cen_err
+    assert max(flip_err) < 0.35 and np.mean(flip_err) < 0.3 * np.mean(cen_err), (flip_err, cen_err)
+
+
+def test_flipping_does_not_fire_on_intact_blobs():
+    """Issue 13: how often the flipping method repairs an intact section. Measured on
+    paper (SNR 20) and low-snr (SNR 5, tissue and a capsule) phantoms: 0 of 98 + 0 of 98
+    here; any firing must leave the centre where the centroid is."""
+    fired, total = 0, 0
+    for scenario in ("paper", "low-snr"):
+        for seed in (0, 1):
+            v = phantom.render(phantom.load_scenario(scenario), seed).volume
+            for k in range(v.n_slices):
+                for b in detect_slice(v.voxels[k], v.pixel_spacing_mm, 3.0, "flip").blobs:
+                    total += 1
+                    fired += b.damaged
+                    if not b.damaged:
+                        assert np.array_equal(b.centre_rc, b.centroid_rc)
+    assert total >= 196
+    assert fired / total <= 0.01, f"flipping fired on {fired} of {total} intact blobs"
+
+
+def test_flip_and_centroid_agree_on_intact_blobs():
+    v = phantom.render(phantom.load_scenario("paper"), 3).volume
+    for k in (0, 3, 6):
+        a = detect_slice(v.voxels[k], v.pixel_spacing_mm, 3.0, "flip").blobs
+        b = detect_slice(v.voxels[k], v.pixel_spacing_mm, 3.0, "centroid").blobs
+        assert [x.centre_rc.tolist() for x in a] == [x.centre_rc.tolist() for x in b]
+
+
+# ----------------------------------------------------------------- centres
+def test_centres_are_unbiased_on_the_truth_crossings():
+    """Noise-free phantom: every tube section's centre lies on the truth crossing
+    (< 0.02 px parallel, < 0.03 px diagonal); with noise at SNR 20 the error is small and
+    its mean over all sections has no bias beyond noise."""
+    for snr, tol_par, tol_diag in ((None, 0.02, 0.03), (20.0, 0.12, 0.2)):
+        ph = phantom.render(phantom.load_scenario("paper", snr=snr), 4)
+        _, rc = ph.crossings()
+        diag = np.array([not t.is_parallel for t in ph.frame.tubes])
+        errs = []
+        for k in range(ph.volume.n_slices):
+            det = detect_slice(ph.volume.voxels[k], ph.volume.pixel_spacing_mm, 3.0, "centroid")
+            c = np.array([b.centre_rc for b in det.blobs])
+            assert len(c) == 7
+            for t in range(7):
+                d = c - rc[k, t]
+                j = int(np.argmin(np.hypot(d[:, 0], d[:, 1])))
+                errs.append(d[j])
+                assert np.hypot(*d[j]) < (tol_diag if diag[t] else tol_par), (snr, k, t, d[j])
+        errs = np.array(errs)
+        if snr is not None:
+            assert np.all(np.abs(errs.mean(axis=0)) < 3 * errs.std(axis=0) / np.sqrt(len(errs)) + 0.005)
+
+
+def test_centre_covariance_matches_the_scatter():
+    """``centre_cov_rc`` predicts the centroid's scatter under noise (within 30 %)."""
+    centre = np.array([30.4, 33.7])
+    clean = disc_image((64, 68), centre, 6.0)
+    rng = np.random.default_rng(5)
+    cs, covs = [], []
+    for _ in range(40):
+        b = detect_slice(clean + rng.normal(0, 60.0, clean.shape) + 200.0, (0.5, 0.5), 3.0).blobs[0]
+        cs.append(b.centre_rc)
+        covs.append(b.centre_cov_rc)
+    measured = np.var(np.array(cs), axis=0, ddof=1)
+    predicted = np.diag(np.mean(covs, axis=0))
+    assert np.all(np.abs(measured / predicted - 1.0) < 0.45), (measured, predicted)
+
+
+# ----------------------------------------------------------------- no single global level
+def _with_outliers(img, rc_free, spacing, signal):
+    """A hot pixel at 10x and a 3 mm marker (1.5 mm radius) at 3x the tube signal."""
+    out = img.astype(np.float64).copy()
+    out[int(rc_free[0]), int(rc_free[1])] = 10 * signal
+    rr, cc = np.mgrid[0 : img.shape[0], 0 : img.shape[1]]
+    d = np.hypot((rr - rc_free[0] - 12 / spacing[0]) * spacing[0], (cc - rc_free[1]) * spacing[1])
+    out += 3 * signal * np.clip((1.5 - d) / spacing[0] + 0.5, 0, 1)
+    return out
+
+
+def test_hot_pixel_and_bright_marker_do_not_hide_the_frame():
+    """Issue 9 section 5: one hot pixel at 10x and a marker at 3x the tube signal once
+    set the thresholds and hid a fully visible frame."""
+    ph = phantom.render(phantom.load_scenario("paper"), 2)
+    vol = ph.volume
+    _, rc = ph.crossings()
+    centre = np.nanmean(rc.reshape(-1, 2), axis=0)
+    vox = np.stack([_with_outliers(vol.voxels[k], centre + [0.0, 10.0], vol.pixel_spacing_mm, 1000.0)
+                    for k in range(vol.n_slices)]).astype(np.float32)
+    for k in range(vol.n_slices):
+        det = detect_slice(vox[k], vol.pixel_spacing_mm, 3.0, "flip")
+        assert det.n_impulses >= 1
+        c = np.array([b.centre_rc for b in det.blobs])
+        for t in range(7):
+            assert np.hypot(*(c - rc[k, t]).T).min() < 0.2, (k, t)
+    loc = localize(replace(vol, voxels=vox))
+    assert loc.ok, loc.error
+    assert np.linalg.norm(loc.pose.translation - ph.frame_to_lps.translation) < 0.05
+    assert rotation_error_deg(loc.pose, ph.frame_to_lps) < 0.1
+
+
+def test_clinical_like_slices_recall():
+    """Bright textured thighs with a fat rim, vessels, 3x falloff along the slab to SNR 5,
+    crescents, a hot pixel and a marker (benchmarks/bench_detection.py): the detector
+    finds the tube crossings that are apart from their neighbours (>= 7 mm) and most of
+    the others; candidates stay few."""
+    b = _bench()
+    vol, rc, vis = b.clinical_like(0)
+    dets = {k: detect_slice(vol.voxels[k], vol.pixel_spacing_mm, 3.0, "flip") for k in range(vol.n_slices)}
+    found = b.recall(dets, rc, vis, vol.pixel_spacing_mm)
+    sr, sc = vol.pixel_spacing_mm
+    apart = np.zeros(vis.shape, bool)
+    for k in range(vis.shape[0]):
+        for t in np.flatnonzero(vis[k]):
+            others = [u for u in np.flatnonzero(vis[k]) if u != t]
+            d = [np.hypot((rc[k, u, 0] - rc[k, t, 0]) * sr, (rc[k, u, 1] - rc[k, t, 1]) * sc) for u in others]
+            apart[k, t] = min(d, default=np.inf) >= 7.0
+    assert found[apart].mean() == 1.0, np.argwhere(apart & ~found)
+    assert found[vis].mean() >= 0.9
+    assert max(len(d.blobs) for d in dets.values()) <= DetectionParams().max_candidates
+    assert np.mean([len(d.blobs) for d in dets.values()]) < 12
+
+
+def test_bright_anatomy_does_not_set_the_thresholds():
+    """The same slice with and without a bright region twice the tube signal beside the
+    frame gives the same tube centres."""
+    ph = phantom.render(phantom.load_scenario("paper"), 5)
+    img = ph.volume.voxels[3].astype(np.float64)
+    rr, cc = np.mgrid[0 : img.shape[0], 0 : img.shape[1]]
+    _, rc = ph.crossings()
+    right = np.nanmax(rc[3, :, 1]) + 30
+    thigh = 2000.0 * (np.hypot((rr - 128) / 90.0, (cc - right - 60) / 55.0) <= 1.0)
+    thigh = ndi.gaussian_filter(thigh * (1 + 0.15 * ndi.gaussian_filter(np.random.default_rng(0).normal(size=img.shape), 4) * 4), 1)
+    a = detect_slice(img, ph.volume.pixel_spacing_mm, 3.0).blobs
+    b = detect_slice(img + thigh, ph.volume.pixel_spacing_mm, 3.0).blobs
+    ca = np.array([x.centre_rc for x in a])
+    cb = np.array([x.centre_rc for x in b])
+    for c in ca:
+        assert np.hypot(*(cb - c).T).min() < 0.02
+    assert sorted(x.score for x in b)[-7:] == pytest.approx(sorted(x.score for x in a)[-7:], abs=0.05)
+
+
+# ----------------------------------------------------------------- shape, splits, joins
+def test_sections_run_together_are_parted():
+    """Two sections 7 mm apart (a diagonal next to its corner tube) are two blobs, each
+    within 0.25 mm of its own centre; one ellipse as long as both is not parted."""
+    c1, c2 = np.array([30.3, 30.8]), np.array([30.6, 44.6])  # 0.5 mm pixels: 6.9 mm apart
+    img = disc_image((64, 80), c1, 6.0) + disc_image((64, 80), c2, 6.0, ellipse=(1.0, 1.3))
+    img = rician(img, 40.0, np.random.default_rng(1))
+    det = detect_slice(img, (0.5, 0.5), 3.0, "flip")
+    assert len(det.blobs) == 2 and all(b.split for b in det.blobs)
+    for c in (c1, c2):
+        assert min(np.hypot(*(b.centre_rc - c)) for b in det.blobs) * 0.5 < 0.25
+    long = rician(disc_image((64, 80), [32.2, 40.1], 6.0, ellipse=(1.0, 2.2)), 40.0, np.random.default_rng(2))
+    det = detect_slice(long, (0.5, 0.5), 3.0, "flip")
+    assert len(det.blobs) == 1 and not det.blobs[0].split
+    assert np.hypot(*(det.blobs[0].centre_rc - [32.2, 40.1])) < 0.1
+
+
+def test_partial_views_split_merged_sections():
+    """Slab past the tube ends (scenario partial): where the diagonal runs into its corner
+    tube the old detector gave one blob 3-4 mm from both; now each crossing has a blob."""
+    ph = phantom.render(phantom.load_scenario("partial"), 0)
+    _, rc = ph.crossings()
+    det = detect_slice(ph.volume.voxels[2], ph.volume.pixel_spacing_mm, 3.0, "flip")
+    c = np.array([b.centre_rc for b in det.blobs])
+    for t in np.flatnonzero(np.isfinite(rc[2, :, 0])):
+        assert np.hypot(*(c - rc[2, t]).T).min() * 0.5 < 0.5, t
+    assert any(b.split for b in det.blobs)
+
+
+@pytest.mark.parametrize("band_px", [2.4, 4.0])
+def test_fragments_of_one_section_are_one_candidate(band_px):
+    """A diagonal section cut in two by a dark band across it (the z003 scan shows such
+    sections): one candidate near the section's centre, kept whole when the band is
+    narrow, joined from its two fragments when the band parts them."""
+    centre = np.array([36.2, 40.7])
+    img = disc_image((72, 80), centre, 6.0, ellipse=(1.0, 1.6))
+    img[:, np.abs(np.arange(80) - centre[1]) < band_px / 2] *= 0.02
+    img = rician(img, 30.0, np.random.default_rng(3))
+    det = detect_slice(img, (0.5, 0.5), 3.0, "flip")
+    assert len(det.blobs) == 1, [(b.centre_rc, b.area_mm2) for b in det.blobs]
+    b = det.blobs[0]
+    assert not b.split and (b.merged or band_px < 3)
+    assert np.hypot(*(b.centre_rc - centre)) < 0.5
+
+
+def test_score_prefers_tube_sized_sections():
+    """Ranking: a tube section over a smaller vessel, a long band and a small speck."""
+    img = (disc_image((96, 200), [48.0, 30.0], 6.0)                      # tube, r = 3 mm
+           + disc_image((96, 200), [48.0, 70.0], 3.0)                    # vessel, r = 1.5 mm
+           + disc_image((96, 200), [48.0, 140.0], 4.0, ellipse=(1.0, 10.0)))  # fold 40 x 4 mm
+    det = detect_slice(rician(img, 30.0, np.random.default_rng(4)), (0.5, 0.5), 3.0)
+    assert np.hypot(*(det.blobs[0].centre_rc - [48, 30])) < 0.3 and det.blobs[0].score > 0.9
+    scores = {round(b.centre_rc[1] / 10): b.score for b in det.blobs}
+    assert scores.get(7, 0.0) < 0.6
+    assert 14 not in scores  # the fold is rejected as too elongated ...
+    assert any("elongated" in why or "large" in why for _, why in det.rejected)  # ... and said so
+
+
+# ----------------------------------------------------------------- continuity
+def test_continuity_scores_tubes_above_strays():
+    """Every tube section of a paper phantom continues in its neighbours (continuity
+    > 0.7 in the middle slices); a disc present in one slice only has continuity 0."""
+    ph = phantom.render(phantom.load_scenario("paper"), 6)
+    vol = ph.volume
+    vox = vol.voxels.astype(np.float64).copy()
+    vox[3] += disc_image(vox.shape[1:], [25.0, 25.0], 6.0)
+    vol = replace(vol, voxels=vox.astype(np.float32))
+    dets = {k: detect_slice(vol.voxels[k], vol.pixel_spacing_mm, 3.0) for k in range(vol.n_slices)}
+    cont = continuity_scores(dets, vol)
+    assert set(cont) == set(dets)
+    stray = [i for i, b in enumerate(dets[3].blobs) if np.hypot(*(b.centre_rc - [25, 25])) < 1]
+    assert len(stray) == 1 and cont[3][stray[0]] == 0.0
+    for k in range(1, 6):
+        tubes = [i for i, b in enumerate(dets[k].blobs) if np.hypot(*(b.centre_rc - [25, 25])) > 5]
+        assert len(tubes) == 7 and cont[k][tubes].min() > 0.7, (k, cont[k])
+    ranked = rank_detections(dets, cont)
+    assert np.hypot(*(ranked[3].blobs[-1].centre_rc - [25, 25])) < 1  # ranked last
+    assert all(np.isfinite(b.continuity) for d in ranked.values() for b in d.blobs)
+    assert dets[3].blobs[0].continuity != dets[3].blobs[0].continuity  # inputs untouched (NaN)
+    one = continuity_scores({3: dets[3]}, vol)
+    assert np.isnan(one[3]).all()  # no neighbour slice: unknown, not zero
+
+
+def test_detect_volume_ranks_by_likelihood():
+    """Clinical-like volume: ``detect_volume`` ranks by likelihood; tube sections away
+    from the stack's and the tubes' ends continue (continuity > 0.8); the most likely
+    candidates of each slice are tube sections at least as often as by score alone."""
+    b = _bench()
+    vol, rc, vis = b.clinical_like(1)
+    dets = detect_volume(vol, 3.0, "flip")
+    assert sorted(dets) == list(range(vol.n_slices))
+    for d in dets.values():
+        lk = [x.likelihood for x in d.blobs]
+        assert lk == sorted(lk, reverse=True) and len(lk) <= d.params.max_candidates
+    found = b.recall(dets, rc, vis, vol.pixel_spacing_mm)
+    assert found[vis].mean() >= 0.9
+    sr = vol.pixel_spacing_mm[0]
+    inner_tube, prec_lk, prec_score = [], [], []
+    for k, d in dets.items():
+        if not vis[k].any():
+            continue
+        is_tube = np.array([np.hypot(*(rc[k][vis[k]] - x.centre_rc).T).min() * sr < 2.0 for x in d.blobs])
+        middle = 2 <= k <= vol.n_slices - 3 and vis[max(k - 2, 0):k + 3].all()
+        if middle:
+            inner_tube += [x.continuity for x, t in zip(d.blobs, is_tube) if t]
+        n = int(vis[k].sum())
+        by_score = np.argsort([-x.score for x in d.blobs], kind="stable")[:n]
+        prec_lk.append(is_tube[:n].mean())
+        prec_score.append(is_tube[by_score].mean())
+    assert np.median(inner_tube) > 0.8 and np.mean(np.array(inner_tube) > 0.5) > 0.9, inner_tube
+    assert np.mean(prec_lk) >= np.mean(prec_score) and np.mean(prec_lk) > 0.85, (np.mean(prec_lk), np.mean(prec_score))
+
+
+# ----------------------------------------------------------------- real scans
+@pytest.mark.skipif(not (REAL / "BRP2021_2_AX_TSE_T2_COVER_TEMPLATE_z003.nrrd").exists(), reason="real scans absent")
+def test_real_z003_scan_finds_the_nine_tubes():
+    """Unmasked z003 TSE scan: the nine tubes in the middle slices, each as one candidate
+    (the diagonal sections that show a dark notch or split are not doubled)."""
+    vol = io.load(REAL / "BRP2021_2_AX_TSE_T2_COVER_TEMPLATE_z003.nrrd")
+    for k in range(7, 14):
+        det = detect_slice(vol.voxels[k], vol.pixel_spacing_mm, 3.0, "flip")
+        strong = [b for b in det.blobs if b.score >= 0.5]
+        assert len(strong) == 9, (k, [(b.centre_rc.round(), round(b.score, 2)) for b in det.blobs])
+        c = np.array([b.centre_rc for b in strong])
+        gaps = np.hypot(*(c[:, None] - c[None]).transpose(2, 0, 1))[np.triu_indices(9, 1)]
+        assert gaps.min() * vol.pixel_spacing_mm[0] > 10.0  # no section counted twice
+
+
+# ----------------------------------------------------------------- bounds and bad input
+@pytest.mark.parametrize("spacing", [(2e-5, 2e-5), (1e-9, 1e-9), (60.0, 60.0), (0.5, 2e-5)])
+def test_implausible_pixel_spacing_stays_bounded(spacing):
+    """Kernels are clamped in pixels: a 2e-5 mm spacing once asked for a 10^5-pixel
+    smoothing kernel (36 s for 7 slices); 1e-9 ended in an OpenCV error."""
+    img = disc_image((64, 64), [32.0, 32.0], 6.0) + np.random.default_rng(0).normal(0, 10, (64, 64))
+    det = detect_slice(img, spacing, 3.0, "flip")
+    assert isinstance(det, SliceDetections)
+    p = DetectionParams(max_kernel_px=16)
+    det = detect_slice(img, spacing, 3.0, params=p)
+    assert det.params is p
+
+
+@pytest.mark.parametrize("bad, match", [
+    (dict(image=np.zeros((8, 8, 3))), "2D"),
+    (dict(image=np.full((16, 16), np.nan)), "NaN"),
+    (dict(pixel_spacing_mm=(0.5,)), "two numbers"),
+    (dict(pixel_spacing_mm=(0.5, -1.0)), "positive"),
+    (dict(pixel_spacing_mm=(np.nan, 0.5)), "finite"),
+    (dict(tube_radius_mm=0.0), "tube_radius_mm"),
+    (dict(tube_radius_mm=np.nan), "tube_radius_mm"),
+    (dict(centre_method="median"), "centre_method"),
+])
+def test_bad_input_is_refused_with_a_message(bad, match):
+    args = dict(image=np.zeros((16, 16)), pixel_spacing_mm=(0.5, 0.5), tube_radius_mm=3.0, centre_method="flip")
+    args.update(bad)
+    with pytest.raises(ValueError, match=match):
+        detect_slice(**args)
+    with pytest.raises(TypeError):
+        detect_slice(np.zeros((8, 8), complex), (0.5, 0.5))
+
+
+def test_params_validated_and_documented():
+    doc = DetectionParams.__doc__
+    for f in dataclasses.fields(DetectionParams):
+        assert f.name in doc, f"DetectionParams.{f.name} is not documented"
+    for bad in (dict(seed_snr=-1.0), dict(smooth_mm=np.nan), dict(max_crossing_deg=80.0, max_accept_deg=60.0),
+                dict(support_fraction=0.6), dict(max_candidates=0)):
+        with pytest.raises(ValueError):
+            DetectionParams(**bad)
+
+
+def test_rejections_are_listed_with_their_reason():
+    img = disc_image((80, 80), [40.0, 40.0], 6.0)
+    img[2:6, 60:64] += 900.0  # a 2 x 2 mm speck: too small
+    img += disc_image((80, 80), [40.0, 78.5], 6.0)  # a section cut by the image border
+    det = detect_slice(rician(img, 20.0, np.random.default_rng(0)), (0.5, 0.5), 3.0)
+    reasons = " | ".join(why for _, why in det.rejected)
+    assert len(det.blobs) == 1 and "too small" in reasons and "border" in reasons
+    assert all(np.shape(rc) == (2,) for rc, _ in det.rejected)
+
+
+def test_blob_fields_have_defaults_for_hand_made_blobs():
+    b = Blob(np.zeros(2), np.zeros(2), 28.0, 1.0, 1.0, np.array([3.0, 3.0]), 0.0)
+    assert b.score == 1.0 and np.isnan(b.continuity) and not b.split and not b.merged

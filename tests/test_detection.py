@@ -180,26 +180,31 @@ def test_hot_pixel_and_bright_marker_do_not_hide_the_frame():
     assert rotation_error_deg(loc.pose, ph.frame_to_lps) < 0.1
 
 
-def test_clinical_like_slices_recall():
-    """Bright textured thighs with a fat rim, vessels, 3x falloff along the slab to SNR 5,
-    crescents, a hot pixel and a marker (benchmarks/bench_detection.py): the detector
-    finds the tube crossings that are apart from their neighbours (>= 7 mm) and most of
-    the others; candidates stay few."""
-    b = _bench()
-    vol, rc, vis = b.clinical_like(0)
+@pytest.fixture(scope="module")
+def clinical():
+    """One volume of the phantom generator's ``clinical`` scenario, seed 1, with truth."""
+    return _bench().clinical_volume(1)
+
+
+def test_clinical_scenario_recall(clinical):
+    """Thighs with a fat rim as bright as the tubes, vessels, falloff to SNR 4-5, air
+    pockets making crescents: every visible crossing apart from its neighbours (>= 7 mm)
+    has a candidate within 2 mm, and nearly all the others (measured on this seed: all
+    of them); candidates stay few."""
+    vol, rc, vis = clinical
     dets = {k: detect_slice(vol.voxels[k], vol.pixel_spacing_mm, 3.0, "flip") for k in range(vol.n_slices)}
-    found = b.recall(dets, rc, vis, vol.pixel_spacing_mm)
+    found = _bench().recall(dets, rc, vis, vol.pixel_spacing_mm)
     sr, sc = vol.pixel_spacing_mm
     apart = np.zeros(vis.shape, bool)
     for k in range(vis.shape[0]):
         for t in np.flatnonzero(vis[k]):
-            others = [u for u in np.flatnonzero(vis[k]) if u != t]
+            others = [u for u in np.flatnonzero(np.isfinite(rc[k, :, 0])) if u != t]
             d = [np.hypot((rc[k, u, 0] - rc[k, t, 0]) * sr, (rc[k, u, 1] - rc[k, t, 1]) * sc) for u in others]
             apart[k, t] = min(d, default=np.inf) >= 7.0
     assert found[apart].mean() == 1.0, np.argwhere(apart & ~found)
-    assert found[vis].mean() >= 0.9
+    assert found[vis].mean() >= 0.97
     assert max(len(d.blobs) for d in dets.values()) <= DetectionParams().max_candidates
-    assert np.mean([len(d.blobs) for d in dets.values()]) < 12
+    assert np.mean([len(d.blobs) for d in dets.values()]) < 10
 
 
 def test_bright_anatomy_does_not_set_the_thresholds():
@@ -304,34 +309,32 @@ def test_continuity_scores_tubes_above_strays():
     assert np.isnan(one[3]).all()  # no neighbour slice: unknown, not zero
 
 
-def test_detect_volume_ranks_by_likelihood():
-    """Clinical-like volume: ``detect_volume`` ranks by likelihood; tube sections away
-    from the stack's and the tubes' ends continue (continuity > 0.8); the most likely
+def test_detect_volume_ranks_by_likelihood(clinical):
+    """Clinical phantom: ``detect_volume`` ranks by likelihood; tube sections away from
+    the stack's and the tubes' ends continue (continuity > 0.8); the most likely
     candidates of each slice are tube sections at least as often as by score alone."""
-    b = _bench()
-    vol, rc, vis = b.clinical_like(1)
+    vol, rc, vis = clinical
     dets = detect_volume(vol, 3.0, "flip")
     assert sorted(dets) == list(range(vol.n_slices))
     for d in dets.values():
         lk = [x.likelihood for x in d.blobs]
         assert lk == sorted(lk, reverse=True) and len(lk) <= d.params.max_candidates
-    found = b.recall(dets, rc, vis, vol.pixel_spacing_mm)
-    assert found[vis].mean() >= 0.9
+    assert _bench().recall(dets, rc, vis, vol.pixel_spacing_mm)[vis].mean() >= 0.97
     sr = vol.pixel_spacing_mm[0]
     inner_tube, prec_lk, prec_score = [], [], []
     for k, d in dets.items():
         if not vis[k].any():
             continue
         is_tube = np.array([np.hypot(*(rc[k][vis[k]] - x.centre_rc).T).min() * sr < 2.0 for x in d.blobs])
-        middle = 2 <= k <= vol.n_slices - 3 and vis[max(k - 2, 0):k + 3].all()
-        if middle:
+        if 2 <= k <= vol.n_slices - 3 and vis[k - 2:k + 3].all():
             inner_tube += [x.continuity for x, t in zip(d.blobs, is_tube) if t]
         n = int(vis[k].sum())
         by_score = np.argsort([-x.score for x in d.blobs], kind="stable")[:n]
         prec_lk.append(is_tube[:n].mean())
         prec_score.append(is_tube[by_score].mean())
+    assert len(inner_tube) > 50
     assert np.median(inner_tube) > 0.8 and np.mean(np.array(inner_tube) > 0.5) > 0.9, inner_tube
-    assert np.mean(prec_lk) >= np.mean(prec_score) and np.mean(prec_lk) > 0.85, (np.mean(prec_lk), np.mean(prec_score))
+    assert np.mean(prec_lk) >= np.mean(prec_score) and np.mean(prec_lk) > 0.9, (np.mean(prec_lk), np.mean(prec_score))
 
 
 # ----------------------------------------------------------------- real scans

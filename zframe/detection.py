@@ -769,10 +769,13 @@ def _maybe_merged(reg: _Region, g: _Geometry, p: DetectionParams) -> bool:
 
 def _split_if_merged(reg: _Region, cvals, zpatch, g: _Geometry, p: DetectionParams) -> list[_Region]:
     """Part a core that looks like sections run together: watershed of the contrast from
-    the maxima of the core's distance transform, then neighbouring parts are joined
-    again unless the straight line between their maxima crosses a neck of the core
-    (``neck_ratio``) or a valley of the contrast (``saddle_ratio``); an ellipse's ridge
-    has neither. Returned whole unless every final part is a plausible section."""
+    the maxima of the core's distance transform and of the contrast itself, then
+    neighbouring parts are joined again unless the straight line between their maxima
+    crosses a neck of the core (``neck_ratio``) or a valley of the contrast
+    (``saddle_ratio``); an ellipse's ridge has neither. Returned whole unless every final
+    part is a plausible section (at least ``0.4 pi r^2`` when parted by a neck only, a
+    bitten section's lobes are not sections; ``min_area_fraction`` when parted by a
+    valley: a crescent beside a section is a tube section of its own)."""
     if (not _maybe_merged(reg, g, p) or reg.area < p.split_min_area * g.section_area
             or reg.support_area > p.max_area_fraction * g.section_area):
         return [reg]
@@ -782,6 +785,12 @@ def _split_if_merged(reg: _Region, cvals, zpatch, g: _Geometry, p: DetectionPara
     dt = ndi.distance_transform_edt(reg.core, sampling=(g.sr, g.sc))
     min_px = max(1, int(round(0.8 * g.r / max(g.sr, g.sc))))
     peaks = peak_local_max(dt, min_distance=min_px, threshold_abs=0.5 * g.r, exclude_border=False)
+    bright = peak_local_max(np.where(reg.mask, cvals, 0.0), min_distance=min_px, threshold_abs=0.3 * reg.peak,
+                            exclude_border=False)
+    if len(bright):
+        # Contrast maxima away from every core maximum mark sections the core misses.
+        far = [q for q in bright if not len(peaks) or np.abs(peaks - q).max(axis=1).min() >= min_px]
+        peaks = np.vstack([peaks.reshape(-1, 2)] + ([np.array(far)] if far else []))
     if len(peaks) < 2:
         return [reg]
     markers = np.zeros(reg.mask.shape, np.int32)
@@ -792,13 +801,16 @@ def _split_if_merged(reg: _Region, cvals, zpatch, g: _Geometry, p: DetectionPara
     grown = ndi.grey_dilation(parts, size=(3, 3))
     boundary = (grown != parts) & (parts > 0)
     group = list(range(len(peaks) + 1))  # union-find over parts
+    valley_of = np.zeros(len(peaks) + 1, bool)
 
     def root(i):
         while group[i] != i:
             i = group[i]
         return i
 
-    for k1, k2 in {(int(a), int(b)) for a, b in zip(parts[boundary], grown[boundary])}:
+    pairs = sorted({(int(a), int(b)) for a, b in zip(parts[boundary], grown[boundary])})
+    cuts = []
+    for k1, k2 in pairs:
         # The pass along the straight line between the two maxima: a neck of the core
         # (distance transform) or a valley of the contrast (3-sample running mean).
         a, b = peaks[k1 - 1].astype(float), peaks[k2 - 1].astype(float)
@@ -807,10 +819,16 @@ def _split_if_merged(reg: _Region, cvals, zpatch, g: _Geometry, p: DetectionPara
         d_line = ndi.map_coordinates(dt, line, order=1)
         c_line = np.convolve(ndi.map_coordinates(cvals, line, order=1), np.ones(3) / 3.0, mode="valid")
         end = max(1, len(c_line) // 5)
-        neck = d_line.min() < p.neck_ratio * min(d_line[0], d_line[-1])
+        d_ends = min(d_line[0], d_line[-1])
+        neck = d_ends > 0 and d_line.min() < p.neck_ratio * d_ends
         valley = c_line.min() < p.saddle_ratio * min(c_line[:end].max(), c_line[-end:].max())
         if not (neck or valley):
             group[root(k2)] = root(k1)  # neither a neck nor a valley: one section
+        else:
+            cuts.append((k1, k2, valley))
+    for k1, k2, valley in cuts:
+        if valley and root(k1) != root(k2):
+            valley_of[root(k1)] = valley_of[root(k2)] = True
     roots = sorted({root(k) for k in range(1, len(peaks) + 1)})
     if len(roots) < 2:
         return [reg]
@@ -820,9 +838,10 @@ def _split_if_merged(reg: _Region, cvals, zpatch, g: _Geometry, p: DetectionPara
     one_too_long = reg.axes[0] > 1.1 * p.max_elongation * reg.axes[1]  # longer than any section scoring fully
     for k in roots:
         part = _make_region(reg.sl, labels == k, cvals, zpatch, g, p, split=True)
+        min_area = (p.min_area_fraction if valley_of[k] else 0.4) * g.section_area
         # Each part must be a section, and look more like one than the whole does (a
-        # section cut by a dark band is one section: its halves score lower than it).
-        if (part is None or part.area < 0.4 * g.section_area or _too_big(part, g, p)
+        # section cut in two by a dark band is one section: its halves score lower than it).
+        if (part is None or part.area < min_area or _too_big(part, g, p)
                 or (not one_too_long and _score(part, g, p) <= whole)):
             return [reg]
         out.append(part)

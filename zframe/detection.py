@@ -97,9 +97,10 @@ class DetectionParams:
         (centres use the raw data). 0.4 mm halves white noise at 0.5 mm pixels and
         blurs a 3 mm section's edge by less than its partial-volume rim.
     matched_fraction : float
-        Sigma of the matched (detection) filter as a fraction of ``r``. 0.5 r integrates
-        most of a section: about 10x the single-pixel SNR at r = 3 mm, 0.5 mm pixels, so
-        a tube at SNR 3 is still found.
+        Half-width of the matched (detection) filter, a box on the denoised contrast, as
+        a fraction of ``r``. 0.7 r keeps the box inside any section and averages about
+        80 pixels at r = 3 mm, 0.5 mm pixels: 9x the single-pixel SNR, so a tube at SNR 3
+        is still found.
     background_margin_mm : float
         The background opening's square is ``2 (r + margin)`` wide: wider than a section
         (minor diameter 2r at any crossing angle) plus its blur and partial-volume rim
@@ -218,10 +219,15 @@ class DetectionParams:
         Flip: a convex-hull deficit below this fraction of the hull is not damage.
     flip_min_area_px : int
         Flip: blobs smaller than this (pixels) are too small to fit an ellipse to.
+    flip_skip_solidity : float
+        Candidates whose half-maximum core is at least this solid are intact: the flip
+        screens are not run on them (measured on the bubbles, partial, low-snr and
+        clinical scenarios: every section the flip method repaired, 52 of 792, had a core
+        solidity <= 0.924; 86 % of the intact ones are above that).
     """
 
     smooth_mm: float = 0.4
-    matched_fraction: float = 0.5
+    matched_fraction: float = 0.7
     background_margin_mm: float = 1.5
     noise_block_mm: float = 24.0
     noise_quantile: float = 0.1587
@@ -256,6 +262,7 @@ class DetectionParams:
     flip_solidity: float = 0.985
     flip_min_deficit: float = 0.04
     flip_min_area_px: int = 12
+    flip_skip_solidity: float = 0.96
 
     def __post_init__(self) -> None:
         for f in self.__dataclass_fields__:
@@ -425,28 +432,47 @@ def _robust_background(image: np.ndarray) -> tuple[float, float]:
     return bg, 1.4826 * _median(np.abs(d - _median(d))) / np.sqrt(2.0)
 
 
-def _block_stats(a: np.ndarray, block: int, quantile: float, floor: float, k: float):
-    """Local median and noise sigma (``q50 - q(quantile)``, at least ``floor``) of ``a`` in
-    blocks of about ``block`` pixels, bilinearly interpolated to full size (float32 maps),
-    and the median over the blocks of ``median + k sigma`` (the slice's typical level)."""
+def _block_stats(maps, block: int, quantile: float, floors, ks):
+    """Local median and noise sigma (``q50 - q(quantile)``, at least the map's floor) of
+    each map in blocks of about ``block`` pixels. One ``(median grid, sigma grid,
+    threshold map, level)`` per map: the threshold ``median + k sigma`` bilinearly
+    interpolated to full size (float32) and its median over the blocks (the slice's
+    typical level). All maps share one partition call."""
     import cv2
 
-    rows, cols = a.shape
+    rows, cols = maps[0].shape
     nr, nc = max(1, rows // block), max(1, cols // block)
     step = max(1, int(np.ceil(np.sqrt((rows // nr) * (cols // nc) / 256))))  # <= ~256 samples per block
-    sub = a[::step, ::step]
-    br, bc = sub.shape[0] // nr, sub.shape[1] // nc
-    tiles = sub[: nr * br, : nc * bc].reshape(nr, br, nc, bc).transpose(0, 2, 1, 3).reshape(nr * nc, -1)
+    tiles = []
+    for a in maps:
+        sub = a[::step, ::step]
+        br, bc = sub.shape[0] // nr, sub.shape[1] // nc
+        tiles.append(sub[: nr * br, : nc * bc].reshape(nr, br, nc, bc).transpose(0, 2, 1, 3).reshape(nr * nc, -1))
+    tiles = np.concatenate(tiles)
     n = tiles.shape[1]
     kq, km = int(quantile * (n - 1)), (n - 1) // 2
     part = np.partition(tiles, (kq, km), axis=1)
-    med = part[:, km].reshape(nr, nc).astype(np.float32)
-    sig = np.maximum(part[:, km] - part[:, kq], floor).reshape(nr, nc).astype(np.float32)
-    level = _median((med + k * sig).ravel())
-    if nr * nc == 1:
-        return np.full(a.shape, med[0, 0], np.float32), np.full(a.shape, sig[0, 0], np.float32), level
-    return (cv2.resize(med, (cols, rows), interpolation=cv2.INTER_LINEAR),
-            cv2.resize(sig, (cols, rows), interpolation=cv2.INTER_LINEAR), level)
+    out = []
+    for i, (floor, k) in enumerate(zip(floors, ks)):
+        rows_i = slice(i * nr * nc, (i + 1) * nr * nc)
+        med = part[rows_i, km].reshape(nr, nc).astype(np.float32)
+        sig = np.maximum(part[rows_i, km] - part[rows_i, kq], floor).reshape(nr, nc).astype(np.float32)
+        thr = med + np.float32(k) * sig
+        full = (np.full((rows, cols), thr[0, 0], np.float32) if nr * nc == 1
+                else cv2.resize(thr, (cols, rows), interpolation=cv2.INTER_LINEAR))
+        out.append((med, sig, full, _median(thr.ravel())))
+    return out
+
+
+def _grid_at(grid: np.ndarray, shape, y: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Bilinear value of a block grid at pixel positions, as ``cv2.resize`` would give."""
+    gy = np.clip((np.asarray(y, float) + 0.5) * grid.shape[0] / shape[0] - 0.5, 0, grid.shape[0] - 1)
+    gx = np.clip((np.asarray(x, float) + 0.5) * grid.shape[1] / shape[1] - 0.5, 0, grid.shape[1] - 1)
+    y0, x0 = np.minimum(gy.astype(int), grid.shape[0] - 1), np.minimum(gx.astype(int), grid.shape[1] - 1)
+    y1, x1 = np.minimum(y0 + 1, grid.shape[0] - 1), np.minimum(x0 + 1, grid.shape[1] - 1)
+    fy, fx = gy - y0, gx - x0
+    g = grid.astype(np.float64)
+    return ((1 - fy) * ((1 - fx) * g[y0, x0] + fx * g[y0, x1]) + fy * ((1 - fx) * g[y1, x0] + fx * g[y1, x1]))
 
 
 # ============================================================================ filters
@@ -465,14 +491,16 @@ def _gaussian(img: np.ndarray, sigma_r: float, sigma_c: float, max_px: int = 64)
     return cv2.GaussianBlur(img, (kc, kr), sigmaX=sigma_c, sigmaY=sigma_r, borderType=cv2.BORDER_REPLICATE)
 
 
-def _gaussian_gain(sigma_r: float, sigma_c: float, max_px: int = 64) -> float:
-    """Factor by which :func:`_gaussian` scales white noise's sigma (exact, from its kernel)."""
+def _filter_gain(sigma_r: float, sigma_c: float, box: tuple[int, int] = (1, 1), max_px: int = 64) -> float:
+    """Factor by which :func:`_gaussian` (then a normalized ``box``, pixels) scales white
+    noise's sigma: the norm of the combined kernel (exact)."""
     import cv2
 
     g = 1.0
-    for s in (sigma_r, sigma_c):
+    for s, k in zip((sigma_r, sigma_c), box):
         s = _clamp_px(s, max_px / 4, 1e-3)
-        w = cv2.getGaussianKernel(2 * int(np.ceil(4 * s)) + 1, s)
+        w = cv2.getGaussianKernel(2 * int(np.ceil(4 * s)) + 1, s).ravel()
+        w = np.convolve(w, np.full(int(k), 1.0 / int(k)))
         g *= float(np.sqrt((w**2).sum()))
     return g
 
@@ -494,22 +522,23 @@ def _ellipse_struct(ar: int, ac: int) -> np.ndarray:
 _RING8 = np.array([[1, 1, 1], [1, 0, 1], [1, 1, 1]], np.uint8)
 
 
-def _remove_impulses(img: np.ndarray, sigma: float, k: float) -> tuple[np.ndarray, int]:
+def _remove_impulses(img: np.ndarray, img32: np.ndarray, sigma: float, k: float):
     """Replace pixels brighter than all 8 neighbours by ``k sigma`` with the brightest
-    neighbour. Returns the cleaned image (a copy only when something changed) and the count."""
+    neighbour, in both the float64 image and its float32 copy. Returns the two images
+    (copies only when something changed) and the count."""
     import cv2
 
     if sigma <= 0:
-        return img, 0
-    img32 = img.astype(np.float32)
+        return img, img32, 0
     nb = cv2.dilate(img32, _RING8, borderType=cv2.BORDER_REPLICATE)
     hot = img32 - nb > k * sigma
     n = int(np.count_nonzero(hot))
     if n == 0:
-        return img, 0
-    out = img.copy()
-    out[hot] = nb[hot]
-    return out, n
+        return img, img32, 0
+    img, img32 = img.copy(), img32.copy()
+    img[hot] = nb[hot]
+    img32[hot] = nb[hot]
+    return img, img32, n
 
 
 # ============================================================================ one slice
@@ -521,7 +550,7 @@ class _Geometry:
     sc: float
     r: float  # tube radius, mm
     smooth_px: tuple[float, float]
-    matched_px: tuple[float, float]
+    box_px: tuple[int, int]
     open_px: tuple[int, int]
     block_px: int
     ring_px: tuple[int, int]
@@ -539,7 +568,8 @@ def _geometry(shape, spacing, r: float, p: DetectionParams) -> _Geometry:
     return _Geometry(
         sr, sc, r,
         (p.smooth_mm / sr, p.smooth_mm / sc),
-        (p.matched_fraction * r / sr, p.matched_fraction * r / sc),
+        (2 * int(_clamp_px(round(p.matched_fraction * r / sr), kmax // 2, 0)) + 1,
+         2 * int(_clamp_px(round(p.matched_fraction * r / sc), kmax // 2, 0)) + 1),
         open_px, block,
         (int(_clamp_px(np.ceil(2.5 / sr), kmax, 2)), int(_clamp_px(np.ceil(2.5 / sc), kmax, 2))),
         np.pi * r * r, np.pi * r * r * p.max_elongation,
@@ -563,7 +593,8 @@ def _check_inputs(image, pixel_spacing_mm, tube_radius_mm, centre_method):
     r = float(tube_radius_mm)
     if not (math.isfinite(r) and r > 0):
         raise ValueError(f"tube_radius_mm must be a finite positive number (mm), got {tube_radius_mm!r}")
-    img = img.astype(np.float64, copy=False)
+    # Measured in float64 patch by patch; float32 (and integer) data keep their dtype here.
+    img = img if img.dtype in (np.float32, np.float64) else img.astype(np.float64)
     if not np.isfinite(img).all():
         raise ValueError(f"image holds {int((~np.isfinite(img)).sum())} NaN or infinite pixel value(s)")
     return img, (sr, sc), r
@@ -613,33 +644,30 @@ def detect_slice(
     p = params if params is not None else DetectionParams()
     g = _geometry(img.shape, spacing, r, p)
     bg, sigma = _robust_background(img)
-    img, n_imp = _remove_impulses(img, sigma, p.impulse_snr)
-    img32 = img.astype(np.float32)
+    img, img32, n_imp = _remove_impulses(img, img.astype(np.float32, copy=False), sigma, p.impulse_snr)
     smooth32 = _gaussian(img32, *g.smooth_px, p.max_kernel_px)
     square = cv2.getStructuringElement(cv2.MORPH_RECT, g.open_px[::-1])
     contrast = smooth32 - cv2.morphologyEx(smooth32, cv2.MORPH_OPEN, square, borderType=cv2.BORDER_REPLICATE)
-    matched = _gaussian(contrast, *g.matched_px, p.max_kernel_px)
+    matched = cv2.blur(contrast, g.box_px[::-1], borderType=cv2.BORDER_REPLICATE)
     sub = _subsample(contrast).ravel()
     scale = float(np.partition(sub, int(p.scale_quantile * (sub.size - 1)))[int(p.scale_quantile * (sub.size - 1))])
     if not scale > 0:
         return SliceDetections([], bg, sigma, np.inf, np.inf, [], 0.0, n_imp, p)
     # Local noise of both maps, with floors from the raw noise and the intensity scale.
-    gs = _gaussian_gain(*g.smooth_px, p.max_kernel_px)
-    gm = gs * _gaussian_gain(*g.matched_px, p.max_kernel_px)
+    gs = _filter_gain(*g.smooth_px, max_px=p.max_kernel_px)
+    gm = _filter_gain(*g.smooth_px, g.box_px, p.max_kernel_px)
     floor = p.relative_floor * scale
     floor_c = max(p.noise_floor_fraction * sigma * gs, floor)
     floor_m = max(p.noise_floor_fraction * sigma * gm, floor * gm / gs)
-    med_c, sig_c, lvl_c = _block_stats(contrast, g.block_px, p.noise_quantile, floor_c, p.support_snr)
-    med_m, sig_m, lvl_m = _block_stats(matched, g.block_px, p.noise_quantile, floor_m, p.seed_snr)
-    cmap = contrast - med_c  # contrast above the local background
-    zc = cmap / sig_c
-    zm = (matched - med_m) / sig_m
+    (med_c, sig_c, thr_c, lvl_c), (med_m, sig_m, thr_m, lvl_m) = _block_stats(
+        (contrast, matched), g.block_px, p.noise_quantile, (floor_c, floor_m), (p.support_snr, p.seed_snr))
     # Seeds: local maxima of the matched filter above seed_snr inside the support (its
     # halo around a bright section must not seed the noise specks of the section's rim).
-    canvas = (zc > p.support_snr).astype(np.float32)  # 1 = support, later -id = component id
-    seeds = (zm > p.seed_snr) & (zm >= cv2.dilate(zm, np.ones((3, 3), np.uint8))) & (canvas > 0)
+    canvas = (contrast > thr_c).astype(np.float32)  # 1 = support, later -id = component id
+    seeds = (matched > thr_m) & (matched >= cv2.dilate(matched, np.ones((3, 3), np.uint8))) & (canvas > 0)
     sy, sx = np.nonzero(seeds)
-    order = np.argsort(-zm[sy, sx], kind="stable")
+    z_seed = (matched[sy, sx] - _grid_at(med_m, img.shape, sy, sx)) / _grid_at(sig_m, img.shape, sy, sx)
+    order = np.argsort(-z_seed, kind="stable")
     rejected: list[tuple[np.ndarray, str]] = []
     comps = []
     for y, x in zip(sy[order], sx[order]):
@@ -653,8 +681,14 @@ def detect_slice(
         _, _, _, (x0, y0, w, h) = cv2.floodFill(canvas, None, (int(x), int(y)), -float(cid), 0, 0, 8)
         comps.append((cid, (slice(y0, y0 + h), slice(x0, x0 + w))))
     regions = []
-    for cid, sl in comps:
-        regions += _regions_of(canvas[sl] == -cid, sl, cmap[sl], zm[sl], g, p)
+    if comps:
+        # Local background and noise at each component (the grids vary over tens of mm).
+        cy = np.array([(sl[0].start + sl[0].stop - 1) / 2 for _, sl in comps])
+        cx = np.array([(sl[1].start + sl[1].stop - 1) / 2 for _, sl in comps])
+        bc, bm, sm = (_grid_at(gr, img.shape, cy, cx) for gr in (med_c, med_m, sig_m))
+        for (cid, sl), b_c, b_m, s_m in zip(comps, bc, bm, sm):
+            regions += _regions_of(canvas[sl] == -cid, sl, contrast[sl] - np.float32(b_c),
+                                   (matched[sl] - np.float32(b_m)) / np.float32(s_m), g, p)
     regions = _merge_fragments(regions, g, p)
     final = np.zeros(img.shape, np.int32)
     for j, reg in enumerate(regions, start=1):
@@ -668,14 +702,16 @@ def detect_slice(
         if why is None and reg.peak < faint:
             why = f"faint (peak {reg.peak:.3g} < {p.faint_fraction} x {faint / p.faint_fraction:.3g}, the typical candidate)"
         if why is None:
-            blob = _measure_blob(img, smooth32, final, j, reg.sl, g.ring_px, spacing, bg, sigma, centre_method, p)
+            extra = dict(score=score, likelihood=score, snr=float(reg.snr), core_axes_mm=reg.axes,
+                         solidity=float(reg.solidity), split=reg.split, merged=reg.merged)
+            method = "centroid" if reg.solidity >= p.flip_skip_solidity else centre_method
+            blob = _measure_blob(img, smooth32, final, j, reg.sl, g.ring_px, spacing, bg, sigma, method, p, extra)
             why = "touches the image border" if blob is None else None
         if why is not None:
             if len(rejected) < p.max_rejected:
                 rejected.append((reg.centre_guess(), why))
             continue
-        blobs.append(replace(blob, score=score, likelihood=score, snr=float(reg.snr), core_axes_mm=reg.axes,
-                             solidity=float(reg.solidity), split=reg.split, merged=reg.merged))
+        blobs.append(blob)
     blobs.sort(key=lambda b: (-b.likelihood, -b.signal))
     for b in blobs[int(p.max_candidates):]:
         if len(rejected) < p.max_rejected:
@@ -779,14 +815,12 @@ def _split_if_merged(reg: _Region, cvals, zpatch, g: _Geometry, p: DetectionPara
     if (not _maybe_merged(reg, g, p) or reg.area < p.split_min_area * g.section_area
             or reg.support_area > p.max_area_fraction * g.section_area):
         return [reg]
-    from skimage.feature import peak_local_max
     from skimage.segmentation import watershed
 
     dt = ndi.distance_transform_edt(reg.core, sampling=(g.sr, g.sc))
     min_px = max(1, int(round(0.8 * g.r / max(g.sr, g.sc))))
-    peaks = peak_local_max(dt, min_distance=min_px, threshold_abs=0.5 * g.r, exclude_border=False)
-    bright = peak_local_max(np.where(reg.mask, cvals, 0.0), min_distance=min_px, threshold_abs=0.3 * reg.peak,
-                            exclude_border=False)
+    peaks = _local_maxima(dt, min_px, 0.5 * g.r)
+    bright = _local_maxima(np.where(reg.mask, cvals, 0.0), min_px, 0.3 * reg.peak)
     if len(bright):
         # Contrast maxima away from every core maximum mark sections the core misses.
         far = [q for q in bright if not len(peaks) or np.abs(peaks - q).max(axis=1).min() >= min_px]
@@ -846,6 +880,26 @@ def _split_if_merged(reg: _Region, cvals, zpatch, g: _Geometry, p: DetectionPara
             return [reg]
         out.append(part)
     return out
+
+
+def _local_maxima(a: np.ndarray, min_px: int, threshold: float) -> np.ndarray:
+    """Pixels ``(row, col)`` that are the maximum of their ``2 min_px + 1`` square and
+    above ``threshold``, strongest first, none within ``min_px`` (Chebyshev) of a stronger
+    one (what skimage's ``peak_local_max`` returns, without its overhead)."""
+    import cv2
+
+    a32 = a.astype(np.float32)
+    k = np.ones((2 * min_px + 1, 2 * min_px + 1), np.uint8)
+    cand = np.argwhere((a32 >= cv2.dilate(a32, k, borderType=cv2.BORDER_CONSTANT, borderValue=-np.inf))
+                       & (a32 > threshold))
+    if len(cand) < 2:
+        return cand
+    cand = cand[np.argsort(-a32[cand[:, 0], cand[:, 1]], kind="stable")]
+    keep = []
+    for q in cand:
+        if all(np.abs(q - k2).max() > min_px for k2 in keep):
+            keep.append(q)
+    return np.array(keep)
 
 
 def _merge_fragments(regions: list[_Region], g: _Geometry, p: DetectionParams) -> list[_Region]:
@@ -923,7 +977,9 @@ def _score(reg: _Region, g: _Geometry, p: DetectionParams) -> float:
 
 
 # ============================================================================ centres
-def _measure_blob(img, smooth, labels, lab, sl, ring_px, spacing, bg_global, sigma, centre_method, p):
+def _measure_blob(img, smooth, labels, lab, sl, ring_px, spacing, bg_global, sigma, centre_method, p, extra=None):
+    """Centre, moments and size of candidate ``lab`` (pixels of ``labels`` in box ``sl``);
+    ``None`` when it touches the image border or has no mass. ``extra``: more Blob fields."""
     import cv2
 
     sr, sc = spacing
@@ -936,7 +992,7 @@ def _measure_blob(img, smooth, labels, lab, sl, ring_px, spacing, bg_global, sig
         if sl[0].start == 0 or sl[1].start == 0 or sl[0].stop == rows or sl[1].stop == cols:
             return None
         r0, c0, r1, c1 = max(r0, 0), max(c0, 0), min(r1, rows), min(c1, cols)
-    patch = img[r0:r1, c0:c1]
+    patch = img[r0:r1, c0:c1].astype(np.float64)
     spatch = smooth[r0:r1, c0:c1]
     lab_patch = labels[r0:r1, c0:c1]
     mask = lab_patch == lab
@@ -992,6 +1048,7 @@ def _measure_blob(img, smooth, labels, lab, sl, ring_px, spacing, bg_global, sig
         damage_fraction=float(damage),
         bbox=(r0 + by, c0 + bx, r0 + by + bh, c0 + bx + bw),
         centre_cov_rc=centre_cov,
+        **(extra or {}),
     )
 
 

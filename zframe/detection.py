@@ -16,9 +16,10 @@ of :class:`DetectionParams` (unit and reason on each). For one slice
 2. **Local background.** A grey-level opening of the lightly denoised slice by a square
    wider than any tube section keeps everything a tube section cannot be (anatomy,
    shading, signal falloff); the white top-hat (slice minus opening) is the local
-   contrast.
-3. **Local noise.** Robust quantile statistics of the contrast (and of a matched filter
-   of it) in blocks of ``noise_block_mm``, interpolated over the slice: the thresholds
+   contrast. The opening and the matched filter (a box about the size of a section) run
+   at half resolution when their kernels are 9 and 5 pixels or more.
+3. **Local noise.** Robust quantile statistics of the contrast (and of the matched
+   filter) in blocks of ``noise_block_mm``, interpolated over the slice: the thresholds
    are multiples of the noise where the candidate is.
 4. **Seeds and support.** A candidate's matched-filter peak must stand ``seed_snr`` local
    sigmas above its surroundings; it extends over connected pixels ``support_snr`` sigmas
@@ -27,12 +28,13 @@ of :class:`DetectionParams` (unit and reason on each). For one slice
 5. **Shape.** Each candidate's half-maximum core is compared with a tube section: a
    tube of radius ``r`` crossing the slice at angle ``theta`` from the normal is an
    ellipse of semi-axes ``r`` and ``r / cos(theta)``. Sections that run into each other
-   (a diagonal next to its corner tube) are parted along the valley of their distance
-   transform; fragments of one section (a diagonal split by a dark band) are joined when
-   together they make one section.
+   (a diagonal next to its corner tube, a crescent beside its neighbour) are parted
+   where a neck of the core or a valley of the contrast lies between them; fragments of
+   one section (a diagonal split by a dark band) are kept or joined as one section.
 6. **Score.** ``Blob.score`` in [0, 1] from size, elongation, solidity and contrast;
    blobs are sorted by it, at most ``max_candidates`` kept; every rejection is listed
-   with its reason in ``SliceDetections.rejected``.
+   with its reason in ``SliceDetections.rejected`` (too small, too large, too
+   elongated, faint next to the slice's typical section, cut by the image border).
 
 Across slices, :func:`continuity_scores` says for every blob whether it continues in the
 neighbouring slices as a straight line would (a tube is a 3D line; a vessel or a fat fold
@@ -464,15 +466,17 @@ def _block_stats(maps, block: int, quantile: float, floors, ks):
     return out
 
 
-def _grid_at(grid: np.ndarray, shape, y: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """Bilinear value of a block grid at pixel positions, as ``cv2.resize`` would give."""
-    gy = np.clip((np.asarray(y, float) + 0.5) * grid.shape[0] / shape[0] - 0.5, 0, grid.shape[0] - 1)
-    gx = np.clip((np.asarray(x, float) + 0.5) * grid.shape[1] / shape[1] - 0.5, 0, grid.shape[1] - 1)
-    y0, x0 = np.minimum(gy.astype(int), grid.shape[0] - 1), np.minimum(gx.astype(int), grid.shape[1] - 1)
-    y1, x1 = np.minimum(y0 + 1, grid.shape[0] - 1), np.minimum(x0 + 1, grid.shape[1] - 1)
+def _grid_at(grids: np.ndarray, shape, y: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Bilinear values of block grids (``(n_maps, gr, gc)``) at pixel positions, as
+    ``cv2.resize`` would give: ``(n_maps, n_points)``."""
+    gr, gc = grids.shape[-2:]
+    gy = np.clip((np.asarray(y, float) + 0.5) * gr / shape[0] - 0.5, 0, gr - 1)
+    gx = np.clip((np.asarray(x, float) + 0.5) * gc / shape[1] - 0.5, 0, gc - 1)
+    y0, x0 = gy.astype(int), gx.astype(int)
+    y1, x1 = np.minimum(y0 + 1, gr - 1), np.minimum(x0 + 1, gc - 1)
     fy, fx = gy - y0, gx - x0
-    g = grid.astype(np.float64)
-    return ((1 - fy) * ((1 - fx) * g[y0, x0] + fx * g[y0, x1]) + fy * ((1 - fx) * g[y1, x0] + fx * g[y1, x1]))
+    g = grids.astype(np.float64)
+    return (1 - fy) * ((1 - fx) * g[:, y0, x0] + fx * g[:, y0, x1]) + fy * ((1 - fx) * g[:, y1, x0] + fx * g[:, y1, x1])
 
 
 # ============================================================================ filters
@@ -646,16 +650,34 @@ def detect_slice(
     bg, sigma = _robust_background(img)
     img, img32, n_imp = _remove_impulses(img, img.astype(np.float32, copy=False), sigma, p.impulse_snr)
     smooth32 = _gaussian(img32, *g.smooth_px, p.max_kernel_px)
-    square = cv2.getStructuringElement(cv2.MORPH_RECT, g.open_px[::-1])
-    contrast = smooth32 - cv2.morphologyEx(smooth32, cv2.MORPH_OPEN, square, borderType=cv2.BORDER_REPLICATE)
-    matched = cv2.blur(contrast, g.box_px[::-1], borderType=cv2.BORDER_REPLICATE)
+    # Background (grey opening) and matched filter at half resolution when the square
+    # and the box are large enough in pixels: four times less work, the same maps (the
+    # background is smooth by construction and the matched filter averages anyway).
+    f = 2 if min(g.open_px) >= 9 and min(g.box_px) >= 5 and min(img.shape) >= 64 else 1
+    if f == 2:
+        half = (img.shape[1] // 2, img.shape[0] // 2)
+        small = cv2.resize(smooth32, half, interpolation=cv2.INTER_AREA)
+        open_px = (g.open_px[0] // 2 | 1, g.open_px[1] // 2 | 1)
+        square = cv2.getStructuringElement(cv2.MORPH_RECT, open_px[::-1])
+        back = cv2.morphologyEx(small, cv2.MORPH_OPEN, square, borderType=cv2.BORDER_REPLICATE)
+        box = (g.box_px[0] // 2 | 1, g.box_px[1] // 2 | 1)
+        m_small = cv2.blur(small - back, box[::-1], borderType=cv2.BORDER_REPLICATE)
+        size = (img.shape[1], img.shape[0])
+        contrast = smooth32 - cv2.resize(back, size, interpolation=cv2.INTER_LINEAR)
+        matched = cv2.resize(m_small, size, interpolation=cv2.INTER_LINEAR)
+        box_full = (2 * box[0], 2 * box[1])
+    else:
+        square = cv2.getStructuringElement(cv2.MORPH_RECT, g.open_px[::-1])
+        contrast = smooth32 - cv2.morphologyEx(smooth32, cv2.MORPH_OPEN, square, borderType=cv2.BORDER_REPLICATE)
+        matched = cv2.blur(contrast, g.box_px[::-1], borderType=cv2.BORDER_REPLICATE)
+        box_full = g.box_px
     sub = _subsample(contrast).ravel()
     scale = float(np.partition(sub, int(p.scale_quantile * (sub.size - 1)))[int(p.scale_quantile * (sub.size - 1))])
     if not scale > 0:
         return SliceDetections([], bg, sigma, np.inf, np.inf, [], 0.0, n_imp, p)
     # Local noise of both maps, with floors from the raw noise and the intensity scale.
     gs = _filter_gain(*g.smooth_px, max_px=p.max_kernel_px)
-    gm = _filter_gain(*g.smooth_px, g.box_px, p.max_kernel_px)
+    gm = _filter_gain(*g.smooth_px, box_full, p.max_kernel_px)  # (approximate at half resolution)
     floor = p.relative_floor * scale
     floor_c = max(p.noise_floor_fraction * sigma * gs, floor)
     floor_m = max(p.noise_floor_fraction * sigma * gm, floor * gm / gs)
@@ -665,8 +687,9 @@ def detect_slice(
     # halo around a bright section must not seed the noise specks of the section's rim).
     canvas = (contrast > thr_c).astype(np.float32)  # 1 = support, later -id = component id
     seeds = (matched > thr_m) & (matched >= cv2.dilate(matched, np.ones((3, 3), np.uint8))) & (canvas > 0)
-    sy, sx = np.nonzero(seeds)
-    z_seed = (matched[sy, sx] - _grid_at(med_m, img.shape, sy, sx)) / _grid_at(sig_m, img.shape, sy, sx)
+    sy, sx = np.divmod(np.flatnonzero(seeds), img.shape[1])
+    at_m, at_s = _grid_at(np.stack([med_m, sig_m]), img.shape, sy, sx)
+    z_seed = (matched[sy, sx] - at_m) / at_s
     order = np.argsort(-z_seed, kind="stable")
     rejected: list[tuple[np.ndarray, str]] = []
     comps = []
@@ -685,7 +708,7 @@ def detect_slice(
         # Local background and noise at each component (the grids vary over tens of mm).
         cy = np.array([(sl[0].start + sl[0].stop - 1) / 2 for _, sl in comps])
         cx = np.array([(sl[1].start + sl[1].stop - 1) / 2 for _, sl in comps])
-        bc, bm, sm = (_grid_at(gr, img.shape, cy, cx) for gr in (med_c, med_m, sig_m))
+        bc, bm, sm = _grid_at(np.stack([med_c, med_m, sig_m]), img.shape, cy, cx)
         for (cid, sl), b_c, b_m, s_m in zip(comps, bc, bm, sm):
             regions += _regions_of(canvas[sl] == -cid, sl, contrast[sl] - np.float32(b_c),
                                    (matched[sl] - np.float32(b_m)) / np.float32(s_m), g, p)
@@ -696,22 +719,26 @@ def detect_slice(
     scores = [_score(reg, g, p) for reg in regions]
     typical = [reg.peak for reg, s in zip(regions, scores) if s >= 0.5]
     faint = p.faint_fraction * _median(np.array(typical)) if len(typical) >= 3 else -np.inf
-    blobs: list[Blob] = []
+    keep = []
     for j, (reg, score) in enumerate(zip(regions, scores), start=1):
         why = _reject_reason(reg, g, p)
         if why is None and reg.peak < faint:
             why = f"faint (peak {reg.peak:.3g} < {p.faint_fraction} x {faint / p.faint_fraction:.3g}, the typical candidate)"
-        if why is None:
-            extra = dict(score=score, likelihood=score, snr=float(reg.snr), core_axes_mm=reg.axes,
-                         solidity=float(reg.solidity), split=reg.split, merged=reg.merged)
-            method = "centroid" if reg.solidity >= p.flip_skip_solidity else centre_method
-            blob = _measure_blob(img, smooth32, final, j, reg.sl, g.ring_px, spacing, bg, sigma, method, p, extra)
-            why = "touches the image border" if blob is None else None
+        if why is None and _cut_by_border(reg.sl, g.ring_px, img.shape):
+            why = "touches the image border"
         if why is not None:
             if len(rejected) < p.max_rejected:
                 rejected.append((reg.centre_guess(), why))
             continue
-        blobs.append(blob)
+        keep.append((j, reg, score))
+    blobs = []
+    for j, reg, score in keep:
+        extra = dict(score=score, likelihood=score, snr=float(reg.snr), core_axes_mm=reg.axes,
+                     solidity=float(reg.solidity), split=reg.split, merged=reg.merged)
+        method = "centroid" if reg.solidity >= p.flip_skip_solidity else centre_method
+        blob = _measure_blob(img, smooth32, final, j, reg.sl, g.ring_px, spacing, bg, sigma, method, p, extra)
+        if blob is not None:
+            blobs.append(blob)
     blobs.sort(key=lambda b: (-b.likelihood, -b.signal))
     for b in blobs[int(p.max_candidates):]:
         if len(rejected) < p.max_rejected:
@@ -977,6 +1004,15 @@ def _score(reg: _Region, g: _Geometry, p: DetectionParams) -> float:
 
 
 # ============================================================================ centres
+def _cut_by_border(sl, ring_px, shape) -> bool:
+    """A candidate whose box (with the measuring margin) leaves the image and that touches
+    the image edge is cut by the field of view: not a whole tube section."""
+    pr, pc = ring_px
+    out = sl[0].start < 2 * pr or sl[1].start < 2 * pc or sl[0].stop + 2 * pr > shape[0] or sl[1].stop + 2 * pc > shape[1]
+    edge = sl[0].start == 0 or sl[1].start == 0 or sl[0].stop == shape[0] or sl[1].stop == shape[1]
+    return out and edge
+
+
 def _measure_blob(img, smooth, labels, lab, sl, ring_px, spacing, bg_global, sigma, centre_method, p, extra=None):
     """Centre, moments and size of candidate ``lab`` (pixels of ``labels`` in box ``sl``);
     ``None`` when it touches the image border or has no mass. ``extra``: more Blob fields."""

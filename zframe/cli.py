@@ -533,6 +533,112 @@ def _calibration_summary(result, out) -> str:
     return "\n".join(lines)
 
 
+# ------------------------------------------------------- zframe listen / zframe watch
+def _add_node_arguments(p) -> None:
+    """Arguments ``listen`` and ``watch`` share: completion, localization, OpenIGTLink."""
+    p.add_argument("--idle-s", type=float, default=5.0, metavar="S",
+                   help="a series is complete when nothing of it arrived/changed for S seconds (default 5)")
+    p.add_argument("--frame", default="z001", help="frame model name or JSON file (default z001)")
+    p.add_argument("--method", default="multi-slice", choices=["multi-slice", "line-fit", "single-image"])
+    p.add_argument("--centre", dest="centre_method", default="flip", choices=["flip", "centroid"],
+                   help="blob centre method (default flip)")
+    p.add_argument("--z-toward", default="S", metavar="{L,R,A,P,S,I}",
+                   help="patient direction frame +z points toward (default S)")
+    p.add_argument("--series-filter", metavar="REGEX",
+                   help="localize only series whose SeriesDescription matches REGEX (Python re.search)")
+    p.add_argument("--igtl", metavar="HOST:PORT", help="send each pose (frame_to_ras) to this OpenIGTLink server")
+    p.add_argument("--igtl-name", default="ZFrameToScanner", help="OpenIGTLink message name")
+    p.add_argument("--igtl-ack", nargs="?", type=float, const=5.0, default=None, metavar="S",
+                   help="wait S seconds (default 5) for the receiver's echo ACK_<name> of each pose and check "
+                        "it equals what was sent; a mismatch or no echo is an error (exit code 1)")
+    p.add_argument("--stop-timeout-s", type=float, default=30.0, metavar="S",
+                   help="on SIGTERM/SIGINT, finish pending localizations for at most S seconds (default 30)")
+
+
+def _node_config(args, out_dir):
+    from .scanner import NodeConfig
+
+    igtl = None
+    if args.igtl:
+        from .igtl import parse_host_port
+
+        igtl = parse_host_port(args.igtl)
+    elif args.igtl_ack is not None:
+        raise InputError("--igtl-ack needs --igtl HOST:PORT (the receiver that echoes the pose)")
+    return NodeConfig(out_dir=out_dir, idle_s=args.idle_s, frame=args.frame, method=args.method,
+                      centre_method=args.centre_method, z_toward=args.z_toward, series_filter=args.series_filter,
+                      igtl=igtl, igtl_name=args.igtl_name, igtl_ack_s=args.igtl_ack,
+                      stop_timeout_s=args.stop_timeout_s)
+
+
+def _node_logging(verbose: bool) -> None:
+    """One timestamped line per event on stderr (logger ``zframe.scanner``)."""
+    node_log = logging.getLogger("zframe.scanner")
+    if not any(getattr(h, "_zframe_node", False) for h in node_log.handlers):
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("%(asctime)s zframe %(levelname)s: %(message)s"))
+        handler._zframe_node = True
+        node_log.addHandler(handler)
+    node_log.setLevel(logging.DEBUG if verbose else logging.INFO)
+    node_log.propagate = False
+    if not verbose:
+        logging.getLogger("pynetdicom").setLevel(logging.CRITICAL)  # the node logs every event itself
+
+
+def _add_listen_parser(sub) -> None:
+    p = sub.add_parser(
+        "listen",
+        help="DICOM node: receive MR series (C-STORE), localize each when complete, send the pose",
+        description="A DICOM Storage SCP (MR, Enhanced MR; C-ECHO). Each instance is written to "
+        "OUT/<SeriesInstanceUID>/dicom/ before it is acknowledged; when a series is complete (no new "
+        "instance for --idle-s) it is localized and OUT/<uid>/result.json, report.html and (ok poses "
+        "only) pose.txt are written; the pose goes to --igtl if given. Runs until SIGTERM/SIGINT, then "
+        "exits 0 (1 if a pose could not be delivered or acknowledged).",
+    )
+    p.add_argument("--port", type=int, required=True, help="TCP port to listen on (0: any free port, logged)")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to bind (default 127.0.0.1: this machine only; 0.0.0.0 for the scanner's network)")
+    p.add_argument("--ae-title", default="ZFRAME", help="this node's AE title (default ZFRAME)")
+    p.add_argument("--allow-ae", nargs="+", default=[], metavar="TITLE",
+                   help="accept associations only from these calling AE titles")
+    p.add_argument("--out", required=True, metavar="DIR", help="folder for received series and results")
+    _add_node_arguments(p)
+    p.set_defaults(func=_run_listen)
+
+
+def _run_listen(args) -> int:
+    from .scanner import StorageSCP, run_until_signal
+
+    _node_logging(args.verbose)
+    node = StorageSCP(_node_config(args, args.out), host=args.host, port=args.port, ae_title=args.ae_title,
+                      allow_ae=args.allow_ae)
+    return run_until_signal(node)
+
+
+def _add_watch_parser(sub) -> None:
+    p = sub.add_parser(
+        "watch",
+        help="localize each series a scanner exports into a folder, once its files stop changing",
+        description="Watch DIR (recursively, read only): when the files of a series stopped changing for "
+        "--idle-s, localize it and write OUT/<uid>/result.json, report.html and (ok poses only) pose.txt; "
+        "send the pose to --igtl if given. Runs until SIGTERM/SIGINT.",
+    )
+    p.add_argument("dir", metavar="DIR", help="the folder the scanner exports into")
+    p.add_argument("--out", metavar="DIR2", help="results folder (default DIR/zframe-results, not watched)")
+    _add_node_arguments(p)
+    p.set_defaults(func=_run_watch)
+
+
+def _run_watch(args) -> int:
+    from pathlib import Path
+
+    from .scanner import DEFAULT_OUT_NAME, FolderWatcher, run_until_signal
+
+    _node_logging(args.verbose)
+    out = Path(args.out) if args.out else Path(args.dir) / DEFAULT_OUT_NAME
+    return run_until_signal(FolderWatcher(args.dir, _node_config(args, out)))
+
+
 # Each entry adds one subcommand parser and sets ``func`` (args -> exit code) on it.
 # --- subcommands: begin ---
 _SUBCOMMANDS: list = [
@@ -541,6 +647,8 @@ _SUBCOMMANDS: list = [
     _add_phantom_parser,
     _add_bench_parser,
     _add_calibrate_parser,  # issue 11
+    _add_listen_parser,
+    _add_watch_parser,
 ]
 # --- subcommands: end ---
 

@@ -12,11 +12,22 @@ timeout (too short for a real network), prints tracebacks and silently drops a m
 whose send fails, and its ``send_message(wait=True)`` has no timeout. Here pyigtl encodes
 the message (header, CRC-64, body) and a plain blocking socket delivers it, so every
 failure becomes one :class:`IgtlError` with a clear message, within ``timeout_s``.
+
+:func:`send_transform` opens one connection per message. A node that sends pose after
+pose (``zframe listen``) uses :class:`IgtlLink`, one lasting connection as robot
+controllers expect: pyigtl's own ``OpenIGTLinkServer``, for one, serves a single client
+connection and never reads a second one. The link reconnects when the receiver closed
+the connection (it restarted), and it reads what the receiver sends back, so that it
+can wait for the robot's acknowledgement: MRI robot controllers echo the pose they
+received as a TRANSFORM named ``ACK_<name>``, which must equal what was sent
+(:data:`ACK_TOLERANCE`); a different matrix, or none within the wait, is an
+:class:`IgtlAckError`.
 """
 
 from __future__ import annotations
 
 import socket
+import threading
 import time
 
 import numpy as np
@@ -26,9 +37,14 @@ from .errors import InputError
 from .transform import RigidTransform
 
 __all__ = [
+    "ACK_PREFIX",
+    "ACK_TOLERANCE",
     "DEFAULT_NAME",
     "DEFAULT_PORT",
+    "IgtlAckError",
     "IgtlError",
+    "IgtlLink",
+    "ack_name",
     "check_device_name",
     "parse_host_port",
     "send_transform",
@@ -45,6 +61,18 @@ _MAX_NAME_BYTES = 20  # OpenIGTLink header: 20-byte device name field
 # can make the server drop our message before it has read it.
 _DRAIN_S = 0.5
 _DRAIN_QUIET_S = 0.05
+_HEADER_BYTES = 58  # OpenIGTLink header: version, type, device name, timestamp, body size, CRC
+# A message body larger than this from the receiver is not OpenIGTLink we can use (a
+# stream of garbage would otherwise make us wait for, and buffer, gigabytes).
+_MAX_BODY_BYTES = 64 * 1024 * 1024
+
+#: Device-name prefix of the receiver's echo of a pose (``ACK_ZFrameToScanner``).
+ACK_PREFIX = "ACK_"
+#: Largest difference allowed between any of the 12 transmitted entries of the echoed
+#: matrix and the matrix as sent on the wire (float32): rotation entries are unitless,
+#: translation entries mm. An honest echo of float32 values is exact; anything larger
+#: means the robot holds a different pose.
+ACK_TOLERANCE = 1e-6
 
 
 class IgtlError(InputError, ConnectionError):
@@ -54,6 +82,12 @@ class IgtlError(InputError, ConnectionError):
     with 2) and a :class:`ConnectionError` (so robot code can catch network failures
     the usual way).
     """
+
+
+class IgtlAckError(IgtlError):
+    """The pose was sent but the receiver did not confirm it: no ``ACK_<name>`` echo
+    within the wait, the connection closed first, or the echoed matrix differs from the
+    one sent by more than :data:`ACK_TOLERANCE`. Do not move the robot on this pose."""
 
 
 def parse_host_port(text: str) -> tuple[str, int]:
@@ -123,6 +157,24 @@ def check_device_name(name: str) -> str:
     return name
 
 
+def ack_name(name: str) -> str:
+    """The device name of the receiver's acknowledgement of ``name``: ``ACK_<name>``.
+
+    Raises :class:`~zframe.errors.InputError` when that name would not fit the 20-byte
+    field (so ``name`` may have at most 16 characters when acknowledgements are used).
+
+    >>> ack_name("ZFrameToScanner")
+    'ACK_ZFrameToScanner'
+    """
+    check_device_name(name)
+    full = ACK_PREFIX + name
+    if len(full.encode("ascii")) > _MAX_NAME_BYTES:
+        raise InputError(f"--igtl-name {name!r} is too long for an acknowledgement: {full!r} has "
+                         f"{len(full)} characters, the OpenIGTLink device name field holds "
+                         f"{_MAX_NAME_BYTES}; use at most {_MAX_NAME_BYTES - len(ACK_PREFIX)} characters")
+    return full
+
+
 def _drain(sock: socket.socket, budget_s: float) -> None:
     """Read and discard incoming data until EOF, a quiet gap, or the budget runs out."""
     end = time.monotonic() + budget_s
@@ -137,13 +189,46 @@ def _drain(sock: socket.socket, budget_s: float) -> None:
             return  # the server reset the connection after reading: our data is through
 
 
+def _connect(host: str, port: int, timeout_s: float) -> socket.socket:
+    """A connected TCP socket to the OpenIGTLink server, or one :class:`IgtlError`."""
+    where = f"{host}:{port}"
+    hint = "start Slicer's OpenIGTLinkIF server or the robot controller, or check --igtl"
+    try:
+        return socket.create_connection((host, int(port)), timeout=timeout_s)
+    except ConnectionRefusedError:
+        raise IgtlError(f"no OpenIGTLink server listening at {where}: {hint}") from None
+    except socket.gaierror as exc:
+        raise IgtlError(f"cannot resolve OpenIGTLink host {host!r} ({exc.strerror}): "
+                        f"check --igtl") from None
+    except TimeoutError:
+        raise IgtlError(f"no answer from OpenIGTLink server at {where} within {timeout_s:g} s: "
+                        f"{hint}") from None
+    except OSError as exc:
+        raise IgtlError(f"cannot connect to OpenIGTLink server at {where} "
+                        f"({exc.strerror or exc}): {hint}") from None
+
+
+def _as_pose(matrix_ras_4x4) -> RigidTransform:
+    if isinstance(matrix_ras_4x4, RigidTransform):
+        return matrix_ras_4x4
+    return RigidTransform.from_matrix(np.asarray(matrix_ras_4x4, dtype=float))
+
+
+def _check_timeout(value, what: str) -> float:
+    if not (isinstance(value, (int, float)) and not isinstance(value, bool) and np.isfinite(value)
+            and value > 0):
+        raise ValueError(f"{what} must be a positive number of seconds, got {value!r}")
+    return float(value)
+
+
 def send_transform(
     host: str,
     port: int,
     matrix_ras_4x4,
     name: str = DEFAULT_NAME,
     timeout_s: float = 5.0,
-) -> None:
+    wait_ack_s: float | None = None,
+) -> np.ndarray | None:
     """Connect, send one OpenIGTLink TRANSFORM message, close.
 
     Parameters
@@ -159,44 +244,37 @@ def send_transform(
         node after it.
     timeout_s : float
         Limit, seconds, for connecting and for sending.
+    wait_ack_s : float, optional
+        Also wait this long (s) for the receiver's echo ``ACK_<name>`` and check that it
+        equals the matrix sent (see :class:`IgtlLink`).
 
     Returns after the whole message has been handed to the operating system and the
     connection has been closed in the orderly way (FIN, not reset), so a listening
-    server receives it. OpenIGTLink has no acknowledgement for TRANSFORM messages, so
-    this cannot prove that the server *used* it.
+    server receives it: ``None``, or with ``wait_ack_s`` the echoed 4x4 matrix. The
+    TRANSFORM message itself has no acknowledgement in OpenIGTLink, so without
+    ``wait_ack_s`` this cannot prove that the server *used* it.
 
     Raises
     ------
     IgtlError
         Nothing listens at ``host:port``, the host is unknown or does not answer within
         ``timeout_s``, or the connection fails while sending.
+    IgtlAckError
+        With ``wait_ack_s``: no acknowledgement in time, or a different matrix echoed.
     InputError
-        Bad ``name``.
+        Bad ``name`` (or, with ``wait_ack_s``, a name too long for ``ACK_<name>``).
     """
     name = check_device_name(name)
-    if isinstance(matrix_ras_4x4, RigidTransform):
-        pose = matrix_ras_4x4
-    else:
-        pose = RigidTransform.from_matrix(np.asarray(matrix_ras_4x4, dtype=float))
+    pose = _as_pose(matrix_ras_4x4)
     if not (isinstance(timeout_s, (int, float)) and timeout_s > 0):
         raise ValueError(f"timeout_s must be a positive number of seconds, got {timeout_s!r}")
     payload = pyigtl.TransformMessage(pose.matrix, timestamp=time.time(),
                                       device_name=name).pack()
+    if wait_ack_s is not None:
+        with IgtlLink(host, port, timeout_s=timeout_s) as link:
+            return link.send_transform(pose, name=name, wait_ack_s=wait_ack_s)
     where = f"{host}:{port}"
-    hint = "start Slicer's OpenIGTLinkIF server or the robot controller, or check --igtl"
-    try:
-        sock = socket.create_connection((host, int(port)), timeout=timeout_s)
-    except ConnectionRefusedError:
-        raise IgtlError(f"no OpenIGTLink server listening at {where}: {hint}") from None
-    except socket.gaierror as exc:
-        raise IgtlError(f"cannot resolve OpenIGTLink host {host!r} ({exc.strerror}): "
-                        f"check --igtl") from None
-    except TimeoutError:
-        raise IgtlError(f"no answer from OpenIGTLink server at {where} within {timeout_s:g} s: "
-                        f"{hint}") from None
-    except OSError as exc:
-        raise IgtlError(f"cannot connect to OpenIGTLink server at {where} "
-                        f"({exc.strerror or exc}): {hint}") from None
+    sock = _connect(host, port, timeout_s)
     with sock:
         try:
             sock.settimeout(timeout_s)
@@ -210,3 +288,244 @@ def send_transform(
             raise IgtlError(f"connection to OpenIGTLink server at {where} failed while sending "
                             f"{name} ({exc.strerror or exc})") from None
         _drain(sock, min(_DRAIN_S, float(timeout_s)))
+
+
+class IgtlLink:
+    """A lasting OpenIGTLink client connection that sends TRANSFORM messages and reads
+    what the receiver sends back (to find its acknowledgements).
+
+    Parameters
+    ----------
+    host, port : str, int
+        The OpenIGTLink server: Slicer's OpenIGTLinkIF or the robot controller.
+    timeout_s : float
+        Limit, seconds, for connecting and for sending one message.
+
+    The connection is opened on the first message, and opened again when the receiver
+    closed it (a restart): a background thread reads the connection, so a closed one is
+    noticed at once and the next message goes over a new one. A message whose sending
+    fails is sent once more over a new connection. What TCP cannot show, a receiver
+    that vanished without closing its side, only the acknowledgement can
+    (``wait_ack_s``).
+
+    Use it from one thread at a time (the node's worker); :meth:`close` when done, or
+    ``with IgtlLink(...) as link:``.
+    """
+
+    def __init__(self, host: str, port: int, timeout_s: float = 5.0):
+        self.host, self.port = str(host), int(port)
+        self.timeout_s = _check_timeout(timeout_s, "timeout_s")
+        self._where = f"{self.host}:{self.port}"
+        self._cond = threading.Condition()
+        self._sock: socket.socket | None = None
+        self._reader: threading.Thread | None = None
+        self._alive = False
+        self._closing = False
+        self._seq = 0
+        self._acks: dict[str, tuple[int, np.ndarray | None]] = {}
+        self._lost_reason = ""
+        #: Connections opened so far (more than one: the link reconnected).
+        self.connections = 0
+        #: Why the previous connection ended ("" if none ended yet).
+        self.previous_loss = ""
+
+    def __enter__(self) -> IgtlLink:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def connected(self) -> bool:
+        """True while a connection is open and the receiver has not closed it."""
+        with self._cond:
+            return self._alive
+
+    # ------------------------------------------------------------------ connection
+    def _ensure_connected(self) -> socket.socket:
+        with self._cond:
+            if self._alive and self._sock is not None:
+                return self._sock
+        self._drop()
+        sock = _connect(self.host, self.port, self.timeout_s)
+        reader = threading.Thread(target=self._read_loop, args=(sock,), daemon=True,
+                                  name=f"zframe-igtl-{self._where}")
+        with self._cond:
+            if self.connections:
+                self.previous_loss = self._lost_reason or "closed"
+            self._sock, self._reader, self._alive, self._lost_reason = sock, reader, True, ""
+            self.connections += 1
+        reader.start()
+        return sock
+
+    def _drop(self) -> None:
+        """Close the current connection (if any) without the orderly goodbye."""
+        with self._cond:
+            sock, reader = self._sock, self._reader
+            self._sock, self._reader, self._alive = None, None, False
+        if sock is not None:
+            try:
+                sock.shutdown(socket.SHUT_RDWR)  # wakes the reader blocked in recv()
+            except OSError:
+                pass
+            try:
+                sock.close()
+            except OSError:
+                pass
+        if reader is not None and reader is not threading.current_thread():
+            reader.join(self.timeout_s)
+
+    def close(self) -> None:
+        """Close the connection in the orderly way (FIN after the last message)."""
+        with self._cond:
+            sock, reader = self._sock, self._reader
+            self._closing = True
+        if sock is not None:
+            try:
+                sock.shutdown(socket.SHUT_WR)
+            except OSError:
+                pass
+            if reader is not None:
+                reader.join(_DRAIN_S)  # let the receiver read our last bytes and see the FIN
+        self._drop()
+        with self._cond:
+            self._closing = False
+
+    def _read_loop(self, sock: socket.socket) -> None:
+        buf = bytearray()
+        reason = "closed by the receiver"
+        try:
+            while True:
+                try:
+                    chunk = sock.recv(65536)
+                except TimeoutError:
+                    with self._cond:
+                        if self._closing or self._sock is not sock:
+                            return
+                    continue
+                if not chunk:
+                    return
+                buf += chunk
+                while len(buf) >= _HEADER_BYTES:
+                    header = pyigtl.MessageBase.parse_header(bytes(buf[:_HEADER_BYTES]))
+                    size = int(header["body_size"])
+                    if size > _MAX_BODY_BYTES:
+                        reason = f"sent a {size}-byte message body (not OpenIGTLink?)"
+                        return
+                    if len(buf) < _HEADER_BYTES + size:
+                        break
+                    body = bytes(buf[_HEADER_BYTES:_HEADER_BYTES + size])
+                    del buf[:_HEADER_BYTES + size]
+                    self._on_message(header, body)
+        except OSError as exc:
+            reason = f"connection lost ({exc.strerror or exc})"
+        except Exception as exc:  # undecodable header: not an OpenIGTLink peer
+            reason = f"sent data that is not OpenIGTLink ({type(exc).__name__}: {exc})"
+        finally:
+            with self._cond:
+                if self._sock is sock:
+                    self._alive = False
+                    self._lost_reason = reason
+                self._cond.notify_all()
+
+    def _on_message(self, header: dict, body: bytes) -> None:
+        name = str(header.get("device_name", ""))
+        if header.get("message_type") != "TRANSFORM" or not name.startswith(ACK_PREFIX):
+            return  # status, tracking data, ...: not ours to use
+        try:
+            msg = pyigtl.TransformMessage()
+            msg.unpack(header, body)
+            matrix = np.asarray(msg.matrix, dtype=float)
+        except Exception:  # a malformed body: an acknowledgement that confirms nothing
+            matrix = None
+        with self._cond:
+            self._seq += 1
+            self._acks[name] = (self._seq, matrix)
+            self._cond.notify_all()
+
+    # ------------------------------------------------------------------ sending
+    def send_transform(self, matrix_ras_4x4, name: str = DEFAULT_NAME,
+                       wait_ack_s: float | None = None) -> np.ndarray | None:
+        """Send one TRANSFORM message; with ``wait_ack_s``, wait for and check the echo.
+
+        Parameters
+        ----------
+        matrix_ras_4x4 : (4, 4) array_like or RigidTransform
+            The pose, normally ``frame_to_ras`` (frame mm -> patient RAS mm); validated.
+        name : str
+            Device name, 1-20 ASCII characters (at most 16 with ``wait_ack_s``).
+        wait_ack_s : float, optional
+            Seconds to wait for a TRANSFORM named ``ACK_<name>`` arriving after this
+            message; its 12 matrix entries must equal the float32 values sent to within
+            :data:`ACK_TOLERANCE`.
+
+        Returns
+        -------
+        numpy.ndarray or None
+            The echoed 4x4 matrix with ``wait_ack_s``, else ``None``.
+
+        Raises
+        ------
+        IgtlError
+            Cannot connect, or sending fails also over a new connection.
+        IgtlAckError
+            No acknowledgement within ``wait_ack_s``, the connection closed before it,
+            or the echoed matrix differs (the message says by how much).
+        """
+        name = check_device_name(name)
+        pose = _as_pose(matrix_ras_4x4)
+        ack = None
+        if wait_ack_s is not None:
+            wait_ack_s = _check_timeout(wait_ack_s, "wait_ack_s")
+            ack = ack_name(name)
+        msg = pyigtl.TransformMessage(pose.matrix, timestamp=time.time(), device_name=name)
+        payload = msg.pack()
+        wire = np.asarray(msg.matrix, dtype=np.float32).astype(float)  # what the receiver reads
+        for attempt in (1, 2):
+            sock = self._ensure_connected()
+            with self._cond:
+                start = self._seq
+            try:
+                sock.sendall(payload)
+            except TimeoutError:
+                self._drop()
+                raise IgtlError(f"OpenIGTLink server at {self._where} did not accept the {name} message "
+                                f"within {self.timeout_s:g} s") from None
+            except OSError as exc:
+                with self._cond:
+                    self._lost_reason = f"sending failed ({exc.strerror or exc})"
+                self._drop()
+                if attempt == 1:
+                    continue  # the receiver went away since the last message: reconnect once
+                raise IgtlError(f"connection to OpenIGTLink server at {self._where} failed while sending "
+                                f"{name} ({exc.strerror or exc})") from None
+            break
+        if ack is None:
+            return None
+        echoed = self._wait_ack(ack, start, wait_ack_s)
+        if echoed is None:
+            raise IgtlAckError(f"{ack} from {self._where} is not a readable TRANSFORM message: the robot's "
+                               f"pose is unconfirmed; do not move until it is")
+        diff = float(np.max(np.abs(echoed[:3, :4] - wire[:3, :4])))
+        if not diff <= ACK_TOLERANCE:
+            raise IgtlAckError(f"{ack} from {self._where} differs from the {name} sent by up to {diff:.3g} "
+                               f"(limit {ACK_TOLERANCE:g}; mm for translation): the robot holds a different "
+                               f"pose; do not move")
+        return echoed
+
+    def _wait_ack(self, ack: str, after_seq: int, wait_s: float) -> np.ndarray | None:
+        end = time.monotonic() + wait_s
+        with self._cond:
+            while True:
+                got = self._acks.get(ack)
+                if got is not None and got[0] > after_seq:
+                    return got[1]
+                if not self._alive:
+                    why = self._lost_reason or "closed"
+                    raise IgtlAckError(f"OpenIGTLink connection to {self._where} {why} before {ack} "
+                                       f"arrived: the robot's pose is unconfirmed; do not move until it is")
+                left = end - time.monotonic()
+                if left <= 0:
+                    raise IgtlAckError(f"no {ack} from {self._where} within {wait_s:g} s: the robot did "
+                                       f"not confirm the pose; do not move until it does")
+                self._cond.wait(left)

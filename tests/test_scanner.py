@@ -1,0 +1,624 @@
+"""The scanner node (``zframe listen`` / ``zframe watch``) on loopback, driven by
+pynetdicom's own client (an AE as SCU) and pyigtl servers standing in for the robot.
+
+Every wait polls with a generous timeout (the machine may be loaded); nothing asserts
+on a fixed sleep.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import logging
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pydicom
+import pytest
+
+pynetdicom = pytest.importorskip("pynetdicom")
+pyigtl = pytest.importorskip("pyigtl")
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from pynetdicom import AE
+from pynetdicom.sop_class import EnhancedMRImageStorage, MRImageStorage, Verification
+
+from zframe import report
+from zframe.cli import main
+from zframe.errors import InputError
+from zframe.igtl import IgtlAckError, IgtlLink, send_transform
+from zframe.phantom import load_scenario, render, write_phantom
+from zframe.scanner import FolderWatcher, NodeConfig, StorageSCP, safe_name
+from zframe.scanner import scp as scp_module
+from zframe.scanner.pipeline import failed_localization
+from zframe.scanner.store import OutsideOutputError, confined
+from zframe.transform import RigidTransform, rotation_error_deg
+
+WAIT_S = 90.0  # generous: a loaded 2-core machine
+IDLE_S = 0.3
+
+
+# ----------------------------------------------------------------------------- helpers
+def _wait_for(predicate, what: str, timeout: float = WAIT_S):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.02)
+    raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class _Series:
+    def __init__(self, folder: Path, phantom):
+        self.folder = folder
+        self.phantom = phantom
+        self.files = sorted(folder.glob("*.dcm"))
+        ds = pydicom.dcmread(self.files[0], stop_before_pixels=True)
+        self.uid = str(ds.SeriesInstanceUID)
+        self.description = str(ds.SeriesDescription)
+
+    def result(self, out: Path) -> Path:
+        return out / safe_name(self.uid) / "result.json"
+
+
+@pytest.fixture(scope="module")
+def series(tmp_path_factory):
+    """Three small phantom series (the paper's 7-slice protocol), seeds 1-3."""
+    root = tmp_path_factory.mktemp("phantoms")
+    out = {}
+    for seed in (1, 2, 3):
+        ph = render(load_scenario("paper"), seed)
+        write_phantom(ph, root / f"seed{seed}")
+        out[seed] = _Series(root / f"seed{seed}" / "dicom", ph)
+    return out
+
+
+class _Log(logging.Handler):
+    """Records the node's log lines (logger zframe.scanner), whatever propagate says."""
+
+    def __init__(self):
+        super().__init__(logging.DEBUG)
+        self.lines: list[str] = []
+        self._lock = threading.Lock()
+
+    def emit(self, record):
+        with self._lock:
+            self.lines.append(f"{record.levelname} {record.getMessage()}")
+
+    def text(self) -> str:
+        with self._lock:
+            return "\n".join(self.lines)
+
+    def wait_for(self, fragment: str, timeout: float = WAIT_S) -> str:
+        return _wait_for(lambda: next((ln for ln in list(self.lines) if fragment in ln), None),
+                         f"log line containing {fragment!r}", timeout)
+
+
+@pytest.fixture
+def node_log():
+    logger = logging.getLogger("zframe.scanner")
+    handler = _Log()
+    old_level = logger.level
+    logger.addHandler(handler)
+    logger.setLevel(logging.DEBUG)
+    yield handler
+    logger.removeHandler(handler)
+    logger.setLevel(old_level)
+
+
+@pytest.fixture
+def make_node(tmp_path, node_log):
+    """Factory: a started StorageSCP on a free loopback port; stopped at teardown."""
+    nodes = []
+
+    def make(out=None, allow_ae=(), **config):
+        config.setdefault("idle_s", IDLE_S)
+        scp = StorageSCP(NodeConfig(out_dir=out or tmp_path / "out", **config), host="127.0.0.1", port=0,
+                         allow_ae=allow_ae)
+        scp.start()
+        nodes.append(scp)
+        return scp
+
+    yield make
+    for n in nodes:
+        n.stop()
+
+
+def _associate(port: int, ae_title: str = "SCANNER"):
+    from pydicom.uid import ExplicitVRLittleEndian, ImplicitVRLittleEndian
+
+    ae = AE(ae_title=ae_title)
+    for sop in (MRImageStorage, EnhancedMRImageStorage):  # either encoding, as scanners offer
+        ae.add_requested_context(sop, [ExplicitVRLittleEndian])
+        ae.add_requested_context(sop, [ImplicitVRLittleEndian])
+    ae.add_requested_context(Verification)
+    return ae.associate("127.0.0.1", port, ae_title="ZFRAME")
+
+
+def _push(port: int, items, ae_title: str = "SCANNER") -> list[int]:
+    assoc = _associate(port, ae_title)
+    assert assoc.is_established, "association not established"
+    try:
+        return [int(assoc.send_c_store(item).Status) for item in items]
+    finally:
+        assoc.release()
+
+
+def _result(path: Path) -> dict:
+    _wait_for(path.is_file, f"{path}")
+    return json.loads(path.read_text())
+
+
+def _assert_pose_is_truth(result: dict, s: _Series) -> None:
+    assert result["status"] == "ok", result["error"]
+    pose = RigidTransform.from_matrix(np.array(result["frame_to_lps"]))
+    truth = s.phantom.frame_to_lps
+    assert np.linalg.norm(pose.translation - truth.translation) < 0.2
+    assert rotation_error_deg(pose, truth) < 0.2
+
+
+def _pose_txt(path: Path) -> np.ndarray:
+    return np.array([[float(v) for v in line.split()] for line in path.read_text().splitlines()])
+
+
+# ----------------------------------------------------------------------------- names
+@settings(max_examples=200, deadline=None)
+@given(st.text(max_size=80))
+def test_safe_name_is_one_safe_component(text):
+    name = safe_name(text)
+    assert name and name not in (".", "..") and not name.startswith(".")
+    assert "/" not in name and "\\" not in name and "\0" not in name
+    assert len(name) <= 64
+    assert safe_name(text) == name
+
+
+def test_safe_name_keeps_uids_and_separates_the_rest():
+    uid = "1.2.840.113619.2.55.3.604688119.969.1268071029.320"
+    assert safe_name(uid) == uid
+    hostile = ["../x", "..", ".", "a/b", "a\\b", "", "1.2/../../3", "A" * 200, "a" * 200 + "b", "1.2..3"]
+    names = [safe_name(h) for h in hostile]
+    assert len(set(names)) == len(hostile)
+    assert safe_name("ABC") != safe_name("abc")  # distinct also on case-insensitive disks
+
+
+def test_confined_refuses_a_symlink_out(tmp_path):
+    root = (tmp_path / "out").resolve()
+    root.mkdir()
+    outside = tmp_path / "elsewhere"
+    outside.mkdir()
+    (root / "1.2.3").symlink_to(outside)
+    with pytest.raises(OutsideOutputError):
+        confined(root, "1.2.3", "dicom")
+    with pytest.raises(OutsideOutputError):
+        confined(root, "..", "x")
+    assert confined(root, "1.2.4", "dicom") == root / "1.2.4" / "dicom"
+
+
+def test_failed_result_has_the_localize_json_schema(series):
+    from zframe import io
+    from zframe.localization import localize
+
+    cfg = NodeConfig(out_dir=Path("unused"))
+    real = report.result_dict(localize(io.load(series[1].folder)))
+    failed = report.result_dict(failed_localization("cannot load", cfg))
+    assert set(failed) == set(real)
+    assert failed["status"] == "failed" and failed["error"] == "cannot load"
+    assert failed["frame_to_lps"] is None
+
+
+def test_config_rejects_bad_values_before_start(tmp_path):
+    for kwargs, words in [({"idle_s": 0}, "idle-s"), ({"series_filter": "("}, "regular expression"),
+                          ({"frame": "no-such-frame"}, "--frame"), ({"z_toward": "Q"}, "z-toward"),
+                          ({"igtl_name": "X" * 17, "igtl_ack_s": 1.0}, "acknowledgement")]:
+        with pytest.raises(InputError, match=words):
+            NodeConfig(out_dir=tmp_path, **kwargs)
+
+
+# ----------------------------------------------------------------------------- listen
+def test_c_echo(make_node, node_log):
+    node = make_node()
+    assoc = _associate(node.address[1])
+    assert assoc.is_established
+    assert int(assoc.send_c_echo().Status) == 0x0000
+    assoc.release()
+    node_log.wait_for("C-ECHO from AE 'SCANNER'")
+
+
+def test_series_by_c_store_is_localized_and_stored_as_sent(make_node, node_log, series, tmp_path):
+    from zframe import io
+
+    s = series[1]
+    node = make_node()
+    statuses = _push(node.address[1], s.files)
+    assert statuses == [0x0000] * len(s.files)
+    out = tmp_path / "out" / safe_name(s.uid)
+    result = _result(out / "result.json")
+    _assert_pose_is_truth(result, s)
+    # pose.txt is the same frame -> LPS matrix; report.html follows
+    np.testing.assert_allclose(_pose_txt(out / "pose.txt"), np.array(result["frame_to_lps"]), atol=1e-8)
+    _wait_for((out / "report.html").is_file, "report.html")
+    assert "<html" in (out / "report.html").read_text()[:2000].lower()
+    # every instance is on disk under its SOPInstanceUID, with the voxels that were sent
+    stored = sorted((out / "dicom").iterdir())
+    assert len(stored) == len(s.files)
+    np.testing.assert_array_equal(io.load(out / "dicom").voxels, io.load(s.folder).voxels)
+    assert not list((tmp_path / "out" / ".incoming").iterdir())
+    node_log.wait_for("complete (7 instance(s)")
+    node_log.wait_for("pose ready")
+    assert node.stop() == 0
+
+
+def test_two_concurrent_associations(make_node, node_log, series, tmp_path):
+    node = make_node()
+    port = node.address[1]
+    both_open = threading.Barrier(2, timeout=WAIT_S)
+    statuses = {}
+
+    def push(seed):
+        assoc = _associate(port, ae_title=f"SCANNER{seed}")
+        assert assoc.is_established
+        both_open.wait()  # both associations are established before either sends
+        try:
+            statuses[seed] = [int(assoc.send_c_store(f).Status) for f in series[seed].files]
+        finally:
+            assoc.release()
+
+    threads = [threading.Thread(target=push, args=(seed,)) for seed in (1, 2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(WAIT_S)
+    assert statuses == {1: [0] * 7, 2: [0] * 7}
+    for seed in (1, 2):
+        _assert_pose_is_truth(_result(series[seed].result(tmp_path / "out")), series[seed])
+    lines = node_log.lines
+    first_release = next(i for i, ln in enumerate(lines) if "released" in ln)
+    assert sum("accepted" in ln for ln in lines[:first_release]) == 2
+
+
+def _raw_file_with_bad_rows(src: Path, dst: Path) -> Path:
+    """A DICOM file whose Rows element claims 3 bytes for a 2-byte US: undecodable."""
+    raw = src.read_bytes()
+    i = raw.find(b"\x28\x00\x10\x00US\x02\x00")
+    assert i > 0
+    dst.write_bytes(raw[:i] + b"\x28\x00\x10\x00US\x03\x00\x00\x01\x00" + raw[i + 10:])
+    return dst
+
+
+def test_broken_datasets_between_two_good_series(make_node, node_log, series, tmp_path, monkeypatch):
+    from pynetdicom import _config
+
+    node = make_node()
+    s1, s2, s3 = series[1], series[2], series[3]
+    truncated = pydicom.dcmread(s3.files[0])
+    truncated.PixelData = truncated.PixelData[: len(truncated.PixelData) // 2]
+    no_series = pydicom.dcmread(s3.files[1])
+    del no_series.SeriesInstanceUID
+    wrong_class = pydicom.dcmread(s3.files[2])
+    wrong_class.SOPClassUID = "1.2.840.10008.5.1.4.1.1.2"  # CT Image Storage, sent as MR (file meta)
+    wrong_class_path = tmp_path / "wrong_class.dcm"
+    pydicom.dcmwrite(wrong_class_path, wrong_class, enforce_file_format=False)  # file meta still says MR
+    bad_rows = _raw_file_with_bad_rows(s3.files[3], tmp_path / "bad_rows.dcm")
+    # send the files as they are on disk, not decoded and re-encoded by the client
+    monkeypatch.setattr(_config, "STORE_SEND_CHUNKED_DATASET", True)
+
+    statuses = _push(node.address[1], [*s1.files, bad_rows, truncated, no_series, wrong_class_path, *s2.files])
+    assert statuses[:7] == [0] * 7 and statuses[-7:] == [0] * 7
+    assert statuses[7:11] == [scp_module.STATUS_CANNOT_DECODE, scp_module.STATUS_PIXEL_DATA_SHORT,
+                              scp_module.STATUS_MISSING_ATTRIBUTE, scp_module.STATUS_SOP_CLASS_MISMATCH]
+    for s in (s1, s2):
+        _assert_pose_is_truth(_result(s.result(tmp_path / "out")), s)
+    assert not (tmp_path / "out" / safe_name(s3.uid)).exists()  # nothing refused was kept
+    text = node_log.text()
+    assert "refused (0xC210): dataset cannot be decoded" in text
+    assert "refused (0xC213): truncated: Pixel Data holds 65536 bytes, its header needs 131072" in text
+    assert "refused (0xC212): missing SeriesInstanceUID" in text
+    assert "refused (0xA900)" in text
+    node_log.wait_for("released: 14 instance(s) stored, 4 refused")
+
+
+@pytest.mark.parametrize("code", [errno.ENOSPC, errno.EACCES])
+def test_disk_full_or_no_permission_is_a_refusal_not_a_crash(make_node, node_log, series, tmp_path,
+                                                             monkeypatch, code):
+    node = make_node()
+    s = series[1]
+
+    def failing(*args, **kwargs):
+        raise OSError(code, os.strerror(code))
+
+    monkeypatch.setattr(scp_module, "write_atomic", failing)
+    assert _push(node.address[1], s.files[:2]) == [scp_module.STATUS_OUT_OF_RESOURCES] * 2
+    words = "disk full" if code == errno.ENOSPC else os.strerror(code)
+    node_log.wait_for(f"refused (0xA700): cannot write in {tmp_path / 'out'}: {words}")
+    assert not list((tmp_path / "out" / safe_name(s.uid) / "dicom").glob("*"))
+    monkeypatch.undo()  # the disk has room again: the node carries on
+    assert _push(node.address[1], s.files) == [0] * 7
+    _assert_pose_is_truth(_result(s.result(tmp_path / "out")), s)
+
+
+def test_symlink_in_out_cannot_send_writes_elsewhere(make_node, node_log, series, tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    s = series[1]
+    (out / safe_name(s.uid)).symlink_to(elsewhere)
+    node = make_node(out=out)
+    assert _push(node.address[1], s.files[:1]) == [scp_module.STATUS_OUTSIDE_OUTPUT]
+    assert list(elsewhere.iterdir()) == []
+    node_log.wait_for("refused (0xA701)")
+
+
+def test_allow_ae_rejects_other_callers(make_node, node_log):
+    node = make_node(allow_ae=["SCANNER"])
+    intruder = _associate(node.address[1], ae_title="INTRUDER")
+    assert intruder.is_rejected
+    node_log.wait_for("association from AE 'INTRUDER'")
+    assert "rejected (calling AE title not in --allow-ae SCANNER)" in node_log.text()
+    ok = _associate(node.address[1], ae_title="SCANNER")
+    assert ok.is_established and int(ok.send_c_echo().Status) == 0
+    ok.release()
+
+
+def test_series_filter_stores_but_does_not_localize_other_series(make_node, node_log, series, tmp_path):
+    node = make_node(series_filter=r"seed 2$")
+    out = tmp_path / "out"
+    assert _push(node.address[1], series[1].files) == [0] * 7  # does not match: kept, not localized
+    assert _push(node.address[1], series[2].files) == [0] * 7
+    _assert_pose_is_truth(_result(series[2].result(out)), series[2])
+    # series 1 was complete before series 2 and the worker keeps order: had it been
+    # localized, its result would exist by now.
+    assert len(list((out / safe_name(series[1].uid) / "dicom").iterdir())) == 7
+    assert not series[1].result(out).exists()
+    assert "does not match --series-filter: stored, not localized" in node_log.text()
+
+
+def test_series_left_by_an_earlier_run_is_localized_at_start(make_node, node_log, series, tmp_path):
+    s = series[3]
+    stored = tmp_path / "out" / safe_name(s.uid) / "dicom"
+    stored.mkdir(parents=True)
+    for f in s.files:
+        shutil.copy(f, stored / f.name)
+    (tmp_path / "out" / ".incoming").mkdir()
+    (tmp_path / "out" / ".incoming" / ".IM.dcm.x.part").write_bytes(b"half")
+    make_node()
+    _assert_pose_is_truth(_result(s.result(tmp_path / "out")), s)
+    assert "stored by an earlier run without an up-to-date result" in node_log.text()
+    assert not list((tmp_path / "out" / ".incoming").iterdir())
+
+
+# ----------------------------------------------------------------------------- OpenIGTLink
+@pytest.fixture
+def igtl_servers():
+    """Factory of pyigtl servers on loopback (stopped at teardown; signal handlers,
+    which pyigtl replaces, restored)."""
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    servers = []
+
+    def make(port=None):
+        srv = pyigtl.OpenIGTLinkServer(port=port or _free_port(), local_server=True)
+        servers.append(srv)
+        return srv
+
+    yield make
+    for srv in servers:
+        srv.stop()
+    for s, h in saved.items():
+        signal.signal(s, h)
+
+
+class _Echo:
+    """A robot controller: echoes each TRANSFORM `name` back as ACK_<name>, optionally
+    with its translation moved by `offset_mm`."""
+
+    def __init__(self, server, name="ZFrameToScanner", offset_mm=0.0):
+        self.server, self.name, self.offset = server, name, offset_mm
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        while not self.stop.is_set():
+            msg = self.server.wait_for_message(self.name, timeout=0.05)
+            if msg is not None:
+                m = np.array(msg.matrix, dtype=float)
+                m[0, 3] += self.offset
+                self.server.send_message(pyigtl.TransformMessage(m, device_name="ACK_" + self.name), wait=False)
+
+    def close(self):
+        self.stop.set()
+        self.thread.join(5)
+
+
+def test_pose_goes_to_openigtlink_and_again_after_the_receiver_restarts(make_node, series, tmp_path,
+                                                                         igtl_servers, node_log):
+    server = igtl_servers()
+    port = server.port
+    node = make_node(igtl=("127.0.0.1", port))
+    out = tmp_path / "out"
+    for i, seed in enumerate((1, 2)):
+        if i == 1:  # the robot controller restarts between two series
+            server.stop()
+            server = _wait_for(lambda: _try_server(igtl_servers, port), "the restarted receiver's port")
+        assert _push(node.address[1], series[seed].files) == [0] * 7
+        msg = server.wait_for_message("ZFrameToScanner", timeout=WAIT_S)
+        assert msg is not None, f"series {seed}: no TRANSFORM received"
+        result = _result(series[seed].result(out))
+        np.testing.assert_allclose(np.array(msg.matrix, float), np.array(result["frame_to_ras"]), atol=1e-4)
+        _assert_pose_is_truth(result, series[seed])
+    node_log.wait_for("reconnected to OpenIGTLink 127.0.0.1")
+    assert "(the previous connection: closed by the receiver)" in node_log.text()
+    assert node.stop() == 0
+
+
+def _try_server(factory, port):
+    try:
+        return factory(port)
+    except OSError:
+        return None
+
+
+def test_igtl_ack_confirms_the_pose(make_node, series, igtl_servers, node_log):
+    server = igtl_servers()
+    echo = _Echo(server)
+    try:
+        node = make_node(igtl=("127.0.0.1", server.port), igtl_ack_s=WAIT_S)
+        assert _push(node.address[1], series[1].files) == [0] * 7
+        node_log.wait_for("acknowledged (ACK_ZFrameToScanner echo within 1e-06)")
+        assert node.stop() == 0
+    finally:
+        echo.close()
+
+
+def test_igtl_ack_with_a_different_matrix_is_an_error_in_the_exit_code(make_node, series, igtl_servers, node_log):
+    server = igtl_servers()
+    echo = _Echo(server, offset_mm=0.01)
+    try:
+        node = make_node(igtl=("127.0.0.1", server.port), igtl_ack_s=WAIT_S)
+        assert _push(node.address[1], series[1].files) == [0] * 7
+        line = node_log.wait_for("NOT acknowledged")
+        assert line.startswith("ERROR") and "the robot holds a different pose; do not move" in line
+        assert node.stop() == 1
+    finally:
+        echo.close()
+
+
+def test_link_ack_timeout_closed_connection_and_one_shot(igtl_servers):
+    pose = RigidTransform.from_rotvec_deg([5.0, -20.0, 40.0], [12.5, -80.25, 33.0])
+    silent = igtl_servers()
+    with IgtlLink("127.0.0.1", silent.port) as link:
+        with pytest.raises(IgtlAckError, match="no ACK_ZFrameToScanner .* within 0.3 s"):
+            link.send_transform(pose, wait_ack_s=0.3)
+        for k in range(3):  # one lasting connection: pyigtl's server reads every message on it
+            link.send_transform(pose, name=f"Pose{k}")
+            assert silent.wait_for_message(f"Pose{k}", timeout=WAIT_S) is not None
+
+    # a receiver that closes the connection after reading
+    lsock = socket.socket()
+    lsock.bind(("127.0.0.1", 0))
+    lsock.listen(1)
+
+    def accept_read_close():
+        conn, _ = lsock.accept()
+        with conn:
+            conn.recv(1024)
+
+    t = threading.Thread(target=accept_read_close, daemon=True)
+    t.start()
+    with pytest.raises(IgtlAckError, match="closed by the receiver before ACK_ZFrameToScanner"):
+        send_transform("127.0.0.1", lsock.getsockname()[1], pose, wait_ack_s=WAIT_S)
+    t.join(5)
+    lsock.close()
+
+    server = igtl_servers()
+    echo = _Echo(server)
+    try:
+        echoed = send_transform("127.0.0.1", server.port, pose, wait_ack_s=WAIT_S)
+        np.testing.assert_allclose(echoed, pose.matrix, atol=1e-4)
+    finally:
+        echo.close()
+    with pytest.raises(InputError, match="too long for an acknowledgement"):
+        send_transform("127.0.0.1", server.port, pose, name="X" * 18, wait_ack_s=1.0)
+
+
+# ----------------------------------------------------------------------------- watch
+def test_watch_folder_localizes_exported_series(series, tmp_path, node_log):
+    export = tmp_path / "export"
+    (export / "old").mkdir(parents=True)
+    for f in series[2].files:  # exported before the watcher started
+        shutil.copy(f, export / "old" / f.name)
+    watcher = FolderWatcher(export, NodeConfig(out_dir=export / "zframe-results", idle_s=IDLE_S))
+    watcher.start()
+    try:
+        out = export / "zframe-results"
+        _assert_pose_is_truth(_result(series[2].result(out)), series[2])
+        assert "before this start without an up-to-date result" in node_log.text()
+        (export / "new").mkdir()
+        for f in series[1].files:  # the scanner exports file by file
+            tmp = export / "new" / (f.name + ".tmp")
+            shutil.copy(f, tmp)
+            os.replace(tmp, export / "new" / f.name)
+        result = _result(series[1].result(out))
+        _assert_pose_is_truth(result, series[1])
+        assert result["input"] == str((export / "new").resolve())
+        assert (series[1].result(out).parent / "pose.txt").is_file()
+    finally:
+        assert watcher.stop() == 0
+    # the watched folder was only read
+    assert sorted(p.name for p in export.iterdir()) == ["new", "old", "zframe-results"]
+    for sub, s in (("old", series[2]), ("new", series[1])):
+        assert sorted(p.name for p in (export / sub).iterdir()) == [f.name for f in s.files]
+        assert all((export / sub / f.name).read_bytes() == f.read_bytes() for f in s.files)
+
+
+# ----------------------------------------------------------------------------- CLI, signals
+def test_cli_refuses_bad_node_arguments(tmp_path, capsys):
+    assert main(["listen", "--port", "0", "--out", str(tmp_path / "o"), "--igtl-ack"]) == 2
+    assert "--igtl-ack needs --igtl" in capsys.readouterr().err
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen(1)
+        port = busy.getsockname()[1]
+        assert main(["listen", "--port", str(port), "--out", str(tmp_path / "o")]) == 2
+    assert "already in use" in capsys.readouterr().err
+    assert main(["watch", str(tmp_path / "missing")]) == 2
+    assert "no such folder" in capsys.readouterr().err
+
+
+def test_sigterm_finishes_writes_and_pending_localization(series, tmp_path):
+    """A real `zframe listen` process: SIGTERM arrives while a series is being pushed;
+    every acknowledged instance is on disk, the series is localized, exit code 0."""
+    out = tmp_path / "out"
+    env = dict(os.environ, MPLBACKEND="Agg")
+    proc = subprocess.Popen([sys.executable, "-m", "zframe.cli", "listen", "--port", "0", "--out", str(out),
+                             "--idle-s", "60"], stderr=subprocess.PIPE, text=True, env=env)
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(iter(proc.stderr.readline, "")), daemon=True)
+    reader.start()
+    try:
+        line = _wait_for(lambda: next((ln for ln in list(lines) if "listening on" in ln), None), "the node to listen")
+        port = int(line.split("listening on 127.0.0.1:")[1].split()[0])
+        s = series[1]
+        assoc = _associate(port)
+        assert assoc.is_established
+        acked = []
+        for i, f in enumerate(s.files):
+            if i == 3:
+                proc.send_signal(signal.SIGTERM)  # mid-series: the association is let finish
+            status = assoc.send_c_store(f)
+            if int(status.Status) == 0:
+                acked.append(pydicom.dcmread(f, stop_before_pixels=True).SOPInstanceUID)
+        assoc.release()
+        assert proc.wait(WAIT_S) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait(10)
+    reader.join(5)
+    log = "".join(lines)
+    assert "SIGTERM received: stopping" in log
+    dicom = out / safe_name(s.uid) / "dicom"
+    assert len(acked) >= 3
+    for uid in acked:  # nothing acknowledged is lost
+        assert (dicom / f"{safe_name(str(uid))}.dcm").is_file()
+    result = json.loads((out / safe_name(s.uid) / "result.json").read_text())
+    assert result["status"] in ("ok", "failed")  # localized from what arrived
+    if len(acked) == len(s.files):
+        _assert_pose_is_truth(result, s)
+    assert "stopped: 1 localization(s)" in log

@@ -1,0 +1,645 @@
+"""From stored instances to a pose at the robot: when is a series complete, and what is
+done with it then.
+
+- :class:`NodeConfig`: what the node localizes and where it sends the pose (validated
+  when made, so a bad argument fails before the node starts).
+- :class:`SeriesTracker`: thread-safe bookkeeping of the series that arrive; a series is
+  *complete* when nothing of it changed for ``idle_s`` seconds (DICOM has no
+  end-of-series message: the scanner's push just stops).
+- :class:`Localizer`: one worker thread that localizes complete series off the network
+  thread and writes, per series, in ``OUT/<series>/``:
+
+  - ``pose.txt``: the 4x4 frame -> LPS matrix (``zframe.report.matrix_text``), only
+    for a pose that passed its checks; a stale one is removed before a failed result
+    is written, so ``pose.txt`` never disagrees with ``result.json``;
+  - ``result.json``: the ``zframe localize --json`` document
+    (``zframe.report.result_json``), written after ``pose.txt``;
+  - ``report.html``: the QA report (``zframe.qa.html_report``), written last (slowest).
+
+  Every file is written atomically. With an OpenIGTLink target the ``frame_to_ras``
+  pose is then sent (and, with ``igtl_ack_s``, checked against the robot's echo).
+
+Nothing here raises into the network thread: every failure is one log line (logger
+``zframe.scanner``) and, for a pose that could not be delivered, a count that the node
+turns into its exit code.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import queue
+import re
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ..errors import InputError
+from ..igtl import DEFAULT_NAME, IgtlAckError, IgtlError, IgtlLink, ack_name, check_device_name
+from .store import OutsideOutputError, confined, write_atomic
+
+__all__ = [
+    "DEFAULT_IDLE_S",
+    "IGTL_RETRY_DELAYS_S",
+    "STOP_TIMEOUT_S",
+    "Localizer",
+    "Node",
+    "NodeConfig",
+    "SeriesJob",
+    "SeriesOutcome",
+    "SeriesTracker",
+    "failed_localization",
+    "prepare_out_dir",
+]
+
+log = logging.getLogger("zframe.scanner")
+
+#: Seconds without a new instance after which a series is complete (the issue's default;
+#: scanners push a series' instances within well under a second of each other).
+DEFAULT_IDLE_S = 5.0
+#: Waits (s) before the 2nd, 3rd, ... OpenIGTLink delivery attempt of one pose when the
+#: receiver cannot be reached (it may be restarting); 3.5 s in all, then it is an error.
+IGTL_RETRY_DELAYS_S = (0.5, 1.0, 2.0)
+#: Seconds a stopping node gives its pending localizations before it exits anyway
+#: (the instances stay stored; the next start localizes them).
+STOP_TIMEOUT_S = 30.0
+
+_METHODS = ("multi-slice", "line-fit", "single-image")
+_CENTRES = ("flip", "centroid")
+_DIRECTIONS = "LRAPSI"
+
+
+@dataclass(frozen=True)
+class NodeConfig:
+    """What a node (``zframe listen`` / ``zframe watch``) does with a complete series.
+
+    Parameters
+    ----------
+    out_dir : Path
+        Output folder; everything the node writes is inside it.
+    idle_s : float
+        Seconds without a change after which a series is complete.
+    frame, method, centre_method, z_toward
+        Passed to :func:`zframe.localization.localize` (``frame``: model name or file).
+    series_filter : str, optional
+        Regular expression; only series whose SeriesDescription it matches
+        (``re.search``) are localized.
+    igtl : (host, port), optional
+        OpenIGTLink receiver of the ``frame_to_ras`` pose (mm, frame -> patient RAS).
+    igtl_name : str
+        Device name of the TRANSFORM message.
+    igtl_ack_s : float, optional
+        Wait this long (s) for the receiver's echo ``ACK_<igtl_name>`` of each pose and
+        check it equals what was sent (:data:`zframe.igtl.ACK_TOLERANCE`).
+    stop_timeout_s : float
+        Bound (s) on the pending localizations finished when the node stops.
+
+    Raises
+    ------
+    InputError
+        A value the node could not work with (unknown frame, bad regular expression,
+        device name too long, non-positive time), so it fails before it starts.
+    """
+
+    out_dir: Path
+    idle_s: float = DEFAULT_IDLE_S
+    frame: str = "z001"
+    method: str = "multi-slice"
+    centre_method: str = "flip"
+    z_toward: str = "S"
+    series_filter: str | None = None
+    igtl: tuple[str, int] | None = None
+    igtl_name: str = DEFAULT_NAME
+    igtl_ack_s: float | None = None
+    stop_timeout_s: float = STOP_TIMEOUT_S
+    _pattern: re.Pattern | None = field(default=None, init=False, repr=False, compare=False)
+    _frame_model: object = field(default=None, init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        from ..geometry import load_frame
+
+        object.__setattr__(self, "out_dir", Path(self.out_dir))
+        for name in ("idle_s", "stop_timeout_s"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise InputError(f"--{name.replace('_', '-')} must be a positive number of seconds, got {value!r}")
+        if self.igtl_ack_s is not None and not (math.isfinite(self.igtl_ack_s) and self.igtl_ack_s > 0):
+            raise InputError(f"--igtl-ack timeout must be a positive number of seconds, got {self.igtl_ack_s!r}")
+        if self.method not in _METHODS:
+            raise InputError(f"--method must be one of {', '.join(_METHODS)}, got {self.method!r}")
+        if self.centre_method not in _CENTRES:
+            raise InputError(f"--centre must be one of {', '.join(_CENTRES)}, got {self.centre_method!r}")
+        if not (isinstance(self.z_toward, str) and len(self.z_toward.strip()) == 1
+                and self.z_toward.strip().upper() in _DIRECTIONS):
+            raise InputError(f"--z-toward must be one of {', '.join(_DIRECTIONS)} (patient directions), "
+                             f"got {self.z_toward!r}")
+        if self.series_filter is not None:
+            try:
+                object.__setattr__(self, "_pattern", re.compile(self.series_filter))
+            except re.error as exc:
+                raise InputError(f"--series-filter {self.series_filter!r} is not a regular expression ({exc})") from None
+        check_device_name(self.igtl_name)
+        if self.igtl_ack_s is not None:
+            ack_name(self.igtl_name)
+        try:
+            object.__setattr__(self, "_frame_model", load_frame(self.frame))
+        except (InputError, ValueError, TypeError) as exc:
+            raise InputError(f"--frame {self.frame!r}: {exc}") from None
+
+    def wants(self, description: str) -> bool:
+        """True when a series with this SeriesDescription is to be localized."""
+        return self._pattern is None or self._pattern.search(description or "") is not None
+
+    def localize_kwargs(self) -> dict:
+        """Keyword arguments for :func:`zframe.localization.localize`."""
+        return {"frame": self._frame_model, "method": self.method, "centre_method": self.centre_method,
+                "z_toward": self.z_toward.strip().upper()}
+
+
+@dataclass(frozen=True)
+class SeriesJob:
+    """One localization of one series, as handed to the :class:`Localizer`.
+
+    ``last_change`` is on the :func:`time.monotonic` clock; ``send`` says whether the
+    pose may go to the robot (not for a series found in the output folder at start, nor
+    for one still arriving when the node stopped: such a pose could be stale or partial).
+    """
+
+    uid: str
+    key: str
+    source: Path
+    description: str
+    n_instances: int
+    generation: int
+    last_change: float
+    send: bool
+    complete: bool = True
+    reason_not_sent: str = ""
+
+
+@dataclass(frozen=True)
+class SeriesOutcome:
+    """What became of one :class:`SeriesJob`."""
+
+    uid: str
+    key: str
+    ok: bool
+    error: str | None
+    latency_s: float
+    sent: bool | None  # None: no delivery was asked for this pose
+    files: tuple[Path, ...]
+
+
+@dataclass
+class _State:
+    uid: str
+    key: str
+    source: Path
+    description: str
+    wanted: bool
+    n_instances: int = 0
+    last_change: float = 0.0
+    generation: int = 0
+    done_generation: int = 0
+    queued: bool = False
+    send: bool = True
+    not_sent_reason: str = ""
+
+
+class SeriesTracker:
+    """Which series have arrived, and which are complete (thread-safe).
+
+    Parameters
+    ----------
+    idle_s : float
+        Seconds without a change after which a series is complete.
+    clock : callable
+        Monotonic clock (seconds); replaceable in tests.
+    """
+
+    def __init__(self, idle_s: float, clock=time.monotonic):
+        self.idle_s = float(idle_s)
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._series: dict[str, _State] = {}
+
+    def touch(self, uid: str, *, key: str, source: Path, description: str, wanted: bool,
+              instances: int = 1, total: int | None = None, live: bool = True,
+              not_sent_reason: str = "") -> bool:
+        """Record a change of series ``uid`` (an instance stored, a file changed).
+
+        ``instances`` are added to its count, or ``total`` replaces it. ``source`` is the
+        folder to load it from (updated). ``live`` is false for data found at start-up
+        (their pose is not sent unless new data of the series arrive while the node
+        runs). Returns True for a new series.
+        """
+        now = self._clock()
+        with self._lock:
+            s = self._series.get(uid)
+            new = s is None
+            if new:
+                s = self._series[uid] = _State(uid, key, Path(source), description, wanted,
+                                               send=live, not_sent_reason="" if live else not_sent_reason)
+            else:
+                s.source, s.description, s.wanted = Path(source), description, wanted
+                if live and not s.send:
+                    s.send, s.not_sent_reason = True, ""
+            s.n_instances = s.n_instances + instances if total is None else int(total)
+            s.last_change = now
+            s.generation += 1
+            return new
+
+    def mark_done(self, uid: str) -> None:
+        """Treat everything recorded so far for ``uid`` as localized (an up-to-date result
+        from an earlier run)."""
+        with self._lock:
+            s = self._series.get(uid)
+            if s is not None:
+                s.done_generation = s.generation
+
+    def _job(self, s: _State, now: float, complete: bool = True) -> SeriesJob:
+        send = s.send and complete
+        reason = s.not_sent_reason if not s.send else ("" if complete else "it was still arriving when the node stopped")
+        return SeriesJob(s.uid, s.key, s.source, s.description, s.n_instances, s.generation,
+                         s.last_change, send, complete, reason)
+
+    def due(self) -> list[SeriesJob]:
+        """Series complete since their last localization, oldest first (marked queued)."""
+        now = self._clock()
+        jobs = []
+        with self._lock:
+            for s in self._series.values():
+                if (s.wanted and not s.queued and s.generation > s.done_generation
+                        and now - s.last_change >= self.idle_s):
+                    s.queued = True
+                    jobs.append(self._job(s, now))
+        return sorted(jobs, key=lambda j: j.last_change)
+
+    def pending(self) -> list[SeriesJob]:
+        """At stop: every wanted series not yet localized in its latest state, complete or
+        not (an incomplete one is not to be sent), oldest first (marked queued)."""
+        now = self._clock()
+        jobs = []
+        with self._lock:
+            for s in self._series.values():
+                if s.wanted and not s.queued and s.generation > s.done_generation:
+                    s.queued = True
+                    jobs.append(self._job(s, now, complete=now - s.last_change >= self.idle_s))
+        return sorted(jobs, key=lambda j: j.last_change)
+
+    def done(self, job: SeriesJob) -> None:
+        """The localization of ``job`` has finished (whatever its outcome)."""
+        with self._lock:
+            s = self._series.get(job.uid)
+            if s is not None:
+                s.done_generation = max(s.done_generation, job.generation)
+                s.queued = False
+
+    def waiting(self) -> int:
+        """Number of wanted series whose latest state is not localized yet."""
+        with self._lock:
+            return sum(1 for s in self._series.values() if s.wanted and s.generation > s.done_generation)
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._series)
+
+    def __contains__(self, uid: str) -> bool:
+        with self._lock:
+            return uid in self._series
+
+
+def failed_localization(error: str, config: NodeConfig):
+    """A failed :class:`~zframe.localization.Localization` for a series that could not even
+    be loaded, so that its ``result.json`` has the ``--json`` schema like any other."""
+    from ..localization import Localization
+
+    known = {"ok": False, "pose": None, "frame": getattr(config._frame_model, "name", str(config.frame)),
+             "method": config.method, "centre_method": config.centre_method, "slices_used": [],
+             "fiducials": [], "residual_rms_mm": None, "residual_max_mm": None, "warnings": [],
+             "error": error}
+    values = {}
+    for f in dataclasses.fields(Localization):
+        if not f.init:
+            continue
+        if f.name in known:
+            values[f.name] = known[f.name]
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            values[f.name] = None  # a field added later: absent here
+    return Localization(**values)
+
+
+_STOP = object()
+
+
+def _ranges(indices) -> str:
+    """``[0, 1, 2, 5]`` -> ``"0-2, 5"``."""
+    out: list[list[int]] = []
+    for i in sorted(indices):
+        if out and i == out[-1][1] + 1:
+            out[-1][1] = i
+        else:
+            out.append([i, i])
+    return ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in out) or "none"
+
+
+class Localizer:
+    """The worker thread: localizes each submitted :class:`SeriesJob`, writes its results
+    and delivers its pose. One thread, so series are handled in arrival order and the
+    network threads never wait for a localization.
+
+    Parameters
+    ----------
+    config : NodeConfig
+    on_done : callable, optional
+        Called with each job when it has been handled (``SeriesTracker.done``).
+    """
+
+    def __init__(self, config: NodeConfig, on_done=None):
+        self.config = config
+        self._root = config.out_dir.resolve()
+        self._on_done = on_done
+        self._queue: queue.Queue = queue.Queue()
+        self._thread = threading.Thread(target=self._run, name="zframe-localizer", daemon=True)
+        self._link = IgtlLink(*config.igtl) if config.igtl else None
+        self._lock = threading.Lock()
+        self._current: SeriesJob | None = None
+        self.outcomes: list[SeriesOutcome] = []
+        self.delivery_errors = 0
+        self.write_errors = 0
+
+    # ------------------------------------------------------------------ thread
+    def start(self) -> None:
+        self._thread.start()
+
+    def submit(self, job: SeriesJob) -> None:
+        self._queue.put(job)
+
+    def close(self, timeout_s: float) -> list[SeriesJob]:
+        """Finish the queued jobs within ``timeout_s``; return those left unfinished."""
+        self._queue.put(_STOP)
+        if self._thread.is_alive():
+            self._thread.join(timeout_s)
+        left = []
+        if self._thread.is_alive():
+            with self._lock:
+                if self._current is not None:
+                    left.append(self._current)
+            while True:
+                try:
+                    item = self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                if item is not _STOP:
+                    left.append(item)
+        if self._link is not None:
+            self._link.close()
+        return left
+
+    def _run(self) -> None:
+        while True:
+            job = self._queue.get()
+            if job is _STOP:
+                return
+            with self._lock:
+                self._current = job
+            try:
+                outcome = self.process(job)
+                with self._lock:
+                    self.outcomes.append(outcome)
+            except Exception:  # never let one series stop the node
+                log.exception("series %s: unexpected error while localizing; the node carries on", job.uid)
+            finally:
+                with self._lock:
+                    self._current = None
+                if self._on_done is not None:
+                    self._on_done(job)
+
+    # ------------------------------------------------------------------ one series
+    def process(self, job: SeriesJob) -> SeriesOutcome:
+        """Localize one series and write and deliver its results (see the module doc)."""
+        from .. import io, report
+        from ..localization import localize
+
+        cfg = self.config
+        what = f"series {job.uid}" + (f" ({job.description!r})" if job.description else "")
+        volume = None
+        try:
+            volume = io.load(job.source, series=job.uid)
+            loc = localize(volume, **cfg.localize_kwargs())
+        except InputError as exc:
+            loc = failed_localization(f"{job.source}: {exc}", cfg)
+        except Exception as exc:  # a defect, not the data: still a result, never a crash
+            log.debug("localize raised", exc_info=True)
+            loc = failed_localization(f"unexpected {type(exc).__name__} while localizing: {exc}", cfg)
+
+        written: list[Path] = []
+        try:
+            folder = confined(self._root, job.key)
+            folder.mkdir(exist_ok=True)
+            pose_path, result_path = folder / "pose.txt", folder / "result.json"
+            if not loc.ok and pose_path.exists():
+                pose_path.unlink()  # a pose from an earlier state of this series no longer holds
+            if loc.ok:
+                written.append(write_atomic(pose_path, report.matrix_text(loc.pose.matrix)))
+            written.append(write_atomic(result_path, report.result_json(loc, str(job.source))))
+        except (OSError, OutsideOutputError) as exc:
+            with self._lock:
+                self.write_errors += 1
+            log.error("%s: results NOT written (%s); the instances stay stored in %s",
+                      what, getattr(exc, "strerror", None) or exc, job.source)
+            folder = None
+        latency = time.monotonic() - job.last_change
+        if loc.ok:
+            n_in = sum(1 for f in loc.fiducials if f.inlier)
+            log.info("%s: frame %s localized from %d instance(s): %d centres on slices %s, residual RMS "
+                     "%.3f mm; pose ready %.2f s after its last instance%s", what, loc.frame, job.n_instances,
+                     n_in, _ranges(loc.slices_used), loc.residual_rms_mm, latency,
+                     "" if job.complete else " (incomplete series: localized at stop)")
+        else:
+            log.warning("%s: FAILED (%d instance(s)): %s", what, job.n_instances, loc.error)
+
+        sent = None
+        if loc.ok and self._link is not None and folder is not None:
+            if job.send:
+                sent = self._deliver(what, loc)
+            else:
+                log.warning("%s: pose NOT sent to OpenIGTLink: %s (push the series again, or use "
+                            "zframe localize --igtl)", what, job.reason_not_sent)
+                sent = False
+        elif self._link is not None and not loc.ok:
+            log.info("%s: nothing sent to OpenIGTLink (no valid pose)", what)
+
+        if volume is not None and folder is not None:
+            written.extend(self._write_report(what, folder, volume, loc, str(job.source)))
+        return SeriesOutcome(job.uid, job.key, loc.ok, loc.error, latency, sent, tuple(written))
+
+    def _write_report(self, what, folder, volume, loc, source) -> list[Path]:
+        from ..qa import html_report
+
+        try:
+            return [write_atomic(folder / "report.html", html_report(volume, loc, source=source), durable=False)]
+        except OSError as exc:
+            with self._lock:
+                self.write_errors += 1
+            log.error("%s: report.html NOT written (%s)", what, exc.strerror or exc)
+        except Exception as exc:  # a figure that cannot be drawn must not lose the pose
+            log.error("%s: report.html NOT written (unexpected %s: %s)", what, type(exc).__name__, exc)
+        return []
+
+    def _log_connection(self, before: int) -> None:
+        link = self._link
+        if link.connections > before:
+            if link.connections == 1:
+                log.info("connected to OpenIGTLink %s:%d", link.host, link.port)
+            else:
+                log.info("reconnected to OpenIGTLink %s:%d (the previous connection: %s)", link.host, link.port,
+                         link.previous_loss)
+
+    def _deliver(self, what: str, loc) -> bool:
+        cfg = self.config
+        host, port = cfg.igtl
+        delays = (0.0, *IGTL_RETRY_DELAYS_S)
+        last = None
+        for attempt, delay in enumerate(delays, 1):
+            if delay:
+                time.sleep(delay)
+            before = self._link.connections
+            try:
+                self._link.send_transform(loc.frame_to_ras, name=cfg.igtl_name, wait_ack_s=cfg.igtl_ack_s)
+            except IgtlAckError as exc:
+                with self._lock:
+                    self.delivery_errors += 1
+                log.error("%s: OpenIGTLink %s NOT acknowledged by %s:%d: %s", what, cfg.igtl_name, host, port, exc)
+                return False
+            except IgtlError as exc:
+                last = exc
+                self._log_connection(before)
+                if attempt < len(delays):
+                    log.warning("%s: OpenIGTLink delivery attempt %d of %d failed (%s); retrying in %g s",
+                                what, attempt, len(delays), exc, delays[attempt])
+                continue
+            self._log_connection(before)
+            acked = f", acknowledged (ACK_{cfg.igtl_name} echo within 1e-06)" if cfg.igtl_ack_s else ""
+            log.info("%s: sent %s (frame_to_ras) to OpenIGTLink %s:%d%s", what, cfg.igtl_name, host, port, acked)
+            return True
+        with self._lock:
+            self.delivery_errors += 1
+        log.error("%s: pose NOT delivered to OpenIGTLink %s:%d after %d attempts: %s",
+                  what, host, port, len(delays), last)
+        return False
+
+
+def prepare_out_dir(path: Path) -> Path:
+    """Create the output folder if needed and check that the node can write there.
+
+    Returns the resolved folder; raises :class:`~zframe.errors.InputError` otherwise.
+    """
+    import tempfile
+
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"--out {path}: cannot create the folder ({exc.strerror or exc})") from None
+    if not path.is_dir():
+        raise InputError(f"--out {path}: exists and is not a folder")
+    try:
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as exc:
+        raise InputError(f"--out {path}: cannot write there ({exc.strerror or exc})") from None
+    return path.resolve()
+
+
+class Node:
+    """What ``zframe listen`` and ``zframe watch`` share: the tracker, the worker, a
+    periodic tick that hands complete series to the worker, and the stop sequence.
+
+    Subclasses implement :meth:`_open` (start taking data in), :meth:`_close_input`
+    (stop taking data in, finishing what is in progress) and may extend :meth:`_tick`.
+    """
+
+    def __init__(self, config: NodeConfig):
+        self.config = config
+        self.tracker = SeriesTracker(config.idle_s)
+        self.localizer = Localizer(config, on_done=self.tracker.done)
+        self._stop_event = threading.Event()
+        self._ticker: threading.Thread | None = None
+        self._started = False
+        self._stopped = False
+        self.root: Path | None = None
+
+    @property
+    def tick_s(self) -> float:
+        """Seconds between checks for complete series: a fifth of ``idle_s``, 0.02-0.5 s."""
+        return min(0.5, max(0.02, self.config.idle_s / 5.0))
+
+    @property
+    def exit_code(self) -> int:
+        """0, or 1 when a pose could not be delivered or was not acknowledged."""
+        return 1 if self.localizer.delivery_errors else 0
+
+    def start(self) -> None:
+        """Prepare the output folder, start taking data in and the worker."""
+        if self._started:
+            raise RuntimeError("node already started")
+        self.root = prepare_out_dir(self.config.out_dir)
+        self._open()
+        self._started = True
+        self.localizer.start()
+        self._recover()
+        self._ticker = threading.Thread(target=self._tick_loop, name="zframe-series-ticker", daemon=True)
+        self._ticker.start()
+
+    def _open(self) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _close_input(self) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _recover(self) -> None:
+        """Find data left from before this start (nothing by default)."""
+
+    def _tick(self) -> None:
+        for job in self.tracker.due():
+            log.info("series %s%s: complete (%d instance(s), nothing new for %g s): localizing", job.uid,
+                     f" ({job.description!r})" if job.description else "", job.n_instances, self.config.idle_s)
+            self.localizer.submit(job)
+
+    def _tick_loop(self) -> None:
+        while not self._stop_event.wait(self.tick_s):
+            try:
+                self._tick()
+            except Exception:  # a defect in one tick must not stop the node
+                log.exception("unexpected error while checking for complete series; carrying on")
+
+    def stop(self) -> int:
+        """Stop taking data in, finish the writes in progress and the pending
+        localizations (within ``config.stop_timeout_s``), and return :attr:`exit_code`.
+        Safe to call more than once."""
+        if not self._started or self._stopped:
+            return self.exit_code
+        self._stopped = True
+        self._stop_event.set()
+        self._close_input()
+        if self._ticker is not None:
+            self._ticker.join()
+        self._tick()  # what completed meanwhile keeps its normal path (and is sent)
+        for job in self.tracker.pending():
+            if not job.complete:
+                log.warning("series %s: still arriving at stop (%d instance(s)): localizing what arrived; its "
+                            "pose will not be sent", job.uid, job.n_instances)
+            self.localizer.submit(job)
+        left = self.localizer.close(self.config.stop_timeout_s)
+        for job in left:
+            log.error("series %s: not localized within the %g s stop timeout; its instances are stored in %s "
+                      "and the next start localizes them", job.uid, self.config.stop_timeout_s, job.source)
+        outcomes = list(self.localizer.outcomes)
+        n_ok = sum(o.ok for o in outcomes)
+        log.info("stopped: %d localization(s) (%d ok, %d failed), %d pose delivery error(s), %d write error(s)",
+                 len(outcomes), n_ok, len(outcomes) - n_ok, self.localizer.delivery_errors,
+                 self.localizer.write_errors)
+        return self.exit_code

@@ -1,0 +1,125 @@
+"""Files the node writes: names made safe from DICOM UIDs, paths kept inside the output
+folder, and atomic, durable writes.
+
+A name that comes off the network (SeriesInstanceUID, SOPInstanceUID) never becomes a
+path as it is: :func:`safe_name` turns any text into one path component, and
+:func:`confined` refuses a path that resolves outside the output folder (a symlink
+planted inside it, for instance). :func:`write_atomic` writes a temporary file, flushes
+it to the disk, renames it over the target and flushes the folder, so a file either
+exists whole or not at all, also after a crash or a power cut.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+import tempfile
+from pathlib import Path
+
+__all__ = ["OutsideOutputError", "confined", "safe_name", "write_atomic"]
+
+#: A UID as DICOM defines it (PS3.5 9.1): digits and dots, at most 64 characters.
+_UID = re.compile(r"[0-9][0-9.]{0,63}")
+_UNSAFE = re.compile(r"[^0-9A-Za-z._-]")
+_KEEP_CHARS = 40  # characters of a non-UID name kept before its hash
+
+
+class OutsideOutputError(OSError):
+    """A path would resolve outside the output folder; nothing was written."""
+
+
+def safe_name(text: str, empty: str = "no-uid") -> str:
+    """Turn untrusted text (a UID read from a dataset) into one safe path component.
+
+    A well-formed DICOM UID (digits and dots, starting with a digit, at most 64
+    characters) is kept as it is. Anything else keeps at most 40 of its letters, digits,
+    ``.``, ``_`` and ``-`` (other characters become ``_``, leading dots are dropped) and
+    gets ``-`` plus 12 hex digits of the text's SHA-256, so that distinct texts give
+    distinct names and no result is ``.``, ``..``, empty, or contains a separator.
+
+    >>> safe_name("1.2.840.113619.2.55.3.604688119")
+    '1.2.840.113619.2.55.3.604688119'
+    >>> safe_name("../../etc/passwd")
+    '_.._etc_passwd-3754d6cb3a38'
+    >>> safe_name("")
+    'no-uid-e3b0c44298fc'
+    """
+    text = str(text)
+    if _UID.fullmatch(text) and ".." not in text:
+        return text
+    digest = hashlib.sha256(text.encode("utf-8", "surrogatepass")).hexdigest()[:12]
+    stem = _UNSAFE.sub("_", text).lstrip(".")[:_KEEP_CHARS] or empty
+    return f"{stem}-{digest}"
+
+
+def confined(root: Path, *names: str) -> Path:
+    """``root / names...``, after checking it stays inside ``root`` once resolved.
+
+    Parameters
+    ----------
+    root : Path
+        The output folder, already resolved (``Path.resolve()``).
+    names : str
+        Path components made by :func:`safe_name` (or fixed names like ``"dicom"``).
+
+    Raises
+    ------
+    OutsideOutputError
+        A component is not a plain name, or the path resolves (through a symlink)
+        outside ``root``.
+    """
+    for n in names:
+        if not n or n in (".", "..") or "/" in n or "\\" in n or "\0" in n:
+            raise OutsideOutputError(f"refusing path component {n!r} under {root}")
+    path = root.joinpath(*names)
+    resolved = path.resolve()
+    if resolved != root and root not in resolved.parents:
+        raise OutsideOutputError(f"{path} resolves to {resolved}, outside the output folder {root}")
+    return path
+
+
+def _fsync_dir(folder: Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:
+        return  # not supported here (e.g. Windows): the rename is still atomic
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def write_atomic(path: Path, data: bytes | str, *, tmp_dir: Path | None = None, mode: int = 0o644,
+                 durable: bool = True) -> Path:
+    """Write ``data`` to ``path`` so that the file is either complete or absent.
+
+    The data go to a temporary file (in ``tmp_dir``, default the target's folder; it
+    must be on the same file system), which is flushed to the disk (``fsync``) when
+    ``durable``, given ``mode`` and renamed over ``path``; the folder is then flushed so
+    the rename itself survives a power cut. On any error the temporary file is removed
+    and the error (``OSError``: disk full, permission denied, ...) propagates; an
+    existing ``path`` is then unchanged.
+    """
+    payload = data.encode("utf-8") if isinstance(data, str) else data
+    folder = path.parent
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=tmp_dir or folder)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(payload)
+            fh.flush()
+            if durable:
+                os.fsync(fh.fileno())
+        os.chmod(tmp, mode)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    if durable:
+        _fsync_dir(folder)
+    return path

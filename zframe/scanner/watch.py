@@ -1,0 +1,219 @@
+"""``zframe watch``: localize each series a scanner exports into a folder, once its files
+stop changing.
+
+The folder is polled (size, modification time and inode of every file), which works on
+the network shares scanners export to, where file-change notifications do not reach.
+A file's header is read once the file was unchanged for one poll; a series is complete
+when none of its files was added, changed or removed for ``idle_s`` seconds, and no
+not-yet-readable file (one being written) changed in one of its folders meanwhile. The
+watched folder is only read: results go to ``OUT/<series>/`` (``result.json``,
+``report.html``, ``pose.txt``), and ``OUT`` is skipped when it lies inside the folder.
+
+Series already in the folder at start are localized only when ``OUT`` has no result
+for them at least as new as their files, and their pose is not sent: it may be stale.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..errors import InputError
+from .pipeline import Node, NodeConfig
+from .store import safe_name
+
+__all__ = ["DEFAULT_OUT_NAME", "FolderWatcher"]
+
+log = logging.getLogger("zframe.scanner")
+
+#: ``zframe watch DIR`` without ``--out`` writes into ``DIR/zframe-results``.
+DEFAULT_OUT_NAME = "zframe-results"
+#: A series held back this many idle periods by a changing unreadable file is reported.
+_HOLD_WARN_IDLE = 10
+
+
+@dataclass
+class _File:
+    sig: tuple[int, int, int]  # size, mtime_ns, inode
+    changed: float  # monotonic time of the last change seen
+    first_seen: float  # monotonic time the file was first seen
+    read_sig: tuple[int, int, int] | None = None  # signature when the header was last read
+    series: str | None = None  # SeriesInstanceUID, when the header was read
+    unreadable: bool = False  # the header could not be read (being written, or not DICOM)
+
+
+class FolderWatcher(Node):
+    """The node of ``zframe watch``.
+
+    Parameters
+    ----------
+    watch_dir : path-like
+        The folder the scanner exports into (searched recursively, never written).
+    config : NodeConfig
+        ``config.out_dir`` receives the results.
+    """
+
+    def __init__(self, watch_dir, config: NodeConfig):
+        super().__init__(config)
+        self.watch_dir = Path(watch_dir)
+        if not self.watch_dir.is_dir():
+            raise InputError(f"{self.watch_dir}: no such folder (zframe watch needs the folder the scanner "
+                             f"exports into)")
+        self._watch_root = self.watch_dir.resolve()
+        self._files: dict[Path, _File] = {}
+        self._first = True
+        self._warned_hold: set[Path] = set()
+        self._descriptions: dict[str, str] = {}
+
+    @property
+    def poll_s(self) -> float:
+        """Seconds between scans of the folder: a quarter of ``idle_s``, 0.05-2 s."""
+        return min(2.0, max(0.05, self.config.idle_s / 4.0))
+
+    @property
+    def tick_s(self) -> float:
+        return self.poll_s
+
+    def _open(self) -> None:
+        if self.root == self._watch_root:
+            raise InputError(f"--out {self.config.out_dir} is the watched folder itself; results go into a "
+                             f"folder of their own (default {self.watch_dir / DEFAULT_OUT_NAME})")
+        c = self.config
+        log.info("watching %s (every %g s); results in %s; a series is complete after %g s without a "
+                 "change; frame %s%s%s", self._watch_root, self.poll_s, self.root, c.idle_s, c.frame,
+                 f", series matching {c.series_filter!r}" if c.series_filter else "",
+                 f", poses to OpenIGTLink {c.igtl[0]}:{c.igtl[1]}" if c.igtl else "")
+
+    def _close_input(self) -> None:
+        try:
+            self._scan()  # what changed since the last poll is seen before the pending series are flushed
+        except Exception:
+            log.exception("unexpected error in the final scan of %s", self._watch_root)
+
+    def _recover(self) -> None:
+        self._scan()  # the first scan: every series found is "existing" (not sent)
+
+    def _tick(self) -> None:
+        self._scan()
+        super()._tick()
+
+    # ------------------------------------------------------------------ scanning
+    def _walk(self):
+        skip = self.root
+        stack = [self._watch_root]
+        while stack:
+            folder = stack.pop()
+            try:
+                with os.scandir(folder) as it:
+                    entries = list(it)
+            except OSError:
+                continue  # vanished or unreadable meanwhile; seen again next poll if it comes back
+            for e in entries:
+                try:
+                    if e.is_dir(follow_symlinks=False):
+                        p = Path(e.path)
+                        if p != skip:
+                            stack.append(p)
+                    elif e.is_file(follow_symlinks=False):
+                        st = e.stat(follow_symlinks=False)
+                        yield Path(e.path), (st.st_size, st.st_mtime_ns, st.st_ino)
+                except OSError:
+                    continue
+
+    def _scan(self) -> None:
+        import pydicom
+
+        now = time.monotonic()
+        live = not self._first
+        seen: dict[Path, tuple[int, int, int]] = dict(self._walk())
+        changed_series: dict[str, int] = {}  # uid -> 0 (a dict keeps the order of discovery)
+        for path in [p for p in self._files if p not in seen]:  # removed files change their series
+            f = self._files.pop(path)
+            if f.series is not None:
+                changed_series[f.series] = changed_series.get(f.series, 0)
+        for path, sig in seen.items():
+            f = self._files.get(path)
+            if f is None:
+                f = self._files[path] = _File(sig, now, now)
+            elif f.sig != sig:
+                f.sig, f.changed = sig, now
+                if f.series is not None:
+                    changed_series.setdefault(f.series, 0)
+            stable = f.changed < now or self._first
+            if stable and f.read_sig != f.sig:
+                f.read_sig = f.sig
+                before = f.series
+                try:
+                    ds = pydicom.dcmread(path, stop_before_pixels=True,
+                                         specific_tags=["SeriesInstanceUID", "SeriesDescription", "Rows"])
+                    uid = str(ds.get("SeriesInstanceUID", "") or "")
+                    is_image = "Rows" in ds and bool(uid)
+                except Exception:
+                    uid, is_image, ds = "", False, None
+                f.unreadable = ds is None
+                f.series = uid if is_image else None
+                if is_image:
+                    self._descriptions[uid] = str(ds.get("SeriesDescription", "") or "")
+                    changed_series.setdefault(uid, 0)
+                if before is not None and before != f.series:
+                    changed_series.setdefault(before, 0)
+        # A file being written that is not readable yet holds the series of its folder.
+        holders = {p: f for p, f in self._files.items()
+                   if (f.unreadable or f.read_sig != f.sig) and f.series is None
+                   and now - f.changed < self.config.idle_s}
+        holding = {p.parent for p in holders}
+        if holding:
+            for p, f in self._files.items():
+                if f.series is not None and p.parent in holding and f.series not in changed_series:
+                    changed_series[f.series] = 0
+            for p, f in holders.items():
+                if now - f.first_seen > _HOLD_WARN_IDLE * self.config.idle_s and p not in self._warned_hold:
+                    self._warned_hold.add(p)
+                    log.warning("%s has kept changing for %.0f s and cannot be read as DICOM: it holds back "
+                                "the series in %s; move it out of the export folder", p, now - f.first_seen,
+                                p.parent)
+        for uid in changed_series:
+            self._touch(uid, live)
+        if self._first:
+            self._first = False
+            self._skip_up_to_date()
+
+    def _series_files(self, uid: str) -> list[Path]:
+        return [p for p, f in self._files.items() if f.series == uid]
+
+    def _touch(self, uid: str, live: bool) -> None:
+        files = self._series_files(uid)
+        desc = self._descriptions.get(uid, "")
+        if files:
+            source = Path(os.path.commonpath([str(p.parent) for p in files]))
+        else:
+            source = self._watch_root
+        wanted = self.config.wants(desc)
+        new = self.tracker.touch(uid, key=safe_name(uid), source=source, description=desc, wanted=wanted,
+                                 total=len(files), live=live, not_sent_reason="it was in the folder before this start")
+        if new and live:
+            log.info("series %s%s: new in %s%s", uid, f" ({desc!r})" if desc else "", source,
+                     "" if wanted else " (its description does not match --series-filter: not localized)")
+
+    def _skip_up_to_date(self) -> None:
+        """After the first scan: series whose result in OUT is at least as new as their
+        files are not localized again."""
+        by_series: dict[str, list[Path]] = {}
+        for p, f in self._files.items():
+            if f.series is not None:
+                by_series.setdefault(f.series, []).append(p)
+        for uid, files in by_series.items():
+            result = self.root / safe_name(uid) / "result.json"
+            try:
+                newest = max(p.stat().st_mtime_ns for p in files)
+                up_to_date = result.is_file() and result.stat().st_mtime_ns >= newest
+            except OSError:
+                up_to_date = False
+            if up_to_date:
+                self.tracker.mark_done(uid)
+            elif self.config.wants(self._descriptions.get(uid, "")):
+                log.info("series %s: %d file(s) in %s before this start without an up-to-date result: "
+                         "localizing them (the pose will not be sent)", uid, len(files), self._watch_root)

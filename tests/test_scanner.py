@@ -261,7 +261,33 @@ def test_series_by_c_store_is_localized_and_stored_as_sent(make_node, node_log, 
     assert not list((tmp_path / "out" / ".incoming").iterdir())
     node_log.wait_for("complete (7 instance(s)")
     node_log.wait_for("pose ready")
+    # the scanner sends one instance again: replaced, and the series localized again
+    assert _push(node.address[1], s.files[:1]) == [0x0000]
+    line = node_log.wait_for("replaced an earlier copy of this instance")
+    assert "already localized: it will be localized again" in line
+    _wait_for(lambda: node_log.text().count("pose ready") == 2, "the second localization")
+    assert len(list((out / "dicom").iterdir())) == len(s.files)
     assert node.stop() == 0
+
+
+def test_failed_localization_writes_no_pose_and_removes_a_stale_one(make_node, node_log, series, tmp_path):
+    s = series[2]
+    node = make_node()
+    out = tmp_path / "out" / safe_name(s.uid)
+    assert _push(node.address[1], s.files) == [0] * 7
+    _assert_pose_is_truth(_result(out / "result.json"), s)
+    assert (out / "pose.txt").is_file()
+    blank = []  # the same instances again, now showing no frame at all
+    for f in s.files:
+        ds = pydicom.dcmread(f)
+        ds.PixelData = bytes(len(ds.PixelData))
+        blank.append(ds)
+    assert _push(node.address[1], blank) == [0] * 7
+    _wait_for(lambda: json.loads((out / "result.json").read_text())["status"] == "failed", "the failed result")
+    result = json.loads((out / "result.json").read_text())
+    assert result["frame_to_lps"] is None and result["error"]
+    assert not (out / "pose.txt").exists()
+    assert f"series {s.uid} ('{s.description}'): FAILED (7 instance(s)): " in node_log.text()
 
 
 def test_two_concurrent_associations(make_node, node_log, series, tmp_path):
@@ -290,6 +316,54 @@ def test_two_concurrent_associations(make_node, node_log, series, tmp_path):
     lines = node_log.lines
     first_release = next(i for i, ln in enumerate(lines) if "released" in ln)
     assert sum("accepted" in ln for ln in lines[:first_release]) == 2
+
+
+def _enhanced_mr(s: _Series, path: Path) -> Path:
+    """The classic series `s` as one Enhanced MR Image Storage instance (a new series)."""
+    from pydicom.dataset import Dataset, FileMetaDataset
+    from pydicom.uid import ExplicitVRLittleEndian, generate_uid
+
+    frames = [pydicom.dcmread(f) for f in s.files]
+    first = frames[0]
+    ds = Dataset()
+    for kw in ("PatientName", "PatientID", "StudyInstanceUID", "FrameOfReferenceUID", "Modality", "Rows", "Columns",
+               "SamplesPerPixel", "PhotometricInterpretation", "BitsAllocated", "BitsStored", "HighBit",
+               "PixelRepresentation"):
+        setattr(ds, kw, getattr(first, kw))
+    ds.SOPClassUID = EnhancedMRImageStorage
+    ds.SOPInstanceUID = generate_uid(entropy_srcs=[s.uid, "enhanced-sop"])
+    ds.SeriesInstanceUID = generate_uid(entropy_srcs=[s.uid, "enhanced-series"])
+    ds.SeriesDescription = "zframe enhanced"
+    ds.NumberOfFrames = len(frames)
+    orient, measures, rescale = Dataset(), Dataset(), Dataset()
+    orient.ImageOrientationPatient = first.ImageOrientationPatient
+    measures.PixelSpacing, measures.SliceThickness = first.PixelSpacing, first.SliceThickness
+    rescale.RescaleSlope, rescale.RescaleIntercept, rescale.RescaleType = first.RescaleSlope, first.RescaleIntercept, "US"
+    shared = Dataset()
+    shared.PlaneOrientationSequence, shared.PixelMeasuresSequence = [orient], [measures]
+    shared.PixelValueTransformationSequence = [rescale]
+    ds.SharedFunctionalGroupsSequence = [shared]
+    per = []
+    for f in frames:
+        pos, group = Dataset(), Dataset()
+        pos.ImagePositionPatient = f.ImagePositionPatient
+        group.PlanePositionSequence = [pos]
+        per.append(group)
+    ds.PerFrameFunctionalGroupsSequence = per
+    ds.PixelData = b"".join(f.PixelData for f in frames)
+    ds.file_meta = FileMetaDataset()
+    ds.file_meta.TransferSyntaxUID = ExplicitVRLittleEndian
+    pydicom.dcmwrite(path, ds, enforce_file_format=True)
+    return path
+
+
+def test_enhanced_mr_instance_is_localized(make_node, series, tmp_path):
+    s = series[3]
+    path = _enhanced_mr(s, tmp_path / "enhanced.dcm")
+    uid = str(pydicom.dcmread(path, stop_before_pixels=True).SeriesInstanceUID)
+    node = make_node()
+    assert _push(node.address[1], [path]) == [0x0000]
+    _assert_pose_is_truth(_result(tmp_path / "out" / safe_name(uid) / "result.json"), s)
 
 
 def _raw_file_with_bad_rows(src: Path, dst: Path) -> Path:
@@ -545,26 +619,32 @@ def test_watch_folder_localizes_exported_series(series, tmp_path, node_log):
         shutil.copy(f, export / "old" / f.name)
     watcher = FolderWatcher(export, NodeConfig(out_dir=export / "zframe-results", idle_s=IDLE_S))
     watcher.start()
+    names = {}
     try:
         out = export / "zframe-results"
         _assert_pose_is_truth(_result(series[2].result(out)), series[2])
         assert "before this start without an up-to-date result" in node_log.text()
-        (export / "new").mkdir()
-        for f in series[1].files:  # the scanner exports file by file
-            tmp = export / "new" / (f.name + ".tmp")
-            shutil.copy(f, tmp)
-            os.replace(tmp, export / "new" / f.name)
-        result = _result(series[1].result(out))
-        _assert_pose_is_truth(result, series[1])
-        assert result["input"] == str((export / "new").resolve())
-        assert (series[1].result(out).parent / "pose.txt").is_file()
+        for seed, sub in ((1, "new"), (3, "old")):  # series 3 lands in the same folder as series 2
+            (export / sub).mkdir(exist_ok=True)
+            for f in series[seed].files:  # the scanner exports file by file
+                name = f"S{seed}_{f.name}"
+                names.setdefault(sub, []).append(name)
+                shutil.copy(f, export / sub / (name + ".tmp"))
+                os.replace(export / sub / (name + ".tmp"), export / sub / name)
+            result = _result(series[seed].result(out))
+            _assert_pose_is_truth(result, series[seed])
+            assert result["input"] == str((export / sub).resolve())
+            assert (series[seed].result(out).parent / "pose.txt").is_file()
     finally:
         assert watcher.stop() == 0
+    # series 2 was localized once: new files next to it are not a change of it
+    assert node_log.text().count(f"series {series[2].uid} ('{series[2].description}'): frame") == 1
     # the watched folder was only read
     assert sorted(p.name for p in export.iterdir()) == ["new", "old", "zframe-results"]
-    for sub, s in (("old", series[2]), ("new", series[1])):
-        assert sorted(p.name for p in (export / sub).iterdir()) == [f.name for f in s.files]
-        assert all((export / sub / f.name).read_bytes() == f.read_bytes() for f in s.files)
+    for sub in ("old", "new"):
+        expected = [f.name for f in series[2].files] if sub == "old" else []
+        assert sorted(p.name for p in (export / sub).iterdir()) == sorted(expected + names[sub])
+    assert all((export / "new" / f"S1_{f.name}").read_bytes() == f.read_bytes() for f in series[1].files)
 
 
 # ----------------------------------------------------------------------------- CLI, signals

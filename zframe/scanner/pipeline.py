@@ -14,10 +14,12 @@ done with it then.
     is written, so ``pose.txt`` never disagrees with ``result.json``;
   - ``result.json``: the ``zframe localize --json`` document
     (``zframe.report.result_json``), written after ``pose.txt``;
-  - ``report.html``: the QA report (``zframe.qa.html_report``), written last (slowest).
+  - ``report.html``: the QA report (``zframe.qa.html_report``), drawn by a second
+    thread so that it never delays the next series' pose.
 
   Every file is written atomically. With an OpenIGTLink target the ``frame_to_ras``
-  pose is then sent (and, with ``igtl_ack_s``, checked against the robot's echo).
+  pose is sent right after ``result.json`` (and, with ``igtl_ack_s``, checked against
+  the robot's echo).
 
 Nothing here raises into the network thread: every failure is one log line (logger
 ``zframe.scanner``) and, for a pose that could not be delivered, a count that the node
@@ -204,6 +206,7 @@ class _State:
     generation: int = 0
     done_generation: int = 0
     queued: bool = False
+    queued_generation: int = 0
     send: bool = True
     not_sent_reason: str = ""
 
@@ -233,13 +236,18 @@ class SeriesTracker:
         ``instances`` are added to its count, or ``total`` replaces it. ``source`` is the
         folder to load it from (updated). ``live`` is false for data found at start-up
         (their pose is not sent unless new data of the series arrive while the node
-        runs). Returns True for a new series.
+        runs). Returns ``"new"`` for a new series, ``"reopened"`` for the first change
+        of a series already localized (or being localized), else ``""``.
         """
         now = self._clock()
         with self._lock:
             s = self._series.get(uid)
-            new = s is None
-            if new:
+            if s is None:
+                state = "new"
+            else:  # was everything recorded so far already handed to the worker?
+                handed = max(s.done_generation, s.queued_generation if s.queued else 0)
+                state = "reopened" if handed and s.generation == handed else ""
+            if s is None:
                 s = self._series[uid] = _State(uid, key, Path(source), description, wanted,
                                                send=live, not_sent_reason="" if live else not_sent_reason)
             else:
@@ -249,7 +257,17 @@ class SeriesTracker:
             s.n_instances = s.n_instances + instances if total is None else int(total)
             s.last_change = now
             s.generation += 1
-            return new
+            return state
+
+    def hold(self, uid: str) -> None:
+        """Delay the completion of ``uid`` (something that may belong to it is still being
+        written) without recording a change: a series already handed to the worker
+        is not localized again for it."""
+        now = self._clock()
+        with self._lock:
+            s = self._series.get(uid)
+            if s is not None and s.generation > max(s.done_generation, s.queued_generation if s.queued else 0):
+                s.last_change = now
 
     def mark_done(self, uid: str) -> None:
         """Treat everything recorded so far for ``uid`` as localized (an up-to-date result
@@ -273,7 +291,7 @@ class SeriesTracker:
             for s in self._series.values():
                 if (s.wanted and not s.queued and s.generation > s.done_generation
                         and now - s.last_change >= self.idle_s):
-                    s.queued = True
+                    s.queued, s.queued_generation = True, s.generation
                     jobs.append(self._job(s, now))
         return sorted(jobs, key=lambda j: j.last_change)
 
@@ -285,7 +303,7 @@ class SeriesTracker:
         with self._lock:
             for s in self._series.values():
                 if s.wanted and not s.queued and s.generation > s.done_generation:
-                    s.queued = True
+                    s.queued, s.queued_generation = True, s.generation
                     jobs.append(self._job(s, now, complete=now - s.last_change >= self.idle_s))
         return sorted(jobs, key=lambda j: j.last_change)
 
@@ -334,6 +352,19 @@ def failed_localization(error: str, config: NodeConfig):
 _STOP = object()
 
 
+def _digest(volume) -> bytes:
+    """Fingerprint of a volume's voxels and geometry (to tell whether a reload is the same)."""
+    import hashlib
+
+    import numpy as np
+
+    h = hashlib.blake2b(digest_size=16)
+    h.update(repr(volume.voxels.shape).encode())
+    h.update(np.ascontiguousarray(volume.voxels).tobytes())
+    h.update(np.ascontiguousarray(volume.origins_lps, dtype=float).tobytes())
+    return h.digest()
+
+
 def _ranges(indices) -> str:
     """``[0, 1, 2, 5]`` -> ``"0-2, 5"``."""
     out: list[list[int]] = []
@@ -363,6 +394,8 @@ class Localizer:
         self._on_done = on_done
         self._queue: queue.Queue = queue.Queue()
         self._thread = threading.Thread(target=self._run, name="zframe-localizer", daemon=True)
+        self._reports: queue.Queue = queue.Queue()
+        self._report_thread = threading.Thread(target=self._run_reports, name="zframe-reports", daemon=True)
         self._link = IgtlLink(*config.igtl) if config.igtl else None
         self._lock = threading.Lock()
         self._current: SeriesJob | None = None
@@ -373,15 +406,24 @@ class Localizer:
     # ------------------------------------------------------------------ thread
     def start(self) -> None:
         self._thread.start()
+        self._report_thread.start()
 
     def submit(self, job: SeriesJob) -> None:
         self._queue.put(job)
 
     def close(self, timeout_s: float) -> list[SeriesJob]:
-        """Finish the queued jobs within ``timeout_s``; return those left unfinished."""
+        """Finish the queued jobs, then the queued QA reports, within ``timeout_s``;
+        return the jobs left unlocalized."""
+        end = time.monotonic() + timeout_s
         self._queue.put(_STOP)
         if self._thread.is_alive():
             self._thread.join(timeout_s)
+        self._reports.put(_STOP)
+        if self._report_thread.is_alive():
+            self._report_thread.join(max(0.0, end - time.monotonic()))
+            if self._report_thread.is_alive():
+                log.error("stopping: %d QA report(s) not written within the %g s stop timeout (the poses and "
+                          "result.json files are written)", self._reports.qsize(), timeout_s)
         left = []
         if self._thread.is_alive():
             with self._lock:
@@ -473,21 +515,44 @@ class Localizer:
             log.info("%s: nothing sent to OpenIGTLink (no valid pose)", what)
 
         if volume is not None and folder is not None:
-            written.extend(self._write_report(what, folder, volume, loc, str(job.source)))
+            # The QA report (~1 s of drawing) must not hold back the next series' pose: it
+            # is drawn by its own thread, from the series reloaded (a queued report then
+            # costs no memory) and only if the voxels are still those localized.
+            self._reports.put((job, what, folder, loc, _digest(volume)))
         return SeriesOutcome(job.uid, job.key, loc.ok, loc.error, latency, sent, tuple(written))
 
-    def _write_report(self, what, folder, volume, loc, source) -> list[Path]:
+    def _run_reports(self) -> None:
+        while True:
+            item = self._reports.get()
+            if item is _STOP:
+                return
+            try:
+                self._write_report(*item)
+            except Exception:
+                log.exception("series %s: unexpected error while writing report.html; the node carries on",
+                              item[0].uid)
+
+    def _write_report(self, job: SeriesJob, what: str, folder: Path, loc, digest: bytes) -> None:
+        from .. import io
         from ..qa import html_report
 
         try:
-            return [write_atomic(folder / "report.html", html_report(volume, loc, source=source), durable=False)]
+            volume = io.load(job.source, series=job.uid)
+        except Exception as exc:
+            log.error("%s: report.html NOT written: the series cannot be read again (%s)", what, exc)
+            return
+        if _digest(volume) != digest:
+            log.info("%s: report.html not written: the series changed since it was localized (its next "
+                     "localization writes one)", what)
+            return
+        try:
+            write_atomic(folder / "report.html", html_report(volume, loc, source=str(job.source)), durable=False)
         except OSError as exc:
             with self._lock:
                 self.write_errors += 1
             log.error("%s: report.html NOT written (%s)", what, exc.strerror or exc)
-        except Exception as exc:  # a figure that cannot be drawn must not lose the pose
+        except Exception as exc:  # a figure that cannot be drawn must not lose anything else
             log.error("%s: report.html NOT written (unexpected %s: %s)", what, type(exc).__name__, exc)
-        return []
 
     def _log_connection(self, before: int) -> None:
         link = self._link

@@ -34,6 +34,7 @@ import errno
 import logging
 import threading
 import time
+
 from pydicom.dataset import Dataset
 
 from ..errors import InputError
@@ -47,8 +48,8 @@ __all__ = [
     "STATUS_CANNOT_DECODE",
     "STATUS_HANDLER_ERROR",
     "STATUS_MISSING_ATTRIBUTE",
-    "STATUS_OUT_OF_RESOURCES",
     "STATUS_OUTSIDE_OUTPUT",
+    "STATUS_OUT_OF_RESOURCES",
     "STATUS_PIXEL_DATA_SHORT",
     "STATUS_SOP_CLASS_MISMATCH",
     "STATUS_SUCCESS",
@@ -305,8 +306,11 @@ class StorageSCP(Node):
 
     def _on_rejected(self, event) -> None:
         assoc = event.assoc
-        why = (f"calling AE title not in --allow-ae {', '.join(self.allow_ae)}" if self.allow_ae
-               else "see the peer's log")
+        title = str(assoc.requestor.ae_title).strip()
+        if self.allow_ae and title not in self.allow_ae:
+            why = f"calling AE title not in --allow-ae {' '.join(self.allow_ae)}"
+        else:
+            why = f"{self._ae.maximum_associations} associations already open, or a user identity refused"
         log.warning("association from %s rejected (%s)", _peer(assoc), why)
 
     def _on_released(self, event) -> None:
@@ -384,10 +388,13 @@ class StorageSCP(Node):
 
         # 3. Only now is it acknowledged, and the series counted.
         wanted = self.config.wants(desc)
-        new = self.tracker.touch(series_uid, key=key, source=dicom, description=desc, wanted=wanted)
+        state = self.tracker.touch(series_uid, key=key, source=dicom, description=desc, wanted=wanted,
+                                   instances=0 if replaced else 1)
         self._count(event.assoc, stored=True)
         notes = []
-        if new:
+        if state == "reopened" and wanted:
+            notes.append("the series was already localized: it will be localized again when complete")
+        if state == "new":
             notes.append(f"new series{f' {desc!r}' if desc else ''}, stored in {dicom}")
             if not wanted:
                 notes.append("its description does not match --series-filter: stored, not localized")

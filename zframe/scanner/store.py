@@ -17,12 +17,22 @@ import re
 import tempfile
 from pathlib import Path
 
-__all__ = ["OutsideOutputError", "confined", "safe_name", "write_atomic"]
+__all__ = ["FILE_MODE", "OutsideOutputError", "confined", "safe_name", "write_atomic"]
 
 #: A UID as DICOM defines it (PS3.5 9.1): digits and dots, at most 64 characters.
 _UID = re.compile(r"[0-9][0-9.]{0,63}")
 _UNSAFE = re.compile(r"[^0-9A-Za-z._-]")
 _KEEP_CHARS = 40  # characters of a non-UID name kept before its hash
+
+
+def _file_mode() -> int:
+    mask = os.umask(0o022)  # read once, at import (before the node starts its threads)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+#: Mode of the files written: the usual ``0o666`` less the process umask.
+FILE_MODE = _file_mode()
 
 
 class OutsideOutputError(OSError):
@@ -92,7 +102,7 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
-def write_atomic(path: Path, data: bytes | str, *, tmp_dir: Path | None = None, mode: int = 0o644,
+def write_atomic(path: Path, data: bytes | str, *, tmp_dir: Path | None = None, mode: int = FILE_MODE,
                  durable: bool = True) -> Path:
     """Write ``data`` to ``path`` so that the file is either complete or absent.
 

@@ -124,16 +124,14 @@ class FolderWatcher(Node):
                     continue
 
     def _scan(self) -> None:
-        import pydicom
-
         now = time.monotonic()
         live = not self._first
         seen: dict[Path, tuple[int, int, int]] = dict(self._walk())
-        changed_series: dict[str, int] = {}  # uid -> 0 (a dict keeps the order of discovery)
-        for path in [p for p in self._files if p not in seen]:  # removed files change their series
-            f = self._files.pop(path)
-            if f.series is not None:
-                changed_series[f.series] = changed_series.get(f.series, 0)
+        changed: dict[str, None] = {}  # series with a file added or changed (a dict keeps the order)
+        for path in [p for p in self._files if p not in seen]:
+            # Removed (the export folder cleaned up): forgotten, but no reason to localize
+            # the series again and send its pose once more.
+            del self._files[path]
         for path, sig in seen.items():
             f = self._files.get(path)
             if f is None:
@@ -141,45 +139,49 @@ class FolderWatcher(Node):
             elif f.sig != sig:
                 f.sig, f.changed = sig, now
                 if f.series is not None:
-                    changed_series.setdefault(f.series, 0)
-            stable = f.changed < now or self._first
-            if stable and f.read_sig != f.sig:
-                f.read_sig = f.sig
+                    changed[f.series] = None
+            if (f.changed < now or self._first) and f.read_sig != f.sig:  # unchanged for one poll: read it
                 before = f.series
-                try:
-                    ds = pydicom.dcmread(path, stop_before_pixels=True,
-                                         specific_tags=["SeriesInstanceUID", "SeriesDescription", "Rows"])
-                    uid = str(ds.get("SeriesInstanceUID", "") or "")
-                    is_image = "Rows" in ds and bool(uid)
-                except Exception:
-                    uid, is_image, ds = "", False, None
-                f.unreadable = ds is None
-                f.series = uid if is_image else None
-                if is_image:
-                    self._descriptions[uid] = str(ds.get("SeriesDescription", "") or "")
-                    changed_series.setdefault(uid, 0)
+                self._read_header(path, f)
+                if f.series is not None:
+                    changed[f.series] = None
                 if before is not None and before != f.series:
-                    changed_series.setdefault(before, 0)
-        # A file being written that is not readable yet holds the series of its folder.
+                    changed[before] = None
+        for uid in changed:
+            self._touch(uid, live)
+        # A file being written that is not readable yet holds back the series of its folder.
         holders = {p: f for p, f in self._files.items()
-                   if (f.unreadable or f.read_sig != f.sig) and f.series is None
+                   if f.series is None and (f.unreadable or f.read_sig != f.sig)
                    and now - f.changed < self.config.idle_s}
-        holding = {p.parent for p in holders}
-        if holding:
-            for p, f in self._files.items():
-                if f.series is not None and p.parent in holding and f.series not in changed_series:
-                    changed_series[f.series] = 0
+        if holders:
+            folders = {p.parent for p in holders}
+            for uid in {f.series for p, f in self._files.items() if f.series is not None and p.parent in folders}:
+                self.tracker.hold(uid)
             for p, f in holders.items():
                 if now - f.first_seen > _HOLD_WARN_IDLE * self.config.idle_s and p not in self._warned_hold:
                     self._warned_hold.add(p)
                     log.warning("%s has kept changing for %.0f s and cannot be read as DICOM: it holds back "
                                 "the series in %s; move it out of the export folder", p, now - f.first_seen,
                                 p.parent)
-        for uid in changed_series:
-            self._touch(uid, live)
         if self._first:
             self._first = False
             self._skip_up_to_date()
+
+    def _read_header(self, path: Path, f: _File) -> None:
+        import pydicom
+
+        f.read_sig = f.sig
+        try:
+            ds = pydicom.dcmread(path, stop_before_pixels=True,
+                                 specific_tags=["SeriesInstanceUID", "SeriesDescription", "Rows"])
+            uid = str(ds.get("SeriesInstanceUID", "") or "")
+        except Exception:  # not DICOM, or not complete yet: read again when it changes
+            f.unreadable, f.series = True, None
+            return
+        f.unreadable = False
+        f.series = uid if uid and "Rows" in ds else None  # images only
+        if f.series is not None:
+            self._descriptions[uid] = str(ds.get("SeriesDescription", "") or "")
 
     def _series_files(self, uid: str) -> list[Path]:
         return [p for p, f in self._files.items() if f.series == uid]
@@ -192,9 +194,12 @@ class FolderWatcher(Node):
         else:
             source = self._watch_root
         wanted = self.config.wants(desc)
-        new = self.tracker.touch(uid, key=safe_name(uid), source=source, description=desc, wanted=wanted,
-                                 total=len(files), live=live, not_sent_reason="it was in the folder before this start")
-        if new and live:
+        state = self.tracker.touch(uid, key=safe_name(uid), source=source, description=desc, wanted=wanted,
+                                   total=len(files), live=live,
+                                   not_sent_reason="it was in the folder before this start")
+        if state == "reopened" and wanted:
+            log.info("series %s: its files changed after its localization: it will be localized again", uid)
+        if state == "new" and live:
             log.info("series %s%s: new in %s%s", uid, f" ({desc!r})" if desc else "", source,
                      "" if wanted else " (its description does not match --series-filter: not localized)")
 

@@ -287,7 +287,22 @@ def test_failed_localization_writes_no_pose_and_removes_a_stale_one(make_node, n
     result = json.loads((out / "result.json").read_text())
     assert result["frame_to_lps"] is None and result["error"]
     assert not (out / "pose.txt").exists()
-    assert f"series {s.uid} ('{s.description}'): FAILED (7 instance(s)): " in node_log.text()
+    node_log.wait_for(f"series {s.uid} ('{s.description}'): FAILED (7 instance(s)): ")
+
+
+def test_series_that_cannot_be_loaded_gets_a_failed_result(make_node, node_log, series, tmp_path):
+    s = series[3]
+    tilted = pydicom.dcmread(s.files[1])
+    tilted.ImageOrientationPatient = ["0", "1", "0", "0", "0", "-1"]  # a sagittal slice in an axial series
+    node = make_node()
+    assert _push(node.address[1], [s.files[0], tilted]) == [0, 0]
+    result = _result(s.result(tmp_path / "out"))
+    assert result["status"] == "failed" and result["frame_to_lps"] is None
+    assert str(tmp_path / "out" / safe_name(s.uid) / "dicom") in result["error"]
+    real_keys = set(report.result_dict(failed_localization("x", NodeConfig(out_dir=tmp_path))))
+    assert set(result) == real_keys
+    assert not (tmp_path / "out" / safe_name(s.uid) / "pose.txt").exists()
+    node_log.wait_for("FAILED (2 instance(s))")
 
 
 def test_two_concurrent_associations(make_node, node_log, series, tmp_path):

@@ -28,7 +28,7 @@ turns into its exit code.
 
 from __future__ import annotations
 
-import dataclasses
+import json
 import logging
 import math
 import queue
@@ -331,22 +331,25 @@ class SeriesTracker:
 
 def failed_localization(error: str, config: NodeConfig):
     """A failed :class:`~zframe.localization.Localization` for a series that could not even
-    be loaded, so that its ``result.json`` has the ``--json`` schema like any other."""
-    from ..localization import Localization
+    be loaded, so that its ``result.json`` has the ``--json`` schema like any other
+    (built the way :func:`~zframe.localization.localize` builds a failure)."""
+    from ..localization import Localization, LocalizeParams, Stages
+    from ..verdict import Verdict
 
-    known = {"ok": False, "pose": None, "frame": getattr(config._frame_model, "name", str(config.frame)),
-             "method": config.method, "centre_method": config.centre_method, "slices_used": [],
-             "fiducials": [], "residual_rms_mm": None, "residual_max_mm": None, "warnings": [],
-             "error": error}
-    values = {}
-    for f in dataclasses.fields(Localization):
-        if not f.init:
-            continue
-        if f.name in known:
-            values[f.name] = known[f.name]
-        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-            values[f.name] = None  # a field added later: absent here
-    return Localization(**values)
+    request = {"method": config.method, "centre_method": config.centre_method, "slices": (),
+               "slices_given": False, "robust": True, "z_toward": config.z_toward.strip().upper()}
+    return Localization(config._frame_model, LocalizeParams(), request, Stages((), {}, {}),
+                        Verdict(False, error))
+
+
+def _failed_result_json(error: str, config: NodeConfig, source: str) -> str:
+    from .. import report
+
+    try:
+        return report.result_json(failed_localization(error, config), source)
+    except Exception:  # the result types changed shape: still say, in JSON, that it failed
+        log.exception("cannot build the full failed result; writing status and error only")
+        return json.dumps({"status": "failed", "error": error, "input": source}, indent=2) + "\n"
 
 
 _STOP = object()
@@ -363,17 +366,6 @@ def _digest(volume) -> bytes:
     h.update(np.ascontiguousarray(volume.voxels).tobytes())
     h.update(np.ascontiguousarray(volume.origins_lps, dtype=float).tobytes())
     return h.digest()
-
-
-def _ranges(indices) -> str:
-    """``[0, 1, 2, 5]`` -> ``"0-2, 5"``."""
-    out: list[list[int]] = []
-    for i in sorted(indices):
-        if out and i == out[-1][1] + 1:
-            out[-1][1] = i
-        else:
-            out.append([i, i])
-    return ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in out) or "none"
 
 
 class Localizer:
@@ -467,26 +459,29 @@ class Localizer:
 
         cfg = self.config
         what = f"series {job.uid}" + (f" ({job.description!r})" if job.description else "")
-        volume = None
+        volume, loc, error = None, None, None
         try:
             volume = io.load(job.source, series=job.uid)
             loc = localize(volume, **cfg.localize_kwargs())
         except InputError as exc:
-            loc = failed_localization(f"{job.source}: {exc}", cfg)
+            error = f"{job.source}: {exc}"
         except Exception as exc:  # a defect, not the data: still a result, never a crash
             log.debug("localize raised", exc_info=True)
-            loc = failed_localization(f"unexpected {type(exc).__name__} while localizing: {exc}", cfg)
+            error = f"unexpected {type(exc).__name__} while localizing: {exc}"
+        ok = loc is not None and loc.ok
 
         written: list[Path] = []
         try:
             folder = confined(self._root, job.key)
             folder.mkdir(exist_ok=True)
             pose_path, result_path = folder / "pose.txt", folder / "result.json"
-            if not loc.ok and pose_path.exists():
+            if not ok and pose_path.exists():
                 pose_path.unlink()  # a pose from an earlier state of this series no longer holds
-            if loc.ok:
+            if ok:
                 written.append(write_atomic(pose_path, report.matrix_text(loc.pose.matrix)))
-            written.append(write_atomic(result_path, report.result_json(loc, str(job.source))))
+            text = (report.result_json(loc, str(job.source)) if loc is not None
+                    else _failed_result_json(error, cfg, str(job.source)))
+            written.append(write_atomic(result_path, text))
         except (OSError, OutsideOutputError) as exc:
             with self._lock:
                 self.write_errors += 1
@@ -494,32 +489,33 @@ class Localizer:
                       what, getattr(exc, "strerror", None) or exc, job.source)
             folder = None
         latency = time.monotonic() - job.last_change
-        if loc.ok:
+        if ok:
             n_in = sum(1 for f in loc.fiducials if f.inlier)
             log.info("%s: frame %s localized from %d instance(s): %d centres on slices %s, residual RMS "
                      "%.3f mm; pose ready %.2f s after its last instance%s", what, loc.frame, job.n_instances,
-                     n_in, _ranges(loc.slices_used), loc.residual_rms_mm, latency,
+                     n_in, report.slice_ranges(loc.slices_used) or "none", loc.residual_rms_mm, latency,
                      "" if job.complete else " (incomplete series: localized at stop)")
         else:
-            log.warning("%s: FAILED (%d instance(s)): %s", what, job.n_instances, loc.error)
+            log.warning("%s: FAILED (%d instance(s)): %s", what, job.n_instances, loc.error if loc is not None else error)
 
         sent = None
-        if loc.ok and self._link is not None and folder is not None:
+        if ok and self._link is not None and folder is not None:
             if job.send:
                 sent = self._deliver(what, loc)
             else:
                 log.warning("%s: pose NOT sent to OpenIGTLink: %s (push the series again, or use "
                             "zframe localize --igtl)", what, job.reason_not_sent)
                 sent = False
-        elif self._link is not None and not loc.ok:
+        elif self._link is not None and not ok:
             log.info("%s: nothing sent to OpenIGTLink (no valid pose)", what)
 
-        if volume is not None and folder is not None:
+        if loc is not None and folder is not None:
             # The QA report (~1 s of drawing) must not hold back the next series' pose: it
             # is drawn by its own thread, from the series reloaded (a queued report then
             # costs no memory) and only if the voxels are still those localized.
             self._reports.put((job, what, folder, loc, _digest(volume)))
-        return SeriesOutcome(job.uid, job.key, loc.ok, loc.error, latency, sent, tuple(written))
+        return SeriesOutcome(job.uid, job.key, ok, loc.error if loc is not None else error, latency, sent,
+                             tuple(written))
 
     def _run_reports(self) -> None:
         while True:

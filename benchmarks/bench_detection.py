@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import os
 import subprocess
 import sys
 import tempfile
@@ -89,13 +90,16 @@ def load_baseline(rev: str):
 
 
 def _time(mod, slices, spacing, centre_method, runs):
-    ts = []
+    """Median wall and process-CPU time of one call, ms (CPU time counts OpenCV's worker
+    threads too, and is less disturbed than wall time when other jobs share the cores)."""
+    wall, cpu = [], []
     for _ in range(runs):
         for img in slices:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             mod.detect_slice(img, spacing, 3.0, centre_method)
-            ts.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(ts))
+            wall.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
+    return 1e3 * float(np.median(wall)), 1e3 * float(np.median(cpu))
 
 
 def main(argv=None) -> int:
@@ -112,14 +116,17 @@ def main(argv=None) -> int:
         "paper slice (256x256, 0.5 mm)": ([paper.voxels[3]], paper.pixel_spacing_mm),
         "clinical slice (256x256, 0.625 mm)": ([clin.voxels[10]], clin.pixel_spacing_mm),
     }
-    print(f"detection speed, ms per slice (median of {args.runs} runs, best of 2 interleaved rounds)")
-    print(f"{'slice':<36} {'centre':<9} {'before':>8} {'after':>8} {'ratio':>6}")
+    print(f"detection speed, ms per slice (median of {args.runs} runs, best of 2 interleaved rounds; "
+          f"CPU = process CPU time, wall = elapsed; machine load average {os.getloadavg()[0]:.1f})")
+    print(f"{'slice':<36} {'centre':<9} {'CPU before':>10} {'after':>7} {'ratio':>6}   {'wall before':>11} "
+          f"{'after':>7} {'ratio':>6}")
     for name, (slices, spacing) in sets.items():
         for cm in ("centroid", "flip"):
             rounds = [(_time(old, slices, spacing, cm, args.runs), _time(new_detection, slices, spacing, cm, args.runs))
                       for _ in range(2)]
-            before, after = min(r[0] for r in rounds), min(r[1] for r in rounds)
-            print(f"{name:<36} {cm:<9} {before:8.2f} {after:8.2f} {after / before:6.2f}")
+            wb, wa = min(r[0][0] for r in rounds), min(r[1][0] for r in rounds)
+            cb, ca = min(r[0][1] for r in rounds), min(r[1][1] for r in rounds)
+            print(f"{name:<36} {cm:<9} {cb:10.2f} {ca:7.2f} {ca / cb:6.2f}   {wb:11.2f} {wa:7.2f} {wa / wb:6.2f}")
     print()
     n_vis = sum(int(v.sum()) for _, _, v in volumes)
     print(f"recall on {args.seeds} 'clinical' phantoms (seeds 0-{args.seeds - 1}, {n_vis} visible crossings; "

@@ -711,7 +711,7 @@ def detect_slice(
         bc, bm, sm = _grid_at(np.stack([med_c, med_m, sig_m]), img.shape, cy, cx)
         for (cid, sl), b_c, b_m, s_m in zip(comps, bc, bm, sm):
             regions += _regions_of(canvas[sl] == -cid, sl, contrast[sl] - np.float32(b_c),
-                                   (matched[sl] - np.float32(b_m)) / np.float32(s_m), g, p)
+                                   (matched[sl] - np.float32(b_m)) / np.float32(s_m), g, p, rejected)
     regions = _merge_fragments(regions, g, p)
     final = np.zeros(img.shape, np.int32)
     for j, reg in enumerate(regions, start=1):
@@ -795,18 +795,28 @@ def _make_region(sl, mask, cvals, zm_patch, g, p, split=False) -> _Region | None
                    float(mask.sum()) * g.sr * g.sc, split)
 
 
-def _regions_of(comp, sl, cvals, zpatch, g: _Geometry, p: DetectionParams) -> list[_Region]:
+def _regions_of(comp, sl, cvals, zpatch, g: _Geometry, p: DetectionParams, rejected: list) -> list[_Region]:
     """Candidates inside one support component (``comp``: its mask in the box ``sl``):
     re-cut at the fraction of their own peak, seeded, and parted when sections ran
-    together. ``cvals``: contrast above the local background; ``zpatch``: matched z."""
+    together. ``cvals``: contrast above the local background; ``zpatch``: matched z.
+    Pieces larger than ``max_area_fraction`` sections are rejected at once (anatomy),
+    with the reason appended to ``rejected``."""
     import cv2
 
     peak = float(cvals[comp].max())
     sub = comp & (cvals >= p.support_fraction * peak)
-    m, sub_lab = cv2.connectedComponents(sub.view(np.uint8), connectivity=8, ltype=cv2.CV_32S)
+    m, sub_lab, stats, _ = cv2.connectedComponentsWithStats(sub.view(np.uint8), connectivity=8, ltype=cv2.CV_32S)
     m -= 1
     out = []
+    max_px = p.max_area_fraction * g.section_area / (g.sr * g.sc)
     for j in range(1, m + 1):
+        if stats[j, cv2.CC_STAT_AREA] > max_px:
+            if len(rejected) < p.max_rejected:
+                x, y, w, h = stats[j, :4]
+                rejected.append((np.array([sl[0].start + y + (h - 1) / 2, sl[1].start + x + (w - 1) / 2]),
+                                 f"too large ({stats[j, cv2.CC_STAT_AREA] * g.sr * g.sc:.0f} mm2 > "
+                                 f"{p.max_area_fraction * g.section_area:.0f} mm2)"))
+            continue
         mask = sub_lab == j if m > 1 else sub
         if m > 1:
             if zpatch[mask].max() <= p.seed_snr:

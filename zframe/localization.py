@@ -525,6 +525,31 @@ def _not_found_message(detections: Mapping, frame: FrameModel, n_searched: int, 
     )
 
 
+def _drop_disagreeing_slices(fitter, obs: Observations, fit: RobustFit) -> RobustFit:
+    """A slice is one image: when most of its centres disagree with the pose, the few
+    that happen to fall within the outlier threshold are no evidence for it either (a
+    frame that turned between slices leaves the centres near the turn's axis in
+    place). Leave such slices out entirely and refit."""
+    drop = np.zeros(len(obs), bool)
+    for k in obs.slices:
+        m = obs.slice_index == k
+        n_out = int(np.count_nonzero(~fit.inliers[m]))
+        if n_out >= 2 and 2 * n_out >= int(m.sum()) and np.any(fit.inliers[m]):
+            drop |= m
+    if not drop.any():
+        return fit
+    new = fitter(obs.select(~drop), fit.pose)
+    if not new:
+        return fit
+    inliers = np.zeros(len(obs), bool)
+    inliers[~drop] = new.inliers
+    n_out = int((~inliers).sum())
+    notes = tuple(n for n in new.notes if "rejected as outliers" not in n) + (
+        f"{n_out} centre(s) rejected as outliers (> {new.threshold_mm:.2f} mm, or in a slice where most "
+        "centres disagree)",)
+    return dataclasses.replace(new, inliers=inliers, notes=notes)
+
+
 def _span_text(idx) -> str:
     idx = sorted(idx)
     runs, start = [], idx[0]
@@ -779,6 +804,8 @@ def localize(
             warnings.append(f"the images allow {len(report.remaining)} poses; {report.decided_by.replace('_', '-')} "
                             "chose this one")
     fit, obs, labels = chosen.fit, chosen.observations, chosen.labels
+    if robust:
+        fit = _drop_disagreeing_slices(fitter, obs, fit)
     warnings.extend(fit.notes)
     # 7. consistency
     t0 = time.perf_counter()

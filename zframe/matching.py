@@ -65,16 +65,23 @@ class MatchParams:
     crowd_gap_mm : float
         Beyond twice the tube radius, how close two predicted crossings may be before
         their sections run into one blob (blur and partial-volume rim): such crossings
-        are not labelled by a pose, since neither centre would be clean.
+        are not labelled by a pose, since neither centre would be clean (measured on the
+        clinical phantoms: such centres are 1.7-2.9 mm off, the others 0.06 mm).
+    end_tilt_deg : float
+        A tube crossing the slices within this angle of their normal keeps an unbiased
+        in-plane centre when the slab runs past its end (only its brightness drops);
+        a more oblique tube's section is cut on one side there, so crossings whose
+        section reaches past the tube's end are not labelled by a pose.
     """
 
     tolerance_mm: float = 3.0
     max_stretch: float = 1.6
     max_candidates: int | None = None
     crowd_gap_mm: float = 2.0
+    end_tilt_deg: float = 3.0
 
     def __post_init__(self):
-        for name in ("tolerance_mm", "max_stretch", "crowd_gap_mm"):
+        for name in ("tolerance_mm", "max_stretch", "crowd_gap_mm", "end_tilt_deg"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise ValueError(f"MatchParams.{name} must be a positive finite number, got {v!r}")
@@ -346,7 +353,6 @@ def label_by_pose(
     pose: RigidTransform,
     thickness_mm: float,
     params: MatchParams = MatchParams(),
-    end_tilt_deg: float = 3.0,
 ) -> dict[int, PoseLabels]:
     """Label every slice's blobs by where ``pose`` puts the tubes.
 
@@ -360,11 +366,7 @@ def label_by_pose(
     thickness_mm : float
         Slice thickness (decides whether a section near a tube's end is whole).
     params : MatchParams
-        ``tolerance_mm`` and ``crowd_gap_mm`` are used.
-    end_tilt_deg : float
-        A tube crossing the slices within this angle of their normal keeps an unbiased
-        in-plane centre even when the slab runs past its end (only its brightness
-        drops), so its end zone is not excluded.
+        ``tolerance_mm``, ``crowd_gap_mm`` and ``end_tilt_deg`` are used.
 
     Returns
     -------
@@ -382,7 +384,7 @@ def label_by_pose(
         status = [CrossingStatus.NO_BLOB] * n_tubes
         pred_rc = plane.lps_to_pixel(cross)
         cos_t = np.abs(pose.apply_vector(frame.directions) @ plane.normal)
-        tilted = cos_t < np.cos(np.radians(end_tilt_deg))
+        tilted = cos_t < np.cos(np.radians(params.end_tilt_deg))
         margin = np.where(tilted, reach, 0.0)
         in_tube = (along >= margin) & (along <= lengths - margin)
         sr, sc = plane.spacing_mm

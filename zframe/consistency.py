@@ -70,12 +70,19 @@ class ConsistencyParams:
         standard error: a move displaces every centre after it, so it survives leaving
         any one centre out, while a difference made by a few biased sections (an air
         pocket at a tube's end, a section cut by the slab's edge) does not.
+    keep_larger_fraction : float or None
+        When a split is found and one group holds at least this share of the centres
+        (and shows no split itself), localization reports that group's pose with a
+        warning naming the slices left out, rather than failing: it is a true pose of
+        the frame either way (if the frame moved, the pose of most of the scan; if the
+        other group's sections are biased, the better one). None: always fail.
     """
 
     alpha: float = 1e-6
     min_effect_mm: float = 0.05
     min_effect_deg: float = 0.05
     min_effect_se: float = 4.0
+    keep_larger_fraction: float | None = 0.6
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,5 @@
-"""Regenerate docs/qa_example.html (and docs/qa_example.png, if Chromium is installed)
+"""Regenerate docs/qa_example.html (and the screenshots docs/qa_example.png and
+docs/qa_example_slices.png, if Chromium is installed)
 from a real scan: the 3D Slicer ZFrameRegistration test volume CoverTemplateMasked.nrrd.
 
 Usage (from the repository root)::
@@ -6,7 +7,9 @@ Usage (from the repository root)::
     python docs/make_qa_example.py [PATH/TO/CoverTemplateMasked.nrrd]
 
 The default scan path is ``../shared/data/real/CoverTemplateMasked.nrrd`` next to the
-repository. Runs the same code as ``zframe localize SCAN --report docs/qa_example.html``.
+repository. Runs the same code as ``zframe localize SCAN --report docs/qa_example.html``; the
+screenshots are the first 2400 pixels of the page at 1280 pixels wide, and of its Slices
+section alone (headless Chromium: ``apt-get install -y chromium``).
 """
 
 from __future__ import annotations
@@ -35,21 +38,29 @@ def main(argv: list[str]) -> int:
     loc = localize(volume)
     out = HERE / "qa_example.html"
     # a stable source label, independent of where the data sits on this machine
-    io.write_output(out, html_report(volume, loc, source=f"shared/data/real/{scan.name}"), force=True)
+    label = f"shared/data/real/{scan.name}"
+    command = f"zframe localize {label} --report docs/qa_example.html"
+    io.write_output(out, html_report(volume, loc, source=label, command=command), force=True)
     print(f"wrote {out} ({'OK' if loc.ok else 'FAILED'})")
     browser = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
     if browser:
-        png = HERE / "qa_example.png"
-        with tempfile.TemporaryDirectory() as profile:
-            subprocess.run(
-                [browser, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--no-first-run", "--hide-scrollbars",
-                 f"--user-data-dir={profile}", f"--screenshot={png}", "--window-size=1200,2400",
-                 out.as_uri()],
-                check=False, capture_output=True, timeout=120,
-            )
-        if png.exists():
-            print(f"wrote {png}")
+        page = out.read_text(encoding="utf-8")
+        with tempfile.TemporaryDirectory() as tmp:
+            # the slices with their blob insets: the report's own Slices section, on its own page
+            head, rest = page.split("<h2 id='slices'>", 1)
+            slices = Path(tmp) / "slices.html"
+            slices.write_text(head.split("<body>", 1)[0] + "<body><h2 id='slices'>" + rest.split("<h2>3D view", 1)[0]
+                              + "</body></html>\n", encoding="utf-8")
+            for png, url in ((HERE / "qa_example.png", out.as_uri()), (HERE / "qa_example_slices.png", slices.as_uri())):
+                subprocess.run(
+                    [browser, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                     "--disable-component-update", "--disable-sync", "--no-first-run", "--hide-scrollbars",
+                     f"--user-data-dir={Path(tmp) / 'profile'}", f"--screenshot={png}", "--window-size=1280,2400",
+                     url],
+                    check=False, capture_output=True, timeout=120,
+                )
+                if png.exists():
+                    print(f"wrote {png}")
     return 0 if loc.ok else 1
 
 

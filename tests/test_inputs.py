@@ -551,7 +551,7 @@ def test_existing_output_without_force_unchanged(series, tmp_path, capsys):
     assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
     rc, o, err = run(capsys, "localize", d, "--txt", existing, "--force")
     assert rc == 0 and existing.read_text() != "keep me\n"
-    assert len(existing.read_text().splitlines()) == 4
+    assert np.loadtxt(existing).shape == (4, 4)  # the matrix under its '#' header lines
 
 
 def test_report_written_for_a_failed_localization(paper, tmp_path, capsys):

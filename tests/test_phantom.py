@@ -395,8 +395,7 @@ def test_truth_crossings_lie_on_tube_axes_and_planes():
             assert np.allclose(ph.volume.pixel_to_lps(k, *rc[k, i]), p, atol=1e-9)
 
 
-def test_dicom_series_geometry_pydicom_simpleitk_nibabel(tmp_path):
-    sitk = pytest.importorskip("SimpleITK")
+def test_dicom_series_geometry_pydicom_simpleitk_nibabel(tmp_path, sitk):
     nib = pytest.importorskip("nibabel")
     from zframe import io
 

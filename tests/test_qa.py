@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import html
 import io as _io
 import re
 from pathlib import Path
@@ -10,9 +11,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import dataclasses
+import datetime
+
 from zframe import io, phantom
+from zframe.geometry import load_frame
 from zframe.localization import localize
-from zframe.qa import _slice_marks, crop_box, html_report
+from zframe.qa import _slice_marks, crop_box, html_report, inset_zoom, library_call, slice_caption
+from zframe.report import rotation_angles_deg
+from zframe.transform import RigidTransform
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
 
@@ -36,10 +43,10 @@ def _pngs(text: str) -> list[np.ndarray]:
     return out
 
 
-def test_report_is_self_contained_and_complete(paper):
+def test_report_is_self_contained_and_complete(paper, paper_report):
     ph, loc = paper
     assert loc.ok
-    text = html_report(ph.volume, loc, source="phantom <paper> & co")
+    text = paper_report
     assert text.startswith("<!DOCTYPE html>") and text.rstrip().endswith("</html>")
     # nothing fetched from elsewhere
     assert not re.search(r"""(src|href)\s*=\s*['"](?!data:)""", text)
@@ -52,9 +59,9 @@ def test_report_is_self_contained_and_complete(paper):
     t = loc.pose.translation
     assert f"{t[0]:11.6f}".strip() in text and f"{-t[0]:11.6f}".strip() in text
     assert f"{loc.residual_rms_mm:.3f}" in text
-    # one image per slice used plus the 3D view, each a real picture
+    # one image per slice used plus the residual chart and the 3D view, each a real picture
     images = _pngs(text)
-    assert len(images) == len(loc.slices_used) + 1
+    assert len(images) == len(loc.slices_used) + 2
     for img in images:
         assert img.shape[0] > 200 and img.shape[1] > 200 and img.std() > 0.05
     # the residual table has one row per fiducial
@@ -115,7 +122,7 @@ def test_single_slice_report_with_warning():
     loc = localize(ph.volume)
     text = html_report(ph.volume, loc)
     assert loc.ok and "only one slice" in text and "single slice" in text
-    assert len(_pngs(text)) == 2 and "could not draw" not in text
+    assert len(_pngs(text)) == 3 and "could not draw" not in text
 
 
 @pytest.mark.skipif(not (REAL / "CoverTemplateMasked.nrrd").exists(), reason=f"real scans not found in {REAL}")
@@ -124,5 +131,114 @@ def test_real_scan_report():
     loc = localize(vol)
     text = html_report(vol, loc, source="CoverTemplateMasked.nrrd")
     assert loc.ok and "OK &mdash;" in text
-    assert len(_pngs(text)) == 8  # slices 5-11 and the 3D view
+    assert len(_pngs(text)) == 9  # slices 5-11, the residual chart and the 3D view
     assert text.count("no candidate blob") == 13  # the empty slices are listed with their reason
+
+
+# ------------------------------------------------------------------ the record a physicist files
+def _section(text: str, title: str) -> str:
+    part = text.split(f"<h2>{title}</h2>", 1)[1]
+    return part.split("<h2>", 1)[0]
+
+
+_WHEN = datetime.datetime(2025, 3, 4, 5, 6, 7, tzinfo=datetime.timezone.utc)
+_CMD = "zframe localize scan/ --report qa.html"
+
+
+@pytest.fixture(scope="module")
+def paper_report(paper):
+    ph, loc = paper
+    return html_report(ph.volume, loc, source="phantom <paper> & co", command=_CMD, created=_WHEN)
+
+
+def test_report_is_a_record_date_command_settings(paper, paper_report):
+    from zframe.qa import _record_section
+
+    ph, loc = paper
+    text = paper_report
+    head = text.split("<h2>", 1)[0]
+    assert "2025-03-04T05:06:07+00:00" in head and _CMD in head
+    assert html.escape(library_call(loc), quote=True) in head
+    # without a command line: the library call's arguments
+    bare = _record_section(ph.volume, loc, "", None, None)
+    assert "library call" in bare and "zframe.localize(volume, frame=&#x27;z001&#x27;" in bare
+    assert re.search(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d", bare)  # today's date, ISO
+    settings = _section(text, "Settings")
+    assert "z001: 7 tubes" in settings and "--z-toward S" in settings
+    assert "automatic: all 7 slices searched" in settings
+    assert html.escape(loc.limits.describe(), quote=True) in settings
+
+
+def test_checks_beside_the_verdict(paper, paper_report):
+    ph, loc = paper
+    text = paper_report
+    verdict = text.split("<h2>Settings</h2>")[0].split("OK &mdash;", 1)[1]
+    assert loc.verdict.checks
+    for c in loc.verdict.checks:
+        assert f"<td class='l'>{c.name}</td>" in verdict
+    rms = next(c for c in loc.verdict.checks if c.name == "residual RMS")
+    assert f"{rms.value:.2f} mm" in verdict and f"&le; {rms.limit:.2f} mm" in verdict
+    assert verdict.count("pass</td>") == len(loc.verdict.checks)
+    assert "How the residual limits were derived" in verdict
+
+
+def test_rotation_angles_uncertainty_hypotheses_motion(paper, paper_report):
+    ph, loc = paper
+    text = paper_report
+    pose = _section(text, "Pose")
+    for v in (*rotation_angles_deg(loc.pose.rotation), *rotation_angles_deg(loc.frame_to_ras.rotation)):
+        assert f"{v:+.3f}" in pose
+    assert "extrinsic x-y-z" in pose
+    assert f"{loc.uncertainty.tre_95_mm:.3f} mm" in pose
+    hyp = _section(text, "Hypotheses weighed")
+    assert "180 deg about frame axis (0, 1, 0)" in hyp  # the z001 twin
+    assert "excluded by a hint" in hyp and "reported" in hyp
+    assert html.escape(loc.motion.describe(), quote=True) in _section(text, "Motion test")
+
+
+def test_insets_zoom_in_and_say_by_how_much(paper, paper_report):
+    ph, loc = paper
+    zoom = inset_zoom(ph.volume, loc)
+    assert zoom > 3.0  # a 0.3 mm residual spans several screen pixels
+    text = paper_report
+    assert f"&times;{zoom:.1f}</b> the slice image" in text
+    # a slice figure with insets is taller than the slice image alone
+    from zframe.qa import slice_figure_png
+
+    k = loc.slices_used[0]
+    with_insets = _pngs(slice_figure_png(ph.volume, loc, k))[0]
+    without = _pngs(slice_figure_png(ph.volume, loc, k, insets=False))[0]
+    assert with_insets.shape[1] == without.shape[1] and with_insets.shape[0] > without.shape[0] + 150
+
+
+def _moved_volume(split=5, shift_mm=0.6, seed=2):
+    """A paper phantom whose frame moved by ``shift_mm`` along LPS x after slice split-1."""
+    sc = phantom.load_scenario("paper")
+    a = phantom.render(sc, seed)
+    second = RigidTransform.from_translation([shift_mm, 0.0, 0.0]) @ a.frame_to_lps
+    centre = np.asarray(load_frame(sc.frame).centre)
+    offset = float((a.frame_to_lps.apply(centre) - second.apply(centre)) @ a.volume.normal) + sc.slab_offset_mm
+    b = phantom.render(sc.replace(frame_to_lps=tuple(map(tuple, second.matrix)), slab_offset_mm=offset), seed + 1)
+    return dataclasses.replace(a.volume, voxels=np.concatenate([a.volume.voxels[:split], b.volume.voxels[split:]]))
+
+
+def test_rejected_slices_captioned_and_outliers_named():
+    vol = _moved_volume()
+    loc = localize(vol)
+    rejected = [s.index for s in loc.slice_status if s.status == "rejected"]
+    assert rejected, "the moved slices were not rejected"
+    text = html_report(vol, loc)
+    for k in rejected:
+        cap = slice_caption(loc, k)
+        assert "REJECTED" in cap and "matched" not in cap and "left out of the fit" in cap
+        assert cap in text
+    # the outlier warning says which centres it means
+    warn = _section(text, "Warnings")
+    out = [f for f in loc.fiducials if not f.inlier]
+    assert out and "rejected as outliers" in warn
+    for f in out:
+        assert f"{f.tube} {f.residual_mm:.2f} mm" in warn
+    assert f"slice {out[0].slice}: " in warn
+    # the residual grid marks them
+    grid = _section(text, "Residuals")
+    assert grid.count("*</td>") == len(out)

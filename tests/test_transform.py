@@ -252,10 +252,7 @@ def test_lps_ras_conversion_of_the_wrong_side_is_refused():
 
 
 # ------------------------------------------------------------------ ITK files
-sitk = pytest.importorskip("SimpleITK")
-
-
-def test_itk_file_read_by_simpleitk_maps_parent_lps_to_flipped_child(tmp_path):
+def test_itk_file_read_by_simpleitk_maps_parent_lps_to_flipped_child(tmp_path, sitk):
     """The file holds the from-parent transform in LPS on both sides (Slicer's rule)."""
     rng = np.random.default_rng(6)
     frame_to_ras = RigidTransform(*_random_transform(rng))
@@ -273,7 +270,7 @@ def test_itk_file_read_by_simpleitk_maps_parent_lps_to_flipped_child(tmp_path):
     assert read_itk_tfm(out).is_close(frame_to_ras, tol_mm=1e-9, tol_deg=1e-9)
 
 
-def test_read_itk_file_written_by_simpleitk_with_a_centre(tmp_path):
+def test_read_itk_file_written_by_simpleitk_with_a_centre(tmp_path, sitk):
     rng = np.random.default_rng(7)
     r, t = _random_transform(rng)
     affine = sitk.AffineTransform(3)

@@ -1,10 +1,14 @@
-"""The ``zframe`` command line: ``zframe localize``, ``zframe phantom``, ``zframe bench``,
-``zframe demo``, ``zframe calibrate``.
+"""The zframe command line: localize, demo, phantom, bench, calibrate, and the scanner
+node's listen / watch.
 
-Exit codes: 0 success; 1 input read but no valid pose found; 2 unusable input or
-arguments. Every error is one clear message on stderr, never a traceback: exit 2 prints
-``zframe: error: ...``; exit 1 prints the full summary on stdout and the one line
-``zframe: FAILED: reason`` on stderr.
+Exit codes: 0 success; 1 the input was read but no valid pose was found; 2 unusable
+input or arguments. Every error is one clear message on stderr: exit 2 prints
+"zframe: error: ..."; exit 1 prints the full summary on stdout and the one line
+"zframe: FAILED: reason" on stderr. With -v (anywhere on the command line) an unexpected
+error also shows its traceback.
+
+Building the parser imports nothing heavy: ``zframe --help`` loads argparse and this
+module only, and each command imports what it needs when it runs.
 """
 
 from __future__ import annotations
@@ -13,26 +17,60 @@ import argparse
 import logging
 import os
 import sys
-
-import numpy as np
+import textwrap
 
 from .errors import InputError, LocalizationError
-from .io import MAX_VOXELS_ENV
 
 __all__ = ["main"]
 
 EXIT_OK, EXIT_NO_POSE, EXIT_BAD_INPUT = 0, 1, 2
 
+#: Names offered on the command line. They are kept here, not imported from the modules
+#: that define them, so that ``--help`` does not load numpy and scipy;
+#: tests/test_cli.py checks that they equal zframe.solving.SOLVE_METHODS,
+#: zframe.detection.CENTRE_METHODS and zframe.hypotheses.DIRECTIONS.
+SOLVE_METHODS = ("multi-slice", "line-fit", "single-image")
+CENTRE_METHODS = ("flip", "centroid")
+DIRECTIONS = ("L", "R", "A", "P", "S", "I")
+
+_METHOD_HELP = (
+    "pose solver: multi-slice = one least-squares fit of every centre in its own slice plane "
+    "(maximum likelihood; recommended); line-fit = the seed paper's method, a 3D line per tube "
+    "through its centres, then the pose mapping the model's lines onto them; single-image = the "
+    "classic closed form per slice, averaged over slices"
+)
+_CENTRE_HELP = ("blob centre: flip = the paper's flipping method (repairs sections damaged by bubbles "
+                "or partial filling); centroid = intensity centroid")
+
+
+def _shipped(kind: str) -> list[str]:
+    """Names of the shipped frame models (``kind="frames"``) or scenarios, read from the
+    package data folder without importing the modules that load them."""
+    folder = os.path.join(os.path.dirname(__file__), "_phantoms", kind)  # a wheel install
+    if os.path.isdir(folder):
+        return sorted(name[:-5] for name in os.listdir(folder) if name.endswith(".json"))
+    from importlib import resources  # an editable install maps zframe._phantoms to phantoms/
+
+    try:
+        found = resources.files("zframe._phantoms").joinpath(kind)
+        return sorted(p.name[:-5] for p in found.iterdir() if p.name.endswith(".json"))
+    except (ModuleNotFoundError, FileNotFoundError, NotADirectoryError):  # pragma: no cover - broken install
+        return []
+
+
+def _frame_help(what: str = "frame model") -> str:
+    return f"{what}: a shipped name ({', '.join(_shipped('frames'))}) or a JSON / template .txt file"
+
 
 def _emit(text: str) -> None:
     """Print to stdout; a reader that left early (``| head``) does not change the outcome,
     and a file name that is not UTF-8 is shown escaped instead of crashing the print."""
-    from .io import printable
-
     try:
         try:
             print(text, flush=True)
         except UnicodeEncodeError:
+            from .io import printable
+
             enc = getattr(sys.stdout, "encoding", None) or "utf-8"
             print(printable(text).encode(enc, "backslashreplace").decode(enc), flush=True)
     except BrokenPipeError:
@@ -52,18 +90,98 @@ def _error_line(text: str) -> None:
         pass
 
 
+def _wrote(path, what: str) -> None:
+    """Say which file a command wrote (one line per file, on stdout)."""
+    _emit(f"  wrote {path} ({what})")
+
+
+class _HelpFormatter(argparse.HelpFormatter):
+    """Plain help text: each paragraph wrapped on its own (a paragraph whose lines are all
+    indented, such as a list of examples, is kept as it is), and every option's choices
+    and default said in its help unless the help already says them."""
+
+    def _fill_text(self, text, width, indent):
+        out = []
+        for para in textwrap.dedent(text).strip("\n").split("\n\n"):
+            lines, run = [], []
+            for line in para.splitlines() + [None]:
+                if line is None or line.startswith("  "):
+                    if run:  # a run of plain lines: one wrapped sentence
+                        lines.append(textwrap.fill(" ".join(" ".join(run).split()), width,
+                                                   initial_indent=indent, subsequent_indent=indent,
+                                                   break_on_hyphens=False))
+                        run = []
+                    if line is not None:
+                        lines.append(indent + line)  # indented: kept as it is (examples)
+                else:
+                    run.append(line)
+            out.append("\n".join(lines))
+        return "\n\n".join(out) + "\n"
+
+    def _split_lines(self, text, width):
+        # never break inside a hyphenated name (single-image, --z-toward)
+        return textwrap.wrap(" ".join(text.split()), width, break_on_hyphens=False)
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if text == argparse.SUPPRESS or isinstance(action, argparse._SubParsersAction):
+            return text
+        hidden = action.metavar is not None and not str(action.metavar).startswith("{")
+        if action.choices is not None and hidden and not all(str(c) in text for c in action.choices):
+            text += f" (one of: {', '.join(str(c) for c in action.choices)})"
+        default = action.default
+        shown = default not in (None, False, argparse.SUPPRESS) and not (isinstance(default, list) and not default)
+        if shown and "default" not in text and (action.option_strings or action.nargs in ("?", "*")):
+            text += " (default: %(default)s)"
+        return text
+
+
 class _Parser(argparse.ArgumentParser):
-    # argparse exits with 2 on bad arguments already; keep its message format.
-    pass
+    """argparse with zframe's help format; exits with 2 on bad arguments (argparse's own)."""
+
+    def __init__(self, *args, formatter_class=_HelpFormatter, **kwargs):
+        super().__init__(*args, formatter_class=formatter_class, **kwargs)
+
+
+_DESCRIPTION = """\
+Find where an MRI-guided robot is from MR images of its Z-frame fiducial: the pose
+(frame -> DICOM patient LPS, mm and degrees) with quality figures, or a clear reason
+why not.
+"""
+
+_EPILOG = """\
+examples:
+  zframe demo                                  make a phantom scan with a known pose, localize it
+  zframe localize SCAN_DIR/ --report qa.html   localize a DICOM folder, write a QA report
+  zframe localize scan.nrrd --json pose.json   a NIfTI or NRRD file works the same way
+  zframe COMMAND --help                        every option of one command
+
+exit codes: 0 done (localized); 1 the images were read but no valid pose was found;
+2 unusable input or arguments. -v / --verbose may stand anywhere on the command line.
+"""
+
+
+def _version() -> str:
+    from . import __version__
+
+    return f"zframe {__version__} (Python {sys.version.split()[0]})"
 
 
 def _build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="zframe", description=__doc__.split("\n\n")[0])
-    parser.add_argument("-v", "--verbose", action="store_true", help="log progress to stderr")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    parser = _Parser(prog="zframe", description=_DESCRIPTION, epilog=_EPILOG)
+    parser.add_argument("-v", "--verbose", action="store_true",
+                        help="log progress to stderr; an unexpected error shows its traceback")
+    parser.add_argument("--version", action="version", version=_version())
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", title="commands")
     sub.required = True
     for register in _SUBCOMMANDS:
         register(sub)
+    # -v after the command too: the command's own parser knows it, and leaves the value
+    # given before the command alone when it is absent (default SUPPRESS).
+    for p in set(sub.choices.values()):
+        if not any("--verbose" in a.option_strings for a in p._actions):
+            p.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS,
+                           help="log progress to stderr; an unexpected error shows its traceback")
     return parser
 
 
@@ -73,21 +191,23 @@ def _add_phantom_parser(sub) -> None:
         "phantom",
         help="write a synthetic Z-frame MR phantom (DICOM series + truth.json)",
         description="Render a synthetic Z-frame MR phantom with a known pose and write "
-        "OUT_DIR/dicom/*.dcm, OUT_DIR/truth.json and optionally OUT_DIR/volume.nii.gz.",
+        "OUT_DIR/dicom/IM*.dcm, OUT_DIR/truth.json (the pose and every tube crossing) and, with "
+        "--nifti, OUT_DIR/volume.nii.gz. Flags override the scenario's settings.",
     )
-    p.add_argument("out_dir", metavar="OUT_DIR", help="output folder (must be empty unless --force)")
-    p.add_argument("--scenario", default="paper", help="shipped scenario name or JSON file (default: paper)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (pose, shading, noise); default 0")
-    p.add_argument("--snr", type=float, help="signal / noise sigma")
+    p.add_argument("out_dir", metavar="OUT_DIR", help="output folder (must be new or empty unless --force)")
+    p.add_argument("--scenario", default="paper", metavar="NAME",
+                   help=f"a shipped scenario ({', '.join(_shipped('scenarios'))}) or a JSON file")
+    p.add_argument("--seed", type=int, default=0, help="random seed (pose, shading, noise)")
+    p.add_argument("--snr", type=float, help="signal / noise sigma (default: the scenario's)")
     p.add_argument("--no-noise", action="store_true", help="no noise (overrides --snr)")
-    p.add_argument("--tilt-deg", type=float, help="maximum random frame tilt, degrees")
+    p.add_argument("--tilt-deg", type=float, help="largest random frame tilt, degrees")
     p.add_argument("--slices", type=int, help="number of slices")
     p.add_argument("--thickness", type=float, help="slice thickness, mm")
     p.add_argument("--gap", type=float, help="gap between slices, mm")
     p.add_argument("--pixel", type=float, help="square pixel spacing, mm")
     p.add_argument("--rows", type=int, help="image rows")
     p.add_argument("--cols", type=int, help="image columns")
-    p.add_argument("--frame", help="frame model name or JSON file")
+    p.add_argument("--frame", metavar="NAME", help=_frame_help() + " (default: the scenario's)")
     p.add_argument("--orientation", choices=["axial", "coronal", "sagittal"], help="slice orientation")
     p.add_argument("--psf", type=float, help="in-plane PSF FWHM, mm (0 = none)")
     p.add_argument(
@@ -116,10 +236,14 @@ def _run_phantom(args) -> int:
     ph, paths = phantom.generate(
         args.out_dir, args.scenario, args.seed, nifti=args.nifti, force=args.force, **overrides
     )
-    logging.getLogger("zframe.cli").info(
-        "phantom %s seed %d: %d DICOM files, truth %s",
-        ph.scenario.name, ph.seed, len(paths["dicom"]), paths["truth"],
-    )
+    _emit(f"zframe phantom: scenario {ph.scenario.name}, seed {ph.seed}, frame {ph.scenario.frame}: "
+          f"{ph.volume.n_slices} slices of {ph.volume.shape[1]}x{ph.volume.shape[2]} pixels")
+    dicom = list(paths["dicom"])
+    if dicom:
+        _wrote(dicom[0].parent, f"{len(dicom)} DICOM files, {dicom[0].name} ... {dicom[-1].name}")
+    _wrote(paths["truth"], "the true pose and every tube crossing")
+    if "nifti" in paths:
+        _wrote(paths["nifti"], "the same volume as NIfTI")
     return EXIT_OK
 
 
@@ -129,20 +253,22 @@ def _add_localize_parser(sub) -> None:
         "localize",
         help="find the Z-frame pose (frame -> LPS) in a DICOM folder/file, NIfTI or NRRD",
         description="Localize the Z-frame in INPUT and print the pose (frame -> DICOM patient LPS, "
-        "mm) with its quality figures. Exit 0: localized; 1: read but no valid pose; 2: unusable "
-        "input or arguments.",
+        "mm) with its quality figures and the files written. Exit 0: localized; 1: read but no valid "
+        "pose; 2: unusable input or arguments.",
     )
-    p.add_argument("input", metavar="INPUT", help="DICOM folder (recursive) or file, .nii/.nii.gz, .nrrd")
-    p.add_argument("--frame", default="z001", help="frame model name or JSON file (default z001)")
-    p.add_argument("--method", default="multi-slice", choices=["multi-slice", "line-fit", "single-image"])
-    p.add_argument("--centre", dest="centre_method", default="flip", choices=["flip", "centroid"],
-                   help="blob centre method (default flip)")
-    p.add_argument("--slices", metavar="START:END", help="slices to use, 0-based, END exclusive (default: automatic)")
-    p.add_argument("--z-toward", default="S", metavar="{L,R,A,P,S,I}",
-                   help="patient direction frame +z points toward (default S); decides between the frame "
-                   "and its 180-degree twin")
-    p.add_argument("--x-toward", metavar="{L,R,A,P,S,I}",
-                   help="patient direction frame +x points toward; decides turns about the frame's z axis "
+    p.add_argument("input", metavar="INPUT",
+                   help="DICOM folder (searched recursively) or file, .nii / .nii.gz, or .nrrd")
+    p.add_argument("--frame", default="z001", metavar="NAME", help=_frame_help())
+    p.add_argument("--method", default="multi-slice", choices=SOLVE_METHODS, help=_METHOD_HELP)
+    p.add_argument("--centre", dest="centre_method", default="flip", choices=CENTRE_METHODS, help=_CENTRE_HELP)
+    p.add_argument("--slices", metavar="START:END",
+                   help="slices to search, 0-based, END exclusive, e.g. 1:6 (default: every slice; the "
+                   "pose decides which are used)")
+    p.add_argument("--z-toward", default="S", type=str.upper, choices=DIRECTIONS, metavar="{L,R,A,P,S,I}",
+                   help="patient direction frame +z points toward: decides between the frame "
+                   "and its 180-degree twin, and is refused when the frame's z axis is near perpendicular to it")
+    p.add_argument("--x-toward", type=str.upper, choices=DIRECTIONS, metavar="{L,R,A,P,S,I}",
+                   help="patient direction frame +x points toward: decides turns about the frame's z axis "
                    "that the images cannot (a tube empty or out of view)")
     p.add_argument("--near", metavar="POSE.json",
                    help="an earlier zframe result (--json) for the same mounted frame: among poses the "
@@ -152,12 +278,11 @@ def _add_localize_parser(sub) -> None:
     p.add_argument("--series", metavar="UID", help="SeriesInstanceUID, when the folder holds several series")
     p.add_argument("--json", metavar="OUT", help="write the result as JSON")
     p.add_argument("--tfm", metavar="OUT", help="write the pose as an ITK transform file (3D Slicer)")
-    p.add_argument("--txt", metavar="OUT", help="write the 4x4 frame -> LPS matrix as text")
+    p.add_argument("--txt", metavar="OUT", help="write the 4x4 frame -> LPS matrix as text (with a # header)")
     p.add_argument("--report", metavar="OUT.html", help="write a visual QA report (self-contained HTML)")
     p.add_argument("--igtl", metavar="HOST:PORT", help="send frame_to_ras to an OpenIGTLink server")
     p.add_argument("--igtl-name", default="ZFrameToScanner", help="OpenIGTLink message name")
     p.add_argument("--force", action="store_true", help="replace existing output files")
-    # --- issue 11 (uncertainty): TRE target ---
     p.add_argument("--target", metavar="X,Y,Z", help="TRE target of the uncertainty, frame mm "
                    "(default 0,0,100: 100 mm along frame +z)")
     p.set_defaults(func=_run_localize)
@@ -220,7 +345,7 @@ def _input_paths(args) -> list:
     if getattr(args, "input", None):
         out.extend(("file", p) for p in io.input_paths(args.input))
     for name, value in sorted(vars(args).items()):
-        if name in _OUTPUT_FLAGS or name == "input" or not isinstance(value, str) or not value:
+        if name in _OUTPUT_FLAGS or name in ("input", "command_line") or not isinstance(value, str) or not value:
             continue
         try:
             p = Path(value)
@@ -238,15 +363,21 @@ def _same_file(a, b) -> bool:
         return False
 
 
-def _localize_any_series(args):
-    """Load INPUT; with several series, localize each and keep the one showing a frame."""
-    from . import io
-
+def _localize_kwargs(args) -> dict:
+    """The arguments of :func:`zframe.localize` the command line asked for."""
     kwargs = {"frame": args.frame, "method": args.method, "centre_method": args.centre_method,
               "slices": args.slices, "z_toward": args.z_toward, "x_toward": args.x_toward, "near": args.near,
               "robust": not args.plain}
     if getattr(args, "target", None):
         kwargs["target_frame_mm"] = _parse_target(args.target)
+    return kwargs
+
+
+def _localize_any_series(args):
+    """Load INPUT; with several series, localize each and keep the one showing a frame."""
+    from . import io
+
+    kwargs = _localize_kwargs(args)
     try:
         volume = io.load(args.input, series=args.series)
     except io.MultipleSeriesError as multi:
@@ -284,14 +415,15 @@ def _checked_localize(volume, kwargs):
         raise InputError(str(exc)) from None
 
 
-# --- issue 11: --target for the uncertainty ---
 def _parse_target(text: str) -> tuple[float, float, float]:
     """``--target X,Y,Z`` (frame mm) -> three finite floats, or an InputError."""
+    import math
+
     try:
         target = tuple(float(v) for v in text.split(","))
     except ValueError:
         target = ()
-    if len(target) != 3 or not all(np.isfinite(target)):
+    if len(target) != 3 or not all(math.isfinite(v) for v in target):
         raise InputError(f"--target must be three numbers X,Y,Z (frame mm), got {text!r}")
     return target
 
@@ -313,24 +445,28 @@ def _run_localize(args) -> int:
     # leaves no file claiming success; each file is then written atomically.
     outputs = []
     if args.json:
-        outputs.append((args.json, report.result_json(loc, source)))
+        outputs.append((args.json, report.result_json(loc, source), "result JSON"))
     if args.report:
         from .qa import html_report
 
-        outputs.append((args.report, html_report(volume, loc, source=source)))
+        page = html_report(volume, loc, source=source, command=getattr(args, "command_line", None))
+        outputs.append((args.report, page, "QA report"))
     if loc.ok and args.txt:
-        outputs.append((args.txt, report.matrix_text(loc.pose.matrix)))
+        outputs.append((args.txt, report.pose_text(loc, source), "4x4 frame -> LPS matrix"))
     if loc.ok and args.tfm:
         from .transform import itk_tfm_text
 
-        outputs.append((args.tfm, itk_tfm_text(loc.frame_to_ras)))
+        outputs.append((args.tfm, itk_tfm_text(loc.frame_to_ras), "ITK transform for 3D Slicer, to-parent frame -> RAS"))
     if loc.ok and igtl_target is not None:
         from .igtl import send_transform
 
         send_transform(igtl_target[0], igtl_target[1], loc.frame_to_ras.matrix, name=args.igtl_name)
-    for path, content in outputs:
-        io.write_output(path, content, force=args.force)
+    for path, content, what in outputs:
+        _wrote(io.write_output(path, content, force=args.force), what)
     if not loc.ok:
+        skipped = [f"--{flag}" for flag in ("txt", "tfm", "igtl") if getattr(args, flag, None)]
+        if skipped:
+            _emit(f"  not written: {', '.join(skipped)} (no pose passed its checks)")
         _error_line(f"zframe: FAILED: {_one_line(loc.error)}")
         return EXIT_NO_POSE
     if igtl_target is not None:
@@ -347,12 +483,13 @@ def _add_demo_parser(sub) -> None:
     p = sub.add_parser(
         "demo",
         help="built-in example: make a phantom scan with a known pose and localize it",
-        description="Render the 'paper' phantom (7 slices, 0.5 mm pixels, 3 mm slices, SNR 20) as a "
-        "DICOM series in OUT_DIR, localize the frame from those files, and compare with the truth.",
+        description="Render the 'paper' phantom (7 axial slices, 0.5 mm pixels, 3 mm slices, SNR 20) as a "
+        "DICOM series in OUT_DIR/dicom, localize the frame from those files, compare the pose with the "
+        "truth, and write OUT_DIR/result.json and OUT_DIR/report.html.",
     )
     p.add_argument("out_dir", nargs="?", default="zframe-demo", metavar="OUT_DIR",
-                   help="folder for the example files (default ./zframe-demo; must be new or empty)")
-    p.add_argument("--seed", type=int, default=0, help="phantom seed (default 0)")
+                   help="folder for the example files (must be new or empty unless --force)")
+    p.add_argument("--seed", type=int, default=0, help="phantom seed")
     p.add_argument("--force", action="store_true", help="reuse a non-empty OUT_DIR")
     p.set_defaults(func=_run_demo)
 
@@ -360,31 +497,38 @@ def _add_demo_parser(sub) -> None:
 def _run_demo(args) -> int:
     from pathlib import Path
 
+    import numpy as np
+
     from . import io, phantom, report
     from .localization import localize
+    from .qa import html_report
     from .transform import rotation_error_deg
 
     out = Path(args.out_dir)
-    ph, _paths = phantom.generate(out, "paper", args.seed, force=args.force)
+    ph, paths = phantom.generate(out, "paper", args.seed, force=args.force)
     dicom_dir = out / "dicom"
     _emit(f"zframe demo: wrote a {ph.volume.n_slices}-slice phantom DICOM series to {dicom_dir}")
     volume = io.load(dicom_dir)
     loc = localize(volume)
     _emit(report.summary_text(loc, str(dicom_dir)))
-    from .qa import html_report
-
-    outputs = [(out / "result.json", report.result_json(loc, str(dicom_dir))),
-               (out / "report.html", html_report(volume, loc, source=str(dicom_dir)))]
-    for path, content in outputs:
-        io.write_output(path, content, force=True)
+    written = [(dicom_dir, f"{len(paths['dicom'])} DICOM files of the phantom"),
+               (paths["truth"], "the phantom's true pose")]
+    outputs = [(out / "result.json", report.result_json(loc, str(dicom_dir)), "result JSON"),
+               (out / "report.html", html_report(volume, loc, source=str(dicom_dir), command=args.command_line),
+                "QA report")]
+    for path, content, what in outputs:
+        written.append((io.write_output(path, content, force=True), what))
+    if loc.ok:
+        truth = ph.frame_to_lps
+        dt = float(np.linalg.norm(loc.pose.translation - truth.translation))
+        dr = rotation_error_deg(loc.pose, truth)
+        _emit(f"  versus the phantom's truth: translation error {dt:.4f} mm, rotation error {dr:.4f} deg")
+    for path, what in written:
+        _wrote(path, what)
     if not loc.ok:
         _error_line(f"zframe: FAILED: {_one_line(loc.error)}")
         return EXIT_NO_POSE
-    truth = ph.frame_to_lps
-    dt = float(np.linalg.norm(loc.pose.translation - truth.translation))
-    dr = rotation_error_deg(loc.pose, truth)
-    _emit(f"  versus the phantom's truth: translation error {dt:.4f} mm, rotation error {dr:.4f} deg")
-    _emit(f"  files: {out / 'result.json'}, {out / 'report.html'}")
+    _emit(f"  next: open {out / 'report.html'}, or try: zframe localize {dicom_dir} --report qa.html")
     return EXIT_OK
 
 
@@ -397,21 +541,22 @@ def _add_bench_parser(sub) -> None:
         "OUT/results.csv, OUT/report.md, OUT/report.html and the plots (PNG). The same --seed gives "
         "the same numbers for any --workers and --scheduler.",
     )
-    p.add_argument("--scenario", default="paper", help="scenario name or JSON file (default: paper)")
+    p.add_argument("--scenario", default="paper", metavar="NAME",
+                   help=f"a shipped scenario ({', '.join(_shipped('scenarios'))}) or a JSON file")
     p.add_argument("--study", default="methods",
-                   help="study name, group (paper, sweeps, all, ...) or comma list (default: methods)")
+                   help="study name, group (paper, sweeps, all, ...) or comma list; --list shows them")
     p.add_argument("--list", action="store_true", help="list the studies and groups, then exit")
-    p.add_argument("--trials", type=int, default=20, help="trials per condition (default: 20)")
-    p.add_argument("--seed", type=int, default=0, help="base seed (default: 0)")
+    p.add_argument("--trials", type=int, default=20, help="trials per condition")
+    p.add_argument("--seed", type=int, default=0, help="base seed")
     p.add_argument("--workers", type=int, default=1,
-                   help="worker processes, or the LocalCluster size with --scheduler local (default: 1)")
+                   help="worker processes, or the LocalCluster size with --scheduler local")
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="run the trials on Dask: 'local' starts a LocalCluster of --workers processes, "
                    "tcp://HOST:PORT uses a running scheduler (needs pip install \"zframe[distributed]\")")
     p.add_argument("--target", metavar="X,Y,Z",
                    help="TRE target in frame coordinates, mm (default: --target-distance-mm along frame +z)")
     p.add_argument("--target-distance-mm", type=float, default=100.0,
-                   help="TRE target distance from the frame centre along frame +z, mm (default: 100)")
+                   help="TRE target distance from the frame centre along frame +z, mm")
     p.add_argument("--out", metavar="DIR", help="output folder (must be empty unless --force); required")
     p.add_argument("--force", action="store_true", help="overwrite the benchmark files in a non-empty DIR")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -455,7 +600,13 @@ def _run_bench(args) -> int:
     )
     written = bench.run_benchmark(config, args.out, force=args.force,
                                   progress=not args.quiet and sys.stderr.isatty())
-    logging.getLogger("zframe.cli").info("bench: wrote %s", ", ".join(str(p) for p in written.values()))
+    _emit(f"zframe bench: {', '.join(studies)} on scenario {args.scenario}, {args.trials} trial(s) per "
+          f"condition, seed {args.seed}")
+    for path in written.values():
+        _emit(f"  wrote {path}")
+    report = written.get("report.html") or written.get("report.md")
+    if report is not None:
+        _emit(f"  the report: {report}")
     return EXIT_OK
 
 
@@ -539,9 +690,10 @@ def _add_node_arguments(p) -> None:
     p.add_argument("--idle-s", type=float, default=5.0, metavar="S",
                    help="a series is complete when nothing of it arrived/changed for S seconds (default 5)")
     p.add_argument("--frame", default="z001", help="frame model name or JSON file (default z001)")
-    p.add_argument("--method", default="multi-slice", choices=["multi-slice", "line-fit", "single-image"])
+    p.add_argument("--method", default="multi-slice", choices=["multi-slice", "line-fit", "single-image"],
+                   help=_METHOD_HELP)
     p.add_argument("--centre", dest="centre_method", default="flip", choices=["flip", "centroid"],
-                   help="blob centre method (default flip)")
+                   help=_CENTRE_HELP)
     p.add_argument("--z-toward", default="S", metavar="{L,R,A,P,S,I}",
                    help="patient direction frame +z points toward (default S)")
     p.add_argument("--series-filter", metavar="REGEX",
@@ -656,6 +808,11 @@ _SUBCOMMANDS: list = [
 def main(argv: list[str] | None = None) -> int:
     parser = _build_parser()
     args = parser.parse_args(argv)
+    if not hasattr(args, "command_line"):
+        raw = sys.argv[1:] if argv is None else list(argv)
+        import shlex
+
+        args.command_line = " ".join(["zframe", *(shlex.quote(str(a)) for a in raw)])
     logging.basicConfig(
         level=logging.INFO if args.verbose else logging.WARNING,
         format="zframe: %(levelname)s: %(message)s",
@@ -675,14 +832,25 @@ def main(argv: list[str] | None = None) -> int:
         _error_line("zframe: interrupted")
         return 130
     except MemoryError:
-        logging.getLogger("zframe").debug("out of memory", exc_info=True)
+        from .io import MAX_VOXELS_ENV
+
+        if args.verbose:
+            import traceback
+
+            traceback.print_exc(file=sys.stderr)
         _error_line("zframe: error: out of memory: the input needs more memory than is available "
                     f"(zframe's size limit is set by {MAX_VOXELS_ENV}); pass fewer slices")
         return EXIT_BAD_INPUT
-    except Exception as exc:  # never a traceback for the user; -v logs it
-        logging.getLogger("zframe").debug("unexpected error", exc_info=True)
+    except Exception as exc:  # no traceback for the user unless asked for with -v
+        if args.verbose:
+            import traceback
+
+            traceback.print_exc(file=sys.stderr)
+            hint = "the traceback is above"
+        else:
+            hint = "run with -v for the traceback"
         _error_line(f"zframe: error: unexpected {type(exc).__name__}: {exc} (the input could not be "
-                    "processed; run with -v for details and report it if the input looks valid)")
+                    f"processed; {hint}, and report it if the input looks valid)")
         return EXIT_BAD_INPUT
 
 

@@ -13,7 +13,8 @@ import numpy as np
 
 from .localization import Localization
 
-__all__ = ["matrix_text", "result_dict", "result_json", "slice_ranges", "summary_text", "uncertainty_lines"]
+__all__ = ["EULER_CONVENTION", "euler_lines", "matrix_text", "hypothesis_rows", "outlier_text", "pose_text", "rotation_angles_deg",
+           "warning_texts", "result_dict", "result_json", "slice_ranges", "summary_text", "uncertainty_lines"]
 
 
 def matrix_text(matrix: np.ndarray) -> str:
@@ -22,15 +23,58 @@ def matrix_text(matrix: np.ndarray) -> str:
     return "\n".join(" ".join(f"{v: .9f}" for v in row) for row in m) + "\n"
 
 
-def _euler_text(pose) -> str:
-    rx, ry, rz = np.degrees(_xyz_angles(pose.rotation))
-    return f"rotations about LPS x, y, z (extrinsic, deg): {rx:+.3f} {ry:+.3f} {rz:+.3f}"
+#: How the summary, the QA report and the JSON give a rotation as three angles.
+EULER_CONVENTION = ("extrinsic x-y-z (rotate about the fixed x axis, then y, then z: R = Rz Ry Rx), "
+                    "degrees")
 
 
-def _xyz_angles(r: np.ndarray) -> np.ndarray:
+def rotation_angles_deg(rotation: np.ndarray) -> np.ndarray:
+    """Angles (deg) about the fixed x, y, z axes of the space a rotation maps into, in the
+    extrinsic x-y-z convention (``R = Rz @ Ry @ Rx``, scipy's ``"xyz"``).
+
+    Examples
+    --------
+    >>> r = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # 90 deg about z
+    >>> rotation_angles_deg(r).round(6).tolist()
+    [0.0, 0.0, 90.0]
+    """
     from scipy.spatial.transform import Rotation
 
-    return Rotation.from_matrix(r).as_euler("xyz")
+    return np.degrees(Rotation.from_matrix(np.asarray(rotation, float)).as_euler("xyz"))
+
+
+def euler_lines(loc: Localization) -> list[str]:
+    """The pose's rotation as angles about the LPS axes (DICOM) and about the RAS axes
+    (3D Slicer's view of the same pose), with the convention."""
+    lps = rotation_angles_deg(loc.pose.rotation)
+    ras = rotation_angles_deg(loc.frame_to_ras.rotation)
+    return [
+        "  rotation, " + EULER_CONVENTION + ":",
+        f"    about LPS x, y, z (DICOM):        {lps[0]:+9.3f} {lps[1]:+9.3f} {lps[2]:+9.3f}",
+        f"    about RAS x, y, z (3D Slicer):    {ras[0]:+9.3f} {ras[1]:+9.3f} {ras[2]:+9.3f}",
+        f"    in all, frame axes {loc.pose.rotation_angle_deg:.3f} deg from the LPS axes, "
+        f"{loc.frame_to_ras.rotation_angle_deg:.3f} deg from the RAS axes",
+    ]
+
+
+def pose_text(loc: Localization, source: str = "") -> str:
+    """``--txt``: the 4x4 frame -> LPS matrix under ``#`` header lines saying what it maps
+    (``numpy.loadtxt`` skips them and reads the matrix).
+
+    Raises ``ValueError`` for a localization without an accepted pose.
+    """
+    if not loc.ok or loc.pose is None:
+        raise ValueError("pose_text needs a successful localization (loc.ok)")
+    from . import __version__
+
+    head = [
+        f"zframe {__version__} pose of frame model {loc.frame}" + (f", from {source}" if source else ""),
+        "4x4 rigid transform frame -> LPS (DICOM patient coordinates), millimetres:",
+        "p_lps = M @ [x, y, z, 1] for a point (x, y, z) in frame model coordinates;",
+        "the last column is the frame origin in LPS. For 3D Slicer (RAS) negate the first two rows.",
+        f"residual RMS {loc.residual_rms_mm:.3f} mm; slices used {slice_ranges(loc.slices_used)}",
+    ]
+    return "".join(f"# {line}\n" for line in head) + matrix_text(loc.pose.matrix)
 
 
 def summary_text(loc: Localization, source: str = "") -> str:
@@ -47,7 +91,8 @@ def summary_text(loc: Localization, source: str = "") -> str:
         label = "pose" if loc.ok else "rejected pose (do not use)"
         lines.append(f"  {label}: frame origin at LPS ({t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}) mm"
                      f" = RAS ({tr[0]:.3f}, {tr[1]:.3f}, {tr[2]:.3f}) mm")
-        lines.append(f"  {_euler_text(loc.pose)}; frame z axis in LPS {np.round(loc.pose.rotation[:, 2], 4).tolist()}")
+        lines.extend(euler_lines(loc))
+        lines.append(f"  frame z axis in LPS {np.round(loc.pose.rotation[:, 2], 4).tolist()}")
         lines.append("  frame -> LPS matrix:")
         lines.extend("    " + row for row in matrix_text(loc.pose.matrix).splitlines())
     if loc.residual_rms_mm is not None:
@@ -56,7 +101,7 @@ def summary_text(loc: Localization, source: str = "") -> str:
                      f"{n_in} of {len(loc.fiducials)} centres used")
     lines.extend(uncertainty_lines(loc))
     lines.append(f"  slices used: {slice_ranges(loc.slices_used) or 'none'}")
-    for w in loc.warnings:
+    for w in warning_texts(loc):
         lines.append(f"  warning: {w}")
     return "\n".join(lines)
 
@@ -111,6 +156,10 @@ def result_dict(loc: Localization, source: str = "") -> dict:
         "frame_to_lps": None if loc.pose is None or not loc.ok else loc.pose.matrix.tolist(),
         "frame_to_ras": None if loc.pose is None or not loc.ok else loc.frame_to_ras.matrix.tolist(),
         "rejected_frame_to_lps": loc.pose.matrix.tolist() if loc.pose is not None and not loc.ok else None,
+        "rotation_deg": None if loc.pose is None or not loc.ok else {
+            "convention": EULER_CONVENTION,
+            "about_lps_xyz": [round(float(v), 6) for v in rotation_angles_deg(loc.pose.rotation)],
+            "about_ras_xyz": [round(float(v), 6) for v in rotation_angles_deg(loc.frame_to_ras.rotation)]},
         "slices_used": list(loc.slices_used),
         "fiducials": [
             {
@@ -154,24 +203,117 @@ def _num(v):
     return round(v, 6) if np.isfinite(v) else None
 
 
+def hypothesis_rows(loc: Localization) -> list[dict]:
+    """Every pose the frame's symmetries allowed, with its evidence and why it was kept or
+    excluded (``[]`` when no hypotheses were weighed).
+
+    Each row: ``symmetry`` (how it relates to the first fit), ``rotation_from_reported_deg``,
+    ``explained_centres``, ``absent_crossings`` (tubes it predicts where the image is dark),
+    ``penalty`` (unexplained centres + absent crossings), ``excluded_by_images``,
+    ``outcome`` (``"reported"``, ``"excluded by the images"``, ``"excluded by a hint"``,
+    ``"not excluded"``) and ``why`` (a sentence).
+    """
+    rep = loc.hypotheses
+    if rep is None:
+        return []
+    ref_i = rep.chosen if rep.chosen is not None else (rep.undecided[0] if rep.undecided else rep.best)
+    ref = rep.hypotheses[ref_i].pose
+    best = rep.hypotheses[rep.best]
+    hp = loc.params.hypotheses
+    sigma2 = max(best.rss / max(2 * best.n_explained - 6, 1), 1e-12)
+    hints = {k: loc.request.get(k) for k in ("z_toward", "x_toward", "near") if loc.request.get(k) is not None}
+    out = []
+    for i, h in enumerate(rep.hypotheses):
+        rel = ref.inverse() @ h.pose
+        angle = float(rel.rotation_angle_deg)
+        penalty = int(rep.penalties[i])
+        if i == rep.chosen:
+            outcome = "reported"
+            if len(rep.remaining) == 1:
+                why = "the images favour it: fewest unexplained centres and dark crossings, then smallest residuals"
+            else:
+                why = f"chosen by {_hint_names(rep.decided_by)} among the poses the images allow"
+        elif i not in rep.remaining:
+            outcome = "excluded by the images"
+            d_pen = penalty - int(rep.penalties[rep.best])
+            d_chi = (h.rss - best.rss) / sigma2
+            if d_pen >= hp.penalty_margin:
+                why = (f"explains {d_pen} fewer centre(s) or dark crossing(s) than the best pose "
+                       f"(penalty {penalty} against {int(rep.penalties[rep.best])}; {hp.penalty_margin} excludes)")
+            elif d_chi >= hp.chi2_margin:
+                why = (f"fits the same centres worse: residual sum of squares {d_chi:.1f} noise variances above "
+                       f"the best pose's ({hp.chi2_margin:g} excludes)")
+            else:
+                why = "the same pose as another hypothesis"
+        elif rep.chosen is not None:
+            outcome = "excluded by a hint"
+            why = _hint_angles(h.pose, hints) + f"; {_hint_names(rep.decided_by)} decided against it"
+        else:
+            outcome = "not excluded"
+            why = "neither the images nor the hints exclude it: " + (_hint_angles(h.pose, hints) or "no hint given")
+        out.append({
+            "symmetry": "as fitted" if h.symmetry is None else h.symmetry.describe(),
+            "rotation_from_reported_deg": _num(angle),
+            "explained_centres": int(h.n_explained),
+            "absent_crossings": int(h.n_absent),
+            "penalty": penalty,
+            "excluded_by_images": i not in rep.remaining,
+            "outcome": outcome,
+            "why": why,
+        })
+    return out
+
+
+def _hint_names(decided_by: str) -> str:
+    names = [f"--{n.replace('_', '-')}" for n in (decided_by or "").split(",") if n]
+    return " and ".join(names) if names else "the hints"
+
+
+def _hint_angles(pose, hints: dict) -> str:
+    """How far this pose's frame axes are from the hinted directions (degrees)."""
+    from .hypotheses import direction_vector
+
+    parts = []
+    for key, axis in (("z_toward", 2), ("x_toward", 0)):
+        if key in hints:
+            try:
+                v = direction_vector(hints[key], key)
+            except ValueError:
+                continue
+            a = float(np.degrees(np.arccos(np.clip(pose.rotation[:, axis] @ v, -1.0, 1.0))))
+            parts.append(f"frame +{'zx'[axis == 0]} {a:.0f} deg from {hints[key]}")
+    if "near" in hints:
+        parts.append(f"near pose given ({hints['near']})")
+    return ", ".join(parts)
+
+
 def _hypotheses_dict(loc: Localization) -> dict | None:
     """Every pose the frame's symmetries allowed, with its evidence (JSON)."""
     rep = loc.hypotheses
     if rep is None:
         return None
-    ref = rep.hypotheses[rep.chosen if rep.chosen is not None else rep.best].pose
+    return {"decided_by": rep.decided_by or None, "chosen": rep.chosen, "alternatives": hypothesis_rows(loc)}
+
+
+def outlier_text(loc: Localization) -> str:
+    """The centres the fit left out, by slice: ``"slice 5: P3 1.21 mm, D2 0.98 mm; ..."``
+    (``""`` when none)."""
+    by_slice: dict[int, list[str]] = {}
+    for f in sorted(loc.fiducials, key=lambda f: (f.slice, f.tube)):
+        if not f.inlier:
+            by_slice.setdefault(f.slice, []).append(f"{f.tube} {f.residual_mm:.2f} mm")
+    return "; ".join(f"slice {k}: {', '.join(v)}" for k, v in by_slice.items())
+
+
+def warning_texts(loc: Localization) -> list[str]:
+    """The warnings, the outlier warning completed with the centres it means."""
     out = []
-    for i, h in enumerate(rep.hypotheses):
-        rel = ref.inverse() @ h.pose
-        out.append({
-            "symmetry": "as fitted" if h.symmetry is None else h.symmetry.describe(),
-            "rotation_from_reported_deg": _num(rel.rotation_angle_deg),
-            "explained_centres": h.n_explained,
-            "absent_crossings": h.n_absent,
-            "penalty": rep.penalties[i],
-            "excluded_by_images": i not in rep.remaining,
-        })
-    return {"decided_by": rep.decided_by or None, "chosen": rep.chosen, "alternatives": out}
+    named = outlier_text(loc)
+    for w in loc.warnings:
+        if named and "rejected as outliers" in w:
+            w = f"{w}: {named}"
+        out.append(w)
+    return out
 
 
 def _uncertainty_dict(loc: Localization) -> dict | None:

@@ -521,3 +521,33 @@ def test_ambiguity_measure_counts_a_refusal_and_a_right_pose_never_a_wrong_one(t
         assert "3 localizations: 1 right, 2 refused, 0 wrong: no wrong pose." in text, written
     finally:
         bench.unregister_study("test-ambiguity")
+
+
+def test_clinical_detection_counts_against_the_truth():
+    """The clinical study's measure on one phantom: every measurable visible crossing is
+    counted once, a refused localization finds nothing, and a kept centre off its
+    tube's truth crossing is a false match."""
+    import dataclasses as dc
+
+    from zframe import phantom
+    from zframe.bench.studies.clinical import detection_counts, measurable
+    from zframe.localization import localize
+
+    ph = phantom.render(phantom.load_scenario("clinical"), 0)
+    loc = localize(ph.volume)
+    assert loc.ok, loc.error
+    c = detection_counts(loc, ph)
+    assert c["n_visible"] == len(measurable(ph)) and 0 < c["n_found"] <= c["n_visible"]
+    assert c["n_found"] >= 0.9 * c["n_visible"] and c["n_false"] == 0
+    assert c["n_slices_visible5_used"] <= c["n_slices_visible5"]
+    # Move one kept centre 2 mm: it becomes a false match and its crossing is no longer found.
+    f0 = next(f for f in loc.fiducials if f.inlier)
+    moved = [dc.replace(f0, lps=f0.lps + [2.0, 0, 0])] + [f for f in loc.fiducials if f is not f0]
+
+    class Fake:
+        ok, fiducials, slices_used = True, moved, loc.slices_used
+
+    c2 = detection_counts(Fake(), ph)
+    assert c2["n_false"] == 1 and c2["n_found"] == c["n_found"] - 1
+    Fake.ok = False
+    assert detection_counts(Fake(), ph)["n_found"] == 0

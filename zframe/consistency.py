@@ -21,7 +21,15 @@ false-alarm probability ``alpha / (number of splits)`` (Bonferroni). The noise s
 the fit's own: on a real scan whose frame differs from its model by a few tenths of a
 millimetre the residuals are larger and only a correspondingly larger step counts.
 
-A significant split is reported as motion only if the two groups' poses differ by at
+Only splits whose two groups each determine a full pose (Jacobian rank 6) are tested:
+a slice or two at the slab's end with a couple of centres cannot tell a move from a
+biased section (an air pocket at a tube's end). A significant split is reported as
+motion when the smaller group pulls the common pose by at least ``min_effect_mm`` /
+``min_effect_deg`` away from the larger group's own pose (whatever the smaller group's
+centres are made of, the reported pose would not be the larger group's), or when its
+pose change is at least ``min_effect_se`` times its delete-one-centre
+jackknife standard error (a move survives leaving any centre out; a few biased
+sections do not), and the two groups' poses differ by at
 least ``min_effect_mm`` at the frame's tubes (RMS displacement of the tube end points)
 or ``min_effect_deg``: the test is exact enough on clean phantoms to flag a micrometre.
 """
@@ -57,11 +65,24 @@ class ConsistencyParams:
         the tube end points, mm.
     min_effect_deg : float
         The same for the rotation between the groups, degrees.
+    min_effect_se : float
+        The pose change must also be this many times its delete-one-centre jackknife
+        standard error: a move displaces every centre after it, so it survives leaving
+        any one centre out, while a difference made by a few biased sections (an air
+        pocket at a tube's end, a section cut by the slab's edge) does not.
+    keep_larger_fraction : float or None
+        When a split is found and one group holds at least this share of the centres
+        (and shows no split itself), localization reports that group's pose with a
+        warning naming the slices left out, rather than failing: it is a true pose of
+        the frame either way (if the frame moved, the pose of most of the scan; if the
+        other group's sections are biased, the better one). None: always fail.
     """
 
     alpha: float = 1e-6
     min_effect_mm: float = 0.05
     min_effect_deg: float = 0.05
+    min_effect_se: float = 4.0
+    keep_larger_fraction: float | None = 0.6
 
 
 @dataclass(frozen=True)
@@ -82,6 +103,11 @@ class MotionTest:
         ``alpha / number of splits``.
     effect_mm, effect_deg : float
         Pose change between the groups (see :class:`ConsistencyParams`).
+    effect_se_mm : float
+        Its delete-one-centre jackknife standard error, mm.
+    pull_mm, pull_deg : float
+        How far the larger group's own pose is from the common fit (the smaller group's
+        pull on the reported pose), mm at the tube ends / degrees.
     """
 
     moved: bool
@@ -93,13 +119,18 @@ class MotionTest:
     threshold_p: float
     effect_mm: float
     effect_deg: float
+    effect_se_mm: float = 0.0
+    pull_mm: float = 0.0
+    pull_deg: float = 0.0
 
     def describe(self) -> str:
         if self.split_after is None:
             return "no split tested (fewer than 2 slices)"
         a, b = self.first_group, self.second_group
         return (f"slices {_span(a)} and {_span(b)} want poses {self.effect_mm:.2f} mm / {self.effect_deg:.2f} deg "
-                f"apart (F = {self.f_statistic:.1f}, p = {self.p_value:.1e}, limit {self.threshold_p:.1e})")
+                f"apart (SE {self.effect_se_mm:.2f} mm; they pull the common pose {self.pull_mm:.2f} mm / "
+                f"{self.pull_deg:.2f} deg; F = {self.f_statistic:.1f}, p = {self.p_value:.1e}, limit "
+                f"{self.threshold_p:.1e})")
 
 
 def _span(idx) -> str:
@@ -178,8 +209,8 @@ def detect_motion(frame: FrameModel, obs: Observations, pose: RigidTransform,
         gain_b, pb, db = _projection_gain(j[~a], r[~a])
         q = pa + pb - 6
         dof = n - pa - pb
-        if q <= 0 or dof <= 0:
-            continue
+        if pa < 6 or pb < 6 or dof <= 0:
+            continue  # a group that does not determine a pose of its own cannot show a move
         rss_split = max(rss0 - gain_a - gain_b, 1e-30)
         f_stat = ((gain_a + gain_b) / q) / (rss_split / dof)
         p = float(f_dist.sf(f_stat, q, dof))
@@ -189,8 +220,41 @@ def detect_motion(frame: FrameModel, obs: Observations, pose: RigidTransform,
         return none
     i, p, f_stat, da, db = best
     effect_mm, effect_deg = _effect(frame, pose, db - da)
-    moved = p < threshold and (effect_mm >= params.min_effect_mm or effect_deg >= params.min_effect_deg)
+    a = np.isin(rows_slice, slices[: i + 1])
+    se_mm = _jackknife_se(frame, pose, j, r, a, obs)
+    # How far the larger group's own pose is from the common one: the harm the other
+    # group does to the reported pose, whatever it is made of.
+    major_mm, major_deg = _effect(frame, pose, db if (~a).sum() >= a.sum() else da)
+    big = effect_mm >= params.min_effect_mm or effect_deg >= params.min_effect_deg
+    robust_move = big and effect_mm >= params.min_effect_se * se_mm
+    harmful = major_mm >= params.min_effect_mm or major_deg >= params.min_effect_deg
+    moved = p < threshold and (robust_move or harmful)
     return MotionTest(bool(moved), slices[i], tuple(slices[: i + 1]), tuple(slices[i + 1:]), float(f_stat), p,
-                      threshold, effect_mm, effect_deg)
+                      threshold, effect_mm, effect_deg, se_mm, major_mm, major_deg)
+
+
+def _jackknife_se(frame, pose, j, r, in_a, obs) -> float:
+    """Delete-one-centre jackknife standard error (mm) of the groups' pose difference.
+
+    A move shifts every centre after it the same way, so leaving any one out changes
+    the difference little; a difference made by one or two biased centres (a cut or
+    bitten section) collapses when they are left out."""
+    centre_of_row = np.repeat(np.arange(len(obs)), 2)
+    reps = []
+    for c in range(len(obs)):
+        keep = centre_of_row != c
+        _, pa, da = _projection_gain(j[in_a & keep], r[in_a & keep])
+        _, pb, db = _projection_gain(j[~in_a & keep], r[~in_a & keep])
+        if pa < 6 or pb < 6:
+            return float("inf")  # some centre is indispensable: the groups are too weakly determined
+        reps.append(db - da)
+    reps = np.array(reps)
+    n = len(reps)
+    mean = reps.mean(0)
+    # Displacements of the tube ends under each replicate's deviation from the mean.
+    pts = pose.apply(np.vstack([frame.starts, frame.ends]))
+    dev = [np.cross(d[:3], pts) + d[3:] for d in reps - mean]
+    var = (n - 1) / n * np.sum([np.mean(np.sum(v**2, axis=1)) for v in dev])
+    return float(np.sqrt(var))
 
 

@@ -525,6 +525,60 @@ def _not_found_message(detections: Mapping, frame: FrameModel, n_searched: int, 
     )
 
 
+def _keep_larger_group(frame, fitter, obs: Observations, fit: RobustFit, motion: MotionTest,
+                       params: ConsistencyParams):
+    """When two groups of slices want different poses and one holds at least
+    ``params.keep_larger_fraction`` of the centres, report that group's own pose (if it
+    is itself consistent) and leave the other out, saying so."""
+    frac = params.keep_larger_fraction
+    if frac is None:
+        return fit, motion, None
+    in_first = np.isin(obs.slice_index, motion.first_group) & fit.inliers
+    in_second = np.isin(obs.slice_index, motion.second_group) & fit.inliers
+    major, minor = (in_first, motion.second_group) if in_first.sum() >= in_second.sum() else \
+        (in_second, motion.first_group)
+    if major.sum() < frac * (in_first.sum() + in_second.sum()):
+        return fit, motion, None
+    new = fitter(obs.select(major), fit.pose)
+    if not new:
+        return fit, motion, None
+    inliers = np.zeros(len(obs), bool)
+    inliers[major] = new.inliers
+    again = detect_motion(frame, obs.select(inliers), new.pose, params)
+    if again.moved:
+        return fit, motion, None
+    keep = sorted({int(k) for k in obs.slice_index[inliers]})
+    note = (f"slices {_span_text(list(minor))} and {_span_text(keep)} want different poses "
+            f"({motion.effect_mm:.2f} mm / {motion.effect_deg:.2f} deg apart: the frame moved, or those sections are "
+            f"biased); slices {_span_text(list(minor))} were left out and the pose is that of slices {_span_text(keep)}")
+    return dataclasses.replace(new, inliers=inliers), again, note
+
+
+def _drop_disagreeing_slices(fitter, obs: Observations, fit: RobustFit) -> RobustFit:
+    """A slice is one image: when most of its centres disagree with the pose, the few
+    that happen to fall within the outlier threshold are no evidence for it either (a
+    frame that turned between slices leaves the centres near the turn's axis in
+    place). Leave such slices out entirely and refit."""
+    drop = np.zeros(len(obs), bool)
+    for k in obs.slices:
+        m = obs.slice_index == k
+        n_out = int(np.count_nonzero(~fit.inliers[m]))
+        if n_out >= 2 and 2 * n_out >= int(m.sum()) and np.any(fit.inliers[m]):
+            drop |= m
+    if not drop.any():
+        return fit
+    new = fitter(obs.select(~drop), fit.pose)
+    if not new:
+        return fit
+    inliers = np.zeros(len(obs), bool)
+    inliers[~drop] = new.inliers
+    n_out = int((~inliers).sum())
+    notes = tuple(n for n in new.notes if "rejected as outliers" not in n) + (
+        f"{n_out} centre(s) rejected as outliers (> {new.threshold_mm:.2f} mm, or in a slice where most "
+        "centres disagree)",)
+    return dataclasses.replace(new, inliers=inliers, notes=notes)
+
+
 def _span_text(idx) -> str:
     idx = sorted(idx)
     runs, start = [], idx[0]
@@ -779,11 +833,18 @@ def localize(
             warnings.append(f"the images allow {len(report.remaining)} poses; {report.decided_by.replace('_', '-')} "
                             "chose this one")
     fit, obs, labels = chosen.fit, chosen.observations, chosen.labels
+    if robust:
+        fit = _drop_disagreeing_slices(fitter, obs, fit)
     warnings.extend(fit.notes)
     # 7. consistency
     t0 = time.perf_counter()
     kept = obs.select(fit.inliers)
     motion = detect_motion(frame_model, kept, fit.pose, params.consistency)
+    if motion.moved and robust:
+        fit, motion, note = _keep_larger_group(frame_model, fitter, obs, fit, motion, params.consistency)
+        if note:
+            warnings.append(note)
+        kept = obs.select(fit.inliers)
     rejected_slices = sorted(set(obs.slices) - set(kept.slices))
     group_note = None
     if rejected_slices:

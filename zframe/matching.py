@@ -65,21 +65,41 @@ class MatchParams:
     crowd_gap_mm : float
         Beyond twice the tube radius, how close two predicted crossings may be before
         their sections run into one blob (blur and partial-volume rim): such crossings
-        are not labelled by a pose, since neither centre would be clean.
+        are not labelled by a pose, since neither centre would be clean (measured on the
+        clinical phantoms: such centres are 1.7-2.9 mm off, the others 0.06 mm).
+    end_tilt_deg : float
+        A tube crossing the slices within this angle of their normal keeps an unbiased
+        in-plane centre when the slab runs past its end (only its brightness drops);
+        a more oblique tube's section is cut on one side there, so crossings whose
+        section reaches past the tube's end are not labelled by a pose.
+    shape_tolerance : float or None
+        A blob labelled by a pose must have the section's shape: its intensity second
+        moments along and across the tube's in-plane direction within this factor of the
+        predicted ones (a disc of the tube radius stretched by the tilt and smeared over
+        the slab, plus the blur measured on the stack's own blobs). A section cut by the
+        slab's edge, a fluid level or a tube end, split by a bubble or merged with a
+        neighbour is off-shape and its centre off the axis (on the shipped phantoms such
+        centres are 0.4-0.8 mm off, the others 0.02-0.06 mm): not labelled. None: no check.
     """
 
     tolerance_mm: float = 3.0
     max_stretch: float = 1.6
     max_candidates: int | None = None
     crowd_gap_mm: float = 2.0
+    end_tilt_deg: float = 3.0
+    shape_tolerance: float | None = 1.33
 
     def __post_init__(self):
-        for name in ("tolerance_mm", "max_stretch", "crowd_gap_mm"):
+        for name in ("tolerance_mm", "max_stretch", "crowd_gap_mm", "end_tilt_deg"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise ValueError(f"MatchParams.{name} must be a positive finite number, got {v!r}")
         if self.max_stretch < 1:
             raise ValueError("MatchParams.max_stretch must be at least 1")
+        if self.shape_tolerance is not None and not (isinstance(self.shape_tolerance, (int, float))
+                                                     and np.isfinite(self.shape_tolerance)
+                                                     and self.shape_tolerance > 1):
+            raise ValueError("MatchParams.shape_tolerance must be a number > 1 or None")
         if self.max_candidates is not None and not (isinstance(self.max_candidates, int) and self.max_candidates >= 3):
             raise ValueError("MatchParams.max_candidates must be an integer >= 3 or None")
 
@@ -297,6 +317,7 @@ class CrossingStatus:
     OUTSIDE = "outside"    #: outside the image (or too close to its edge to be whole)
     END = "tube end"       #: the slab reaches past the tube's end: the section is cut
     CROWDED = "crowded"    #: another tube's section runs into it
+    MISSHAPEN = "off-shape"  #: a blob is there, but not the section's shape (cut, split, merged)
     PARALLEL = "in plane"  #: the tube runs along the slice
 
 
@@ -346,7 +367,6 @@ def label_by_pose(
     pose: RigidTransform,
     thickness_mm: float,
     params: MatchParams = MatchParams(),
-    end_tilt_deg: float = 3.0,
 ) -> dict[int, PoseLabels]:
     """Label every slice's blobs by where ``pose`` puts the tubes.
 
@@ -360,11 +380,7 @@ def label_by_pose(
     thickness_mm : float
         Slice thickness (decides whether a section near a tube's end is whole).
     params : MatchParams
-        ``tolerance_mm`` and ``crowd_gap_mm`` are used.
-    end_tilt_deg : float
-        A tube crossing the slices within this angle of their normal keeps an unbiased
-        in-plane centre even when the slab runs past its end (only its brightness
-        drops), so its end zone is not excluded.
+        ``tolerance_mm``, ``crowd_gap_mm`` and ``end_tilt_deg`` are used.
 
     Returns
     -------
@@ -376,13 +392,14 @@ def label_by_pose(
     n_tubes = len(frame.tubes)
     lengths = np.array([t.length_mm for t in frame.tubes])
     radii = frame.radii_mm
+    shapes = []  # (slice, tube, measured along, across, predicted along, across) of labelled blobs
     for k, plane in planes.items():
         det = detections.get(k)
         cross, along, reach = section_extent_mm(frame, pose, plane, thickness_mm)
         status = [CrossingStatus.NO_BLOB] * n_tubes
         pred_rc = plane.lps_to_pixel(cross)
         cos_t = np.abs(pose.apply_vector(frame.directions) @ plane.normal)
-        tilted = cos_t < np.cos(np.radians(end_tilt_deg))
+        tilted = cos_t < np.cos(np.radians(params.end_tilt_deg))
         margin = np.where(tilted, reach, 0.0)
         in_tube = (along >= margin) & (along <= lengths - margin)
         sr, sc = plane.spacing_mm
@@ -418,5 +435,62 @@ def label_by_pose(
                     assignment[t] = int(c)
                     taken.add(int(c))
                     status[t] = CrossingStatus.SEEN
+            if params.shape_tolerance is not None:
+                shapes.extend(_section_shapes(k, assignment, det.blobs, frame, pose, plane, thickness_mm))
         out[k] = PoseLabels(tuple(assignment), tuple(status), pred_rc)
+    if shapes and params.shape_tolerance is not None:
+        out = _drop_misshapen(out, shapes, params.shape_tolerance)
     return out
+
+
+def _section_shapes(k, assignment, blobs, frame: FrameModel, pose: RigidTransform, plane: SlicePlane,
+                    thickness_mm: float):
+    """Measured and predicted second moments (mm^2) of labelled sections, along and
+    across each tube's in-plane direction (without blur)."""
+    n = plane.normal
+    out = []
+    for t, c in enumerate(assignment):
+        if c is None:
+            continue
+        b = blobs[c]
+        if getattr(b, "axes_mm", None) is None or len(b.axes_mm) != 2:
+            continue
+        d = pose.apply_vector(frame.directions[t])
+        cos_t = float(min(1.0, abs(d @ n)))
+        tan_t = np.sqrt(max(1.0 - cos_t**2, 0.0)) / max(cos_t, 1e-6)
+        ip = d - (d @ n) * n
+        u = np.array([ip @ plane.u_dir, ip @ plane.v_dir])
+        u = u / np.linalg.norm(u) if np.linalg.norm(u) > 1e-6 else np.array([1.0, 0.0])
+        w = np.array([-u[1], u[0]])
+        a = np.radians(b.angle_deg)  # major axis, from the column axis toward rows: (u, v) = (cos, sin)
+        major = np.array([np.cos(a), np.sin(a)])
+        minor = np.array([-major[1], major[0]])
+        lam = (np.asarray(b.axes_mm, float) / 2.0) ** 2  # semi-axis a of a uniform ellipse: a = 2 sqrt(lambda)
+        cov = lam[0] * np.outer(major, major) + lam[1] * np.outer(minor, minor)
+        r = float(frame.radii_mm[t])
+        out.append((k, t, float(u @ cov @ u), float(w @ cov @ w),
+                    (r / max(cos_t, 1e-6)) ** 2 / 4.0 + thickness_mm**2 * tan_t**2 / 12.0, r**2 / 4.0))
+    return out
+
+
+def _drop_misshapen(labels: dict, shapes: list, tol: float) -> dict:
+    """Unlabel the sections whose shape is off by more than ``tol`` (ratio of second
+    moments, along or across the tube), after estimating the stack's blur from the
+    sections themselves (median excess of the across moment over the disc's)."""
+    arr = np.array([s[2:] for s in shapes], float)
+    blur2 = float(np.median(arr[:, 1] - arr[:, 3]))
+    blur2 = max(blur2, -0.5 * float(np.min(arr[:, 3])))
+    bad: dict[int, set] = {}
+    for (k, t, along, across, p_along, p_across) in shapes:
+        ra, rx = along / (p_along + blur2), across / (p_across + blur2)
+        if not (1 / tol <= ra <= tol and 1 / tol <= rx <= tol):
+            bad.setdefault(k, set()).add(t)
+    for k, ts in bad.items():
+        lab = labels[k]
+        a = list(lab.assignment)
+        st = list(lab.status)
+        for t in ts:
+            a[t] = None
+            st[t] = CrossingStatus.MISSHAPEN
+        labels[k] = PoseLabels(tuple(a), tuple(st), lab.predicted_rc)
+    return labels

@@ -14,7 +14,7 @@ from typing import Any, Sequence
 
 from .method_grid import METHOD_GRID, axis_keywords, variant_sort_key
 
-__all__ = ["CSV_COLUMNS", "FLOAT_COLUMNS", "INT_COLUMNS", "COUNT_COLUMNS", "METRICS", "REL_METRICS", "write_csv", "read_csv",
+__all__ = ["CSV_COLUMNS", "FLOAT_COLUMNS", "INT_COLUMNS", "COUNT_COLUMNS", "DETECTION_COLUMNS", "METRICS", "REL_METRICS", "write_csv", "read_csv",
            "sort_rows"]
 
 #: Columns before the method-grid columns.
@@ -24,6 +24,7 @@ _TAIL = (
     "n_slices", "n_slices_used", "n_fiducials", "n_flipped", "n_outliers", "error_kind",
     "translation_error_mm", "rotation_error_deg", "tre_mm",
     "displacement_error_mm", "angle_error_deg", "residual_rms_mm", "ok", "error", "seconds",
+    "n_visible", "n_found", "n_false", "n_slices_visible5", "n_slices_visible5_used",
 )
 #: Every column of ``results.csv``, in order.
 CSV_COLUMNS: tuple[str, ...] = _LEAD + axis_keywords() + _TAIL
@@ -37,6 +38,12 @@ INT_COLUMNS = ("trial", "seed", "seed_after", "n_slices", "n_slices_used")
 #: (``Fiducial.flipped``) and those left out as outliers (``Fiducial.inlier`` false).
 #: Read as ``None`` from a ``results.csv`` written before they existed.
 COUNT_COLUMNS = ("n_fiducials", "n_flipped", "n_outliers")
+#: Detection counts against the phantom's truth (measure ``detection``; empty otherwise):
+#: visible tube crossings (truth.json ``visible``), those found (a kept centre labelled
+#: with that tube within ``zframe.bench.studies.clinical.MATCH_MM`` of the truth
+#: crossing), kept centres that are no such match (false matches), slices showing at
+#: least 5 visible tubes, and how many of those the fit used.
+DETECTION_COLUMNS = ("n_visible", "n_found", "n_false", "n_slices_visible5", "n_slices_visible5_used")
 #: The error metrics summarised in every table: (column, label, unit).
 METRICS = (
     ("translation_error_mm", "translation", "mm"),
@@ -51,6 +58,8 @@ REL_METRICS = (
 
 
 def _fmt(v) -> str:
+    if v is None:
+        return ""
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, float):
@@ -104,7 +113,7 @@ def read_csv(path: str | Path) -> list[dict]:
                 row[c] = float(r[c]) if r.get(c, "") != "" else float("nan")
             for c in INT_COLUMNS:
                 row[c] = int(r[c])
-            for c in COUNT_COLUMNS:
+            for c in COUNT_COLUMNS + DETECTION_COLUMNS:
                 row[c] = int(r[c]) if r.get(c, "") != "" else None
             for c, table in parsers.items():
                 row[c] = table.get(r.get(c, ""), r.get(c, ""))

@@ -32,6 +32,7 @@ from ..errors import InputError
 from .method_grid import Variant
 from .metrics import default_target, move_transform, pose_errors, relative_motion_errors
 from .registry import Condition, Study
+from .results import DETECTION_COLUMNS
 
 __all__ = ["Task", "MEASURES", "register_measure", "trial_seed", "make_tasks", "run_task", "run_tasks"]
 
@@ -132,6 +133,7 @@ def base_row(task: Task, variant: Variant) -> dict:
     row.update(variant.kwargs)
     row.update(n_slices=n, error_kind=task.kind, displacement_error_mm=float("nan"),
                angle_error_deg=float("nan"))
+    row.update(dict.fromkeys(DETECTION_COLUMNS))
     return row
 
 

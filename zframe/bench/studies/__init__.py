@@ -6,4 +6,4 @@ and add its name to the import line below (see the :mod:`zframe.bench` docstring
 """
 
 from . import paper, sweeps  # noqa: F401, I001  (modules register their studies on import, in report order)
-from . import ambiguity  # noqa: F401, E402
+from . import ambiguity, clinical  # noqa: F401, E402

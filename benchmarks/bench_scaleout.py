@@ -39,6 +39,7 @@ import math
 import os
 import platform
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -172,28 +173,38 @@ def measure(args) -> int:
     speedup = two["localizations_per_s"] / one["localizations_per_s"] if two else float("nan")
     # CPU time per localization on the Dask workers (all runs pooled): what one idle core does.
     loc_per_cpu_s = sum(r["localizations"] for r in dask) / sum(r["cpu_s"] for r in dask)
-    png = _figure(runs, loc_per_cpu_s)
-    (out / "scaleout.png").write_bytes(png)
     versions = software_versions()
     proj = {f"{n:.0e}": {str(w): n / (loc_per_cpu_s * w) for w in (1, 2, 16, 64, 256)} for n in TARGETS}
     meta = {"command": " ".join(["python", "benchmarks/bench_scaleout.py"] + sys.argv[1:]), "runs": runs,
             "speedup_2_workers": speedup, "localizations_per_cpu_s": loc_per_cpu_s, "projection_s": proj,
             "load_before": load_before, "load_after": load_after, "versions": versions,
-            "conditions": len(study.conditions), "variants": n_loc_per_trial}
+            "conditions": len(study.conditions), "variants": n_loc_per_trial, "trials": args.trials,
+            "seed": args.seed}
     (out / "measurements.json").write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
+    write_outputs(meta, out)
+    print(f"speed-up 1 -> 2 workers {speedup:.2f}x; {loc_per_cpu_s:.2f} localizations per CPU s; "
+          f"wrote {out / 'report.md'}, {out / 'scaleout.png'}")
+    return 0
 
+
+def write_outputs(meta: dict, out: Path) -> None:
+    """``report.md`` and ``scaleout.png`` from a run's measurements (``measurements.json``)."""
+    runs, loc_per_cpu_s, speedup, proj = (meta["runs"], meta["localizations_per_cpu_s"],
+                                          meta["speedup_2_workers"], meta["projection_s"])
+    versions, n_loc_per_trial, n_conditions = meta["versions"], meta["variants"], meta["conditions"]
+    (out / "scaleout.png").write_bytes(_figure(runs, loc_per_cpu_s))
     lines = [
         "# Frame-design sweep on Dask: measured throughput and projection", "",
         f"Every figure here was measured by `{meta['command']}` in one run "
         f"(Python {platform.python_version()}, zframe git {versions.get('zframe git', 'unknown')}, "
-        f"distributed {versions.get('distributed')}); machine: {load_before} before, {load_after} after. "
+        f"distributed {versions.get('distributed')}); machine: {meta['load_before']} before, {meta['load_after']} after. "
         "Other jobs shared these cores, so the wall-clock rates are what this run got, not what the code "
         "does on idle cores; the CPU time per localization is the load-independent figure.", "",
         f"The sweep crosses the {len(FRAMES)} shipped frame models ({', '.join(f for f, _ in FRAMES)}) with "
-        f"{len(RADII_MM)} tube radii ({', '.join(f'{r:g}' for r in RADII_MM)} mm): {len(study.conditions)} "
+        f"{len(RADII_MM)} tube radii ({', '.join(f'{r:g}' for r in RADII_MM)} mm): {n_conditions} "
         f"conditions; one trial renders a `paper`-acquisition phantom and localizes it with each of the "
-        f"{n_loc_per_trial} method-grid variants. This run sampled {args.trials} trial(s) per condition "
-        f"(seed {args.seed}): {runs[0]['trials']} trials, {runs[0]['localizations']} localizations per run, "
+        f"{n_loc_per_trial} method-grid variants. This run sampled {meta['trials']} trial(s) per condition "
+        f"(seed {meta['seed']}): {runs[0]['trials']} trials, {runs[0]['localizations']} localizations per run, "
         "the same trials in every run.", "",
         "| run | trials' wall time (s) | start-up (s) | CPU (s) | trials / s | localizations / s | "
         "localizations / CPU s | same numbers as serial |",
@@ -205,7 +216,9 @@ def measure(args) -> int:
                      f"{'yes' if r['same_numbers_as_serial'] else 'NO'} |")
     lines += [
         "",
-        f"Measured wall-clock speed-up from 1 to 2 Dask workers on this shared machine: {speedup:.2f}x. "
+        f"Measured wall-clock speed-up from 1 to 2 Dask workers on this shared machine: {speedup:.2f}x (on a "
+        "loaded machine each extra worker process also gets its own share of the cores, so this is not a "
+        "measure of Dask's efficiency; the CPU time is). "
         f"CPU time per localization on the Dask workers: {1e3 / loc_per_cpu_s:.0f} ms "
         f"({loc_per_cpu_s:.1f} localizations per CPU second, render included).", "",
         "Projected wall time of the full sweep on idle cores, one single-threaded worker per core: "
@@ -218,7 +231,7 @@ def measure(args) -> int:
     ]
     for n in TARGETS:
         p = proj[f"{n:.0e}"]
-        lines.append(f"| {n:.0e} | {n / (len(study.conditions) * n_loc_per_trial):.0f} | "
+        lines.append(f"| {n:.0e} | {n / (n_conditions * n_loc_per_trial):.0f} | "
                      + " | ".join(_hours(p[str(w)]) for w in (1, 2, 16, 64, 256)) + " |")
     lines += [
         "", "![Measured throughput and projection](scaleout.png)", "",
@@ -228,9 +241,6 @@ def measure(args) -> int:
         "python benchmarks/bench_scaleout.py --full-trials 500 --scheduler tcp://HOST:8786 --out sweep/", "```", "",
     ]
     (out / "report.md").write_text("\n".join(lines), encoding="utf-8")
-    print(f"speed-up 1 -> 2 workers {speedup:.2f}x; {loc_per_cpu_s:.2f} localizations per CPU s; "
-          f"wrote {out / 'report.md'}, {out / 'scaleout.png'}")
-    return 0
 
 
 def full(args) -> int:
@@ -252,6 +262,7 @@ def full(args) -> int:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--render", metavar="DIR", help="rewrite DIR/report.md and DIR/scaleout.png from DIR/measurements.json")
     ap.add_argument("--trials", type=int, default=2, help="trials per condition of the measured sample (default 2)")
     ap.add_argument("--workers", default="1,2", help="Dask LocalCluster sizes to measure (default 1,2)")
     ap.add_argument("--seed", type=int, default=0)
@@ -265,6 +276,10 @@ def main(argv=None) -> int:
     import logging
 
     logging.getLogger("distributed").setLevel(logging.ERROR)
+    if args.render:
+        out = Path(args.render)
+        write_outputs(json.loads((out / "measurements.json").read_text(encoding="utf-8")), out)
+        return 0
     return full(args) if args.full_trials else measure(args)
 
 

@@ -26,17 +26,17 @@ Modules, one job each:
 
 Adding a study
 --------------
-Write a module in ``zframe/bench/studies/`` (e.g. ``ambiguity.py``) and add its name
-to the import line of ``zframe/bench/studies/__init__.py``. In it, decorate a function
+Write a module in ``zframe/bench/studies/`` (e.g. ``twins.py``; ``ambiguity.py`` is a
+real one) and add an import line for it to ``zframe/bench/studies/__init__.py``. In it, decorate a function
 that returns a :class:`Study` with :func:`register_study`::
 
     from ..method_grid import grid
     from ..registry import Condition, Study, register_study
 
     @register_study
-    def ambiguity() -> Study:
+    def twins() -> Study:
         return Study(
-            "ambiguity", "Twin ambiguity against tilt",
+            "twins", "Twin ambiguity against tilt",
             "What the study does, in one paragraph (the report prints it).",
             tuple(Condition(f"tilt={t:g}", grid(robust=True, centre_method="flip"), "paper",
                             {"max_tilt_deg": t}, "max_tilt_deg", float(t)) for t in (0, 30, 60)),
@@ -52,7 +52,10 @@ that returns a :class:`Study` with :func:`register_study`::
 ``Condition.value``; ``relative``), ``figures`` which plots (``box``, ``cdf``,
 ``bars``, ``parameter``, ``relative``), ``groups`` the ``--study`` groups it joins
 (``all`` has every study). ``zframe bench --list`` shows it; ``zframe bench --study
-ambiguity --trials 5 --out /tmp/a`` runs it. A trial's seeds come from the run's seed,
+twins --trials 5 --out /tmp/t`` runs it. A study that needs its own presentation
+registers a layout, ``@zframe.bench.report.register_layout("name")`` on
+``fn(doc, study, rows, groups, figures)``, and adds the name to
+:data:`~zframe.bench.registry.LAYOUTS` (``ambiguity.py`` does this for ``outcomes``). A trial's seeds come from the run's seed,
 the study name and the trial index, so a new study never changes another's numbers. A
 study that needs another kind of trial (two scans, a calibration) registers a measure:
 a module-level function ``task -> rows`` decorated with ``@register_measure("name")``

@@ -25,12 +25,16 @@ _TAIL = (
     "translation_error_mm", "rotation_error_deg", "tre_mm",
     "displacement_error_mm", "angle_error_deg", "residual_rms_mm", "ok", "error", "seconds",
     "n_visible", "n_found", "n_false", "n_slices_visible5", "n_slices_visible5_used",
+) + (
+    # issue 11 (studies uncertainty, calibration): predicted TRE and tube recovery; NaN elsewhere
+    "pred_tre_rms_mm", "pred_tre_95_mm", "tube_offset_rms_mm", "tube_z_rms", "tube_within_2se",
 )
 #: Every column of ``results.csv``, in order.
 CSV_COLUMNS: tuple[str, ...] = _LEAD + axis_keywords() + _TAIL
 FLOAT_COLUMNS = (
     "value", "translation_error_mm", "rotation_error_deg", "tre_mm",
     "displacement_error_mm", "angle_error_deg", "residual_rms_mm", "seconds",
+    "pred_tre_rms_mm", "pred_tre_95_mm", "tube_offset_rms_mm", "tube_z_rms", "tube_within_2se",
 )
 INT_COLUMNS = ("trial", "seed", "seed_after", "n_slices", "n_slices_used")
 #: Centre counts per row (summed over both scans for relative motion): every centre
@@ -84,7 +88,7 @@ def write_csv(rows: Sequence[dict], path: str | Path) -> Path:
         w = csv.writer(f)
         w.writerow(CSV_COLUMNS)
         for r in rows:
-            w.writerow([_fmt(r[c]) for c in CSV_COLUMNS])
+            w.writerow([_fmt(r.get(c, float("nan"))) for c in CSV_COLUMNS])  # optional columns: NaN
     return path
 
 

@@ -551,3 +551,39 @@ def test_clinical_detection_counts_against_the_truth():
     assert c2["n_false"] == 1 and c2["n_found"] == c["n_found"] - 1
     Fake.ok = False
     assert detection_counts(Fake(), ph)["n_found"] == 0
+
+
+def test_uncertainty_and_calibration_studies_measure_and_report(tmp_path):
+    """Issue 11's studies on a few conditions and one or two trials each."""
+    from zframe.bench.studies import calibration as cal
+
+    unc, calib = bench.get_study("uncertainty"), bench.get_study("calibration")
+
+    @bench.register_study
+    def small_unc() -> bench.Study:
+        return dataclasses.replace(unc, name="test-uncertainty", conditions=unc.conditions[:1], groups=())
+
+    @bench.register_study
+    def small_cal() -> bench.Study:
+        return dataclasses.replace(calib, name="test-calibration", conditions=calib.conditions[:2], groups=())
+
+    try:
+        cfg = BenchConfig(studies=("test-uncertainty", "test-calibration"), trials=1, seed=3,
+                          study_spec="test-uncertainty,test-calibration")
+        rows = bench.run_trials(cfg)
+        u = [r for r in rows if r["study"] == "test-uncertainty"]
+        assert len(u) == 1 and all(r["ok"] and 0 < r["pred_tre_rms_mm"] < r["pred_tre_95_mm"] for r in u)
+        c = {(r["condition"], r["trial"]): r for r in rows if r["study"] == "test-calibration"}
+        for t in (0,):
+            nominal, calibrated = c[("nominal model", t)], c[("calibrated from 1 scan", t)]
+            assert nominal["ok"] and calibrated["ok"]
+            # An as-built frame (tubes up to ~0.5 mm off): the calibrated model is far closer.
+            assert calibrated["tre_mm"] < 0.5 * nominal["tre_mm"], (calibrated["tre_mm"], nominal["tre_mm"])
+            assert calibrated["tube_within_2se"] >= 0.6 and calibrated["tube_offset_rms_mm"] < 0.05
+        assert cal.coverage_summary(u)["n"] == 1
+        bench.run_benchmark(cfg, tmp_path / "b")
+        text = (tmp_path / "b" / "report.md").read_text()
+        assert "coverage of the 95 % bound" in text and "within 2 SE" in text
+    finally:
+        bench.unregister_study("test-uncertainty")
+        bench.unregister_study("test-calibration")

@@ -147,7 +147,10 @@ def test_localize_attaches_uncertainty_and_cli_reports_it(tmp_path):
     loc = localize(ph.volume)
     assert loc.ok and isinstance(loc.uncertainty, PoseUncertainty)
     out = tmp_path / "pose.json"
-    assert main(["localize", str(tmp_path / "ph" / "dicom"), "--json", str(out), "--target", "10,0,150"]) == 0
+    qa = tmp_path / "qa.html"
+    assert main(["localize", str(tmp_path / "ph" / "dicom"), "--json", str(out), "--target", "10,0,150",
+                 "--report", str(qa)]) == 0
+    assert "TRE at frame (10, 0, 150) mm" in qa.read_text()
     u = json.loads(out.read_text())["uncertainty"]
     assert u["target_frame_mm"] == [10.0, 0.0, 150.0]
     assert set(u) >= {"translation_sd_mm", "rotation_sd_deg", "tre_rms_mm", "tre_95_mm"}

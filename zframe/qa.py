@@ -688,6 +688,16 @@ def _pose_section(loc: Localization) -> str:
         f"<td>{n_in} of {len(loc.fiducials)}</td><td>{_fmt(loc.residual_rms_mm)}</td>"
         f"<td>{_fmt(loc.residual_max_mm)}</td></tr></table>"
     )
+    # --- issue 11: the pose's error bar (zframe.uncertainty) ---
+    u = getattr(loc, "uncertainty", None)
+    if loc.ok and u is not None:
+        tgt = ", ".join(f"{v:g}" for v in u.target_frame_mm)
+        parts.append(
+            f"<p>Uncertainty (1 SD along / about LPS x, y, z): frame origin "
+            f"({', '.join(f'{v:.3g}' for v in u.translation_sd_mm)}) mm, "
+            f"rotation ({', '.join(f'{v:.3g}' for v in u.rotation_sd_deg)}) deg. TRE at frame ({_e(tgt)}) mm: RMS {_fmt(u.tre_rms_mm)} mm, "
+            f"95% bound {_fmt(u.tre_95_mm)} mm (first order, noise measured from the residuals; a frame that "
+            "differs from its model beyond per-tube offsets, or scanner distortion, is not in it).</p>")
     return "\n".join(parts)
 
 

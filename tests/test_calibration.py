@@ -116,6 +116,9 @@ def test_refuses_scans_of_different_frames_and_too_few_slices():
     obs = [crossing_observations(a, pa, PLANES, 0.02, rng), crossing_observations(b, pb, PLANES, 0.02, rng)]
     with pytest.raises(InputError, match="same physical frame"):
         calibrate_observations(NOMINAL, obs, [pa, pb])
+    far = deviated_frame(NOMINAL, np.r_[[[4.0, 0.0, 0.0, 0.0]], np.zeros((6, 4))])  # P1 4 mm off
+    with pytest.raises(InputError, match="not show an as-built"):
+        calibrate_observations(NOMINAL, [crossing_observations(far, pa, PLANES, 0.02, rng)], [pa])
     thin = crossing_observations(a, pa, PLANES[:2], 0.02, rng)
     with pytest.raises(InputError, match="at least 3"):
         calibrate_observations(NOMINAL, [thin], [pa])

@@ -563,6 +563,7 @@ def calibrate_observations(
             raise InputError(f"scan {s + 1}: the frame is seen in {n_sl} slice(s); a calibration needs at least "
                              f"{MIN_SLICES_PER_SCAN} per scan (scan more slices through the frame)")
     result = _fit(nominal, observations, initial_poses, fit_tilts)
+    _check_plausible(result)
     if len(observations) > 1:
         _check_agreement(nominal, observations, initial_poses, fit_tilts, result)
     return result
@@ -634,6 +635,24 @@ def _fit(nominal, observations, initial_poses, fit_tilts, refuse_thin=True) -> C
         residuals_after=[_residual_stats(after[m & mask]) for m in per_scan], noise_sd_mm=sd,
         inliers=[mask[m] for m in per_scan], gauge_error=gauge_error,
     )
+
+
+#: A fitted deviation beyond this many prior SDs is not an as-built frame (a wrong tube
+#: labelling, another frame model, a distorted scan): the calibration is refused.
+IMPLAUSIBLE_PRIOR_SDS = 5.0
+
+
+def _check_plausible(result: CalibrationResult) -> None:
+    limits = np.array([PRIOR_OFFSET_MM, PRIOR_OFFSET_MM, PRIOR_TILT_DEG, PRIOR_TILT_DEG]) * IMPLAUSIBLE_PRIOR_SDS
+    for d in result.deviations:
+        vals = np.abs(np.r_[d.offset_mm, d.tilt_deg])
+        if (vals > limits).any():
+            raise InputError(
+                f"the fit moves tube {d.name} by {np.abs(d.offset_mm).max():.2f} mm / {np.abs(d.tilt_deg).max():.2f} "
+                f"deg from the {result.nominal.name} model, beyond {limits[0]:.1f} mm / {limits[2]:.1f} deg "
+                "(5x the manufacturing tolerance): these scans do not show an as-built "
+                f"{result.nominal.name}; check --frame and the scans (the QA report of zframe localize shows the "
+                "tube labels)")
 
 
 def _check_agreement(nominal, observations, initial_poses, fit_tilts, joint: CalibrationResult) -> None:

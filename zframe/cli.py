@@ -647,10 +647,19 @@ def _run_calibrate(args) -> int:
         raise InputError(f"--out {out}: already exists; use --force to replace it")
     scans = [str(s) for s in args.scans]
     resolved = [Path(s).resolve() for s in scans]
-    if out.resolve() in resolved:
-        raise InputError(f"--out {out}: is one of the input scans; inputs are never overwritten")
     if len(set(resolved)) < len(resolved):
         raise InputError("the same scan is given twice; a calibration needs distinct scans")
+    inputs = [p for s in scans for p in io.input_paths(s)]
+    if Path(str(args.frame)).is_file():
+        inputs.append(Path(str(args.frame)).resolve())
+    target = out.resolve()
+    for inp in inputs:
+        if inp.is_dir() and (target == inp or inp in target.parents):
+            raise InputError(f"--out {out}: is inside the input folder {inp}; zframe never writes into its input "
+                             "(not even with --force): write the model elsewhere")
+        if target == inp or (out.exists() and inp.exists() and _same_file(out, inp)):
+            raise InputError(f"--out {out}: is the input {inp}; zframe never writes over an input (not even "
+                             "with --force): choose another output file")
     volumes = [io.load(s) for s in scans]
     try:
         result = calibrate(volumes, frame=args.frame, slices=args.slices, z_toward=args.z_toward,

@@ -263,7 +263,7 @@ def section_calibration(doc, study: Study, rows, groups, figures: dict) -> None:
 
 @register_study
 def uncertainty() -> Study:
-    variants = grid(method="multi-slice", centre_method="flip")
+    variants = grid(method="multi-slice", robust=True, centre_method="flip")
     conds = tuple(Condition(name, variants, name, measure="uncertainty")
                   for name in ("paper", "bubbles", "low-snr", "clinical"))
     return Study(
@@ -279,7 +279,7 @@ def uncertainty() -> Study:
 
 @register_study
 def calibration() -> Study:
-    variants = grid(method="multi-slice", centre_method="flip")
+    variants = grid(method="multi-slice", robust=True, centre_method="flip")
     overrides = {"as_built": {"random_offset_mm": OFFSET_MM, "random_tilt_deg": TILT_DEG},
                  "max_tilt_deg": 12.0, "inplane_rotation_deg": [-30.0, 30.0]}
     conds = tuple(Condition(label, variants, "paper", overrides, "calibration scans", float(n),

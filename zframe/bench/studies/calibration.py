@@ -237,9 +237,11 @@ def section_calibration(doc, study: Study, rows, groups, figures: dict) -> None:
     doc.p(f"Means over the successful trials. The test scan's in-plane residual RMS with the nominal model: "
           f"{base_rms:.4f} mm.")
     doc.table(["model", "residual RMS (mm)", "offset error RMS (mm)", "within 2 SE", "error / SE, RMS"], tubes)
-    base = by_cond.get(study.conditions[0].label, {})
     notes = []
-    for cond in study.conditions[1:]:
+    pairs = [(study.conditions[0], c) for c in study.conditions[1:]]
+    pairs += [(study.conditions[1], c) for c in study.conditions[2:]]  # more scans against one scan
+    for ref, cond in pairs:
+        base = by_cond.get(ref.label, {})
         other = by_cond.get(cond.label, {})
         common = sorted(set(base) & set(other))
         if len(common) < 2:
@@ -251,8 +253,9 @@ def section_calibration(doc, study: Study, rows, groups, figures: dict) -> None:
         change = 100 * (np.mean(b) / np.mean(a) - 1)
         word = "lower" if change < 0 else "higher"
         sig = "significant at 5 %" if p < 0.05 else "not significant at 5 %: a tie"
-        notes.append(f"{cond.label}: mean TRE {np.mean(b):.4f} mm against {np.mean(a):.4f} mm with the nominal "
-                     f"model ({abs(change):.0f} % {word}; lower in {int(np.sum(diff < 0))} of {len(common)} trials, "
+        against = "the nominal model" if ref.value == 0 else f"the model {ref.label}"
+        notes.append(f"{cond.label}: mean TRE {np.mean(b):.4f} mm against {np.mean(a):.4f} mm with {against} "
+                     f"({abs(change):.0f} % {word}; lower in {int(np.sum(diff < 0))} of {len(common)} trials, "
                      f"Wilcoxon p = {p:.2g}, {sig}).")
     doc.bullets(notes)
 

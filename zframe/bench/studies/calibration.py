@@ -29,7 +29,7 @@ import numpy as np
 from ..method_grid import grid
 from ..metrics import pose_errors
 from ..registry import Condition, Study, register_study
-from ..report import _groups, register_layout
+from ..report import register_layout
 from ..trials import base_row, centre_counts, localize_variant, register_measure
 
 #: As-built tolerance of the calibration study's frames: per-axis tube offset (mm) and

@@ -587,3 +587,11 @@ def test_uncertainty_and_calibration_studies_measure_and_report(tmp_path):
     finally:
         bench.unregister_study("test-uncertainty")
         bench.unregister_study("test-calibration")
+
+def test_frames_study_reports_every_design(tmp_path):
+    cfg = BenchConfig(studies=("frames",), trials=2, seed=1, study_spec="frames")
+    bench.run_benchmark(cfg, tmp_path / "f")
+    text = (tmp_path / "f" / "report.md").read_text()
+    for name in ("z001", "z004", "z002", "z003"):
+        assert f"| {name} (" in text
+    assert "lowest mean TRE" in text and "Mann-Whitney" in text

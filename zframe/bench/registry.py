@@ -25,7 +25,8 @@ __all__ = [
 #: ``compare`` - one table per condition comparing the variants on the same images;
 #: ``parameter`` - one table over a swept parameter (``Condition.value``), lines against it;
 #: ``relative`` - the relative-motion tables (paper's scalar errors, then full errors).
-LAYOUTS = ("compare", "parameter", "relative", "outcomes", "detection", "coverage", "calibration")  # last two: issue 11
+LAYOUTS = ("compare", "parameter", "relative", "outcomes", "detection", "coverage", "calibration",
+           "designs")
 #: Figures a study may ask for (see :mod:`zframe.bench.plots`):
 #: ``box`` - box plots per variant (first condition); ``cdf`` - cumulative distribution of
 #: the translation error per variant (first condition); ``bars`` - mean error per

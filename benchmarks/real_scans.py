@@ -49,14 +49,33 @@ def main(argv: list[str]) -> int:
               f"{rot:>13.3f} deg{loc.residual_rms_mm:>7.3f}")
     print("\nstability of the default (automatic slices, multi-slice) pose across slice subsets:")
     for path in sorted(data.glob("*.nrrd")):
+        frame = "z003" if "z003" in path.name else "z001"
         v = io.load(path)
-        ref = localize(v)
-        print(f"  {path.name}: automatic slices {ref.slices_used[0]}-{ref.slices_used[-1]}, "
-              f"RMS {ref.residual_rms_mm:.3f} mm")
-        for sub in ("5:10", "6:11", "7:12", "5:8", "9:12"):
-            b = localize(v, slices=sub)
+        ref = localize(v, frame=frame)
+        if not ref.ok:
+            print(f"  {path.name} (--frame {frame}): FAILED: {ref.error}")
+            continue
+        used = ref.slices_used
+        u = ref.uncertainty
+        print(f"  {path.name} (--frame {frame}): {len(used)} slices used ({used[0]}-{used[-1]}), "
+              f"{sum(f.inlier for f in ref.fiducials)} centres, RMS {ref.residual_rms_mm:.3f} mm, median "
+              f"{np.median([f.residual_mm for f in ref.fiducials if f.inlier]):.3f} mm; "
+              f"predicted TRE 95% at 100 mm along +z: {u.tre_95_mm:.2f} mm")
+        print(f"    per-tube mean residual (mm): " + ", ".join(
+            f"{t} {np.mean([f.residual_mm for f in ref.fiducials if f.tube == t and f.inlier]):.2f}"
+            for t in ref.frame_model.tube_names if any(f.tube == t and f.inlier for f in ref.fiducials)))
+        n = len(used)
+        halves = (f"{used[0]}:{used[n // 2]}", f"{used[n // 2]}:{used[-1] + 1}")
+        odd = [k for k in used if k % 2]
+        even = [k for k in used if not k % 2]
+        for sub in (*halves, odd, even):
+            b = localize(v, frame=frame, slices=sub)
+            label = sub if isinstance(sub, str) else ("odd" if sub == odd else "even")
+            if not b.ok:
+                print(f"    slices {label:>7}: FAILED: {b.error[:100]}")
+                continue
             dt = np.linalg.norm(b.pose.translation - ref.pose.translation)
-            print(f"    slices {sub:>5}: origin moves {dt:.3f} mm, rotation {rotation_error_deg(b.pose, ref.pose):.3f} deg")
+            print(f"    slices {label:>7}: origin moves {dt:.3f} mm, rotation {rotation_error_deg(b.pose, ref.pose):.3f} deg")
     return 0
 
 

@@ -15,7 +15,8 @@ done with it then.
   - ``result.json``: the ``zframe localize --json`` document
     (``zframe.report.result_json``), written after ``pose.txt``;
   - ``report.html``: the QA report (``zframe.qa.html_report``), drawn by a second
-    thread so that it never delays the next series' pose.
+    thread that waits while a localization is pending, so that drawing (about a
+    second) never delays a pose.
 
   Every file is written atomically. With an OpenIGTLink target the ``frame_to_ras``
   pose is sent right after ``result.json`` (and, with ``igtl_ack_s``, checked against
@@ -353,6 +354,7 @@ def _failed_result_json(error: str, config: NodeConfig, source: str) -> str:
 
 
 _STOP = object()
+_REPORT_YIELD_S = 0.05  # the report thread's check for a localization waiting (s)
 
 
 def _digest(volume) -> bytes:
@@ -517,11 +519,17 @@ class Localizer:
         return SeriesOutcome(job.uid, job.key, ok, loc.error if loc is not None else error, latency, sent,
                              tuple(written))
 
+    def _localizer_busy(self) -> bool:
+        with self._lock:
+            return self._current is not None or not self._queue.empty()
+
     def _run_reports(self) -> None:
         while True:
             item = self._reports.get()
             if item is _STOP:
                 return
+            while self._localizer_busy() and self._thread.is_alive():
+                time.sleep(_REPORT_YIELD_S)  # a pose waiting to be computed goes first
             try:
                 self._write_report(*item)
             except Exception:
@@ -685,7 +693,10 @@ class Node:
             return self.exit_code
         self._stopped = True
         self._stop_event.set()
-        self._close_input()
+        try:
+            self._close_input()
+        except Exception:  # the pending localizations below must run regardless
+            log.exception("stopping: unexpected error while closing the input; finishing the pending series")
         if self._ticker is not None:
             self._ticker.join()
         self._tick()  # what completed meanwhile keeps its normal path (and is sent)

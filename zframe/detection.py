@@ -513,14 +513,19 @@ def _dilate(mask: np.ndarray, ar: int, ac: int) -> np.ndarray:
     """Binary dilation by an elliptical element of semi-axes (ar, ac) pixels (OpenCV: fast)."""
     import cv2
 
-    kernel = _ellipse_struct(ar, ac).astype(np.uint8)
-    return cv2.dilate(mask.astype(np.uint8), kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0) > 0
+    m = mask.view(np.uint8) if mask.flags.c_contiguous else mask.astype(np.uint8)
+    return cv2.dilate(m, _ellipse_kernel(ar, ac), borderType=cv2.BORDER_CONSTANT, borderValue=0).view(bool)
 
 
 @lru_cache(maxsize=64)
 def _ellipse_struct(ar: int, ac: int) -> np.ndarray:
     y, x = np.ogrid[-ar : ar + 1, -ac : ac + 1]
     return (y / max(ar, 1e-9)) ** 2 + (x / max(ac, 1e-9)) ** 2 <= 1.0 + 1e-9
+
+
+@lru_cache(maxsize=64)
+def _ellipse_kernel(ar: int, ac: int) -> np.ndarray:
+    return _ellipse_struct(ar, ac).astype(np.uint8)
 
 
 _RING8 = np.array([[1, 1, 1], [1, 0, 1], [1, 1, 1]], np.uint8)
@@ -1044,10 +1049,10 @@ def _measure_blob(img, smooth, labels, lab, sl, ring_px, spacing, bg_global, sig
     mask = lab_patch == lab
     # Dilated measuring mask: catches the blurred, partial-volume rim of the section,
     # but never a neighbouring candidate's pixels.
-    free = (lab_patch == 0) | mask
-    inner = _dilate(mask, max(1, pr // 2), max(1, pc // 2)) & free
+    unclaimed = lab_patch == 0
+    inner = _dilate(mask, max(1, pr // 2), max(1, pc // 2)) & (unclaimed | mask)
     outer = _dilate(inner, pr, pc)
-    ring = outer & ~inner & (lab_patch == 0)
+    ring = outer & ~inner & unclaimed
     ring_vals = patch[ring]
     local_bg = _median(ring_vals) if ring_vals.size >= 8 else bg_global
     # Intensity moments of the background-subtracted measuring mask (OpenCV, in double).

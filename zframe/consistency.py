@@ -128,7 +128,7 @@ class MotionTest:
             return "no split tested (fewer than 2 slices)"
         a, b = self.first_group, self.second_group
         return (f"slices {_span(a)} and {_span(b)} want poses {self.effect_mm:.2f} mm / {self.effect_deg:.2f} deg "
-                f"apart (SE {self.effect_se_mm:.2f} mm; they pull the common pose {self.pull_mm:.2f} mm / "
+                f"apart ({'SE %.2f mm; ' % self.effect_se_mm if np.isfinite(self.effect_se_mm) else ''}they pull the common pose {self.pull_mm:.2f} mm / "
                 f"{self.pull_deg:.2f} deg; F = {self.f_statistic:.1f}, p = {self.p_value:.1e}, limit "
                 f"{self.threshold_p:.1e})")
 
@@ -221,7 +221,8 @@ def detect_motion(frame: FrameModel, obs: Observations, pose: RigidTransform,
     i, p, f_stat, da, db = best
     effect_mm, effect_deg = _effect(frame, pose, db - da)
     a = np.isin(rows_slice, slices[: i + 1])
-    se_mm = _jackknife_se(frame, pose, j, r, a, obs)
+    # The jackknife costs a refit per centre: only worth it for a significant split.
+    se_mm = _jackknife_se(frame, pose, j, r, a, obs) if p < threshold else float("nan")
     # How far the larger group's own pose is from the common one: the harm the other
     # group does to the reported pose, whatever it is made of.
     major_mm, major_deg = _effect(frame, pose, db if (~a).sum() >= a.sum() else da)

@@ -133,6 +133,11 @@ def in_plane_residuals_mm(pose: RigidTransform, frame: FrameModel, obs: Observat
     return ResidualModel(frame, obs)(pose.rotation, pose.translation)
 
 
+def rotation_from_rotvec(w) -> np.ndarray:
+    """Rotation matrix of a rotation vector (radians), as a raw 3x3 array."""
+    return _rodrigues(w)
+
+
 def _rodrigues(w) -> np.ndarray:
     """Rotation matrix of a rotation vector (radians); hand-written as scipy's object
     construction costs more than the whole residual evaluation in the inner loop."""
@@ -402,8 +407,9 @@ def whitening(pose: RigidTransform, frame: FrameModel, obs: Observations):
 class MultiSlice:
     """All centres at once, each residual in its own slice plane, whitened (ML fit).
 
-    Starts from ``init`` when given, else from the line fit (two or more slices) or the
-    single-image pose, whichever explains the centres better.
+    Starts from ``init`` when given, else from the averaged single-image pose, or the
+    line fit when no slice allows the closed form (the robust wrapper adds every slice's
+    own closed form as a start).
     """
 
     name = "multi-slice"
@@ -415,11 +421,11 @@ class MultiSlice:
         if len(obs.tubes_seen) < 3:
             return FailedFit(cls.name, "needs centres of at least 3 tubes")
         if init is None:
-            starts = [f.pose for f in (LineFit.from_estimate(frame, obs), SingleImage.from_estimate(frame, obs)) if f]
-            if not starts:
-                return FailedFit(cls.name, "no starting pose (neither line-fit nor single-image applies)")
-            model = ResidualModel(frame, obs)
-            init = min(starts, key=lambda p: float(np.sum(model(p.rotation, p.translation) ** 2)))
+            # The closed form is the cheap start; the line fit when no slice allows it.
+            start = SingleImage.from_estimate(frame, obs) or LineFit.from_estimate(frame, obs)
+            if not start:
+                return FailedFit(cls.name, "no starting pose (neither single-image nor line-fit applies)")
+            init = start.pose
         weights = whitening(init, frame, obs)
         model = ResidualModel(frame, obs)
         centre = frame.centre

@@ -77,7 +77,6 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from .geometry import FrameModel, load_frame
 from .solving import Observations, in_plane_residuals_mm
@@ -187,11 +186,6 @@ class PoseUncertainty:
 # ---------------------------------------------------------------------- helpers
 
 
-def _perturbed(pose: RigidTransform, x: np.ndarray) -> RigidTransform:
-    rot = Rotation.from_rotvec(x[:3]).as_matrix() @ pose.rotation
-    return RigidTransform(rot, pose.translation + x[3:])
-
-
 def _target_jacobian(pose: RigidTransform, target_frame: np.ndarray) -> np.ndarray:
     """d(target LPS) / d(w, dt): ``[-[R p]x, I]`` (3 x 6)."""
     p = pose.rotation @ target_frame
@@ -205,13 +199,16 @@ def residual_jacobian(pose: RigidTransform, frame: FrameModel, obs: Observations
 
     Central finite differences; the residuals are smooth in the pose.
     """
+    from .solving import ResidualModel, rotation_from_rotvec
+
     steps = np.array([_STEP_RAD] * 3 + [_STEP_MM] * 3)
+    model = ResidualModel(frame, obs)  # raw arrays: no transform objects in the loop
     cols = []
     for j in range(6):
         dx = np.zeros(6)
         dx[j] = steps[j]
-        rp = in_plane_residuals_mm(_perturbed(pose, dx), frame, obs).ravel()
-        rm = in_plane_residuals_mm(_perturbed(pose, -dx), frame, obs).ravel()
+        rp = model(rotation_from_rotvec(dx[:3]) @ pose.rotation, pose.translation + dx[3:]).ravel()
+        rm = model(rotation_from_rotvec(-dx[:3]) @ pose.rotation, pose.translation - dx[3:]).ravel()
         cols.append((rp - rm) / (2.0 * steps[j]))
     return np.column_stack(cols)
 

@@ -129,6 +129,7 @@ def make_node(tmp_path, node_log):
 
     def make(out=None, allow_ae=(), **config):
         config.setdefault("idle_s", IDLE_S)
+        config.setdefault("report", False)  # QA reports are checked where they matter (1-2 s CPU each)
         scp = StorageSCP(NodeConfig(out_dir=out or tmp_path / "out", **config), host="127.0.0.1", port=0,
                          allow_ae=allow_ae)
         scp.start()
@@ -222,6 +223,17 @@ def test_failed_result_has_the_localize_json_schema(series):
     assert failed["frame_to_lps"] is None
 
 
+def test_report_is_not_drawn_over_a_series_that_changed(series, tmp_path, node_log):
+    from zframe.scanner.pipeline import Localizer, SeriesJob
+
+    s = series[1]
+    loc = failed_localization("x", NodeConfig(out_dir=tmp_path))
+    job = SeriesJob(s.uid, safe_name(s.uid), s.folder, s.description, 7, 1, time.monotonic(), False)
+    Localizer(NodeConfig(out_dir=tmp_path))._write_report(job, "series X", tmp_path, loc, b"not its digest")
+    assert not (tmp_path / "report.html").exists()
+    assert "report.html not written: the series changed since it was localized" in node_log.text()
+
+
 def test_config_rejects_bad_values_before_start(tmp_path):
     for kwargs, words in [({"idle_s": 0}, "idle-s"), ({"series_filter": "("}, "regular expression"),
                           ({"frame": "no-such-frame"}, "--frame"), ({"z_toward": "Q"}, "z-toward"),
@@ -244,7 +256,7 @@ def test_series_by_c_store_is_localized_and_stored_as_sent(make_node, node_log, 
     from zframe import io
 
     s = series[1]
-    node = make_node()
+    node = make_node(report=True)
     statuses = _push(node.address[1], s.files)
     assert statuses == [0x0000] * len(s.files)
     out = tmp_path / "out" / safe_name(s.uid)
@@ -632,7 +644,7 @@ def test_watch_folder_localizes_exported_series(series, tmp_path, node_log):
     (export / "old").mkdir(parents=True)
     for f in series[2].files:  # exported before the watcher started
         shutil.copy(f, export / "old" / f.name)
-    watcher = FolderWatcher(export, NodeConfig(out_dir=export / "zframe-results", idle_s=IDLE_S))
+    watcher = FolderWatcher(export, NodeConfig(out_dir=export / "zframe-results", idle_s=IDLE_S, report=False))
     watcher.start()
     names = {}
     try:
@@ -682,7 +694,7 @@ def test_sigterm_finishes_writes_and_pending_localization(series, tmp_path):
     out = tmp_path / "out"
     env = dict(os.environ, MPLBACKEND="Agg")
     proc = subprocess.Popen([sys.executable, "-m", "zframe.cli", "listen", "--port", "0", "--out", str(out),
-                             "--idle-s", "60"], stderr=subprocess.PIPE, text=True, env=env)
+                             "--idle-s", "60", "--no-report"], stderr=subprocess.PIPE, text=True, env=env)
     lines: list[str] = []
     reader = threading.Thread(target=lambda: lines.extend(iter(proc.stderr.readline, "")), daemon=True)
     reader.start()

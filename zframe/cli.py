@@ -714,6 +714,8 @@ def _add_node_arguments(p) -> None:
                         "it equals what was sent; a mismatch or no echo is an error (exit code 1)")
     p.add_argument("--stop-timeout-s", type=float, default=30.0, metavar="S",
                    help="on SIGTERM/SIGINT, finish pending localizations for at most S seconds (default 30)")
+    p.add_argument("--no-report", dest="report", action="store_false",
+                   help="do not draw OUT/<uid>/report.html (saves 1-2 s of CPU per series)")
 
 
 def _node_config(args, out_dir):
@@ -729,7 +731,7 @@ def _node_config(args, out_dir):
     return NodeConfig(out_dir=out_dir, idle_s=args.idle_s, frame=args.frame, method=args.method,
                       centre_method=args.centre_method, z_toward=args.z_toward, series_filter=args.series_filter,
                       igtl=igtl, igtl_name=args.igtl_name, igtl_ack_s=args.igtl_ack,
-                      stop_timeout_s=args.stop_timeout_s)
+                      stop_timeout_s=args.stop_timeout_s, report=args.report)
 
 
 def _node_logging(verbose: bool) -> None:

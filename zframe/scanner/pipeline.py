@@ -98,6 +98,9 @@ class NodeConfig:
         check it equals what was sent (:data:`zframe.igtl.ACK_TOLERANCE`).
     stop_timeout_s : float
         Bound (s) on the pending localizations finished when the node stops.
+    report : bool
+        Draw ``report.html`` for each series (about 1-2 s of CPU each, on its own
+        thread, behind the poses).
 
     Raises
     ------
@@ -117,6 +120,7 @@ class NodeConfig:
     igtl_name: str = DEFAULT_NAME
     igtl_ack_s: float | None = None
     stop_timeout_s: float = STOP_TIMEOUT_S
+    report: bool = True
     _pattern: re.Pattern | None = field(default=None, init=False, repr=False, compare=False)
     _frame_model: object = field(default=None, init=False, repr=False, compare=False)
 
@@ -511,7 +515,7 @@ class Localizer:
         elif self._link is not None and not ok:
             log.info("%s: nothing sent to OpenIGTLink (no valid pose)", what)
 
-        if loc is not None and folder is not None:
+        if loc is not None and folder is not None and cfg.report:
             # The QA report (~1 s of drawing) must not hold back the next series' pose: it
             # is drawn by its own thread, from the series reloaded (a queued report then
             # costs no memory) and only if the voxels are still those localized.

@@ -138,6 +138,15 @@ class DetectionParams:
     support_fraction : float
         ... and this fraction of the candidate's own peak contrast, whichever is higher:
         the blob mask follows each blob's own level, not the slice's brightest.
+    measure_snr : float
+        The centre is measured over the candidate's support pixels at least this many
+        local sigmas above the local background (and ``support_fraction`` of its peak),
+        dilated by the blur rim: at low SNR a mask grown into the noise adds noise to the
+        centroid and no signal (at high SNR the peak fraction decides). 4.5 sigma of the
+        denoised contrast is about 2 sigma of the raw image at 0.5-0.7 mm pixels;
+        measured on 10 clinical phantoms (tube SNR down to 4), mean pose translation
+        error 0.0132 mm with the whole support as the mask, 0.0114 mm with this (6 sigma
+        gave 0.0115 mm but let the flip method throw a crescent's centre 6 mm off).
     core_fraction : float
         The section outline used for shape is the candidate's half maximum (0.5): for a
         blurred, partial-volume section it is the section's edge in the slab centre.
@@ -240,6 +249,7 @@ class DetectionParams:
     seed_snr: float = 6.0
     support_snr: float = 2.5
     support_fraction: float = 0.15
+    measure_snr: float = 4.5
     core_fraction: float = 0.5
     max_crossing_deg: float = 55.0
     max_accept_deg: float = 78.0
@@ -304,7 +314,8 @@ class Blob:
     centroid_rc : (2,) ndarray
         Plain background-subtracted intensity centroid (always computed, for QA).
     area_mm2 : float
-        Area of the binarized blob (its support), mm^2.
+        Area of the blob's measuring pixels before dilation (see
+        ``DetectionParams.measure_snr``), mm^2.
     signal : float
         Integrated background-subtracted intensity, intensity x mm^2.
     peak : float
@@ -718,9 +729,20 @@ def detect_slice(
             regions += _regions_of(canvas[sl] == -cid, sl, contrast[sl] - np.float32(b_c),
                                    (matched[sl] - np.float32(b_m)) / np.float32(s_m), g, p, rejected)
     regions = _merge_fragments(regions, g, p)
+    # Label image for the measurement: each candidate's measuring pixels (its support at
+    # least measure_snr local sigmas up) get its label, the rest of its support minus the
+    # label (left out of its mask and of every ring).
     final = np.zeros(img.shape, np.int32)
-    for j, reg in enumerate(regions, start=1):
-        final[reg.sl][reg.mask] = j
+    if regions:
+        ry = np.array([(r.sl[0].start + r.sl[0].stop - 1) / 2 for r in regions])
+        rx = np.array([(r.sl[1].start + r.sl[1].stop - 1) / 2 for r in regions])
+        at_c, at_sc = _grid_at(np.stack([med_c, sig_c]), img.shape, ry, rx)
+        for j, (reg, b_c, s_c) in enumerate(zip(regions, at_c, at_sc), start=1):
+            meas = reg.mask & (contrast[reg.sl] - np.float32(b_c) >= np.float32(p.measure_snr * s_c))
+            if not meas.any():
+                meas = reg.mask
+            final[reg.sl][reg.mask] = -j
+            final[reg.sl][meas] = j
     scores = [_score(reg, g, p) for reg in regions]
     typical = [reg.peak for reg, s in zip(regions, scores) if s >= 0.5]
     faint = p.faint_fraction * _median(np.array(typical)) if len(typical) >= 3 else -np.inf
@@ -1050,7 +1072,7 @@ def _measure_blob(img, smooth, labels, lab, sl, ring_px, spacing, bg_global, sig
     # Dilated measuring mask: catches the blurred, partial-volume rim of the section,
     # but never a neighbouring candidate's pixels.
     unclaimed = lab_patch == 0
-    inner = _dilate(mask, max(1, pr // 2), max(1, pc // 2)) & (unclaimed | mask)
+    inner = _dilate(mask, max(1, pr // 2), max(1, pc // 2)) & (unclaimed | mask | (lab_patch == -lab))
     outer = _dilate(inner, pr, pc)
     ring = outer & ~inner & unclaimed
     ring_vals = patch[ring]

@@ -3,7 +3,7 @@ received (and acknowledged) at a stand-in robot, figures measured in this run.
 
 Usage::
 
-    python benchmarks/soak_scanner.py [--series 50] [--idle-s 1.0] [--no-ack] [--seed 0]
+    python benchmarks/soak_scanner.py [--series 50] [--idle-s 1.0] [--no-ack] [--no-report] [--seed 0]
 
 What it does, all on loopback:
 
@@ -166,6 +166,7 @@ def main(argv=None) -> int:
     ap.add_argument("--idle-s", type=float, default=1.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-ack", action="store_true", help="do not ask for (or echo) acknowledgements")
+    ap.add_argument("--no-report", action="store_true", help="run the node with --no-report (no QA reports)")
     args = ap.parse_args(argv)
     n = args.series
     problems: list[str] = []
@@ -188,6 +189,9 @@ def main(argv=None) -> int:
            "--idle-s", str(args.idle_s), "--igtl", f"127.0.0.1:{robot.port}"]
     if not args.no_ack:
         cmd += ["--igtl-ack", "10"]
+    if args.no_report:
+        cmd += ["--no-report"]
+    artefacts = ("result.json",) if args.no_report else ("result.json", "report.html")
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env=dict(os.environ, MPLBACKEND="Agg"))
     lines: list[str] = []
     reader = threading.Thread(target=lambda: lines.extend(iter(proc.stderr.readline, "")), daemon=True)
@@ -230,7 +234,7 @@ def main(argv=None) -> int:
         # the QA reports are drawn by their own thread, behind the poses: wait for them too
         reports_deadline = time.monotonic() + 60 + 10 * n
         while time.monotonic() < reports_deadline and proc.poll() is None and not all(
-                (out / safe_name(s["uid"]) / name).is_file() for s in series for name in ("result.json", "report.html")):
+                (out / safe_name(s["uid"]) / name).is_file() for s in series for name in artefacts):
             time.sleep(0.05)
         reports_done = time.monotonic()
         proc.send_signal(signal.SIGTERM)
@@ -258,7 +262,7 @@ def main(argv=None) -> int:
         except (OSError, ValueError) as exc:
             problems.append(f"series {s['uid']}: no result.json ({exc})")
             continue
-        if not (folder / "report.html").is_file():
+        if not args.no_report and not (folder / "report.html").is_file():
             problems.append(f"series {s['uid']}: no report.html")
         if result["status"] != "ok":
             problems.append(f"series {s['uid']}: {result['error']}")
@@ -294,8 +298,9 @@ def main(argv=None) -> int:
         span = last_pose - push_start
         print(f"throughput: {60 * len(lat) / span:.1f} series/min (first instance pushed to last pose received, "
               f"{span:.1f} s)")
-        print(f"QA reports (drawn behind the poses, one thread): all {n} written {reports_done - last_pose:.1f} s "
-              f"after the last pose ({60 * n / (reports_done - push_start):.1f} reports/min)")
+        if not args.no_report:
+            print(f"QA reports (drawn behind the poses, one thread): all {n} written {reports_done - last_pose:.1f} s "
+                  f"after the last pose ({60 * n / (reports_done - push_start):.1f} reports/min)")
         print(f"latency, last instance acknowledged -> pose at the receiver: median {statistics.median(lat):.2f} s, "
               f"max {max(lat):.2f} s, min {min(lat):.2f} s (includes the {args.idle_s:g} s idle wait); "
               f"first tenth median {statistics.median(lat[:tenth]):.2f} s, last tenth "

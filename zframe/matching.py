@@ -447,30 +447,32 @@ def _section_shapes(k, assignment, blobs, frame: FrameModel, pose: RigidTransfor
                     thickness_mm: float):
     """Measured and predicted second moments (mm^2) of labelled sections, along and
     across each tube's in-plane direction (without blur)."""
+    ts = [t for t, c in enumerate(assignment)
+          if c is not None and getattr(blobs[c], "axes_mm", None) is not None and len(blobs[c].axes_mm) == 2]
+    if not ts:
+        return []
     n = plane.normal
-    out = []
-    for t, c in enumerate(assignment):
-        if c is None:
-            continue
-        b = blobs[c]
-        if getattr(b, "axes_mm", None) is None or len(b.axes_mm) != 2:
-            continue
-        d = pose.apply_vector(frame.directions[t])
-        cos_t = float(min(1.0, abs(d @ n)))
-        tan_t = np.sqrt(max(1.0 - cos_t**2, 0.0)) / max(cos_t, 1e-6)
-        ip = d - (d @ n) * n
-        u = np.array([ip @ plane.u_dir, ip @ plane.v_dir])
-        u = u / np.linalg.norm(u) if np.linalg.norm(u) > 1e-6 else np.array([1.0, 0.0])
-        w = np.array([-u[1], u[0]])
-        a = np.radians(b.angle_deg)  # major axis, from the column axis toward rows: (u, v) = (cos, sin)
-        major = np.array([np.cos(a), np.sin(a)])
-        minor = np.array([-major[1], major[0]])
-        lam = (np.asarray(b.axes_mm, float) / 2.0) ** 2  # semi-axis a of a uniform ellipse: a = 2 sqrt(lambda)
-        cov = lam[0] * np.outer(major, major) + lam[1] * np.outer(minor, minor)
-        r = float(frame.radii_mm[t])
-        out.append((k, t, float(u @ cov @ u), float(w @ cov @ w),
-                    (r / max(cos_t, 1e-6)) ** 2 / 4.0 + thickness_mm**2 * tan_t**2 / 12.0, r**2 / 4.0))
-    return out
+    d = pose.apply_vector(frame.directions[ts])  # (m, 3)
+    cos_t = np.minimum(1.0, np.abs(d @ n))
+    tan_t = np.sqrt(np.maximum(1.0 - cos_t**2, 0.0)) / np.maximum(cos_t, 1e-6)
+    ip = d - (d @ n)[:, None] * n
+    u = np.stack([ip @ plane.u_dir, ip @ plane.v_dir], axis=1)
+    norm = np.linalg.norm(u, axis=1, keepdims=True)
+    u = np.where(norm > 1e-6, u / np.maximum(norm, 1e-12), [1.0, 0.0])
+    w = np.stack([-u[:, 1], u[:, 0]], axis=1)
+    # Major axis from the column axis toward rows: in (u, v) it is (cos a, sin a).
+    a = np.radians([blobs[assignment[t]].angle_deg for t in ts])
+    lam = (np.array([blobs[assignment[t]].axes_mm for t in ts], float) / 2.0) ** 2  # a = 2 sqrt(lambda)
+    ca, sa = np.cos(a), np.sin(a)
+
+    def moment(e):  # second moment along unit vectors e (m, 2)
+        along_major = e[:, 0] * ca + e[:, 1] * sa
+        along_minor = -e[:, 0] * sa + e[:, 1] * ca
+        return lam[:, 0] * along_major**2 + lam[:, 1] * along_minor**2
+
+    r = frame.radii_mm[ts]
+    pred_along = (r / np.maximum(cos_t, 1e-6)) ** 2 / 4.0 + thickness_mm**2 * tan_t**2 / 12.0
+    return list(zip([k] * len(ts), ts, moment(u), moment(w), pred_along, r**2 / 4.0))
 
 
 def _drop_misshapen(labels: dict, shapes: list, tol: float) -> dict:

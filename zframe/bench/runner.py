@@ -265,8 +265,12 @@ def run_benchmark(config: BenchConfig, out: str | Path, *, force: bool = False,
     log.info("%d rows in %.1f s", len(rows), run.elapsed_s)
     written = {"results.csv": write_csv(rows, out_dir / "results.csv")}
     versions = software_versions()
+    from ..localization import LocalizeParams
+
+    # Every threshold the localizations ran with (the studies use localize's defaults).
     meta = {"config": dataclasses.asdict(config), "out": str(out), "started": started,
-            "elapsed_s": run.elapsed_s, "run": dataclasses.asdict(run), "versions": versions}
+            "elapsed_s": run.elapsed_s, "run": dataclasses.asdict(run), "versions": versions,
+            "localize_params": LocalizeParams().to_dict()}
     (out_dir / "run.json").write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
     written["run.json"] = out_dir / "run.json"
     written.update(write_report(config, rows, out_dir, str(out), started, run, versions))

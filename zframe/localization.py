@@ -42,7 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from .consistency import ConsistencyParams, MotionTest, detect_motion, pose_difference
-from .detection import CENTRE_METHODS, SliceDetections, detect_slice
+from .detection import CENTRE_METHODS, SliceDetections, detect_volume
 from .errors import InputError, LocalizationError
 from .geometry import FrameModel, load_frame
 from .hypotheses import (
@@ -451,8 +451,10 @@ def _checked_volume(volume) -> tuple[Volume, list[str]]:
 
 
 def _detect(volume: Volume, wanted, frame: FrameModel, centre_method: str) -> dict[int, SliceDetections]:
+    """Candidates of every wanted slice, ranked by their own shape and their continuity
+    across slices (a tube is a straight line through the stack)."""
     radius = float(np.median(frame.radii_mm))
-    return {k: detect_slice(volume.voxels[k], volume.pixel_spacing_mm, radius, centre_method) for k in wanted}
+    return detect_volume(volume, radius, centre_method, slices=wanted)
 
 
 def _match(planes, detections, frame: FrameModel, params: MatchParams) -> dict[int, SliceMatch]:

@@ -84,8 +84,15 @@ class LocalizeParams:
     seed_min_tubes : int or None
         Tubes a slice's pattern must show (one diagonal among them) to seed the search;
         None: the model's tube count minus 2, at least 4.
+    seed_min_partial : int
+        When fewer than two slices meet ``seed_min_tubes``, partial views showing this
+        many tubes (one diagonal among them) seed too: four is the fewest that fix a
+        slice's pattern (three parallel tubes fix the affine map, a diagonal its height).
     relabel_rounds : int
         Relabel-and-refit rounds at most (they stop when the labels settle).
+    slice_outlier_share : float
+        A slice with at least this share of its centres rejected (and at least two) is
+        left out whole: its remaining centres are no evidence for the pose either.
     """
 
     match: MatchParams = MatchParams()
@@ -94,7 +101,9 @@ class LocalizeParams:
     consistency: ConsistencyParams = ConsistencyParams()
     quality: QualityParams = QualityParams()
     seed_min_tubes: int | None = None
+    seed_min_partial: int = 4
     relabel_rounds: int = 4
+    slice_outlier_share: float = 0.5
 
     def to_dict(self) -> dict:
         """Plain nested dict (for the JSON result and results.csv)."""
@@ -482,7 +491,7 @@ def _seed_slices(matches: Mapping[int, SliceMatch], frame: FrameModel, params: L
     if len(seeds) >= 2 or not matches:
         return sorted(seeds)
     # Too few clear slices: partial views (4 tubes, one diagonal) seed too.
-    relaxed = [k for k, m in matches.items() if m.n_matched >= 4 and m.n_diagonals(frame) > 0]
+    relaxed = [k for k, m in matches.items() if m.n_matched >= params.seed_min_partial and m.n_diagonals(frame) > 0]
     return sorted(set(seeds) | set(relaxed))
 
 
@@ -556,7 +565,7 @@ def _keep_larger_group(frame, fitter, obs: Observations, fit: RobustFit, motion:
     return dataclasses.replace(new, inliers=inliers), again, note
 
 
-def _drop_disagreeing_slices(fitter, obs: Observations, fit: RobustFit) -> RobustFit:
+def _drop_disagreeing_slices(fitter, obs: Observations, fit: RobustFit, share: float) -> RobustFit:
     """A slice is one image: when most of its centres disagree with the pose, the few
     that happen to fall within the outlier threshold are no evidence for it either (a
     frame that turned between slices leaves the centres near the turn's axis in
@@ -565,7 +574,7 @@ def _drop_disagreeing_slices(fitter, obs: Observations, fit: RobustFit) -> Robus
     for k in obs.slices:
         m = obs.slice_index == k
         n_out = int(np.count_nonzero(~fit.inliers[m]))
-        if n_out >= 2 and 2 * n_out >= int(m.sum()) and np.any(fit.inliers[m]):
+        if n_out >= 2 and n_out >= share * int(m.sum()) and np.any(fit.inliers[m]):
             drop |= m
     if not drop.any():
         return fit
@@ -636,11 +645,12 @@ def _judge(frame: FrameModel, volume: Volume, fit: RobustFit, obs: Observations,
                             f"the 95% error bound at the target, {tre95:.2f} mm, exceeds {params.max_tre_95_mm:.2f} mm:"
                             " the slices do not determine the pose well enough"))
     if method != "multi-slice" and len(kept) >= 6:
-        checks.append(_agreement_check(frame, kept, fit.pose, rms, method))
+        checks.append(_agreement_check(frame, kept, fit.pose, rms, method, params))
     return checks, limits
 
 
-def _agreement_check(frame: FrameModel, obs: Observations, pose: RigidTransform, rms: float, method: str) -> Check:
+def _agreement_check(frame: FrameModel, obs: Observations, pose: RigidTransform, rms: float, method: str,
+                     params: QualityParams) -> Check:
     """A pose from a method that is not the maximum-likelihood fit must explain its
     centres nearly as well as that fit does: a weakly constrained view can let line-fit
     or single-image settle millimetres away while its residuals stay small."""
@@ -650,8 +660,9 @@ def _agreement_check(frame: FrameModel, obs: Observations, pose: RigidTransform,
     r_best = np.linalg.norm(in_plane_residuals_mm(best.pose, frame, obs), axis=1)
     rms_best = float(np.sqrt(np.mean(r_best**2)))
     moved = float(np.linalg.norm(best.pose.translation - pose.translation))
-    ok = not (rms > 2.0 * rms_best + 0.05 and moved > 0.1)
-    return Check("agrees with the best fit", ok, rms, 2.0 * rms_best + 0.05,
+    limit = params.best_fit_rms_factor * rms_best + params.best_fit_rms_slack_mm
+    ok = not (rms > limit and moved > params.best_fit_shift_mm)
+    return Check("agrees with the best fit", ok, rms, limit,
                  f"the {method} pose leaves an in-plane RMS of {rms:.2f} mm where the best fit of the same "
                  f"centres leaves {rms_best:.2f} mm, {moved:.2f} mm away; use --method multi-slice")
 
@@ -836,7 +847,7 @@ def localize(
                             "chose this one")
     fit, obs, labels = chosen.fit, chosen.observations, chosen.labels
     if robust:
-        fit = _drop_disagreeing_slices(fitter, obs, fit)
+        fit = _drop_disagreeing_slices(fitter, obs, fit, params.slice_outlier_share)
     warnings.extend(fit.notes)
     # 7. consistency
     t0 = time.perf_counter()

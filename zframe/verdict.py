@@ -64,6 +64,11 @@ class QualityParams:
         Fewest of the labelled centres that must agree with the pose.
     max_tre_95_mm : float or None
         Largest 95 % error bound at the uncertainty target accepted (None: not checked).
+    best_fit_rms_factor, best_fit_rms_slack_mm, best_fit_shift_mm : float
+        A line-fit or single-image pose fails when it leaves an RMS above ``factor x``
+        the maximum-likelihood (multi-slice) fit's ``+ slack`` on the same centres while
+        lying more than ``shift`` mm from it: a weakly constrained view once let line-fit
+        settle 14 mm off with residuals under the RMS limit.
     """
 
     max_rms_mm: float | None = None
@@ -75,6 +80,9 @@ class QualityParams:
     min_inliers: int = 6
     min_inlier_fraction: float = 0.7
     max_tre_95_mm: float | None = None
+    best_fit_rms_factor: float = 2.0
+    best_fit_rms_slack_mm: float = 0.05
+    best_fit_shift_mm: float = 0.1
 
     def __post_init__(self):
         for name in ("max_rms_mm", "max_tre_95_mm"):

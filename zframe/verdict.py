@@ -63,7 +63,11 @@ class QualityParams:
     min_inlier_fraction : float
         Fewest of the labelled centres that must agree with the pose.
     max_tre_95_mm : float or None
-        Largest 95 % error bound at the uncertainty target accepted (None: not checked).
+        Largest 95 % error bound at the uncertainty target accepted, mm (None: not
+        checked). 5 mm at the default target (100 mm along frame +z): beyond it the
+        slices do not determine the pose (one slice of a partial view); the shared
+        real scans give 1.4-1.7 mm (z001, nominal model) and 2.1 mm (z003), the
+        phantoms 0.03-1.2 mm.
     best_fit_rms_factor, best_fit_rms_slack_mm, best_fit_shift_mm : float
         A line-fit or single-image pose fails when it leaves an RMS above ``factor x``
         the maximum-likelihood (multi-slice) fit's ``+ slack`` on the same centres while
@@ -79,7 +83,7 @@ class QualityParams:
     max_residual_factor: float = 3.0
     min_inliers: int = 6
     min_inlier_fraction: float = 0.7
-    max_tre_95_mm: float | None = None
+    max_tre_95_mm: float | None = 5.0
     best_fit_rms_factor: float = 2.0
     best_fit_rms_slack_mm: float = 0.05
     best_fit_shift_mm: float = 0.1

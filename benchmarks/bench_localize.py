@@ -27,8 +27,11 @@ from zframe import io as zio
 from zframe import phantom as P
 from zframe.localization import localize
 
-TARGET_MS = 30.0
-STAGES = ("detect", "match", "solve", "total")
+#: The issue-13 targets: the 7-slice paper volume and the 20-slice real volume, ms.
+TARGET_MS = 15.0
+REAL_TARGET_MS = 25.0
+REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "CoverTemplateMasked.nrrd"
+STAGES = ("detect", "match", "solve", "hypotheses", "consistency", "uncertainty", "total")
 
 
 def _row(name: str, values_s: list[float]) -> str:
@@ -77,6 +80,15 @@ def main(argv: list[str] | None = None) -> int:
     load1 = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"\nsystem load average (1 min) {load1:.2f} on {os.cpu_count()} CPUs (timings are wall clock)")
     print(f"median total {med:.2f} ms vs target {TARGET_MS:.0f} ms: ratio {ratio:.2f} ({verdict} the target)")
+    if REAL.is_file():
+        real = zio.load(REAL)
+        localize(real)
+        tot = []
+        for _ in range(max(5, args.runs // 3)):
+            tot.append(localize(real).timings_s["total"] * 1e3)
+        m = statistics.median(tot)
+        print(f"real {REAL.name} ({real.n_slices} slices): median total {m:.2f} ms vs target {REAL_TARGET_MS:.0f} ms: "
+              f"ratio {m / REAL_TARGET_MS:.2f} ({'meets' if m <= REAL_TARGET_MS else 'misses'} the target)")
     return 0
 
 

@@ -1,6 +1,7 @@
 """Regenerate docs/qa_example.html (and the screenshots docs/qa_example.png and
 docs/qa_example_slices.png, if Chromium is installed)
-from a real scan: the 3D Slicer ZFrameRegistration test volume CoverTemplateMasked.nrrd.
+from a real scan: the 3D Slicer ZFrameRegistration test volume CoverTemplateMasked.nrrd;
+and docs/qa_z003.html / docs/qa_z003.png from the shared z003 scan next to it.
 
 Usage (from the repository root)::
 
@@ -61,7 +62,39 @@ def main(argv: list[str]) -> int:
                 )
                 if png.exists():
                     print(f"wrote {png}")
-    return 0 if loc.ok else 1
+    ok = loc.ok
+    z003 = scan.parent / "BRP2021_2_AX_TSE_T2_COVER_TEMPLATE_z003.nrrd"
+    if z003.exists():
+        ok = _z003_example(z003, browser) and ok
+    return 0 if ok else 1
+
+
+def _z003_example(scan: Path, browser) -> bool:
+    """docs/qa_z003.html and its screenshot docs/qa_z003.png: the nine-tube z003 frame."""
+    from zframe import io
+    from zframe.localization import localize
+    from zframe.qa import html_report
+
+    volume = io.load(scan)
+    loc = localize(volume, frame="z003")
+    out = HERE / "qa_z003.html"
+    label = f"shared/data/real/{scan.name}"
+    command = f"zframe localize {label} --frame z003 --report docs/qa_z003.html"
+    io.write_output(out, html_report(volume, loc, source=label, command=command), force=True)
+    print(f"wrote {out} ({'OK' if loc.ok else 'FAILED'})")
+    if browser:
+        with tempfile.TemporaryDirectory() as tmp:
+            png = HERE / "qa_z003.png"
+            subprocess.run(
+                [browser, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run", "--hide-scrollbars",
+                 f"--user-data-dir={Path(tmp) / 'profile'}", f"--screenshot={png}", "--window-size=1280,2400",
+                 out.as_uri()],
+                check=False, capture_output=True, timeout=120,
+            )
+            if png.exists():
+                print(f"wrote {png}")
+    return loc.ok
 
 
 if __name__ == "__main__":

@@ -499,6 +499,19 @@ def test_dask_errors_are_clear(monkeypatch):
             pass
 
 
+def test_outcomes_use_the_tolerance_then_the_pose_s_own_bound():
+    from zframe.bench.studies.ambiguity import outcome
+
+    base = {"ok": True, "translation_error_mm": 0.02, "rotation_error_deg": 0.02, "tre_mm": 0.05,
+            "pred_tre_95_mm": 0.04}
+    assert outcome(base) == "right"
+    assert outcome({**base, "ok": False}) == "refused"
+    far = {**base, "rotation_error_deg": 0.3, "tre_mm": 0.6}
+    assert outcome({**far, "pred_tre_95_mm": 0.4}) == "imprecise"  # it said it was this uncertain
+    assert outcome({**far, "pred_tre_95_mm": 0.2}) == "wrong"      # 3x beyond its own bound
+    assert outcome({**far, "pred_tre_95_mm": float("nan")}) == "wrong"
+
+
 def test_ambiguity_measure_counts_a_refusal_and_a_right_pose_never_a_wrong_one(tmp_path):
     """The ambiguity study's measure and report on two of its conditions (one trial)."""
     from zframe.bench.studies import ambiguity as amb
@@ -518,7 +531,7 @@ def test_ambiguity_measure_counts_a_refusal_and_a_right_pose_never_a_wrong_one(t
         assert got == {"all tubes": "right", "P2 empty": "refused", "shift 1.5 mm after slice 3": "refused"}, got
         written = bench.run_benchmark(cfg, tmp_path / "b")
         text = (tmp_path / "b" / "report.md").read_text()
-        assert "3 localizations: 1 right, 2 refused, 0 wrong: no wrong pose." in text, written
+        assert "3 localizations: 1 right, 2 refused, 0 imprecise, 0 wrong: no wrong pose." in text, written
     finally:
         bench.unregister_study("test-ambiguity")
 

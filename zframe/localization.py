@@ -58,7 +58,7 @@ from .observations import Observations, from_labels
 from .robust import RobustFit, RobustParams, plain_fit, robust_fit
 from .solving import SOLVE_METHODS, SOLVERS, FailedFit, in_plane_residuals_mm
 from .transform import RigidTransform
-from .uncertainty import DEFAULT_TARGET_FRAME_MM, pose_uncertainty, target_point
+from .uncertainty import DEFAULT_TARGET_FRAME_MM, pose_uncertainty, target_point, with_estimator_offset
 from .verdict import Check, QualityLimits, QualityParams, Verdict, quality_limits
 from .volume import Volume
 
@@ -873,6 +873,11 @@ def localize(
         uncertainty = pose_uncertainty(frame_model, obs, fit.pose, fit.inliers, target)
     except ValueError:  # too few centres to measure the noise, or a singular fit
         uncertainty = None
+    if uncertainty is not None and method != "multi-slice":
+        # The covariance is the maximum-likelihood fit's: add this estimator's offset from it.
+        best = SOLVERS["multi-slice"].from_estimate(frame_model, kept, fit.pose)
+        if best:
+            uncertainty = with_estimator_offset(uncertainty, best.pose)
     timings["uncertainty"] = time.perf_counter() - t0
     stages = dataclasses.replace(stages, labels=labels, observations=obs, fit=fit, hypotheses=report, motion=motion,
                                  uncertainty=uncertainty)

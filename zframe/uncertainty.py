@@ -183,6 +183,29 @@ class PoseUncertainty:
                         self.tube_sd_mm, self.n_centres)
 
 
+def with_estimator_offset(u: PoseUncertainty, best_pose: RigidTransform) -> PoseUncertainty:
+    """The uncertainty of a pose from a less efficient estimator (line-fit, single-image).
+
+    The covariance above is that of the maximum-likelihood (multi-slice) fit of the same
+    centres; another estimator's pose sits some way from it (a bias of its own, e.g. the
+    closed form's on a tilted frame). That offset ``d`` (in the ``(w, dt)`` parameters,
+    from ``best_pose`` to ``u.frame_to_lps``) is added as a known error component,
+    ``d d^T``, so the bound covers it.
+    """
+    pose = u.frame_to_lps
+    r = pose.rotation @ best_pose.rotation.T
+    angle = np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))
+    axis = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    w = axis / (2.0 * np.sin(angle)) * angle if angle > 1e-12 else 0.5 * axis
+    d = np.concatenate([w, pose.translation - best_pose.translation])
+    p = u.parts
+    k = len(p.scales)
+    scale_cov = np.zeros((k + 1, k + 1))
+    scale_cov[:k, :k] = p.scale_cov
+    parts = _Parts(np.append(p.scales, 1.0), scale_cov, np.concatenate([p.unit_covs, np.outer(d, d)[None]]))
+    return _summary(parts, pose, u.target_frame_mm, u.noise_sd_mm, u.tube_sd_mm, u.n_centres)
+
+
 # ---------------------------------------------------------------------- helpers
 
 

@@ -1,7 +1,9 @@
 """Never a confidently wrong pose: tubes missing, empty or out of view, and the frame
 moving between slices. Each trial is counted **right** (ok, within the tolerance of the
-true pose), **refused** (not ok: the message says why and what would decide) or
-**wrong** (ok but off): wrong must be 0.
+true pose), **refused** (not ok: the message says why and what would decide),
+**imprecise** (ok, beyond the tolerance, but within twice the 95 % error bound the pose
+reports at the target: it said it was that uncertain) or **wrong** (ok and beyond both:
+a confidently wrong pose). Wrong must be 0.
 
 With motion between slices there are two true poses (before and after); a pose within
 the tolerance of either counts as right.
@@ -19,8 +21,11 @@ from ..registry import Condition, Study, register_study
 from ..report import _groups, register_layout
 from ..trials import base_row, centre_counts, localize_variant, register_measure
 
-#: A pose reported ok must be this close to a true pose (mm, degrees at the frame origin).
+#: A pose reported ok must be this close to a true pose (mm, degrees at the frame origin)...
 TOLERANCE_MM, TOLERANCE_DEG = 0.1, 0.1
+#: ...or its target error within this multiple of its own 95 % bound (a Gaussian error
+#: beyond twice its 95 % bound has a probability below 1e-4: the bound would be a lie).
+BOUND_FACTOR = 2.0
 
 
 def _motion(split: int, rot_deg=(0.0, 0.0, 0.0), shift_mm=(0.0, 0.0, 0.0)) -> tuple:
@@ -91,6 +96,7 @@ def measure_ambiguity(task) -> list[dict]:
             tr, rot, tre = min(errs, key=lambda e: (max(e[0] / TOLERANCE_MM, e[1] / TOLERANCE_DEG)))
         else:
             tr = rot = tre = float("nan")
+        row.update(predicted_bounds(loc, target))
         row.update(
             n_slices_used=len(loc.slices_used), translation_error_mm=tr, rotation_error_deg=rot, tre_mm=tre,
             residual_rms_mm=float("nan") if loc.residual_rms_mm is None else float(loc.residual_rms_mm),
@@ -101,12 +107,24 @@ def measure_ambiguity(task) -> list[dict]:
     return rows
 
 
+def predicted_bounds(loc, target) -> dict:
+    """The pose's own predicted TRE (RMS, 95 % bound) at the trial's target, mm."""
+    u = getattr(loc, "uncertainty", None) if loc.ok else None
+    if u is None:
+        return {"pred_tre_rms_mm": float("nan"), "pred_tre_95_mm": float("nan")}
+    u = u.at_target(target)
+    return {"pred_tre_rms_mm": float(u.tre_rms_mm), "pred_tre_95_mm": float(u.tre_95_mm)}
+
+
 def outcome(row: dict) -> str:
-    """``right``, ``refused`` or ``wrong`` (see the module docstring)."""
+    """``right``, ``refused``, ``imprecise`` or ``wrong`` (see the module docstring)."""
     if not row["ok"]:
         return "refused"
     if row["translation_error_mm"] <= TOLERANCE_MM and row["rotation_error_deg"] <= TOLERANCE_DEG:
         return "right"
+    bound = row.get("pred_tre_95_mm", float("nan"))
+    if np.isfinite(bound) and row["tre_mm"] <= BOUND_FACTOR * bound:
+        return "imprecise"
     return "wrong"
 
 
@@ -115,8 +133,9 @@ def section_outcomes(doc, study: Study, rows, groups, figures: dict) -> None:
     """One table: right / refused / wrong per condition and variant, then the verdict."""
     mine = [r for r in rows if r["study"] == study.name]
     variants = list(dict.fromkeys(g.variant for g in _groups(groups, study=study.name)))
-    total = {"right": 0, "refused": 0, "wrong": 0}
-    doc.p("Cells: right / refused / wrong trials.")
+    total = {"right": 0, "refused": 0, "imprecise": 0, "wrong": 0}
+    doc.p("Cells: right / refused / imprecise / wrong trials (imprecise: beyond the tolerance but within "
+          f"{BOUND_FACTOR:g} x its own reported 95 % bound at the target).")
     # One table per outlier setting (when the grid has that axis), so that each fits the page.
     for robust in dict.fromkeys(v.kwargs.get("robust") for v in variants):
         vs = [v for v in variants if v.kwargs.get("robust") == robust]
@@ -129,13 +148,13 @@ def section_outcomes(doc, study: Study, rows, groups, figures: dict) -> None:
                 counts = {k: sum(outcome(r) == k for r in rs) for k in total}
                 for k in total:
                     total[k] += counts[k]
-                line.append(f"{counts['right']} / {counts['refused']} / {counts['wrong']}")
+                line.append(f"{counts['right']} / {counts['refused']} / {counts['imprecise']} / {counts['wrong']}")
             table.append(line)
         doc.table(header, table)
     n = sum(total.values())
     verdict = ("no wrong pose" if total["wrong"] == 0 else f"**{total['wrong']} wrong pose(s)**")
-    doc.bullets([f"{n} localizations: {total['right']} right, {total['refused']} refused, {total['wrong']} wrong: "
-                 f"{verdict}."])
+    doc.bullets([f"{n} localizations: {total['right']} right, {total['refused']} refused, {total['imprecise']} "
+                 f"imprecise, {total['wrong']} wrong: {verdict}."])
     refusals: dict[str, int] = {}
     for r in mine:
         if not r["ok"]:

@@ -14,8 +14,9 @@ are visible (truth.json ``visibility``). Each trial measures, against that truth
 - **false matches**: centres the fit used that are no such match (a vessel, a fat fold
   or another tube taken for this one);
 - **slices used**: of the slices showing at least 5 visible tubes, those the fit used;
-- the pose error, and whether an ok pose is wrong (farther than the ambiguity study's
-  tolerance).
+- the pose error, and whether an ok pose is imprecise or wrong (see
+  :mod:`zframe.bench.studies.ambiguity`: beyond 0.1 mm / 0.1 deg, within or beyond twice
+  its own 95 % bound).
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from ..metrics import pose_errors
 from ..registry import Condition, Study, register_study
 from ..report import _groups, register_layout
 from ..trials import base_row, centre_counts, localize_variant, register_measure
-from .ambiguity import TOLERANCE_DEG, TOLERANCE_MM
+from .ambiguity import BOUND_FACTOR, TOLERANCE_DEG, TOLERANCE_MM, outcome, predicted_bounds
 
 #: A kept centre matches a visible crossing when it is labelled with that tube and lies
 #: within this distance of the true crossing (mm): a few noise sigmas at SNR 4, far
@@ -119,7 +120,7 @@ def measure_detection(task) -> list[dict]:
             n_slices_used=len(loc.slices_used), translation_error_mm=tr, rotation_error_deg=rot, tre_mm=tre,
             residual_rms_mm=float("nan") if loc.residual_rms_mm is None else float(loc.residual_rms_mm),
             ok=bool(loc.ok), error=loc.error or "", seconds=float(loc.timings_s.get("total", float("nan"))),
-            **centre_counts(loc), **detection_counts(loc, ph),
+            **centre_counts(loc), **detection_counts(loc, ph), **predicted_bounds(loc, target),
         )
         rows.append(row)
     return rows
@@ -134,10 +135,11 @@ def section_detection(doc, study: Study, rows, groups, figures: dict) -> None:
     """Recall, false matches, slices used, success and pose errors per condition and variant."""
     mine = [r for r in rows if r["study"] == study.name]
     variants = list(dict.fromkeys(g.variant for g in _groups(groups, study=study.name)))
-    header = ["variant", "recall", "false matches", "slices used (5+ visible)", "ok", "wrong",
+    header = ["variant", "recall", "false matches", "slices used (5+ visible)", "ok", "imprecise / wrong",
               "translation mean (mm)", "rotation mean (deg)"]
-    doc.p(f"Recall and slices used are counted over every trial (a refused trial uses no slice); 'wrong': ok "
-          f"poses farther than {TOLERANCE_MM} mm / {TOLERANCE_DEG} deg from the truth.")
+    doc.p(f"Recall and slices used are counted over every trial (a refused trial uses no slice). Of the ok "
+          f"poses farther than {TOLERANCE_MM} mm / {TOLERANCE_DEG} deg from the truth: 'imprecise' when the "
+          f"target error is within {BOUND_FACTOR:g} x the pose's own 95 % bound (it said so), 'wrong' beyond it.")
     for cond in study.conditions:
         table = []
         for v in variants:
@@ -145,13 +147,13 @@ def section_detection(doc, study: Study, rows, groups, figures: dict) -> None:
             if not rs:
                 continue
             ok = [r for r in rs if r["ok"]]
-            wrong = sum(r["translation_error_mm"] > TOLERANCE_MM or r["rotation_error_deg"] > TOLERANCE_DEG
-                        for r in ok)
+            imprecise = sum(outcome(r) == "imprecise" for r in ok)
+            wrong = sum(outcome(r) == "wrong" for r in ok)
             tot = {c: sum(r[c] or 0 for r in rs) for c in ("n_visible", "n_found", "n_false", "n_slices_visible5",
                                                              "n_slices_visible5_used")}
             table.append([v.name, _pct(tot["n_found"], tot["n_visible"]), str(tot["n_false"]),
                           _pct(tot["n_slices_visible5_used"], tot["n_slices_visible5"]), f"{len(ok)}/{len(rs)}",
-                          str(wrong),
+                          f"{imprecise} / {wrong}",
                           f"{np.mean([r['translation_error_mm'] for r in ok]):.4g}" if ok else "n/a",
                           f"{np.mean([r['rotation_error_deg'] for r in ok]):.4g}" if ok else "n/a"])
         if table:

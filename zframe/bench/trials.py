@@ -29,12 +29,14 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from ..errors import InputError
+from ..transform import RigidTransform
 from .method_grid import Variant
 from .metrics import default_target, move_transform, pose_errors, relative_motion_errors
 from .registry import Condition, Study
 from .results import DETECTION_COLUMNS
 
-__all__ = ["Task", "MEASURES", "register_measure", "trial_seed", "make_tasks", "run_task", "run_tasks"]
+__all__ = ["Task", "MEASURES", "register_measure", "trial_seed", "make_tasks", "run_task", "run_tasks", "pose_columns",
+           "predicted_bounds"]
 
 log = logging.getLogger(__name__)
 
@@ -169,6 +171,39 @@ def centre_counts(*locs) -> dict[str, int]:
             "n_outliers": sum(not f.inlier for f in fids)}
 
 
+def predicted_bounds(loc, target) -> dict:
+    """The pose's own predicted TRE (RMS, 95 % bound) at the trial's target, mm (NaN when
+    the localization failed or has no uncertainty)."""
+    u = getattr(loc, "uncertainty", None) if loc.ok else None
+    if u is None:
+        return {"pred_tre_rms_mm": float("nan"), "pred_tre_95_mm": float("nan")}
+    u = u.at_target(target)
+    return {"pred_tre_rms_mm": float(u.tre_rms_mm), "pred_tre_95_mm": float(u.tre_95_mm)}
+
+
+def pose_columns(loc, truths, target, *, predicted: bool = False, scale=(1.0, 1.0)) -> dict:
+    """The result columns of one localization: errors against the nearest of ``truths``
+    (true poses; nearest by ``max(translation / scale[0], rotation / scale[1])``), the
+    residual, status, time and centre counts, and with ``predicted`` the pose's own
+    predicted TRE at ``target``."""
+    if isinstance(truths, RigidTransform):
+        truths = [truths]
+    if loc.ok:
+        errs = [pose_errors(loc.pose, t, target) for t in truths]
+        tr, rot, tre = min(errs, key=lambda e: max(e[0] / scale[0], e[1] / scale[1]))
+    else:
+        tr = rot = tre = float("nan")
+    cols = dict(
+        n_slices_used=len(loc.slices_used), translation_error_mm=tr, rotation_error_deg=rot, tre_mm=tre,
+        residual_rms_mm=float("nan") if loc.residual_rms_mm is None else float(loc.residual_rms_mm),
+        ok=bool(loc.ok), error=loc.error or "", seconds=float(loc.timings_s.get("total", float("nan"))),
+        **centre_counts(loc),
+    )
+    if predicted:
+        cols.update(predicted_bounds(loc, target))
+    return cols
+
+
 @register_measure("absolute")
 def measure_absolute(task: Task) -> list[dict]:
     """Errors of each variant's pose against the phantom's true pose."""
@@ -180,16 +215,7 @@ def measure_absolute(task: Task) -> list[dict]:
     for variant in task.condition.variants:
         loc = localize_variant(ph.volume, ph.frame, variant, task.condition.slices)
         row = base_row(task, variant)
-        if loc.ok:
-            tr, rot, tre = pose_errors(loc.pose, ph.frame_to_lps, target)
-        else:
-            tr = rot = tre = float("nan")
-        row.update(
-            n_slices_used=len(loc.slices_used), translation_error_mm=tr, rotation_error_deg=rot, tre_mm=tre,
-            residual_rms_mm=float("nan") if loc.residual_rms_mm is None else float(loc.residual_rms_mm),
-            ok=bool(loc.ok), error=loc.error or "", seconds=float(loc.timings_s.get("total", float("nan"))),
-            **centre_counts(loc),
-        )
+        row.update(pose_columns(loc, ph.frame_to_lps, target))
         rows.append(row)
     return rows
 

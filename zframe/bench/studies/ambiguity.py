@@ -16,10 +16,9 @@ import dataclasses
 import numpy as np
 
 from ..method_grid import grid
-from ..metrics import pose_errors
 from ..registry import Condition, Study, register_study
 from ..report import _groups, register_layout
-from ..trials import base_row, centre_counts, localize_variant, register_measure
+from ..trials import base_row, localize_variant, pose_columns, register_measure
 
 #: A pose reported ok must be this close to a true pose (mm, degrees at the frame origin)...
 TOLERANCE_MM, TOLERANCE_DEG = 0.1, 0.1
@@ -91,29 +90,9 @@ def measure_ambiguity(task) -> list[dict]:
     for variant in task.condition.variants:
         loc = localize_variant(volume, ph.frame, variant, task.condition.slices)
         row = base_row(task, variant)
-        if loc.ok:
-            errs = [pose_errors(loc.pose, t, target) for t in truths]
-            tr, rot, tre = min(errs, key=lambda e: (max(e[0] / TOLERANCE_MM, e[1] / TOLERANCE_DEG)))
-        else:
-            tr = rot = tre = float("nan")
-        row.update(predicted_bounds(loc, target))
-        row.update(
-            n_slices_used=len(loc.slices_used), translation_error_mm=tr, rotation_error_deg=rot, tre_mm=tre,
-            residual_rms_mm=float("nan") if loc.residual_rms_mm is None else float(loc.residual_rms_mm),
-            ok=bool(loc.ok), error=loc.error or "", seconds=float(loc.timings_s.get("total", float("nan"))),
-            **centre_counts(loc),
-        )
+        row.update(pose_columns(loc, truths, target, predicted=True, scale=(TOLERANCE_MM, TOLERANCE_DEG)))
         rows.append(row)
     return rows
-
-
-def predicted_bounds(loc, target) -> dict:
-    """The pose's own predicted TRE (RMS, 95 % bound) at the trial's target, mm."""
-    u = getattr(loc, "uncertainty", None) if loc.ok else None
-    if u is None:
-        return {"pred_tre_rms_mm": float("nan"), "pred_tre_95_mm": float("nan")}
-    u = u.at_target(target)
-    return {"pred_tre_rms_mm": float(u.tre_rms_mm), "pred_tre_95_mm": float(u.tre_95_mm)}
 
 
 def outcome(row: dict) -> str:

@@ -27,10 +27,9 @@ import math
 import numpy as np
 
 from ..method_grid import grid
-from ..metrics import pose_errors
 from ..registry import Condition, Study, register_study
 from ..report import register_layout
-from ..trials import base_row, centre_counts, localize_variant, register_measure
+from ..trials import base_row, localize_variant, pose_columns, register_measure
 
 #: As-built tolerance of the calibration study's frames: per-axis tube offset (mm) and
 #: tilt (deg), uniform; in-plane offsets then reach 0.35 * sqrt(2) = 0.49 mm.
@@ -53,19 +52,7 @@ def measure_uncertainty(task) -> list[dict]:
     for variant in task.condition.variants:
         loc = localize_variant(ph.volume, ph.frame, variant, task.condition.slices)
         row = base_row(task, variant)
-        tr = rot = tre = pred_rms = pred_95 = float("nan")
-        u = getattr(loc, "uncertainty", None)
-        if loc.ok:
-            tr, rot, tre = pose_errors(loc.pose, ph.frame_to_lps, target)
-            if u is not None:
-                u = u.at_target(target)
-                pred_rms, pred_95 = float(u.tre_rms_mm), float(u.tre_95_mm)
-        row.update(
-            n_slices_used=len(loc.slices_used), translation_error_mm=tr, rotation_error_deg=rot, tre_mm=tre,
-            residual_rms_mm=float("nan") if loc.residual_rms_mm is None else float(loc.residual_rms_mm),
-            ok=bool(loc.ok), error=loc.error or "", seconds=float(loc.timings_s.get("total", float("nan"))),
-            pred_tre_rms_mm=pred_rms, pred_tre_95_mm=pred_95, **centre_counts(loc),
-        )
+        row.update(pose_columns(loc, ph.frame_to_lps, target, predicted=True))
         rows.append(row)
     return rows
 
@@ -185,18 +172,7 @@ def measure_calibration(task) -> list[dict]:
             rows.append(row)
             continue
         loc = localize_variant(test.volume, model, variant, task.condition.slices)
-        tr = rot = tre = pred_rms = pred_95 = float("nan")
-        if loc.ok:
-            tr, rot, tre = pose_errors(loc.pose, truth, target)
-            if getattr(loc, "uncertainty", None) is not None:
-                u = loc.uncertainty.at_target(target)
-                pred_rms, pred_95 = float(u.tre_rms_mm), float(u.tre_95_mm)
-        row.update(
-            n_slices_used=len(loc.slices_used), translation_error_mm=tr, rotation_error_deg=rot, tre_mm=tre,
-            residual_rms_mm=float("nan") if loc.residual_rms_mm is None else float(loc.residual_rms_mm),
-            ok=bool(loc.ok), error=loc.error or "", seconds=float(loc.timings_s.get("total", float("nan"))),
-            pred_tre_rms_mm=pred_rms, pred_tre_95_mm=pred_95, **tube, **centre_counts(loc),
-        )
+        row.update(pose_columns(loc, truth, target, predicted=True), **tube)
         rows.append(row)
     return rows
 

@@ -24,11 +24,10 @@ from __future__ import annotations
 import numpy as np
 
 from ..method_grid import grid
-from ..metrics import pose_errors
 from ..registry import Condition, Study, register_study
 from ..report import _groups, register_layout
-from ..trials import base_row, centre_counts, localize_variant, register_measure
-from .ambiguity import BOUND_FACTOR, TOLERANCE_DEG, TOLERANCE_MM, outcome, predicted_bounds
+from ..trials import base_row, localize_variant, pose_columns, register_measure
+from .ambiguity import BOUND_FACTOR, TOLERANCE_DEG, TOLERANCE_MM, outcome
 
 #: A kept centre matches a visible crossing when it is labelled with that tube and lies
 #: within this distance of the true crossing (mm): a few noise sigmas at SNR 4, far
@@ -115,13 +114,7 @@ def measure_detection(task) -> list[dict]:
     for variant in task.condition.variants:
         loc = localize_variant(ph.volume, ph.frame, variant, task.condition.slices)
         row = base_row(task, variant)
-        tr, rot, tre = pose_errors(loc.pose, ph.frame_to_lps, target) if loc.ok else (float("nan"),) * 3
-        row.update(
-            n_slices_used=len(loc.slices_used), translation_error_mm=tr, rotation_error_deg=rot, tre_mm=tre,
-            residual_rms_mm=float("nan") if loc.residual_rms_mm is None else float(loc.residual_rms_mm),
-            ok=bool(loc.ok), error=loc.error or "", seconds=float(loc.timings_s.get("total", float("nan"))),
-            **centre_counts(loc), **detection_counts(loc, ph), **predicted_bounds(loc, target),
-        )
+        row.update(pose_columns(loc, ph.frame_to_lps, target, predicted=True), **detection_counts(loc, ph))
         rows.append(row)
     return rows
 

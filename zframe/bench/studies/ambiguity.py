@@ -59,7 +59,8 @@ def ambiguity() -> Study:
         f"Each condition damages the `paper` scan; every solver, with and without outlier rejection, "
         f"localizes the same images (flipping centres, default hints: frame +z toward S). A trial is right "
         f"when the pose is ok and within {TOLERANCE_MM} mm / {TOLERANCE_DEG} deg of a true pose, refused "
-        "when it is not ok, wrong when it is ok but farther. With one diagonal empty the images cannot "
+        f"when it is not ok, imprecise when it is ok and farther but its target error is within {BOUND_FACTOR:g} x "
+        "the 95 % bound the pose itself reports, wrong when it is ok and beyond both. With one diagonal empty the images cannot "
         "tell the pose from one turned about the frame axis: refusing (and naming `--x-toward` / `--near`) "
         "is the right answer.",
         tuple(conds), layout="outcomes", groups=("robustness",),

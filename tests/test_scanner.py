@@ -175,7 +175,9 @@ def _assert_pose_is_truth(result: dict, s: _Series) -> None:
 
 
 def _pose_txt(path: Path) -> np.ndarray:
-    return np.array([[float(v) for v in line.split()] for line in path.read_text().splitlines()])
+    text = path.read_text()
+    assert text.startswith("#")  # the header says what the matrix maps
+    return np.loadtxt(path)
 
 
 # ----------------------------------------------------------------------------- names

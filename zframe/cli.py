@@ -705,6 +705,9 @@ def _add_node_arguments(p) -> None:
                    help=_CENTRE_HELP)
     p.add_argument("--z-toward", default="S", metavar="{L,R,A,P,S,I}",
                    help="patient direction frame +z points toward (default S)")
+    p.add_argument("--x-toward", metavar="{L,R,A,P,S,I}",
+                   help="patient direction frame +x points toward: decides turns about the frame's z axis the "
+                   "images cannot (a tube empty or out of view); default: none (such a series fails)")
     p.add_argument("--series-filter", metavar="REGEX",
                    help="localize only series whose SeriesDescription matches REGEX (Python re.search)")
     p.add_argument("--igtl", metavar="HOST:PORT", help="send each pose (frame_to_ras) to this OpenIGTLink server")
@@ -729,7 +732,8 @@ def _node_config(args, out_dir):
     elif args.igtl_ack is not None:
         raise InputError("--igtl-ack needs --igtl HOST:PORT (the receiver that echoes the pose)")
     return NodeConfig(out_dir=out_dir, idle_s=args.idle_s, frame=args.frame, method=args.method,
-                      centre_method=args.centre_method, z_toward=args.z_toward, series_filter=args.series_filter,
+                      centre_method=args.centre_method, z_toward=args.z_toward, x_toward=args.x_toward,
+                      series_filter=args.series_filter,
                       igtl=igtl, igtl_name=args.igtl_name, igtl_ack_s=args.igtl_ack,
                       stop_timeout_s=args.stop_timeout_s, report=args.report)
 

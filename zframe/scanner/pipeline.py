@@ -9,7 +9,7 @@ done with it then.
 - :class:`Localizer`: one worker thread that localizes complete series off the network
   thread and writes, per series, in ``OUT/<series>/``:
 
-  - ``pose.txt``: the 4x4 frame -> LPS matrix (``zframe.report.matrix_text``), only
+  - ``pose.txt``: the 4x4 frame -> LPS matrix under its ``#`` header (``zframe.report.pose_text``), only
     for a pose that passed its checks; a stale one is removed before a failed result
     is written, so ``pose.txt`` never disagrees with ``result.json``;
   - ``result.json``: the ``zframe localize --json`` document
@@ -115,6 +115,7 @@ class NodeConfig:
     method: str = "multi-slice"
     centre_method: str = "flip"
     z_toward: str = "S"
+    x_toward: str | None = None
     series_filter: str | None = None
     igtl: tuple[str, int] | None = None
     igtl_name: str = DEFAULT_NAME
@@ -142,6 +143,10 @@ class NodeConfig:
                 and self.z_toward.strip().upper() in _DIRECTIONS):
             raise InputError(f"--z-toward must be one of {', '.join(_DIRECTIONS)} (patient directions), "
                              f"got {self.z_toward!r}")
+        if self.x_toward is not None and not (isinstance(self.x_toward, str) and len(self.x_toward.strip()) == 1
+                                              and self.x_toward.strip().upper() in _DIRECTIONS):
+            raise InputError(f"--x-toward must be one of {', '.join(_DIRECTIONS)} (patient directions), "
+                             f"got {self.x_toward!r}")
         if self.series_filter is not None:
             try:
                 object.__setattr__(self, "_pattern", re.compile(self.series_filter))
@@ -161,8 +166,11 @@ class NodeConfig:
 
     def localize_kwargs(self) -> dict:
         """Keyword arguments for :func:`zframe.localization.localize`."""
-        return {"frame": self._frame_model, "method": self.method, "centre_method": self.centre_method,
-                "z_toward": self.z_toward.strip().upper()}
+        kwargs = {"frame": self._frame_model, "method": self.method, "centre_method": self.centre_method,
+                  "z_toward": self.z_toward.strip().upper()}
+        if self.x_toward is not None:
+            kwargs["x_toward"] = self.x_toward.strip().upper()
+        return kwargs
 
 
 @dataclass(frozen=True)
@@ -484,7 +492,7 @@ class Localizer:
             if not ok and pose_path.exists():
                 pose_path.unlink()  # a pose from an earlier state of this series no longer holds
             if ok:
-                written.append(write_atomic(pose_path, report.matrix_text(loc.pose.matrix)))
+                written.append(write_atomic(pose_path, report.pose_text(loc, str(job.source))))
             text = (report.result_json(loc, str(job.source)) if loc is not None
                     else _failed_result_json(error, cfg, str(job.source)))
             written.append(write_atomic(result_path, text))

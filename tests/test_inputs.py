@@ -205,10 +205,19 @@ def _matrix(ds):
     ds.PixelData = arr.tobytes()
 
 
+def _frame_of_reference(ds):
+    ds.FrameOfReferenceUID = "1.2.826.0.1.3680043.8.498.1"
+
+
+def _far_position(ds):
+    ds.ImagePositionPatient = [2.0e7, 0.0, 0.0]
+
+
 @pytest.mark.parametrize(
     "edit, words",
-    [(_tilt, "not parallel"), (_spacing, "PixelSpacing"), (_matrix, "matrix 200x220")],
-    ids=["not-parallel", "pixel-spacing", "matrix"],
+    [(_tilt, "not parallel"), (_spacing, "PixelSpacing"), (_matrix, "matrix 200x220"),
+     (_frame_of_reference, "FrameOfReferenceUID (0020,0052)"), (_far_position, "ImagePositionPatient (0020,0032)")],
+    ids=["not-parallel", "pixel-spacing", "matrix", "frame-of-reference", "position-out-of-range"],
 )
 def test_inconsistent_slice_names_the_file(series, capsys, edit, words):
     ph, d = series

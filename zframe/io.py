@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
-from .volume import DIRECTION_TOLERANCE, Volume, direction_problem, spacing_problem
+from .volume import DIRECTION_TOLERANCE, Volume, direction_problem, position_problem, spacing_problem
 
 __all__ = [
     "MAX_HEADER_BYTES",
@@ -658,6 +658,7 @@ def _load_dicom_files(files, source, series=None, headers=None, budget=None) -> 
             geometry = (geo, f)
         else:
             _check_same_geometry(geometry, geo, f)
+            _check_same_frame_of_reference(meta, ds, f, geometry[1])
         thickness = thickness if thickness is not None else th
         slices.extend((origin, img, f, idx) for idx, (origin, img) in enumerate(frames))
         del ds
@@ -735,7 +736,7 @@ def _make_volume(voxels, origins, row_dir, col_dir, spacing, thickness, source, 
 
 def _classic_frame(ds, path):
     geo = _plane_geometry(ds, path, ds)
-    ipp = _vector(ds, "ImagePositionPatient", 3, path)
+    ipp = _position(ds, path)
     if _int_tag(ds, "NumberOfFrames", path, 1) > 1:
         raise InputError(
             f"{path}: multi-frame image without PerFrameFunctionalGroupsSequence; "
@@ -792,7 +793,7 @@ def _enhanced_frames(ds, path):
             _check_same_geometry((geo, path), g, f"{path} frame {i + 1}")
         t = _slice_thickness(measures, path, f" frame {i + 1}")
         th = th if th is not None else t
-        frames.append(_vector(position, "ImagePositionPatient", 3, path))
+        frames.append(_position(position, path))
     pix = _pixels(ds, path)
     if pix.ndim == 2:
         pix = pix[None]
@@ -905,6 +906,26 @@ def _vector(ds, keyword, n, path) -> np.ndarray:
     if v.shape != (n,) or not np.isfinite(v).all():
         raise InputError(f"{path}: tag {keyword} must hold {n} finite numbers, got {ds.get(keyword)!r}")
     return v
+
+
+def _check_same_frame_of_reference(meta: dict, ds, path, first) -> None:
+    """Positions of slices in different frames of reference are not in one space."""
+    uid = str(ds.get("FrameOfReferenceUID", ""))
+    if uid and meta.get("FrameOfReferenceUID") and uid != meta["FrameOfReferenceUID"]:
+        raise InputError(
+            f"{path}: FrameOfReferenceUID (0020,0052) {uid} differs from {Path(str(first)).name}'s "
+            f"({meta['FrameOfReferenceUID']}): its patient coordinates are not those of the other slices "
+            "(the patient or table was re-registered between them); export slices of one frame of reference"
+        )
+
+
+def _position(ds, path) -> np.ndarray:
+    """ImagePositionPatient (0020,0032), LPS mm, checked for plausibility."""
+    ipp = _vector(ds, "ImagePositionPatient", 3, path)
+    problem = position_problem(ipp)
+    if problem is not None:
+        raise InputError(f"{path}: ImagePositionPatient (0020,0032) {ipp.tolist()} {problem}; the header is broken")
+    return ipp
 
 
 def _int_tag(ds, keyword, path, default: int) -> int:

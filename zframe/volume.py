@@ -28,10 +28,12 @@ from .plane import SlicePlane
 
 __all__ = [
     "DIRECTION_TOLERANCE",
+    "MAX_POSITION_MM",
     "MAX_SPACING_MM",
     "MIN_SPACING_MM",
     "Volume",
     "direction_problem",
+    "position_problem",
     "spacing_problem",
 ]
 
@@ -50,6 +52,28 @@ DIRECTION_TOLERANCE = 1e-3
 #: and would make every size-dependent kernel of detection degenerate or enormous.
 MIN_SPACING_MM = 0.01
 MAX_SPACING_MM = 50.0
+
+
+#: Largest accepted distance of a slice origin from the patient-coordinate origin, mm.
+#: Scanners put the patient origin near the magnet's isocentre, and a whole-body
+#: scanner's field of view is well under 1 m; 10 m (10,000 mm) is generous. A position
+#: beyond it is a broken header (or micrometres written as mm), not an MR slice.
+MAX_POSITION_MM = 10_000.0
+
+
+def position_problem(point_lps) -> str | None:
+    """Why an LPS position (mm) is not a plausible slice origin, or None.
+
+    >>> position_problem([0.0, -120.5, 33.0]) is None, position_problem([1e9, 0, 0])
+    (True, 'is 1e+09 mm from the patient origin (more than 10000 mm is not an MR slice position)')
+    """
+    p = np.asarray(point_lps, float).reshape(-1)
+    if p.shape != (3,) or not np.isfinite(p).all():
+        return f"must be 3 finite numbers, got {p.tolist()}"
+    d = float(np.linalg.norm(p))
+    if d > MAX_POSITION_MM:
+        return f"is {d:.4g} mm from the patient origin (more than {MAX_POSITION_MM:g} mm is not an MR slice position)"
+    return None
 
 
 def spacing_problem(value_mm) -> str | None:
@@ -140,6 +164,10 @@ class Volume:
         origins = origins.reshape(-1, 3)
         if not np.isfinite(origins).all():
             raise ValueError(f"{self.source}: origins_lps must be finite")
+        far = int(np.argmax(np.linalg.norm(origins, axis=1)))
+        problem = position_problem(origins[far])
+        if problem is not None:
+            raise ValueError(f"{self.source}: slice {far}'s origin {problem}")
         row = _real_array(self.row_dir, "row_dir", self.source)
         col = _real_array(self.col_dir, "col_dir", self.source)
         problem = direction_problem(row, col)

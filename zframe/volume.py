@@ -223,18 +223,10 @@ class Volume:
             return None
         return float(np.median(np.abs(np.diff(self.slice_positions_mm))))
 
-    def slice_to_lps(self, k: int) -> np.ndarray:
-        """4x4 matrix mapping homogeneous ``(c, r, 0, 1)`` of slice ``k`` to LPS mm."""
-        sr, sc = self.pixel_spacing_mm
-        m = np.eye(4)
-        m[:3, 0] = self.row_dir * sc
-        m[:3, 1] = self.col_dir * sr
-        m[:3, 2] = self.normal
-        m[:3, 3] = self.origins_lps[k]
-        return m
-
     def pixel_to_lps(self, k, r, c) -> np.ndarray:
-        """LPS (mm) of sub-pixel position ``(r, c)`` in slice ``k``; broadcasts over arrays."""
+        """LPS (mm) of sub-pixel position ``(r, c)`` in slice ``k``; broadcasts over arrays
+        (``k`` too: one call for centres on many slices). For one slice, the same as
+        ``self.plane(k).pixel_to_lps``."""
         sr, sc = self.pixel_spacing_mm
         k = np.asarray(k, int)
         r = np.asarray(r, float)[..., None]
@@ -242,10 +234,9 @@ class Volume:
         return self.origins_lps[k] + c * sc * self.row_dir + r * sr * self.col_dir
 
     def lps_to_pixel(self, k: int, points_lps) -> np.ndarray:
-        """In-plane ``(r, c)`` pixel coordinates of LPS points projected on slice ``k``."""
-        sr, sc = self.pixel_spacing_mm
-        d = np.asarray(points_lps, float) - self.origins_lps[k]
-        return np.stack([d @ self.col_dir / sr, d @ self.row_dir / sc], axis=-1)
+        """In-plane ``(r, c)`` pixel coordinates of LPS points projected on slice ``k``
+        (:meth:`zframe.plane.SlicePlane.lps_to_pixel` of ``self.plane(k)``)."""
+        return self.plane(k).lps_to_pixel(points_lps)
 
     def plane(self, k: int) -> SlicePlane:
         """Slice ``k``'s centre plane and pixel grid: every pixel <-> in-plane mm <-> LPS
@@ -276,21 +267,6 @@ class Volume:
         m[:3, 2] = self.row_dir * sc
         m[:3, 3] = self.origins_lps[0]
         return m
-
-    def subset(self, indices) -> Volume:
-        """A new Volume holding only the given slice indices (order kept)."""
-        idx = np.asarray(indices, int)
-        return Volume(
-            self.voxels[idx],
-            self.origins_lps[idx],
-            self.row_dir,
-            self.col_dir,
-            self.pixel_spacing_mm,
-            self.slice_thickness_mm,
-            self.source,
-            dict(self.meta),
-            self.warnings,
-        )
 
 
 def _real_array(value, name: str, source: str) -> np.ndarray:

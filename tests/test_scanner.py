@@ -239,9 +239,43 @@ def test_report_is_not_drawn_over_a_series_that_changed(series, tmp_path, node_l
 def test_config_rejects_bad_values_before_start(tmp_path):
     for kwargs, words in [({"idle_s": 0}, "idle-s"), ({"series_filter": "("}, "regular expression"),
                           ({"frame": "no-such-frame"}, "--frame"), ({"z_toward": "Q"}, "z-toward"),
+                          ({"x_toward": "Q"}, "x-toward"), ({"x_toward": 3}, "x-toward"),
                           ({"igtl_name": "X" * 17, "igtl_ack_s": 1.0}, "acknowledgement")]:
         with pytest.raises(InputError, match=words):
             NodeConfig(out_dir=tmp_path, **kwargs)
+
+
+def test_node_hints_decide_a_turn_the_images_cannot(tmp_path):
+    """One diagonal tube empty: without --x-toward the node fails naming the ambiguity
+    (no pose.txt); with the frame's true +x direction it writes the true pose."""
+    from zframe.localization import localize
+
+    ph = render(load_scenario("paper", missing_tubes=["P2"]), 1)
+    assert not localize(ph.volume).ok  # the images alone cannot decide (tested in test_never_wrong)
+    write_phantom(ph, tmp_path / "ph")
+    x = ph.frame_to_lps.rotation[:, 0]
+    i = int(np.argmax(np.abs(x)))
+    letter = ("LR", "PA", "SI")[i][int(x[i] < 0)]
+    for x_toward, ok in ((None, False), (letter, True)):
+        out = tmp_path / f"out-{x_toward}"
+        watcher = FolderWatcher(tmp_path / "ph" / "dicom", NodeConfig(out_dir=out, idle_s=IDLE_S, report=False,
+                                                                      x_toward=x_toward))
+        watcher.start()
+        try:
+            _wait_for(lambda: any(out.glob("*/result.json")), "result.json")
+            result_path = next(out.glob("*/result.json"))
+            result = _result(result_path)
+        finally:
+            watcher.stop()
+        pose_txt = result_path.parent / "pose.txt"
+        if ok:
+            assert result["status"] == "ok", result["error"]
+            pose = RigidTransform.from_matrix(_pose_txt(pose_txt))
+            assert rotation_error_deg(pose, ph.frame_to_lps) < 0.2
+            assert np.linalg.norm(pose.translation - ph.frame_to_lps.translation) < 0.2
+        else:
+            assert result["status"] == "failed" and "--x-toward" in result["error"]
+            assert not pose_txt.exists()
 
 
 # ----------------------------------------------------------------------------- listen

@@ -305,3 +305,14 @@ def test_self_touching_blob_outline_does_not_crash_the_flip_method():
     loc = localize(ph.volume, centre_method="flip")
     assert loc.ok, loc.error
     assert _errors(loc, ph.frame_to_lps)[0] < 0.05
+
+
+def test_wrong_shipped_model_names_the_one_that_fits_first():
+    """A z003 frame localized with the default z001: the error leads with the model
+    that localizes these images, then says why z001 failed."""
+    ph = phantom.render("z003-paper", 2)
+    loc = localize(ph.volume)
+    assert not loc.ok
+    assert loc.error.startswith("this looks like z003: pass --frame z003 (with z001: ")
+    right = localize(ph.volume, frame="z003")
+    assert right.ok and rotation_error_deg(right.pose, ph.frame_to_lps) < 0.1

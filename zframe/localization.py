@@ -781,8 +781,8 @@ def localize(
             hint = _suggest_other_frame(volume, frame_model, dict(
                 method=method, centre_method=centre_method, slices=slices, z_toward=z_toward, x_toward=x_toward,
                 near=near, robust=robust, max_rms_mm=max_rms_mm, params=params, target_frame_mm=target_frame_mm))
-            if hint:
-                error = f"{error}; {hint}"
+            if hint:  # the likelier cause first: the model, then why it failed
+                error = f"{hint} (with {frame_model.name}: {error})"
         timings["total"] = time.perf_counter() - t_start
         verdict = Verdict(ok, error, tuple(checks), limits, tuple(warnings))
         return Localization(frame_model, params, request, dataclasses.replace(stages, timings_s=dict(timings)),

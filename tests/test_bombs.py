@@ -26,6 +26,7 @@ import numpy as np
 import pytest
 
 from zframe import io, phantom
+from zframe.io._common import _inflate
 
 #: Address-space limit of the measured child process, bytes (a safety net only).
 CHILD_ADDRESS_SPACE = 3 * 2**30
@@ -386,9 +387,9 @@ def test_multi_member_gzip_and_bzip2_streams_are_followed(tmp_path):
         f = tmp_path / codec
         f.write_bytes(compress(payload[:70000]) + compress(payload[70000:]))
         with open(f, "rb") as fh:
-            assert bytes(io._inflate(fh, len(payload), codec, f)) == payload
+            assert bytes(_inflate(fh, len(payload), codec, f)) == payload
         with open(f, "rb") as fh:
-            assert bytes(io._inflate(fh, 1000, codec, f)) == payload[:1000]
+            assert bytes(_inflate(fh, 1000, codec, f)) == payload[:1000]
 
 
 def test_voxel_cap_override_by_keyword_and_environment(tmp_path, monkeypatch):

@@ -191,7 +191,15 @@ def _git_state() -> str:
     except (OSError, subprocess.SubprocessError):
         return ""
     changed = sorted(line[3:] for line in dirty if line.strip() and not line[3:].startswith("zframe/bench/"))
-    return head + (f" (uncommitted changes in: {', '.join(changed)})" if changed else "")
+    if not changed:
+        return head
+    shown = ", ".join(changed[:_GIT_FILES_SHOWN]) + (f" and {len(changed) - _GIT_FILES_SHOWN} more"
+                                                      if len(changed) > _GIT_FILES_SHOWN else "")
+    return f"{head} (uncommitted changes in {len(changed)} file(s): {shown})"
+
+
+#: How many changed files the git state names (a long list would not fit the report).
+_GIT_FILES_SHOWN = 2
 
 
 def software_versions() -> dict[str, str]:

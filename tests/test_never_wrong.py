@@ -113,3 +113,23 @@ def test_the_gravest_cases_are_refused_not_turned():
     ph = phantom.render(phantom.load_scenario("paper", rows=200, cols=140, fov_centre_lps=[-15, 0, 0]), 3)
     loc = localize(ph.volume)
     assert not loc.ok or rotation_error_deg(loc.pose, ph.frame_to_lps) < TOL_DEG
+
+
+def test_a_bright_line_completing_the_symmetry_is_refused_not_turned(tmp_path):
+    """A tube-like object along the diagonal z001 lacks (on its y = -30 face) makes the
+    pattern 4-fold symmetric: the images cannot tell the four turns apart, so zframe
+    refuses (whichever turn the matcher met first), and --near decides."""
+    import json
+
+    tubes = [{"name": t.name, "kind": t.kind, "start": list(map(float, t.start)), "end": list(map(float, t.end))}
+             for t in load_frame("z001").tubes]
+    tubes.append({"name": "X1", "kind": "diagonal", "start": [30.0, -30.0, -30.0], "end": [-30.0, -30.0, 30.0]})
+    path = tmp_path / "z001-plus-a-line.json"
+    path.write_text(json.dumps({"name": "z001-plus-a-line", "tube_radius_mm": 3.0, "tubes": tubes}))
+    for seed in (1, 2):
+        ph = phantom.render(phantom.load_scenario("paper", frame=str(path), inplane_rotation_deg=[-180.0, 180.0]),
+                            seed)
+        loc = localize(ph.volume)  # the z001 model
+        assert not loc.ok and "cannot decide the pose" in loc.error and "--near" in loc.error
+        near = localize(ph.volume, near=RigidTransform.from_rotvec_deg([0, 0, 8.0]) @ ph.frame_to_lps)
+        assert near.ok and rotation_error_deg(near.pose, ph.frame_to_lps) < TOL_DEG

@@ -355,9 +355,11 @@ def weigh_hypotheses(
     hyps = [_evaluate(None, first, first_obs, first_labels, volume, frame, detections, params)]
     seen = first_obs.select(first.inliers).tubes_seen
     for sym in frame_symmetries(frame, params.symmetry_tol_mm):
-        if not seen <= sym.domain:
-            continue
         pose = first.pose @ sym.transform.inverse()
+        if not seen <= sym.domain and not _blobs_fill_new_tubes(
+                sym, pose, frame, planes, detections, first_obs.select(first.inliers), first_labels,
+                match_params.tolerance_mm, params.penalty_margin):
+            continue
         if any(_rotation_deg(pose, h.pose) < params.same_pose_deg for h in hyps):
             continue
         if sym.exact and sym.error_mm < 1e-9:
@@ -370,6 +372,45 @@ def weigh_hypotheses(
             continue
         hyps.append(_evaluate(sym, fit, obs, labels, volume, frame, detections, params))
     return _decide(hyps, frame, hints, params)
+
+
+def _blobs_fill_new_tubes(sym: Symmetry, pose: RigidTransform, frame: FrameModel, planes: Mapping,
+                          detections: Mapping, inlier_obs: Observations, labels: Mapping[int, PoseLabels],
+                          tol_mm: float, margin: int) -> bool:
+    """Could the alternative ``pose`` of a partial symmetry explain as many centres as the
+    first fit, although the first fit saw tubes outside the symmetry's domain?
+
+    Under ``pose`` the tubes carried onto no tube (``lost``) are not explained, and the
+    tubes no tube is carried onto (``new``) lie where the first fit has no tube. The
+    alternative can only tie when blobs the first fit left unlabelled sit on those new
+    lines (a bright object that completes the symmetry: a catheter or a marker along the
+    missing diagonal). A cheap screen, so that only such alternatives are relabelled and
+    refitted: the new lines' crossings with at least as many unlabelled blobs (within
+    ``tol_mm``, in plane) as the first fit's centres on lost tubes, less ``margin``.
+    """
+    image = {j for j in sym.mapping if j is not None}
+    new = [t for t in range(len(frame.tubes)) if t not in image]
+    lost = [i for i, j in enumerate(sym.mapping) if j is None]
+    n_lost = int(np.count_nonzero(np.isin(inlier_obs.tube, lost)))
+    if not new or n_lost < margin:
+        return True  # nothing (or too little) to lose: the full evaluation decides
+    starts = pose.apply(frame.starts[new])
+    dirs = frame.directions[new] @ pose.rotation.T
+    hits = 0
+    for k, plane in planes.items():
+        det, lab = detections.get(k), labels.get(k)
+        if det is None or not det.blobs:
+            continue
+        used = {a for a in lab.assignment if a is not None} if lab is not None else set()
+        free = [b.centre_rc for i, b in enumerate(det.blobs) if i not in used]
+        if not free:
+            continue
+        uv_free = plane.pixel_to_uv(np.asarray(free, float))
+        uv_new = plane.lps_to_uv(plane.line_crossings_lps(starts, dirs))
+        d = np.linalg.norm(uv_new[:, None, :] - uv_free[None, :, :], axis=2)
+        with np.errstate(invalid="ignore"):
+            hits += int(np.count_nonzero(np.nanmin(np.where(np.isnan(d), np.inf, d), axis=1) <= tol_mm))
+    return n_lost - hits < margin
 
 
 def _decide(hyps: list, frame: FrameModel, hints: PoseHints, params: HypothesisParams) -> HypothesisReport:
@@ -493,8 +534,9 @@ def _ambiguity_message(cands: list, frame: FrameModel, hints: PoseHints, params:
                       for n in h.symmetry.missing_names(frame)})
     why = "the images explain the blobs equally well with the frame turned " + " or ".join(alts)
     if empties:
-        why += (f" (tube(s) {', '.join(empties)} would then be empty or out of view: check that every tube is "
-                "filled and inside the field of view)")
+        why += (f" (tube(s) {', '.join(empties)} would then be empty or out of view, or a bright object along "
+                "a line where the frame has no tube imitates one: check that every tube is filled and inside "
+                "the field of view, and that nothing tube-like lies against the frame)")
     fixes = []
     if z_differ:
         fixes.append("--z-toward L|R|A|P|S|I (the patient direction frame +z points toward)")

@@ -354,12 +354,15 @@ def weigh_hypotheses(
     thickness = volume.slice_thickness_mm
     hyps = [_evaluate(None, first, first_obs, first_labels, volume, frame, detections, params)]
     seen = first_obs.select(first.inliers).tubes_seen
+    inlier_tubes = first_obs.tube[first.inliers]
+    free = None  # the blobs the first fit left unlabelled, when needed
     for sym in frame_symmetries(frame, params.symmetry_tol_mm):
+        if not seen <= sym.domain:
+            free = _unlabelled(planes, detections, first_labels) if free is None else free
+            if not _blobs_fill_new_tubes(sym, first.pose, frame, free, inlier_tubes, match_params.tolerance_mm,
+                                         params.penalty_margin):
+                continue
         pose = first.pose @ sym.transform.inverse()
-        if not seen <= sym.domain and not _blobs_fill_new_tubes(
-                sym, pose, frame, planes, detections, first_obs.select(first.inliers), first_labels,
-                match_params.tolerance_mm, params.penalty_margin):
-            continue
         if any(_rotation_deg(pose, h.pose) < params.same_pose_deg for h in hyps):
             continue
         if sym.exact and sym.error_mm < 1e-9:
@@ -374,43 +377,79 @@ def weigh_hypotheses(
     return _decide(hyps, frame, hints, params)
 
 
-def _blobs_fill_new_tubes(sym: Symmetry, pose: RigidTransform, frame: FrameModel, planes: Mapping,
-                          detections: Mapping, inlier_obs: Observations, labels: Mapping[int, PoseLabels],
-                          tol_mm: float, margin: int) -> bool:
-    """Could the alternative ``pose`` of a partial symmetry explain as many centres as the
-    first fit, although the first fit saw tubes outside the symmetry's domain?
+@dataclass(frozen=True)
+class _Unlabelled:
+    """The blobs a fit left unlabelled, over the slices that have some: their in-plane
+    mm ``uv`` ``(M, 2)`` and slice row ``row`` ``(M,)`` into the slices' plane arrays
+    (origin, normal, u, v: ``(S, 3)`` LPS)."""
 
-    Under ``pose`` the tubes carried onto no tube (``lost``) are not explained, and the
-    tubes no tube is carried onto (``new``) lie where the first fit has no tube. The
-    alternative can only tie when blobs the first fit left unlabelled sit on those new
-    lines (a bright object that completes the symmetry: a catheter or a marker along the
-    missing diagonal). A cheap screen, so that only such alternatives are relabelled and
-    refitted: the new lines' crossings with at least as many unlabelled blobs (within
-    ``tol_mm``, in plane) as the first fit's centres on lost tubes, less ``margin``.
-    """
-    image = {j for j in sym.mapping if j is not None}
-    new = [t for t in range(len(frame.tubes)) if t not in image]
-    lost = [i for i, j in enumerate(sym.mapping) if j is None]
-    n_lost = int(np.count_nonzero(np.isin(inlier_obs.tube, lost)))
-    if not new or n_lost < margin:
-        return True  # nothing (or too little) to lose: the full evaluation decides
-    starts = pose.apply(frame.starts[new])
-    dirs = frame.directions[new] @ pose.rotation.T
-    hits = 0
+    uv: np.ndarray
+    row: np.ndarray
+    origin: np.ndarray
+    normal: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+
+
+def _unlabelled(planes: Mapping, detections: Mapping, labels: Mapping[int, PoseLabels]) -> _Unlabelled:
+    uv, rows, ps = [], [], []
     for k, plane in planes.items():
         det, lab = detections.get(k), labels.get(k)
         if det is None or not det.blobs:
             continue
         used = {a for a in lab.assignment if a is not None} if lab is not None else set()
         free = [b.centre_rc for i, b in enumerate(det.blobs) if i not in used]
-        if not free:
-            continue
-        uv_free = plane.pixel_to_uv(np.asarray(free, float))
-        uv_new = plane.lps_to_uv(plane.line_crossings_lps(starts, dirs))
-        d = np.linalg.norm(uv_new[:, None, :] - uv_free[None, :, :], axis=2)
-        with np.errstate(invalid="ignore"):
-            hits += int(np.count_nonzero(np.nanmin(np.where(np.isnan(d), np.inf, d), axis=1) <= tol_mm))
-    return n_lost - hits < margin
+        if free:
+            uv.append(plane.pixel_to_uv(np.asarray(free, float)))
+            rows += [len(ps)] * len(free)
+            ps.append(plane)
+    if not ps:
+        z = np.zeros((0, 3))
+        return _Unlabelled(np.zeros((0, 2)), np.zeros(0, int), z, z, z, z)
+    return _Unlabelled(np.concatenate(uv), np.array(rows, int), np.array([p.origin_lps for p in ps]),
+                       np.array([p.normal for p in ps]), np.array([p.u_dir for p in ps]),
+                       np.array([p.v_dir for p in ps]))
+
+
+def _blobs_fill_new_tubes(sym: Symmetry, first_pose: RigidTransform, frame: FrameModel, free: _Unlabelled,
+                          inlier_tubes: np.ndarray, tol_mm: float, margin: int) -> bool:
+    """Could the alternative ``first_pose @ sym.transform.inverse()`` of a partial
+    symmetry explain as many centres as the first fit, although the first fit saw tubes
+    outside the symmetry's domain?
+
+    Under that pose the tubes carried onto no tube (``lost``) are not explained, and the
+    tubes no tube is carried onto (``new``) lie where the first fit has no tube. The
+    alternative can only tie when blobs the first fit left unlabelled (``free``) sit on
+    those new lines: a bright object that completes the symmetry, such as a catheter or
+    a marker along the missing diagonal. A cheap screen, so that only such alternatives
+    are relabelled and refitted: the new lines' crossings must meet at least as many
+    unlabelled blobs (within ``tol_mm``, in plane; one per line and slice) as the first
+    fit has inlier centres on lost tubes (``inlier_tubes``), less ``margin``.
+    """
+    image = {j for j in sym.mapping if j is not None}
+    new = [t for t in range(len(frame.tubes)) if t not in image]
+    lost = [i for i, j in enumerate(sym.mapping) if j is None]
+    n_lost = int(np.count_nonzero(np.isin(inlier_tubes, lost)))
+    if not new or n_lost < margin:
+        return True  # nothing (or too little) to lose: the full evaluation decides
+    if len(free.uv) <= n_lost - margin:
+        return False  # too few unlabelled blobs in all
+    # The alternative pose as raw arrays (a RigidTransform is built only if it is weighed).
+    rs, ts = sym.transform.rotation, sym.transform.translation
+    rot = first_pose.rotation @ rs.T
+    p = (frame.starts[new] - ts) @ rot.T + first_pose.translation  # (n, 3) LPS
+    d = frame.directions[new] @ rot.T
+    denom = free.normal @ d.T  # (S, n)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam = (np.einsum("sj,sj->s", free.origin, free.normal)[:, None] - free.normal @ p.T) / denom
+    x = p[None] + lam[..., None] * d[None] - free.origin[:, None, :]  # (S, n, 3), from each plane's origin
+    uv_new = np.stack([np.einsum("snj,sj->sn", x, free.u), np.einsum("snj,sj->sn", x, free.v)], axis=-1)
+    dist = np.linalg.norm(uv_new[free.row] - free.uv[:, None, :], axis=-1)  # (M, n)
+    near = np.where(np.isnan(dist), np.inf, dist) <= tol_mm
+    hit = np.zeros(denom.shape, bool)
+    m, t = np.nonzero(near)
+    hit[free.row[m], t] = True
+    return n_lost - int(np.count_nonzero(hit)) < margin
 
 
 def _decide(hyps: list, frame: FrameModel, hints: PoseHints, params: HypothesisParams) -> HypothesisReport:

@@ -236,6 +236,20 @@ def test_report_is_not_drawn_over_a_series_that_changed(series, tmp_path, node_l
     assert "report.html not written: the series changed since it was localized" in node_log.text()
 
 
+def test_waiting_reports_are_bounded_oldest_dropped_with_a_log_line(tmp_path, node_log):
+    from zframe.scanner.pipeline import MAX_QUEUED_REPORTS, Localizer
+
+    loc = Localizer(NodeConfig(out_dir=tmp_path))  # not started: nothing drains the queue
+    for i in range(MAX_QUEUED_REPORTS + 5):
+        loc._queue_report((None, f"series S{i}", tmp_path, None, b""))
+    assert loc._reports.qsize() == MAX_QUEUED_REPORTS
+    waiting = [loc._reports.get_nowait()[1] for _ in range(MAX_QUEUED_REPORTS)]
+    assert waiting == [f"series S{i}" for i in range(5, MAX_QUEUED_REPORTS + 5)]  # the newest kept
+    text = node_log.text()
+    assert all(f"series S{i}: report.html not drawn" in text for i in range(5))
+    assert "series S5: report.html not drawn" not in text
+
+
 def test_config_rejects_bad_values_before_start(tmp_path):
     for kwargs, words in [({"idle_s": 0}, "idle-s"), ({"series_filter": "("}, "regular expression"),
                           ({"frame": "no-such-frame"}, "--frame"), ({"z_toward": "Q"}, "z-toward"),

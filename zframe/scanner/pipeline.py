@@ -46,6 +46,7 @@ from .store import OutsideOutputError, confined, write_atomic
 __all__ = [
     "DEFAULT_IDLE_S",
     "IGTL_RETRY_DELAYS_S",
+    "MAX_QUEUED_REPORTS",
     "STOP_TIMEOUT_S",
     "Localizer",
     "Node",
@@ -367,6 +368,10 @@ def _failed_result_json(error: str, config: NodeConfig, source: str) -> str:
 
 _STOP = object()
 _REPORT_YIELD_S = 0.05  # the report thread's check for a localization waiting (s)
+#: Most QA reports waiting to be drawn. Series arriving faster than reports can be drawn
+#: (about 1 s each) would otherwise queue without bound; beyond it the oldest waiting
+#: report is dropped, with a log line (its pose and result.json are written).
+MAX_QUEUED_REPORTS = 32
 
 
 def _digest(volume) -> bytes:
@@ -527,9 +532,24 @@ class Localizer:
             # The QA report (~1 s of drawing) must not hold back the next series' pose: it
             # is drawn by its own thread, from the series reloaded (a queued report then
             # costs no memory) and only if the voxels are still those localized.
-            self._reports.put((job, what, folder, loc, _digest(volume)))
+            self._queue_report((job, what, folder, loc, _digest(volume)))
         return SeriesOutcome(job.uid, job.key, ok, loc.error if loc is not None else error, latency, sent,
                              tuple(written))
+
+    def _queue_report(self, item) -> None:
+        """Queue a QA report, dropping the oldest waiting one beyond
+        :data:`MAX_QUEUED_REPORTS` (the report thread may take one meanwhile: fine)."""
+        while self._reports.qsize() >= MAX_QUEUED_REPORTS:
+            try:
+                old = self._reports.get_nowait()
+            except queue.Empty:
+                break
+            if old is _STOP:  # never drop the stop request (not queued while series arrive)
+                self._reports.put(old)
+                break
+            log.warning("%s: report.html not drawn: %d QA reports were waiting (series arrive faster than "
+                        "reports are drawn); its pose and result.json are written", old[1], MAX_QUEUED_REPORTS)
+        self._reports.put(item)
 
     def _localizer_busy(self) -> bool:
         with self._lock:

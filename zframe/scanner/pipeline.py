@@ -370,8 +370,10 @@ _STOP = object()
 _REPORT_YIELD_S = 0.05  # the report thread's check for a localization waiting (s)
 #: Most QA reports waiting to be drawn. Series arriving faster than reports can be drawn
 #: (about 1 s each) would otherwise queue without bound; beyond it the oldest waiting
-#: report is dropped, with a log line (its pose and result.json are written).
-MAX_QUEUED_REPORTS = 32
+#: report is dropped, with a log line (its pose and result.json are written). 128 holds a
+#: burst of 100+ series (a waiting report keeps its Localization, about 60 kB, and
+#: reloads the series to draw it).
+MAX_QUEUED_REPORTS = 128
 
 
 def _digest(volume) -> bytes:

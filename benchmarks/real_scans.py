@@ -61,7 +61,7 @@ def main(argv: list[str]) -> int:
               f"{sum(f.inlier for f in ref.fiducials)} centres, RMS {ref.residual_rms_mm:.3f} mm, median "
               f"{np.median([f.residual_mm for f in ref.fiducials if f.inlier]):.3f} mm; "
               f"predicted TRE 95% at 100 mm along +z: {u.tre_95_mm:.2f} mm")
-        print(f"    per-tube mean residual (mm): " + ", ".join(
+        print("    per-tube mean residual (mm): " + ", ".join(
             f"{t} {np.mean([f.residual_mm for f in ref.fiducials if f.tube == t and f.inlier]):.2f}"
             for t in ref.frame_model.tube_names if any(f.tube == t and f.inlier for f in ref.fiducials)))
         n = len(used)

@@ -276,7 +276,7 @@ def test_node_hints_decide_a_turn_the_images_cannot(tmp_path):
                                                                       x_toward=x_toward))
         watcher.start()
         try:
-            _wait_for(lambda: any(out.glob("*/result.json")), "result.json")
+            _wait_for(lambda out=out: any(out.glob("*/result.json")), "result.json")
             result_path = next(out.glob("*/result.json"))
             result = _result(result_path)
         finally:

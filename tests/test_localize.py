@@ -316,3 +316,17 @@ def test_wrong_shipped_model_names_the_one_that_fits_first():
     assert loc.error.startswith("this looks like z003: pass --frame z003 (with z001: ")
     right = localize(ph.volume, frame="z003")
     assert right.ok and rotation_error_deg(right.pose, ph.frame_to_lps) < 0.1
+
+
+def test_partial_views_only_say_what_would_help():
+    """Stripes across the image leave at most 4 tubes matched per slice: the failure says
+    that only partial views were found and what to scan."""
+    import dataclasses
+
+    ph = phantom.render(phantom.load_scenario("paper"), 4)
+    v = ph.volume.voxels
+    rows = np.arange(v.shape[1])[:, None]
+    striped = v + 0.3 * float(np.percentile(v, 99.9)) * np.sin(rows / 3.0)[None]
+    loc = localize(dataclasses.replace(ph.volume, voxels=striped.astype(np.float32)))
+    assert not loc.ok
+    assert "only partial views of the frame were found" in loc.error and "5+ tubes" in loc.error

@@ -495,6 +495,18 @@ def _seed_slices(matches: Mapping[int, SliceMatch], frame: FrameModel, params: L
     return sorted(set(seeds) | set(relaxed))
 
 
+def _partial_views_note(matches: Mapping[int, SliceMatch], seeds, frame: FrameModel, params: LocalizeParams) -> str:
+    """What the user can do when the solve failed from partial views only ("" otherwise)."""
+    n = len(frame.tubes)
+    need = params.seed_min_tubes if params.seed_min_tubes is not None else max(4, n - 2)
+    if any(matches[k].n_matched >= need for k in seeds):
+        return ""
+    most = max(matches[k].n_matched for k in seeds)
+    return (f"; only partial views of the frame were found (at most {most} of its {n} tubes in slice(s) "
+            f"{', '.join(str(k) for k in seeds if matches[k].n_matched == most)}), too little to start from: "
+            f"scan slices that cut {need}+ tubes, and check that the tubes are filled and in the field of view")
+
+
 def _agree_orientation(seeds, matches, planes, detections, frame, params: MatchParams):
     """Seed labels that agree on the frame's orientation (the majority); the odd ones
     re-matched with the majority's orientation, or dropped."""
@@ -815,7 +827,8 @@ def localize(
     if not fit:
         timings["solve"] = time.perf_counter() - t0
         return result(dataclasses.replace(stages, observations=obs),
-                      f"cannot solve the pose with {method}: {fit.message}")
+                      f"cannot solve the pose with {method}: {fit.message}"
+                      + _partial_views_note(matches, seeds, frame_model, params))
     labels: dict[int, PoseLabels] = {}
     for _ in range(params.relabel_rounds):
         labels = label_by_pose(planes, detections, frame_model, fit.pose, volume.slice_thickness_mm, params.match)

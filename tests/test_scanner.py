@@ -39,7 +39,7 @@ from zframe.igtl import IgtlAckError, IgtlLink, send_transform
 from zframe.phantom import load_scenario, render, write_phantom
 from zframe.scanner import FolderWatcher, NodeConfig, StorageSCP, safe_name
 from zframe.scanner import scp as scp_module
-from zframe.scanner.pipeline import failed_localization
+from zframe.scanner.pipeline import OUT_MARKER, failed_localization
 from zframe.scanner.store import OutsideOutputError, confined
 from zframe.transform import RigidTransform, rotation_error_deg
 
@@ -248,6 +248,24 @@ def test_waiting_reports_are_bounded_oldest_dropped_with_a_log_line(tmp_path, no
     text = node_log.text()
     assert all(f"series S{i}: report.html not drawn" in text for i in range(5))
     assert "series S5: report.html not drawn" not in text
+
+
+def test_out_folder_of_user_data_is_refused_not_written_into(tmp_path, series):
+    """A non-empty --out that no node made (here: a phantom's folder, whose dicom/ looks
+    like a stored series) is refused before anything is written; a new folder is marked
+    and accepted again later."""
+    from zframe.scanner.pipeline import prepare_out_dir
+
+    data = tmp_path / "data"
+    write_phantom(series[1].phantom, data / "ph")
+    before = sorted(p.relative_to(data) for p in data.rglob("*"))
+    with pytest.raises(InputError, match="not a zframe node's output folder"):
+        prepare_out_dir(data)
+    assert sorted(p.relative_to(data) for p in data.rglob("*")) == before
+    fresh = tmp_path / "fresh"
+    assert prepare_out_dir(fresh) == fresh.resolve() and (fresh / OUT_MARKER).is_file()
+    (fresh / "1.2.3").mkdir()
+    assert prepare_out_dir(fresh) == fresh.resolve()  # its own folder, now not empty
 
 
 def test_config_rejects_bad_values_before_start(tmp_path):
@@ -506,6 +524,7 @@ def test_disk_full_or_no_permission_is_a_refusal_not_a_crash(make_node, node_log
 def test_symlink_in_out_cannot_send_writes_elsewhere(make_node, node_log, series, tmp_path):
     out = tmp_path / "out"
     out.mkdir()
+    (out / OUT_MARKER).write_text("the node's own folder\n")
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     s = series[1]
@@ -546,6 +565,7 @@ def test_series_left_by_an_earlier_run_is_localized_at_start(make_node, node_log
     stored.mkdir(parents=True)
     for f in s.files:
         shutil.copy(f, stored / f.name)
+    (tmp_path / "out" / OUT_MARKER).write_text("an earlier run's\n")
     (tmp_path / "out" / ".incoming").mkdir()
     (tmp_path / "out" / ".incoming" / ".IM.dcm.x.part").write_bytes(b"half")
     make_node()

@@ -306,8 +306,10 @@ def _check_outputs(args) -> None:
     seen = {}
     for flag in _OUTPUT_FLAGS:
         value = getattr(args, flag, None)
-        if not value:
+        if value is None:
             continue
+        if not str(value).strip():
+            raise InputError(f"--{flag}: an empty file name; give the file to write")
         path = Path(value)
         resolved = path.resolve()
         if resolved in seen:

@@ -47,6 +47,7 @@ __all__ = [
     "DEFAULT_IDLE_S",
     "IGTL_RETRY_DELAYS_S",
     "MAX_QUEUED_REPORTS",
+    "OUT_MARKER",
     "STOP_TIMEOUT_S",
     "Localizer",
     "Node",
@@ -635,12 +636,22 @@ class Localizer:
         return False
 
 
+#: The file that marks a folder as a node's ``--out`` (written when the node first uses
+#: an empty or new folder). The node treats every ``OUT/<name>/dicom/`` as a series to
+#: localize and writes its results beside it, so it refuses a non-empty folder without
+#: this mark: a user's data folder is never taken for one.
+OUT_MARKER = ".zframe-node"
+
+
 def prepare_out_dir(path: Path) -> Path:
-    """Create the output folder if needed and check that the node can write there.
+    """Create the output folder if needed and check that the node can write there and
+    that it is the node's own (empty, new, or marked with :data:`OUT_MARKER`).
 
     Returns the resolved folder; raises :class:`~zframe.errors.InputError` otherwise.
     """
     import tempfile
+
+    from .. import __version__
 
     path = Path(path)
     try:
@@ -649,7 +660,16 @@ def prepare_out_dir(path: Path) -> Path:
         raise InputError(f"--out {path}: cannot create the folder ({exc.strerror or exc})") from None
     if not path.is_dir():
         raise InputError(f"--out {path}: exists and is not a folder")
+    marker = path / OUT_MARKER
     try:
+        if not marker.is_file():
+            if any(path.iterdir()):
+                raise InputError(
+                    f"--out {path.resolve()}: holds files but is not a zframe node's output folder (no {OUT_MARKER} "
+                    "file): the node would take its subfolders for received series and write results into them. "
+                    "Give a new or empty folder, or the --out of an earlier zframe listen / watch")
+            marker.write_text(f"zframe {__version__} node output folder: OUT/<series>/dicom/ holds what was "
+                              "received, OUT/<series>/ the results. Safe to delete with the folder.\n")
         with tempfile.TemporaryFile(dir=path):
             pass
     except OSError as exc:

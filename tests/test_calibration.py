@@ -206,3 +206,15 @@ def test_real_scan_cross_validation(train, test):
     med_n = np.median([a[k].residual_mm for k in common])
     med_c = np.median([b[k].residual_mm for k in common])
     assert med_c < 0.6 * med_n, (med_n, med_c)
+
+
+def test_the_same_images_twice_are_refused_even_under_two_names():
+    """A copy of a scan is not a second scan: counted twice it would halve the errors."""
+    import dataclasses
+
+    from zframe.phantom import load_scenario, render
+
+    vol = render(load_scenario("paper"), 3).volume
+    copy = dataclasses.replace(vol, source="copy.nrrd", voxels=vol.voxels.copy())
+    with pytest.raises(InputError, match="holds the same images as first.nrrd"):
+        calibrate([vol, copy], sources=["first.nrrd", "copy.nrrd"])

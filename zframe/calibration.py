@@ -737,6 +737,7 @@ def calibrate(
     if not volumes:
         raise InputError("calibration needs at least one scan")
     names = list(sources) if sources is not None else [f"scan {i + 1}" for i in range(len(volumes))]
+    _refuse_repeated_scans(volumes, names)
     obs_list, poses, infos = [], [], []
     for vol, src in zip(volumes, names):
         loc = localize(vol, frame=nominal, slices=slices, z_toward=z_toward)
@@ -772,6 +773,23 @@ def calibrate(
         residuals_after=result.residuals_after, noise_sd_mm=result.noise_sd_mm, inliers=result.inliers,
         gauge_error=result.gauge_error, sources=infos,
     )
+
+
+def _refuse_repeated_scans(volumes, names) -> None:
+    """InputError when two scans hold the same images (identical voxels and slice
+    geometry, e.g. a copy of a file): one scan counted twice would halve the reported
+    errors of the calibration it seems to confirm."""
+    seen: dict[bytes, str] = {}
+    for vol, src in zip(volumes, names):
+        h = hashlib.blake2b(digest_size=16)
+        for a in (vol.voxels, vol.origins_lps, vol.row_dir, vol.col_dir, np.asarray(vol.pixel_spacing_mm, float)):
+            h.update(repr(np.shape(a)).encode())
+            h.update(np.ascontiguousarray(a).tobytes())
+        key = h.digest()
+        if key in seen:
+            raise InputError(f"{src}: holds the same images as {seen[key]} (identical voxels and slice geometry); a "
+                             "calibration needs distinct scans: a scan counted twice would halve its reported errors")
+        seen[key] = str(src)
 
 
 def calibrated_frame_dict(result: CalibrationResult) -> dict:

@@ -6,8 +6,11 @@ Stage 5 of the pipeline: a fitted pose -> the alternatives the frame's symmetrie
 
 For the tubes actually seen, every symmetry ``S`` of the model whose domain holds them
 gives an alternative pose ``P @ S.inverse()`` that explains the same blobs as well as
-``P`` does. Each alternative is relabelled on every slice and refitted with the same
-estimator, then scored by what it predicts:
+``P`` does. So does a partial symmetry whose domain misses a seen tube when blobs the
+fit left unlabelled lie on the lines the alternative adds (a tube-like object that
+completes the symmetry; fewer than ``penalty_margin`` centres on the missed tubes need
+no such blobs). Each alternative is relabelled on every slice and refitted with the
+same estimator, then scored by what it predicts:
 
 - **unexplained blobs**: centres labelled under the best hypothesis but not under this
   one (a blob on a tube position this pose does not have);

@@ -148,24 +148,30 @@ class Bubble:
 
 @dataclass(frozen=True)
 class Distractor:
-    """A fluid-filled sphere near the frame (e.g. a skin-marker capsule).
+    """A fluid-filled sphere near the frame (e.g. a skin-marker capsule), or with
+    ``end_mm`` a rod (e.g. a catheter or a marker line: a tube-like object that is not
+    one of the frame's tubes).
 
     Attributes
     ----------
     centre_mm : (3,) tuple of float
-        Centre, mm, in ``space`` coordinates.
+        Centre of the sphere, or the rod's start, mm, in ``space`` coordinates.
     radius_mm : float
         Radius, mm.
     signal : float
         Signal relative to the tube fluid (1.0 = as bright as the tubes).
     space : str
         ``"frame"`` (moves with the frame) or ``"lps"`` (fixed in the patient).
+    end_mm : (3,) tuple of float or None
+        The rod's end, mm, in ``space`` coordinates (a capped cylinder from
+        ``centre_mm`` to here); ``None``: a sphere.
     """
 
     centre_mm: tuple[float, float, float]
     radius_mm: float
     signal: float = 1.0
     space: str = "frame"
+    end_mm: tuple[float, float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -862,16 +868,23 @@ def _bubble(b, i: int, source: str) -> Bubble:
 
 
 def _distractor(x, i: int, source: str) -> Distractor:
-    x = _item_dict(x, Distractor, f"distractors[{i}]", {"centre_mm", "radius_mm", "signal", "space"},
+    x = _item_dict(x, Distractor, f"distractors[{i}]", {"centre_mm", "radius_mm", "signal", "space", "end_mm"},
                    ("centre_mm", "radius_mm"), source)
     space = str(x.get("space", "frame")).lower()
     if space not in ("frame", "lps"):
         raise InputError(f"scenario {source}: distractors[{i}].space must be 'frame' or 'lps'")
+    centre = _vec(x["centre_mm"], 3, f"distractors[{i}].centre_mm", source)
+    end = None
+    if x.get("end_mm") is not None:
+        end = _vec(x["end_mm"], 3, f"distractors[{i}].end_mm", source)
+        if np.linalg.norm(np.subtract(end, centre)) < 1e-6:
+            raise InputError(f"scenario {source}: distractors[{i}]: end_mm equals centre_mm (a rod of no length)")
     return Distractor(
-        _vec(x["centre_mm"], 3, f"distractors[{i}].centre_mm", source),
+        centre,
         _num(x["radius_mm"], f"distractors[{i}].radius_mm", source, lo=0, lo_open=True),
         _num(x.get("signal", 1.0), f"distractors[{i}].signal", source, lo=0),
         space,
+        end,
     )
 
 
@@ -1604,7 +1617,13 @@ def _solids(sc: Scenario, frame: FrameModel, pose: RigidTransform, gravity: np.n
     for x in sc.distractors:
         c = np.asarray(x.centre_mm, float)
         c = pose.apply(c) if x.space == "frame" else c
-        spheres.append((_Solid("sphere", c, np.zeros(3), x.radius_mm), x.signal))
+        if x.end_mm is None:
+            spheres.append((_Solid("sphere", c, np.zeros(3), x.radius_mm), x.signal))
+            continue
+        e = np.asarray(x.end_mm, float)
+        e = pose.apply(e) if x.space == "frame" else e
+        length = float(np.linalg.norm(e - c))
+        spheres.append((_Solid("tube", c, (e - c) / length, x.radius_mm, 0.0, length), x.signal))
     return tubes, spheres, bubbles_truth
 
 
@@ -2086,7 +2105,10 @@ def render(scenario: Scenario | str = "paper", seed: int = 0) -> Phantom:
         },
         "bubbles": bubbles_truth,
         "distractors": [
-            {"centre_lps": s.a.tolist(), "radius_mm": s.radius, "signal": rel} for s, rel in spheres
+            {"centre_lps": s.a.tolist(), "radius_mm": s.radius, "signal": rel} if s.kind == "sphere" else
+            {"start_lps": s.a.tolist(), "end_lps": (s.a + s.t1 * s.d).tolist(), "radius_mm": s.radius,
+             "signal": rel}
+            for s, rel in spheres
         ],
         "anatomy": anatomy_truth,
     }

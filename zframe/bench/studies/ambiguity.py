@@ -42,6 +42,10 @@ def ambiguity() -> Study:
         Condition("P7 empty", variants, "paper", {"missing_tubes": ["P7"]}),
         Condition("P2 and P5 empty", variants, "paper", {"missing_tubes": ["P2", "P5"]}),
         Condition("P3 filled to 25 mm", variants, "paper", {"tube_limits_mm": {"P3": [0.0, 25.0]}}),
+        # A tube-like object along the diagonal z001 lacks makes the pattern 4-fold symmetric.
+        Condition("a rod along the missing diagonal", variants, "paper",
+                  {"distractors": [{"centre_mm": [30.0, -30.0, -30.0], "end_mm": [-30.0, -30.0, 30.0],
+                                    "radius_mm": 3.0, "signal": 1.0}]}),
         Condition("one side clipped", variants, "paper",
                   {"rows": 200, "cols": 140, "fov_centre_lps": [-15.0, 0.0, 0.0]}),
         Condition("corner clipped", variants, "paper",
@@ -60,7 +64,8 @@ def ambiguity() -> Study:
         f"localizes the same images (flipping centres, default hints: frame +z toward S). A trial is right "
         f"when the pose is ok and within {TOLERANCE_MM} mm / {TOLERANCE_DEG} deg of a true pose, refused "
         f"when it is not ok, imprecise when it is ok and farther but its target error is within {BOUND_FACTOR:g} x "
-        "the 95 % bound the pose itself reports, wrong when it is ok and beyond both. With one diagonal empty the images cannot "
+        "the 95 % bound the pose itself reports, wrong when it is ok and beyond both. With one diagonal empty, or a "
+        "rod along the diagonal the frame lacks, the images cannot "
         "tell the pose from one turned about the frame axis: refusing (and naming `--x-toward` / `--near`) "
         "is the right answer.",
         tuple(conds), layout="outcomes", groups=("robustness",),

@@ -1,5 +1,5 @@
 """Never a confidently wrong pose: a property over random poses, missing and empty tubes,
-field-of-view clips and motion between slices.
+field-of-view clips, motion between slices and tube-like rods (a catheter, a marker line).
 
 ``localize`` either returns ok with the true pose (within 0.1 mm / 0.1 deg; with motion,
 the pose of one of the two groups of slices), or fails. Never anything else.
@@ -45,14 +45,30 @@ def cases(draw):
     move = [draw(st.floats(-1.5, 1.5)) for _ in range(3)] + [draw(st.floats(-2.0, 2.0)) for _ in range(3)]
     if not moved:
         move = [0.0] * 6
+    # A tube-like object (a catheter, a marker line) in a quarter of the cases: along the
+    # diagonal z001 lacks (it completes a symmetry) or anywhere near the frame. Along the
+    # missing diagonal only with every tube filled: with P4 empty as well, say, the images
+    # show a complete z001 turned 180 deg, which no method can tell from the truth (the
+    # rod and the empty tube exactly imitate it); refusing would mean refusing every
+    # clean scan.
+    rod = None
+    if draw(st.booleans()) and draw(st.booleans()):
+        if not missing and not partial and draw(st.booleans()):
+            rod = ([30.0, -30.0, -30.0], [-30.0, -30.0, 30.0], 3.0)
+        else:
+            ends = [draw(st.floats(-40.0, 40.0)) for _ in range(6)]
+            ends[2], ends[5] = -30.0, 30.0  # it runs through the slab
+            rod = (ends[:3], ends[3:], draw(st.floats(1.5, 4.0)))
     return dict(seed=seed, missing=missing, limits=limits, rows=rows, cols=cols, fov=fov, tilt=tilt, split=split,
-                move=move)
+                move=move, rod=rod)
 
 
 def render_case(c):
+    rods = [] if c.get("rod") is None else [{"centre_mm": c["rod"][0], "end_mm": c["rod"][1],
+                                             "radius_mm": c["rod"][2], "signal": 1.0}]
     sc = phantom.load_scenario("paper", missing_tubes=c["missing"], tube_limits_mm=c["limits"], rows=c["rows"],
                                cols=c["cols"], fov_centre_lps=c["fov"], max_tilt_deg=c["tilt"],
-                               inplane_rotation_deg=[-180.0, 180.0])
+                               inplane_rotation_deg=[-180.0, 180.0], distractors=rods)
     a = phantom.render(sc, c["seed"])
     truths = [a.frame_to_lps]
     vol = a.volume

@@ -871,6 +871,24 @@ def localize(
         if note:
             warnings.append(note)
         kept = obs.select(fit.inliers)
+    if fit is not chosen.fit:
+        # Slices or a group were left out after the hypotheses were weighed, and the pose
+        # was refitted from the rest: weigh that pose's alternatives too (the slices left
+        # out may be the very ones that told the alternatives apart).
+        t1 = time.perf_counter()
+        again = weigh_hypotheses(volume, frame_model, planes, detections, fit, obs, labels, fitter, hints,
+                                 params.hypotheses, params.match)
+        timings["hypotheses"] += time.perf_counter() - t1
+        if again.chosen_hypothesis is None or again.chosen != 0:
+            timings["consistency"] = time.perf_counter() - t0
+            stages = dataclasses.replace(stages, labels=labels, observations=obs, fit=fit, hypotheses=again,
+                                         motion=motion)
+            why = again.error if again.chosen_hypothesis is None else (
+                "the images prefer another pose to the one left after some slices were set aside")
+            return result(stages, f"{why} (after slice(s) "
+                                  f"{', '.join(map(str, sorted(set(obs.slices) - set(kept.slices))))} were left out "
+                                  "as disagreeing with the others)")
+        report = again
     rejected_slices = sorted(set(obs.slices) - set(kept.slices))
     group_note = None
     if rejected_slices:

@@ -149,3 +149,12 @@ def test_a_bright_line_completing_the_symmetry_is_refused_not_turned(tmp_path):
         assert not loc.ok and "cannot decide the pose" in loc.error and "--near" in loc.error
         near = localize(ph.volume, near=RigidTransform.from_rotvec_deg([0, 0, 8.0]) @ ph.frame_to_lps)
         assert near.ok and rotation_error_deg(near.pose, ph.frame_to_lps) < TOL_DEG
+
+
+def test_a_pose_refitted_after_dropping_slices_is_weighed_again():
+    """Found by the property: P2 filled over 24 mm only, tilt 24 deg. The one slice where
+    P2 shows disagreed with the others and was left out after the hypotheses were
+    weighed; the refit from the rest came out turned 90 deg and was reported ok."""
+    c = {"seed": 4, "missing": [], "limits": {"P2": [0.0, 24.0]}, "rows": 256, "cols": 256,
+         "fov": [0.0, 0.0, 0.0], "tilt": 24.0, "split": 4, "move": [0.0] * 6, "rod": None}
+    assert check(c) in ("right", "refused")

@@ -781,11 +781,7 @@ def _refuse_repeated_scans(volumes, names) -> None:
     errors of the calibration it seems to confirm."""
     seen: dict[bytes, str] = {}
     for vol, src in zip(volumes, names):
-        h = hashlib.blake2b(digest_size=16)
-        for a in (vol.voxels, vol.origins_lps, vol.row_dir, vol.col_dir, np.asarray(vol.pixel_spacing_mm, float)):
-            h.update(repr(np.shape(a)).encode())
-            h.update(np.ascontiguousarray(a).tobytes())
-        key = h.digest()
+        key = vol.digest()
         if key in seen:
             raise InputError(f"{src}: holds the same images as {seen[key]} (identical voxels and slice geometry); a "
                              "calibration needs distinct scans: a scan counted twice would halve its reported errors")

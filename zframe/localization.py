@@ -484,9 +484,13 @@ def _match(planes, detections, frame: FrameModel, params: MatchParams) -> dict[i
     return out
 
 
+def _seed_need(frame: FrameModel, params: LocalizeParams) -> int:
+    """Tubes a slice must show to seed the search (``seed_min_tubes``, default n - 2, at least 4)."""
+    return params.seed_min_tubes if params.seed_min_tubes is not None else max(4, len(frame.tubes) - 2)
+
+
 def _seed_slices(matches: Mapping[int, SliceMatch], frame: FrameModel, params: LocalizeParams) -> list[int]:
-    n = len(frame.tubes)
-    need = params.seed_min_tubes if params.seed_min_tubes is not None else max(4, n - 2)
+    need = _seed_need(frame, params)
     seeds = [k for k, m in matches.items() if m.n_matched >= need and m.n_diagonals(frame) > 0]
     if len(seeds) >= 2 or not matches:
         return sorted(seeds)
@@ -497,8 +501,7 @@ def _seed_slices(matches: Mapping[int, SliceMatch], frame: FrameModel, params: L
 
 def _partial_views_note(matches: Mapping[int, SliceMatch], seeds, frame: FrameModel, params: LocalizeParams) -> str:
     """What the user can do when the solve failed from partial views only ("" otherwise)."""
-    n = len(frame.tubes)
-    need = params.seed_min_tubes if params.seed_min_tubes is not None else max(4, n - 2)
+    n, need = len(frame.tubes), _seed_need(frame, params)
     if any(matches[k].n_matched >= need for k in seeds):
         return ""
     most = max(matches[k].n_matched for k in seeds)
@@ -812,8 +815,7 @@ def localize(
     timings["match"] = time.perf_counter() - t0
     stages = Stages(tuple(wanted), detections, matches, tuple(seeds))
     if not seeds:
-        need = params.seed_min_tubes if params.seed_min_tubes is not None else max(4, len(frame_model.tubes) - 2)
-        return result(stages, _not_found_message(detections, frame_model, len(wanted), need))
+        return result(stages, _not_found_message(detections, frame_model, len(wanted), _seed_need(frame_model, params)))
     seed_labels = _agree_orientation(seeds, matches, planes, detections, frame_model, params.match)
     dropped = sorted(set(seeds) - set(seed_labels))
     if dropped:

@@ -238,6 +238,17 @@ class Volume:
         (:meth:`zframe.plane.SlicePlane.lps_to_pixel` of ``self.plane(k)``)."""
         return self.plane(k).lps_to_pixel(points_lps)
 
+    def digest(self) -> bytes:
+        """A 16-byte fingerprint of the voxels and the slice geometry: equal for the same
+        images (a reload, a copied file), different when any voxel or placement differs."""
+        import hashlib
+
+        h = hashlib.blake2b(digest_size=16)
+        for a in (self.voxels, self.origins_lps, self.row_dir, self.col_dir, np.asarray(self.pixel_spacing_mm, float)):
+            h.update(repr(np.shape(a)).encode())
+            h.update(np.ascontiguousarray(a).tobytes())
+        return h.digest()
+
     def plane(self, k: int) -> SlicePlane:
         """Slice ``k``'s centre plane and pixel grid: every pixel <-> in-plane mm <-> LPS
         conversion of that slice (see :class:`zframe.plane.SlicePlane`)."""

@@ -377,19 +377,6 @@ _REPORT_YIELD_S = 0.05  # the report thread's check for a localization waiting (
 MAX_QUEUED_REPORTS = 128
 
 
-def _digest(volume) -> bytes:
-    """Fingerprint of a volume's voxels and geometry (to tell whether a reload is the same)."""
-    import hashlib
-
-    import numpy as np
-
-    h = hashlib.blake2b(digest_size=16)
-    h.update(repr(volume.voxels.shape).encode())
-    h.update(np.ascontiguousarray(volume.voxels).tobytes())
-    h.update(np.ascontiguousarray(volume.origins_lps, dtype=float).tobytes())
-    return h.digest()
-
-
 class Localizer:
     """The worker thread: localizes each submitted :class:`SeriesJob`, writes its results
     and delivers its pose. One thread, so series are handled in arrival order and the
@@ -535,7 +522,7 @@ class Localizer:
             # The QA report (~1 s of drawing) must not hold back the next series' pose: it
             # is drawn by its own thread, from the series reloaded (a queued report then
             # costs no memory) and only if the voxels are still those localized.
-            self._queue_report((job, what, folder, loc, _digest(volume)))
+            self._queue_report((job, what, folder, loc, volume.digest()))
         return SeriesOutcome(job.uid, job.key, ok, loc.error if loc is not None else error, latency, sent,
                              tuple(written))
 
@@ -580,7 +567,7 @@ class Localizer:
         except Exception as exc:
             log.error("%s: report.html NOT written: the series cannot be read again (%s)", what, exc)
             return
-        if _digest(volume) != digest:
+        if volume.digest() != digest:
             log.info("%s: report.html not written: the series changed since it was localized (its next "
                      "localization writes one)", what)
             return

@@ -17,12 +17,7 @@ pyigtl = pytest.importorskip("pyigtl")
 from zframe.errors import InputError
 from zframe.igtl import IgtlError, parse_host_port, send_transform
 from zframe.transform import RigidTransform
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from netutil import free_port
 
 
 def _pose() -> RigidTransform:
@@ -34,7 +29,7 @@ def igtl_server():
     """A pyigtl OpenIGTLinkServer on a free loopback port (restores signal handlers,
     which pyigtl replaces)."""
     saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    port = _free_port()
+    port = free_port()
     server = pyigtl.OpenIGTLinkServer(port=port, local_server=True)
     try:
         yield server, port
@@ -132,7 +127,7 @@ def test_whole_message_delivered_before_return(greet_bytes, delay):
 
 
 def test_closed_port_fails_fast_with_clear_message():
-    port = _free_port()  # nothing listens there any more
+    port = free_port()  # nothing listens there any more
     t0 = time.monotonic()
     with pytest.raises(IgtlError) as info:
         send_transform("127.0.0.1", port, np.eye(4))

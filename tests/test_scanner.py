@@ -43,6 +43,7 @@ from zframe.scanner import scp as scp_module
 from zframe.scanner.pipeline import OUT_MARKER, failed_localization
 from zframe.scanner.store import OutsideOutputError, confined
 from zframe.transform import RigidTransform, rotation_error_deg
+from netutil import free_port, wait_for
 
 WAIT_S = 90.0  # generous: a loaded 2-core machine
 IDLE_S = 0.3
@@ -50,19 +51,7 @@ IDLE_S = 0.3
 
 # ----------------------------------------------------------------------------- helpers
 def _wait_for(predicate, what: str, timeout: float = WAIT_S):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.02)
-    raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return wait_for(predicate, what, timeout, poll_s=0.02)
 
 
 class _Series:
@@ -637,7 +626,7 @@ def igtl_servers():
     servers = []
 
     def make(port=None):
-        srv = pyigtl.OpenIGTLinkServer(port=port or _free_port(), local_server=True)
+        srv = pyigtl.OpenIGTLinkServer(port=port or free_port(), local_server=True)
         servers.append(srv)
         return srv
 

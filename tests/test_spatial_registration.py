@@ -14,7 +14,6 @@ import os
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -54,24 +53,13 @@ from zframe.spatial_registration import (
     series_reference,
 )
 from zframe.transform import RigidTransform
+from netutil import free_port, wait_for
 
 WAIT_S = 120.0  # generous: a loaded 2-core machine
 
 
 def _wait_for(predicate, what: str, timeout: float = WAIT_S):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.05)
-    raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return wait_for(predicate, what, timeout, poll_s=0.05)
 
 
 def _tool(name: str, package: str) -> str:
@@ -387,7 +375,7 @@ def test_dcmdump_reads_the_matrix(hand_file):
 class _Orthanc:
     def __init__(self, root: Path):
         exe = _tool("Orthanc", "orthanc")
-        self.http_port, self.dicom_port = _free_port(), _free_port()
+        self.http_port, self.dicom_port = free_port(), free_port()
         self.url = f"http://127.0.0.1:{self.http_port}"
         config = {
             "Name": "zframe-test", "StorageDirectory": str(root / "db"), "IndexDirectory": str(root / "db"),
@@ -478,7 +466,7 @@ def test_zframe_listen_store_to_puts_the_object_in_orthanc(orthanc, scan, tmp_pa
     from pynetdicom import AE
     from pynetdicom.sop_class import MRImageStorage
 
-    out, port = tmp_path / "out", _free_port()
+    out, port = tmp_path / "out", free_port()
     proc = subprocess.Popen([sys.executable, "-m", "zframe.cli", "listen", "--port", str(port), "--out", str(out),
                              "--idle-s", "2", "--no-report", "--store-to", f"ORTHANC@127.0.0.1:{orthanc.dicom_port}"],
                             stderr=subprocess.PIPE, text=True, env=dict(os.environ, MPLBACKEND="Agg"))
@@ -648,6 +636,6 @@ def test_the_archive_never_holds_back_the_next_series(scan, tmp_path, node_log):
 
 
 def test_store_to_a_closed_port_is_a_retryable_failure(hand_file):
-    attempt = store_registration(pydicom.dcmread(hand_file), ArchiveTarget("PACS", "127.0.0.1", _free_port()),
+    attempt = store_registration(pydicom.dcmread(hand_file), ArchiveTarget("PACS", "127.0.0.1", free_port()),
                                  timeout_s=5)
     assert not attempt.ok and attempt.retry

@@ -670,17 +670,36 @@ def _upsample(grid: np.ndarray, shape: tuple[int, int], out: np.ndarray | None =
 def _grid_at(grids: np.ndarray, shape, y: np.ndarray, x: np.ndarray) -> np.ndarray:
     """Bilinear values of block grids (``(n_maps, gr, gc)``, float64) at pixel positions
     ``(y, x)`` (row, col) of a slice of ``shape``, as ``cv2.resize`` would give:
-    ``(n_maps, n_points)``."""
+    ``(n_maps, n_points)``. (The same float64 operations as the per-axis formula
+    ``(v + 0.5) gr / rows - 0.5``, clipped to the grid, in fewer numpy calls.)"""
     gr, gc = grids.shape[-2:]
-    last = np.array([[gr - 1], [gc - 1]])
-    v = (np.array([y, x], float).reshape(2, -1) + 0.5) * np.array([[gr], [gc]], float) / np.array(
-        [[shape[0]], [shape[1]]], float) - 0.5  # grid coordinates (row, col)
-    v = np.minimum(np.maximum(v, 0.0), last)
-    (y0, x0) = i0 = v.astype(int)
-    y1, x1 = np.minimum(i0 + 1, last)
-    fy, fx = v - i0
-    g = grids
-    return (1 - fy) * ((1 - fx) * g[:, y0, x0] + fx * g[:, y0, x1]) + fy * ((1 - fx) * g[:, y1, x0] + fx * g[:, y1, x1])
+    last, dims, size = _grid_consts(gr, gc, shape[0], shape[1])
+    v = np.array([y, x], float).reshape(2, -1)
+    v += 0.5
+    v *= dims
+    v /= size
+    v -= 0.5
+    np.clip(v, 0.0, last, out=v)
+    i0 = v.astype(np.intp)
+    f = v - i0
+    i1 = np.minimum(i0 + 1, last.astype(np.intp))
+    flat = grids.reshape(len(grids), gr * gc)
+    r0, r1 = i0[0] * gc, i1[0] * gc
+    fy, fx = f
+    gx = 1 - fx
+    return (1 - fy) * (gx * flat[:, r0 + i0[1]] + fx * flat[:, r0 + i1[1]]) + fy * (
+        gx * flat[:, r1 + i0[1]] + fx * flat[:, r1 + i1[1]])
+
+
+@lru_cache(maxsize=16)
+def _grid_consts(gr: int, gc: int, rows: int, cols: int):
+    """The constants of :func:`_grid_at` for a ``(gr, gc)`` grid over ``(rows, cols)``
+    pixels: the last grid index, the grid's and the slice's size, ``(2, 1)`` float64
+    columns (read only)."""
+    out = (np.array([[gr - 1], [gc - 1]], float), np.array([[gr], [gc]], float), np.array([[rows], [cols]], float))
+    for a in out:
+        a.flags.writeable = False
+    return out
 
 
 def _box_centres(boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -884,6 +903,9 @@ def _slice_maps(img: np.ndarray, g: _Geometry, p: DetectionParams) -> _SliceMaps
     slice (steps 1-3 of the module docstring). Without a positive scale (a blank slice)
     the maps stop there (``support`` None)."""
     bg, sigma = _robust_background(img)
+    if sigma == 0 and bg == 0 and not img.any():
+        # A slice of exact zeros (masked out): every map is zero, so is the scale.
+        return _SliceMaps(img, img, img, img, bg, sigma, 0.0, 0)
     img, img32, n_imp = _remove_impulses(img, img.astype(np.float32, copy=False), sigma, p.impulse_snr)
     smooth32 = _gaussian(img32, *g.smooth_px, p.max_kernel_px)
     contrast, matched = _contrast_and_matched(smooth32, g)
@@ -951,6 +973,9 @@ def _components(maps: _SliceMaps, p: DetectionParams, rejected: list) -> _Compon
     at_m, at_s = _grid_at(maps.grids[_MED_M:], maps.matched.shape, sy, sx)
     order = np.argsort(-((maps.matched[sy, sx] - at_m) / at_s), kind="stable")
     boxes = []
+    # floodFill's own mask, allocated once per slice (cv2 would allocate one per call):
+    # it marks what each fill took, which no later fill could reach anyway.
+    fill_mask = np.zeros((canvas.shape[0] + 2, canvas.shape[1] + 2), np.uint8)
     for y, x in zip(sy[order].tolist(), sx[order].tolist()):
         if canvas[y, x] != 1.0:
             continue  # already part of a stronger seed's component
@@ -958,7 +983,7 @@ def _components(maps: _SliceMaps, p: DetectionParams, rejected: list) -> _Compon
             if len(rejected) < p.max_rejected:
                 rejected.append((np.array([y, x], float), f"beyond the {p.max_components} strongest components"))
             continue
-        _, _, _, (x0, y0, w, h) = cv2.floodFill(canvas, None, (x, y), -float(len(boxes) + 1), 0, 0, 8)
+        _, _, _, (x0, y0, w, h) = cv2.floodFill(canvas, fill_mask, (x, y), -float(len(boxes) + 1), 0, 0, 8)
         boxes.append((y0, y0 + h, x0, x0 + w))
     boxes = np.array(boxes, np.intp).reshape(-1, 4)
     local = _grid_at(maps.grids, maps.matched.shape, *_box_centres(boxes))

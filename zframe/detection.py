@@ -1830,21 +1830,13 @@ def _median(v: np.ndarray) -> float:
     return 0.5 * float(part[(n - 1) // 2] + part[n // 2])
 
 
-def _moments(values, rows, cols):
-    """Intensity moments of pixel lists: centroid (row, col), mass, and the second
-    moments of the positive part (pixels^2). ``None`` centroid when there is no mass."""
+def _centroid(values, rows, cols):
+    """Intensity centroid (row, col) of pixel lists (values, their rows and columns);
+    ``None`` when there is no (finite, positive) mass."""
     mass = values.sum()
     if not np.isfinite(mass) or mass <= 0:
-        return None, 0.0, None
-    cr = (values * rows).sum() / mass
-    ccn = (values * cols).sum() / mass
-    pos = np.clip(values, 0, None)
-    pm = pos.sum()
-    dr, dc = rows - cr, cols - ccn
-    cov = np.array(
-        [[(pos * dr * dr).sum(), (pos * dr * dc).sum()], [(pos * dr * dc).sum(), (pos * dc * dc).sum()]]
-    ) / pm
-    return np.array([cr, ccn]), mass, cov
+        return None
+    return np.array([(values * rows).sum() / mass, (values * cols).sum() / mass])
 
 
 def _flip_outline(above: np.ndarray, p: DetectionParams):
@@ -1941,7 +1933,8 @@ def _fill_holes(mask: np.ndarray) -> np.ndarray:
     """``scipy.ndimage.binary_fill_holes``: background not 4-connected to the border is filled."""
     import cv2
 
-    pad = np.pad((~mask).view(np.uint8), 1, constant_values=1)
+    pad = np.ones((mask.shape[0] + 2, mask.shape[1] + 2), np.uint8)  # the background, one pixel all round
+    np.logical_not(mask, out=pad[1:-1, 1:-1].view(bool))
     cv2.floodFill(pad, None, (0, 0), 2, 0, 0, 4)
     return mask | (pad[1:-1, 1:-1] == 1)
 
@@ -2007,11 +2000,12 @@ def _flip_repair(patch, inner, deficit, ellipse, local_bg: float, p: DetectionPa
     grown = (xe / (ax1 / 2 + p.flip_rim_px)) ** 2 + (ye / (ax2 / 2 + p.flip_rim_px)) ** 2 <= 1.0
     zone = _binary(cv2.dilate, deficit, _CROSS, p.flip_zone_px) & grown
     meas = inner | _binary(cv2.dilate, grown, _CROSS)  # and the pixel just outside it
+    rows, cols = local_r[meas], local_c[meas]
     for _ in range(int(p.flip_iterations)):
         src_r, src_c = 2 * c[0] - local_r, 2 * c[1] - local_c
         mirrored = ndi.map_coordinates(patch, [src_r, src_c], order=1, mode="nearest")
         repaired = np.where(zone & (mirrored > patch), mirrored, patch)
-        cen, _, _ = _moments((repaired - local_bg)[meas], local_r[meas], local_c[meas])
+        cen = _centroid((repaired - local_bg)[meas], rows, cols)
         if cen is None:
             return None
         done = np.abs(cen - c).max() < p.flip_tolerance_px

@@ -2000,12 +2000,18 @@ def _flip_repair(patch, inner, deficit, ellipse, local_bg: float, p: DetectionPa
     grown = (xe / (ax1 / 2 + p.flip_rim_px)) ** 2 + (ye / (ax2 / 2 + p.flip_rim_px)) ** 2 <= 1.0
     zone = _binary(cv2.dilate, deficit, _CROSS, p.flip_zone_px) & grown
     meas = inner | _binary(cv2.dilate, grown, _CROSS)  # and the pixel just outside it
+    # The mirrored intensities are needed on the zone only (it lies inside the measuring
+    # mask: the grown ellipse is): sampled there, written over the zone's measuring pixels.
     rows, cols = local_r[meas], local_c[meas]
+    zr, zc, at = local_r[zone], local_c[zone], np.flatnonzero(zone[meas])
+    own = patch[zone]
+    base = patch[meas] - local_bg
     for _ in range(int(p.flip_iterations)):
-        src_r, src_c = 2 * c[0] - local_r, 2 * c[1] - local_c
-        mirrored = ndi.map_coordinates(patch, [src_r, src_c], order=1, mode="nearest")
-        repaired = np.where(zone & (mirrored > patch), mirrored, patch)
-        cen = _centroid((repaired - local_bg)[meas], rows, cols)
+        mirrored = ndi.map_coordinates(patch, [2 * c[0] - zr, 2 * c[1] - zc], order=1, mode="nearest")
+        take = mirrored > own
+        values = base.copy()
+        values[at[take]] = mirrored[take] - local_bg
+        cen = _centroid(values, rows, cols)
         if cen is None:
             return None
         done = np.abs(cen - c).max() < p.flip_tolerance_px

@@ -542,3 +542,116 @@ def test_full_resolution_maps_find_the_same_centre():
     b = detect_slice(img, (0.5, 0.5), 3.0, params=DetectionParams(half_res_open_px=10_000))
     assert len(a.blobs) == len(b.blobs) == 1
     assert np.linalg.norm(a.blobs[0].centre_rc - centre) < 0.15 and np.linalg.norm(b.blobs[0].centre_rc - centre) < 0.15
+
+
+# ----------------------------------------------------------------- issue 21: the faster paths held to the ones they replace
+def test_blank_slice_shortcut_equals_the_full_computation(monkeypatch):
+    """A slice of exact zeros (the masked-out slices of a masked scan) returns before the
+    maps are computed; the full computation gives the same detections, and a slice with
+    a single non-zero pixel is not taken for blank."""
+    zeros = np.zeros((64, 72), np.float32)
+    fast = detect_slice(zeros, (0.7, 0.7), 3.0, "flip")
+    monkeypatch.setattr(D, "_all_zero", lambda img, bg, sigma: False)
+    full = detect_slice(zeros, (0.7, 0.7), 3.0, "flip")
+    monkeypatch.undo()
+    for f in dataclasses.fields(SliceDetections):
+        assert getattr(fast, f.name) == getattr(full, f.name), f.name
+    assert fast.blobs == [] and fast.scale == 0.0 and fast.noise_sigma == 0.0
+    one = zeros.copy()
+    one[30, 40] = 5.0
+    assert not D._all_zero(one, *D._robust_background(one))
+    assert D._all_zero(zeros, *D._robust_background(zeros))
+
+
+def test_grid_values_equal_the_per_axis_formula():
+    """:func:`zframe.detection._grid_at` gives, bit for bit, the per-axis bilinear
+    formula it was written as (``(v + 0.5) n_grid / n_pixels - 0.5``, clipped), and
+    cv2.resize's upsampling to within its float32 weights."""
+    rng = np.random.default_rng(11)
+    for _ in range(200):
+        gr, gc = (int(v) for v in rng.integers(1, 9, 2))
+        rows, cols = (int(v) for v in rng.integers(16, 300, 2))
+        grids = rng.normal(size=(3, gr, gc))
+        y, x = rng.integers(0, rows, 40), rng.integers(0, cols, 40)
+        v = (np.array([y, x], float) + 0.5) * np.array([[gr], [gc]], float) / np.array([[rows], [cols]], float) - 0.5
+        last = np.array([[gr - 1], [gc - 1]])
+        v = np.minimum(np.maximum(v, 0.0), last)
+        (y0, x0) = i0 = v.astype(int)
+        y1, x1 = np.minimum(i0 + 1, last)
+        fy, fx = v - i0
+        ref = (1 - fy) * ((1 - fx) * grids[:, y0, x0] + fx * grids[:, y0, x1]) + fy * (
+            (1 - fx) * grids[:, y1, x0] + fx * grids[:, y1, x1])
+        got = D._grid_at(grids, (rows, cols), y, x)
+        assert np.array_equal(got, ref)
+        up = cv2.resize(grids[0], (cols, rows), interpolation=cv2.INTER_LINEAR)
+        assert np.allclose(got[0], up[y, x], rtol=0, atol=1e-5)  # cv2 weighs in float32
+
+
+def test_components_are_the_support_pieces_of_the_seeds(several_slices):
+    """Each component marked by the seeded flood fills (one mask buffer per slice) is
+    exactly the 8-connected piece of the support holding its strongest seed, as an
+    independent labelling of the support (cv2.connectedComponents) finds it, and its box
+    is that piece's bounding box."""
+    p = DetectionParams()
+    n = 0
+    for img, spacing in several_slices:
+        img, spacing, r = D._check_inputs(img, spacing, 3.0, "flip")
+        g = D._geometry(img.shape, spacing, r, p)
+        maps = D._slice_maps(img, g, p)
+        support = maps.support == 1.0
+        _, lab = cv2.connectedComponents(support.view(np.uint8), connectivity=8, ltype=cv2.CV_32S)
+        comps = D._components(maps, p, [])
+        for i, k in enumerate(comps.ids):
+            piece = comps.canvas == -k
+            ys, xs = np.nonzero(piece)
+            assert len(np.unique(lab[piece])) == 1 and np.array_equal(piece, lab == lab[ys[0], xs[0]])
+            assert tuple(comps.boxes[i]) == (ys.min(), ys.max() + 1, xs.min(), xs.max() + 1)
+            n += 1
+    assert n > 30
+
+
+def _mirror_repair_reference(patch, inner, deficit, ellipse, local_bg, p):
+    """The flip repair as first written: the mirror sampled on the whole patch and the
+    repaired blob's full intensity moments each round (the centroid is what counts)."""
+    ex, ey, ax1, ax2, ang = ellipse
+    c = np.array([ey, ex], float)
+    local_r, local_c = np.mgrid[0 : patch.shape[0], 0 : patch.shape[1]]
+    t = np.radians(ang)
+    dx, dy = local_c - ex, local_r - ey
+    xe = dx * np.cos(t) + dy * np.sin(t)
+    ye = -dx * np.sin(t) + dy * np.cos(t)
+    grown = (xe / (ax1 / 2 + p.flip_rim_px)) ** 2 + (ye / (ax2 / 2 + p.flip_rim_px)) ** 2 <= 1.0
+    zone = ndi.binary_dilation(deficit, iterations=p.flip_zone_px) & grown
+    meas = inner | ndi.binary_dilation(grown)
+    for _ in range(int(p.flip_iterations)):
+        mirrored = ndi.map_coordinates(patch, [2 * c[0] - local_r, 2 * c[1] - local_c], order=1, mode="nearest")
+        repaired = np.where(zone & (mirrored > patch), mirrored, patch)
+        w = (repaired - local_bg)[meas]
+        mass = w.sum()
+        if not np.isfinite(mass) or mass <= 0:
+            return None
+        cen = np.array([(w * local_r[meas]).sum() / mass, (w * local_c[meas]).sum() / mass])
+        done = np.abs(cen - c).max() < p.flip_tolerance_px
+        c = cen
+        if done:
+            break
+    return c
+
+
+def test_flip_repair_on_the_zone_equals_the_whole_patch(monkeypatch):
+    """The flip repair samples the mirrored intensities on the damaged zone only; on every
+    repair of bitten and clinical slices it gives the centre the whole-patch computation
+    gives, bit for bit."""
+    calls = []
+    real = D._flip_repair
+    monkeypatch.setattr(D, "_flip_repair", lambda *a: calls.append(a) or real(*a))
+    for name, ks in (("bubbles", range(7)), ("clinical", range(0, 20, 2))):
+        ph = phantom.render(phantom.load_scenario(name), seed=0)
+        for k in ks:
+            detect_slice(ph.volume.voxels[k], ph.volume.pixel_spacing_mm, 3.0, "flip")
+    monkeypatch.undo()
+    assert len(calls) >= 5
+    for patch, inner, deficit, ellipse, local_bg, p in calls:
+        got, ref = D._flip_repair(patch, inner, deficit, ellipse, local_bg, p), _mirror_repair_reference(
+            patch, inner, deficit, ellipse, local_bg, p)
+        assert (got is None and ref is None) or np.array_equal(got, ref)

@@ -903,7 +903,7 @@ def _slice_maps(img: np.ndarray, g: _Geometry, p: DetectionParams) -> _SliceMaps
     slice (steps 1-3 of the module docstring). Without a positive scale (a blank slice)
     the maps stop there (``support`` None)."""
     bg, sigma = _robust_background(img)
-    if sigma == 0 and bg == 0 and not img.any():
+    if _all_zero(img, bg, sigma):
         # A slice of exact zeros (masked out): every map is zero, so is the scale.
         return _SliceMaps(img, img, img, img, bg, sigma, 0.0, 0)
     img, img32, n_imp = _remove_impulses(img, img.astype(np.float32, copy=False), sigma, p.impulse_snr)
@@ -924,6 +924,12 @@ def _slice_maps(img: np.ndarray, g: _Geometry, p: DetectionParams) -> _SliceMaps
     grids = np.stack([med_c, sig_c, med_m, sig_m]).astype(np.float64)
     support, seeds = _support_and_seeds(contrast, matched, thr_c, thr_m)
     return replace(maps, support=support, seeds=seeds, grids=grids, level_support=lvl_c, level_seed=lvl_m)
+
+
+def _all_zero(img: np.ndarray, bg: float, sigma: float) -> bool:
+    """The slice holds exact zeros only (a masked-out slice of a masked volume). Its
+    median and noise are zero then, so the full test runs on such slices only."""
+    return sigma == 0 and bg == 0 and not img.any()
 
 
 def _support_and_seeds(contrast: np.ndarray, matched: np.ndarray, thr_c: np.ndarray, thr_m: np.ndarray):

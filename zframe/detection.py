@@ -1383,7 +1383,9 @@ def _split_sections(reg: _Region, cvals, zpatch, g: _Geometry, p: DetectionParam
     parts = watershed(-cvals, markers, mask=reg.mask)
     grown = cv2.dilate(parts.astype(np.float32), _RECT3).astype(parts.dtype)  # scipy's grey_dilation, 3 x 3
     boundary = (grown != parts) & (parts > 0)
-    pairs = sorted({(int(a), int(b)) for a, b in zip(parts[boundary], grown[boundary])})
+    # The distinct (part, neighbour) label pairs along the parts' boundaries, sorted.
+    key = np.unique(parts[boundary].astype(np.int64) * (len(peaks) + 1) + grown[boundary])
+    pairs = list(zip(*(v.tolist() for v in np.divmod(key, len(peaks) + 1))))
     root_of, valley_of = _join_parts(pairs, peaks, dt, cvals, p)
     roots = sorted(set(root_of[1:]))
     if len(roots) < 2:
@@ -1440,13 +1442,18 @@ def _join_parts(pairs: list, peaks: np.ndarray, dt: np.ndarray, cvals: np.ndarra
         return i
 
     cuts = []
+    lines = []
     for k1, k2 in pairs:
         a, b = peaks[k1 - 1].astype(float), peaks[k2 - 1].astype(float)
         n = max(_LINE_MIN_SAMPLES, int(_LINE_SAMPLES_PER_PX * np.abs(b - a).max()) + 1)
-        line = a[:, None] + (b - a)[:, None] * np.linspace(0.0, 1.0, n)[None]
-        d_line = ndi.map_coordinates(dt, line, order=1)
-        c_line = np.convolve(ndi.map_coordinates(cvals, line, order=1), np.ones(_LINE_SMOOTH) / _LINE_SMOOTH,
-                             mode="valid")
+        lines.append(a[:, None] + (b - a)[:, None] * np.linspace(0.0, 1.0, n)[None])
+    # Every line sampled in one call per map (each sample is interpolated on its own).
+    ends = np.cumsum([line.shape[1] for line in lines])[:-1]
+    every = np.concatenate(lines, axis=1) if lines else np.zeros((2, 0))
+    d_lines = np.split(ndi.map_coordinates(dt, every, order=1), ends)
+    c_lines = np.split(ndi.map_coordinates(cvals, every, order=1), ends)
+    for (k1, k2), d_line, c_raw in zip(pairs, d_lines, c_lines):
+        c_line = np.convolve(c_raw, np.ones(_LINE_SMOOTH) / _LINE_SMOOTH, mode="valid")
         end = max(1, int(len(c_line) * p.saddle_end_fraction))
         d_ends = min(d_line[0], d_line[-1])
         neck = d_ends > 0 and d_line.min() < p.neck_ratio * d_ends

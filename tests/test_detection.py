@@ -655,3 +655,28 @@ def test_flip_repair_on_the_zone_equals_the_whole_patch(monkeypatch):
         got, ref = D._flip_repair(patch, inner, deficit, ellipse, local_bg, p), _mirror_repair_reference(
             patch, inner, deficit, ellipse, local_bg, p)
         assert (got is None and ref is None) or np.array_equal(got, ref)
+
+
+def test_ranked_blob_equals_dataclasses_replace():
+    """rank_detections' copy of a blob with its continuity and likelihood is the Blob
+    dataclasses.replace makes (every field), the original unchanged and still frozen."""
+    b = Blob(np.array([1.0, 2.0]), np.array([1.5, 2.5]), 28.0, 3.0, 4.0, np.array([3.2, 3.0]), 10.0, score=0.7,
+             solidity=0.95, split=True)
+    ref, got = replace(b, continuity=0.25, likelihood=0.6), D._ranked(b, 0.25, 0.6)
+    assert type(got) is Blob and np.isnan(b.continuity) and b.likelihood == 1.0
+    for f in dataclasses.fields(Blob):
+        x, y = getattr(ref, f.name), getattr(got, f.name)
+        assert x is y or x == y, f.name
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        got.score = 0.0
+
+
+def test_norm_and_unit_equal_numpy():
+    """The continuity links' norm and [0, 1] clip equal np.linalg.norm and np.clip bit for
+    bit (NaN kept)."""
+    rng = np.random.default_rng(5)
+    for shape in ((6, 3), (4, 9, 3), (0, 3), (2, 0, 3)):
+        v = rng.normal(size=shape) * 10
+        assert np.array_equal(D._norm(v), np.linalg.norm(v, axis=-1))
+    x = np.concatenate([rng.normal(size=50), [np.nan, np.inf, -np.inf, 0.0, 1.0]])
+    assert np.array_equal(D._unit(x), np.clip(x, 0.0, 1.0), equal_nan=True)

@@ -679,7 +679,7 @@ def _grid_at(grids: np.ndarray, shape, y: np.ndarray, x: np.ndarray) -> np.ndarr
     v *= dims
     v /= size
     v -= 0.5
-    np.clip(v, 0.0, last, out=v)
+    np.minimum(np.maximum(v, 0.0, out=v), last, out=v)  # (np.clip's overhead is several times this)
     i0 = v.astype(np.intp)
     f = v - i0
     i1 = np.minimum(i0 + 1, last.astype(np.intp))
@@ -2113,6 +2113,8 @@ class _SliceTubes:
 
     @classmethod
     def of(cls, blobs, k: int, volume, p: DetectionParams) -> _SliceTubes:
+        if not blobs:  # a slice without blobs (a masked-out slice)
+            return cls(np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros((0, 3)))
         rc = np.array([b.centre_rc for b in blobs], float).reshape(-1, 2)
         pts = np.asarray(volume.pixel_to_lps(k, rc[:, 0], rc[:, 1]), float).reshape(-1, 3)
         ax = np.array([b.core_axes_mm if b.core_axes_mm is not None else b.axes_mm for b in blobs], float).reshape(-1, 2)
@@ -2130,6 +2132,8 @@ def _continuity_of(k: int, tubes: dict, level: np.ndarray, normal: np.ndarray, p
     n = len(tubes[k].pts)
     if not any(j in tubes for j in (k - 1, k + 1)):
         return np.full(n, np.nan)
+    if n == 0:
+        return np.zeros(0)  # what the links give a slice without blobs
     tol = float(p.continuity_tolerance_mm)
     terms, links = [], {}  # one quality (n,) per neighbour slice that exists
     for s in (-1, 1):
@@ -2148,10 +2152,22 @@ def _continuity_of(k: int, tubes: dict, level: np.ndarray, normal: np.ndarray, p
         # Straightness: the section lies on the chord between its two partners.
         (q1, o1, d1), (q2, o2, d2) = links[-1], links[1]
         w = d2 / max(d1 + d2, 1e-9)
-        dev = np.linalg.norm(w * o1 + (1.0 - w) * o2, axis=1)
+        dev = _norm(w * o1 + (1.0 - w) * o2)
         both = (q1 > 0) & (q2 > 0)
         qual = np.where(both, qual * np.exp(-0.5 * (dev / tol) ** 2), qual)
-    return np.clip(qual, 0.0, 1.0)
+    return _unit(qual)
+
+
+def _norm(v: np.ndarray) -> np.ndarray:
+    """Euclidean norm along the last axis, as ``np.linalg.norm(v, axis=-1)`` computes it
+    for real arrays (``sqrt(add.reduce(v * v))``), without its call overhead."""
+    return np.sqrt(np.add.reduce(v * v, axis=-1))
+
+
+def _unit(x: np.ndarray) -> np.ndarray:
+    """``x`` clipped to [0, 1] (what ``np.clip(x, 0, 1)`` gives, NaN kept, without its
+    call overhead)."""
+    return np.minimum(np.maximum(x, 0.0), 1.0)
 
 
 def _in_plane(a: _SliceTubes, b: _SliceTubes, normal: np.ndarray) -> np.ndarray:
@@ -2171,7 +2187,7 @@ def _link_two(a: _SliceTubes, b: _SliceTubes, q1: np.ndarray, pred: np.ndarray, 
     the quality of the best blob of ``b`` there, times the first link's ``q1``."""
     if not len(a.pts) or not len(b.pts):
         return np.zeros(len(a.pts))
-    dev = np.linalg.norm(_in_plane(a, b, normal) - pred[:, None, :], axis=-1)
+    dev = _norm(_in_plane(a, b, normal) - pred[:, None, :])
     tol = float(p.continuity_tolerance_mm)
     return q1 * (np.exp(-0.5 * (dev / tol) ** 2) * _size_term(a, b, p)).max(axis=1)
 
@@ -2185,16 +2201,16 @@ def _link(a: _SliceTubes, b: _SliceTubes, d: float, normal: np.ndarray, p: Detec
         return np.zeros(n), np.zeros((n, 3))
     tol, tan_max = float(p.continuity_tolerance_mm), math.tan(math.radians(p.max_accept_deg))
     delta = _in_plane(a, b, normal)
-    dist = np.linalg.norm(delta, axis=-1)
+    dist = _norm(delta)
     # Within reach of a tube crossing at up to max_accept_deg ...
-    q_reach = np.clip((d * tan_max + tol - dist) / tol, 0.0, 1.0)
+    q_reach = _unit((d * tan_max + tol - dist) / tol)
     # ... with the elongation that crossing angle gives, 1 / cos(atan(dist / d)) ...
     e_exp = np.sqrt(1.0 + (dist / max(d, 1e-6)) ** 2)
     e_mean = np.sqrt(a.elong[:, None] * b.elong[None, :])
     q_el = np.exp(-0.5 * (np.log(e_mean / e_exp) / p.continuity_elongation_log_sd) ** 2)
     # ... stepping along the section's long axis once the step is long enough to show ...
     cosang = np.abs(np.einsum("nmc,nc->nm", delta, a.dirs)) / np.maximum(dist, 1e-9)
-    shows = np.clip((dist - tol) / tol, 0.0, 1.0)
+    shows = _unit((dist - tol) / tol)
     q_dir = 1.0 - shows * (1.0 - cosang**2)
     unknown = ~np.isfinite(e_mean)  # a damaged section on either side
     q_el, q_dir = np.where(unknown, 1.0, q_el), np.where(np.isfinite(a.elong)[:, None], q_dir, 1.0)
@@ -2202,6 +2218,16 @@ def _link(a: _SliceTubes, b: _SliceTubes, d: float, normal: np.ndarray, p: Detec
     qual = q_reach * q_el * q_dir * _size_term(a, b, p)
     best = np.argmax(qual, axis=1)
     return qual[np.arange(n), best], delta[np.arange(n), best]
+
+
+def _ranked(b: Blob, continuity: float, likelihood: float) -> Blob:
+    """``dataclasses.replace(b, continuity=..., likelihood=...)`` (a new Blob, ``b``
+    unchanged), by copying its fields: Blob has no ``__post_init__`` for replace to run,
+    and this is a fraction of replace's cost (it runs once per blob and volume)."""
+    new = object.__new__(Blob)
+    new.__dict__.update(b.__dict__)
+    new.__dict__["continuity"], new.__dict__["likelihood"] = continuity, likelihood
+    return new
 
 
 def rank_detections(
@@ -2236,8 +2262,8 @@ def rank_detections(
         if c.shape != (len(det.blobs),):
             raise ValueError(f"slice {k}: {c.size} continuity values for {len(det.blobs)} blobs")
         w = float(weight if weight is not None else (det.params or DetectionParams()).continuity_weight)
-        blobs = [replace(b, continuity=float(ci), likelihood=b.score * (1.0 - w + w * float(ci))
-                         if np.isfinite(ci) else b.score) for b, ci in zip(det.blobs, c)]
+        blobs = [_ranked(b, float(ci), b.score * (1.0 - w + w * float(ci)) if np.isfinite(ci) else b.score)
+                 for b, ci in zip(det.blobs, c)]
         blobs.sort(key=lambda b: (-b.likelihood, -b.signal))
         rejected = list(det.rejected)
         if max_candidates is not None and len(blobs) > max_candidates:

@@ -771,7 +771,8 @@ def _remove_impulses(img: np.ndarray, img32: np.ndarray, sigma: float, k: float)
     if sigma <= 0:
         return img, img32, 0
     thr = np.float32(k * sigma)  # what ``float32 array > python float`` compares against
-    d = np.diff(img32[1:-1], axis=1)  # d[:, x] = img[x + 1] - img[x]; -d is img[x] - img[x + 1], exactly
+    inner = img32[1:-1]
+    d = np.subtract(inner[:, 1:], inner[:, :-1])  # np.diff: d[:, x] = img[x + 1] - img[x]; -d is img[x] - img[x + 1], exactly
     cand = np.flatnonzero((d[:, :-1] > thr) & (d[:, 1:] < -thr))
     if cand.size == 0:
         return img, img32, 0
@@ -921,7 +922,7 @@ def _slice_maps(img: np.ndarray, g: _Geometry, p: DetectionParams) -> _SliceMaps
     floor_m = max(p.noise_floor_fraction * sigma * g.gain_matched, floor * g.gain_matched / g.gain_smooth)
     (med_c, sig_c, thr_c, lvl_c), (med_m, sig_m, thr_m, lvl_m) = _block_stats(
         (contrast, matched), g.block_px, p.noise_quantile, (floor_c, floor_m), (p.support_snr, p.seed_snr))
-    grids = np.stack([med_c, sig_c, med_m, sig_m]).astype(np.float64)
+    grids = np.array([med_c, sig_c, med_m, sig_m], np.float64)
     support, seeds = _support_and_seeds(contrast, matched, thr_c, thr_m)
     return replace(maps, support=support, seeds=seeds, grids=grids, level_support=lvl_c, level_seed=lvl_m)
 
@@ -1255,7 +1256,7 @@ def _core_shapes(core: np.ndarray, mos: _Mosaic, which: list, g: _Geometry) -> l
     x = np.arange(core.shape[1], dtype=np.float64)
     y = mos.local_rows
     c0, c1, c2 = u8.sum(axis=1, dtype=np.float64), u8 @ x, u8 @ (x * x)
-    m00, m10, m20, m01, m11, m02 = mos.reduce(np.add, np.stack([c0, c1, c2, c0 * y, c1 * y, c0 * y * y])).tolist()
+    m00, m10, m20, m01, m11, m02 = mos.reduce(np.add, np.array([c0, c1, c2, c0 * y, c1 * y, c0 * y * y])).tolist()
     sr, sc = g.sr, g.sc
     out = []
     for i, n in enumerate(m00):
@@ -2147,7 +2148,7 @@ def _continuity_of(k: int, tubes: dict, level: np.ndarray, normal: np.ndarray, p
         if j2 in tubes:
             terms.append(_link_two(tubes[k], tubes[j2], q1, off1 * (abs(float(level[j2] - level[k])) / max(d1, 1e-9)),
                                    normal, p))
-    qual = np.mean(terms, axis=0)
+    qual = np.add.reduce(np.array(terms), axis=0) / len(terms)  # np.mean's arithmetic
     if len(links) == 2 and n:
         # Straightness: the section lies on the chord between its two partners.
         (q1, o1, d1), (q2, o2, d2) = links[-1], links[1]

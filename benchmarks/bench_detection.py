@@ -4,27 +4,32 @@ Usage::
 
     python benchmarks/bench_detection.py [--baseline REV] [--runs 15] [--seeds 3]
 
-"Before" is ``zframe/detection.py`` at git revision ``--baseline`` (default ``57bb2bd``,
-the detector of main when issue 21 was filed: per-candidate patches), loaded from
-``git show`` into a private module; "after" is the imported ``zframe.detection``. Both
-run in this process on the same slices, alternating slice by slice (which goes first
-alternates too), so load on the machine hits both alike.
+"Before" is ``zframe/detection.py`` at git revision ``--baseline`` (default ``c3bf5da``,
+the ``integ`` commit the issue-21 detection work of this branch started from; ``57bb2bd``
+is the per-candidate detector of main when issue 21 was filed), loaded from ``git show``
+into a private module; "after" is the imported ``zframe.detection``. Both run in this
+process on the same slices, alternating slice by slice (which goes first alternates too),
+so load on the machine hits both alike.
 
 Printed, every figure measured in this run:
 
 - **ms per 256 x 256 slice** for the 7 slices of a ``paper`` phantom (0.5 mm pixels,
-  7 tubes) and the 20 slices of a ``clinical`` one (0.625 mm, thighs beside the frame),
-  for both centre methods: the mean over the slices of each slice's median (and
-  minimum) wall time over ``--runs`` passes, its CPU time (``time.thread_time``: not
-  counting the time the process waits for a core, but missing OpenCV's worker
-  threads), and the ratio before / after (above 1: faster), beside the machine's load
-  average and OpenCV's thread count. The issue-21 target is 0.5 ms per slice.
-- **where the time goes** on the paper slices (after): the whole-slice maps (impulses,
-  smoothing, background opening, matched filter, noise blocks, thresholds, seeds: what
-  every slice costs before any candidate) against the whole ``detect_slice``, median
-  wall time per slice.
-- **same results**: on those slices, the blob counts before and after and the largest
-  centre difference (pixels).
+  7 tubes), the 20 slices of a ``clinical`` one (0.625 mm, thighs beside the frame) and
+  the 20 slices of the real ``CoverTemplateMasked.nrrd`` (0.70 mm; 7 slices hold the
+  frame, 13 are masked to exact zeros), for both centre methods: the mean over the
+  slices of each slice's median (and minimum) wall time over ``--runs`` passes, its CPU
+  time (``time.process_time``: this process's threads, OpenCV's workers included), and
+  the ratio before / after (above 1: faster), beside the machine's load average and
+  OpenCV's thread count. The issue-21 target is 0.5 ms per slice.
+- **per volume**: ``detect_volume`` (every slice, then cross-slice continuity and
+  ranking: what ``localize`` runs) on the paper and real volumes, median and min ms.
+- **where the time goes** (after, flipping centres): each stage of ``detect_slice``
+  timed in the flow of the call (the minimum over the runs of each stage), ms per slice
+  and share, on the paper slices and on the real scan's 7 frame slices; the whole-slice
+  maps split into their steps.
+- **same results**: on those slices, blob counts before and after, the largest centre
+  difference (pixels), blobs whose flags (damaged, split, merged), score, covariance or
+  box differ, and slices whose rejections differ.
 - **recall** on ``--seeds`` volumes of the phantom generator's ``clinical`` scenario
   (unmasked 3D gradient-echo look: textured thighs with a fat rim as bright as the
   tubes, vessels, falloff to 30 % along the slab, tube SNR 15 down to 4-5, air pockets
@@ -48,10 +53,14 @@ from pathlib import Path
 import numpy as np
 
 from zframe import detection as new_detection
+from zframe import io as zio
 from zframe import phantom as P
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_BASELINE = "57bb2bd"
+DEFAULT_BASELINE = "c3bf5da"
+REAL = REPO.parent / "shared" / "data" / "real" / "CoverTemplateMasked.nrrd"
+#: The real scan's slices that hold the frame (0-based; the others are masked to zeros).
+REAL_FRAME_SLICES = range(5, 12)
 TARGET_MS = 0.5
 
 
@@ -92,8 +101,9 @@ def load_baseline(rev: str):
                          check=True, capture_output=True, text=True).stdout
     tmp = Path(tempfile.mkdtemp()) / "zframe_detection_baseline.py"
     tmp.write_text(src)
-    spec = importlib.util.spec_from_file_location("zframe_detection_baseline", tmp)
+    spec = importlib.util.spec_from_file_location("zframe._detection_baseline", tmp)
     mod = importlib.util.module_from_spec(spec)
+    mod.__package__ = "zframe"  # its relative imports (zframe.choices) from this tree
     sys.modules[spec.name] = mod
     spec.loader.exec_module(mod)
     return mod
@@ -108,45 +118,129 @@ def time_pair(old, new, slices, spacing, centre_method, runs):
         for k, img in enumerate(slices):
             pair = (("before", old), ("after", new))
             for label, mod in pair if (r + k) % 2 else pair[::-1]:
-                t0, c0 = time.perf_counter(), time.thread_time()
+                t0, c0 = time.perf_counter(), time.process_time()
                 mod.detect_slice(img, spacing, 3.0, centre_method)
-                out[label][r, k] = time.perf_counter() - t0, time.thread_time() - c0
+                out[label][r, k] = time.perf_counter() - t0, time.process_time() - c0
     return out
 
 
-def maps_share(slices, spacing, centre_method, runs):
-    """Median wall ms per slice of the whole-slice maps and of the whole detect_slice
-    (after), alternating."""
-    d = new_detection
+#: The stages of one detect_slice call, in order, as :func:`stage_times` names them.
+STAGES = ("inputs", "noise+impulses", "smoothing", "background+matched", "scale+noise blocks", "support+seeds",
+          "components", "regions", "labels+select", "patches", "flip screens", "flip centres", "blobs")
 
-    def maps(img):
-        im, sp, rad = d._check_inputs(img, spacing, 3.0, centre_method)
-        return d._slice_maps(im, d._geometry(im.shape, sp, rad, d._DEFAULT_PARAMS), d._DEFAULT_PARAMS)
 
-    t = np.zeros((runs, len(slices), 2))
-    for r in range(runs):
-        for j, f in enumerate((maps, lambda img: d.detect_slice(img, spacing, 3.0, centre_method))):
-            for k, img in enumerate(slices):  # a pass over the slices, as the speed table's
-                t0 = time.perf_counter()
-                f(img)
-                t[r, k, j] = time.perf_counter() - t0
-    return 1e3 * np.median(t, axis=0).mean(axis=0)
+def stage_times(img, spacing, centre_method, d=new_detection):
+    """One ``detect_slice(img, spacing, 3.0, centre_method)`` of module ``d`` (after),
+    stage by stage, each timed in the flow of the call: ``(seconds per stage (len
+    STAGES,), the blobs)``. It runs the module's own stage functions in detect_slice's
+    order (the whole-slice maps as _slice_maps computes them); the caller checks that the
+    blobs equal detect_slice's, so this stays the computation it times."""
+    p = d._DEFAULT_PARAMS
+    t = [time.perf_counter()]
+
+    def lap():
+        t.append(time.perf_counter())
+
+    im, sp, r = d._check_inputs(img, spacing, 3.0, centre_method)
+    g = d._geometry(im.shape, sp, r, p)
+    lap()
+    bg, sigma = d._robust_background(im)
+    if d._all_zero(im, bg, sigma):
+        return np.r_[np.diff(t), np.zeros(len(STAGES) - 1)], []
+    im, im32, _ = d._remove_impulses(im, im.astype(np.float32, copy=False), sigma, p.impulse_snr)
+    lap()
+    smooth = d._gaussian(im32, *g.smooth_px, p.max_kernel_px)
+    lap()
+    contrast, matched = d._contrast_and_matched(smooth, g)
+    lap()
+    sub = d._subsample(contrast).ravel()
+    k = int(p.scale_quantile * (sub.size - 1))
+    scale = float(np.partition(sub, k)[k])
+    floor = p.relative_floor * scale
+    floors = (max(p.noise_floor_fraction * sigma * g.gain_smooth, floor),
+              max(p.noise_floor_fraction * sigma * g.gain_matched, floor * g.gain_matched / g.gain_smooth))
+    (mc, sc, tc, lc), (mm, sm, tm_, lm) = d._block_stats((contrast, matched), g.block_px, p.noise_quantile, floors,
+                                                        (p.support_snr, p.seed_snr))
+    grids = np.array([mc, sc, mm, sm], np.float64)
+    lap()
+    support, seeds = d._support_and_seeds(contrast, matched, tc, tm_)
+    maps = d._SliceMaps(im, smooth, contrast, matched, bg, sigma, scale, 0, support, seeds, grids, lc, lm)
+    lap()
+    rejected: list = []
+    comps = d._components(maps, p, rejected)
+    lap()
+    regions, batch = d._regions(comps, maps, g, p, rejected)
+    regions = d._merge_fragments(regions, g, p)
+    lap()
+    labels = d._label_image(regions, comps, batch, maps, p)
+    kept = d._select(regions, im.shape, g, p, rejected)
+    lap()
+    blobs = []
+    if kept:
+        pt = d._patches(kept, labels, maps, g, p)
+        lap()
+        flip = d._flip_suspects(pt, kept, p) if centre_method == "flip" else [False] * len(kept)
+        lap()
+        flipped = d._flip_centres(pt, kept, flip, maps, g, p)
+        lap()
+        blobs = d._blobs(kept, pt, flipped, maps, g)
+        blobs.sort(key=lambda b: (-b.likelihood, -b.signal))
+        lap()
+    dt = np.diff(t)
+    return np.r_[dt, np.zeros(len(STAGES) - len(dt))], blobs
+
+
+def breakdown(slices, spacing, centre_method, runs):
+    """Per stage, the mean over the slices of each slice's minimum over ``runs`` passes
+    (ms), and the minimum of the whole detect_slice (ms per slice)."""
+    best = np.full((len(slices), len(STAGES)), np.inf)
+    whole = np.full(len(slices), np.inf)
+    for _ in range(runs):
+        for k, img in enumerate(slices):
+            dt, blobs = stage_times(img, spacing, centre_method)
+            best[k] = np.minimum(best[k], dt)
+            t0 = time.perf_counter()
+            ref = new_detection.detect_slice(img, spacing, 3.0, centre_method).blobs
+            whole[k] = min(whole[k], time.perf_counter() - t0)
+            assert [b.centre_rc.tolist() for b in blobs[: len(ref)]] == [b.centre_rc.tolist() for b in ref]
+    return 1e3 * best.mean(axis=0), 1e3 * whole.mean()
 
 
 def same_results(old, new, slices, spacing, centre_method):
-    """Blob counts before and after, and the largest centre difference (pixels) between
-    blobs in the same rank."""
-    n_old = n_new = 0
+    """Blob counts before and after, the largest centre difference (pixels) between blobs
+    in the same rank, the blobs whose flags, score, covariance or box differ, and the
+    slices whose rejections (reasons) differ."""
+    n_old = n_new = n_diff = n_rej = 0
     worst = 0.0
     for img in slices:
-        a = old.detect_slice(img, spacing, 3.0, centre_method).blobs
-        b = new.detect_slice(img, spacing, 3.0, centre_method).blobs
+        da, db = old.detect_slice(img, spacing, 3.0, centre_method), new.detect_slice(img, spacing, 3.0, centre_method)
+        a, b = da.blobs, db.blobs
         n_old, n_new = n_old + len(a), n_new + len(b)
-        if len(a) == len(b) and a:
-            worst = max(worst, float(np.abs(np.array([x.centre_rc for x in a]) - np.array([y.centre_rc for y in b])).max()))
-        elif len(a) != len(b):
+        n_rej += [w for _, w in da.rejected] != [w for _, w in db.rejected]
+        if len(a) != len(b):
             worst = float("inf")
-    return n_old, n_new, worst
+            continue
+        for x, y in zip(a, b):
+            worst = max(worst, float(np.abs(x.centre_rc - y.centre_rc).max()))
+            n_diff += ((x.damaged, x.split, x.merged, x.score, x.bbox) != (y.damaged, y.split, y.merged, y.score, y.bbox)
+                       or not np.array_equal(x.centre_cov_rc, y.centre_cov_rc))
+    return n_old, n_new, worst, n_diff, n_rej
+
+
+def volume_times(old, new, volumes, runs):
+    """``detect_volume`` (flip) per volume, alternating the two modules: ``{name:
+    {label: (median ms, min ms)}}``."""
+    out = {}
+    for name, vol in volumes.items():
+        t = {"before": [], "after": []}
+        for r in range(runs):
+            pair = (("before", old), ("after", new))
+            for label, mod in pair if r % 2 else pair[::-1]:
+                t0 = time.perf_counter()
+                mod.detect_volume(vol, 3.0, "flip")
+                t[label].append(time.perf_counter() - t0)
+        out[name] = {k: (1e3 * float(np.median(v)), 1e3 * min(v)) for k, v in t.items()}
+    return out
 
 
 def main(argv=None) -> int:
@@ -165,12 +259,15 @@ def main(argv=None) -> int:
         "paper, 7 slices (256x256, 0.5 mm)": (list(paper.voxels), paper.pixel_spacing_mm),
         "clinical, 20 slices (256x256, 0.625 mm)": (list(clin.voxels), clin.pixel_spacing_mm),
     }
+    real = zio.load(REAL) if REAL.is_file() else None
+    if real is not None:
+        sets[f"real {REAL.stem}, 20 slices (0.70 mm)"] = (list(real.voxels), real.pixel_spacing_mm)
     load0 = os.getloadavg()[0]
     print(f"detection speed, ms per 256 x 256 slice ({args.runs} runs; before = {args.baseline}, after = this tree; "
           f"OpenCV threads {cv2.getNumThreads()}; load average {load0:.1f} at start)")
-    print(f"{'slices':<40} {'centre':<9} {'wall median':>11} {'':>7} {'':>6}  {'wall min':>8} {'':>7} {'':>6}  "
+    print(f"{'slices':<48} {'centre':<9} {'wall median':>11} {'':>7} {'':>6}  {'wall min':>8} {'':>7} {'':>6}  "
           f"{'CPU median':>10} {'':>7} {'':>6}")
-    print(f"{'':<40} {'':<9} {'before':>11} {'after':>7} {'ratio':>6}  {'before':>8} {'after':>7} {'ratio':>6}  "
+    print(f"{'':<48} {'':<9} {'before':>11} {'after':>7} {'ratio':>6}  {'before':>8} {'after':>7} {'ratio':>6}  "
           f"{'before':>10} {'after':>7} {'ratio':>6}")
     checks = []
     for name, (slices, spacing) in sets.items():
@@ -178,20 +275,34 @@ def main(argv=None) -> int:
             t = time_pair(old, new_detection, slices, spacing, cm, args.runs)
             med = {k: 1e3 * np.median(v, axis=0).mean(axis=0) for k, v in t.items()}  # (wall, CPU)
             low = {k: 1e3 * v.min(axis=0).mean(axis=0) for k, v in t.items()}
-            print(f"{name:<40} {cm:<9} {med['before'][0]:11.3f} {med['after'][0]:7.3f} "
+            print(f"{name:<48} {cm:<9} {med['before'][0]:11.3f} {med['after'][0]:7.3f} "
                   f"{med['before'][0] / med['after'][0]:6.2f}  {low['before'][0]:8.3f} {low['after'][0]:7.3f} "
                   f"{low['before'][0] / low['after'][0]:6.2f}  {med['before'][1]:10.3f} {med['after'][1]:7.3f} "
                   f"{med['before'][1] / med['after'][1]:6.2f}")
             checks.append((name, cm, *same_results(old, new_detection, slices, spacing, cm)))
     print(f"load average at the end {os.getloadavg()[0]:.1f}; target {TARGET_MS} ms per slice (median wall, idle)")
-    slices, spacing = sets["paper, 7 slices (256x256, 0.5 mm)"]
-    m_ms, all_ms = maps_share(slices, spacing, "flip", args.runs)
-    print(f"where the time goes (after, paper, flip): whole-slice maps {m_ms:.3f} ms of {all_ms:.3f} ms per slice "
-          f"({m_ms / all_ms:.0%}); the candidates the rest")
+    vols = {"paper (7 slices)": paper} | ({"real (20 slices)": real} if real is not None else {})
+    vt = volume_times(old, new_detection, vols, max(5, args.runs // 2))
+    print("detect_volume (every slice, then continuity and ranking; flip), ms per volume, median (min): "
+          + "; ".join(f"{n} {v['before'][0]:.1f} ({v['before'][1]:.1f}) -> {v['after'][0]:.1f} ({v['after'][1]:.1f}), "
+                      f"{v['before'][0] / v['after'][0]:.2f}x" for n, v in vt.items()))
     print()
-    print("same results on those slices (blobs before / after, largest centre difference in the same rank, px)")
-    for name, cm, n_old, n_new, worst in checks:
-        print(f"{name:<40} {cm:<9} {n_old:5d} / {n_new:<5d} {worst:9.2e}")
+    parts = {"paper": sets["paper, 7 slices (256x256, 0.5 mm)"]}
+    if real is not None:
+        parts["real frame slices 5-11"] = ([real.voxels[k] for k in REAL_FRAME_SLICES], real.pixel_spacing_mm)
+    rows = {name: breakdown(sl, sp, "flip", args.runs) for name, (sl, sp) in parts.items()}
+    print("where the time goes (after, flip): each stage's minimum in the flow of detect_slice, ms per slice (share "
+          "of their sum); the whole call's minimum below")
+    print(f"  {'stage':<22}" + "".join(f" {n:>24}" for n in rows))
+    for j, stage in enumerate(STAGES):
+        print(f"  {stage:<22}" + "".join(f" {v[0][j]:14.3f} ({v[0][j] / v[0].sum():5.1%})" for v in rows.values()))
+    print(f"  {'sum of the stages':<22}" + "".join(f" {v[0].sum():14.3f}        " for v in rows.values()))
+    print(f"  {'detect_slice (min)':<22}" + "".join(f" {v[1]:14.3f}        " for v in rows.values()))
+    print()
+    print("same results on those slices (blobs before / after, largest centre difference in the same rank (px), "
+          "blobs whose flags, score, covariance or box differ, slices whose rejections differ)")
+    for name, cm, n_old, n_new, worst, n_diff, n_rej in checks:
+        print(f"{name:<48} {cm:<9} {n_old:5d} / {n_new:<5d} {worst:9.2e} {n_diff:5d} {n_rej:5d}")
     print()
     n_vis = sum(int(v.sum()) for _, _, v in volumes)
     print(f"recall on {args.seeds} 'clinical' phantoms (seeds 0-{args.seeds - 1}, {n_vis} visible crossings; "

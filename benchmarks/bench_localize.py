@@ -2,7 +2,7 @@
 
 Usage::
 
-    python benchmarks/bench_localize.py [--runs 15] [--rounds 3] [--before 57bb2bd] [--seed 0]
+    python benchmarks/bench_localize.py [--runs 15] [--rounds 3] [--before c3bf5da] [--seed 0]
 
 What it measures, every figure in the run that prints it:
 
@@ -11,8 +11,9 @@ What it measures, every figure in the run that prints it:
   ``CoverTemplateMasked.nrrd``: median and min wall time of each stage of
   ``stages.timings_s`` (``timings_s`` before the pipeline refactor). Each code version
   runs in its own Python process (``PYTHONPATH`` set to it); **before** is ``--before``'s
-  ``zframe`` package (``git archive``) (default 57bb2bd, the last commit before issue 20/21's pipeline work),
-  extracted once into the cache folder. The two versions alternate ``--rounds`` times so that
+  ``zframe`` package (``git archive``) (default c3bf5da, the ``integ`` commit the issue-21 detection
+  work started from; 57bb2bd is the last commit before issue 20/21's pipeline work), extracted once into
+  the cache folder. The two versions alternate ``--rounds`` times so that
   a change of the machine's load hits both alike.
 - **import**: seconds to import ``zframe.localization`` in a fresh process, each version.
 - **3D Slicer**: the ZFrameRegistration module's scripted core, ``Registration.py``'s
@@ -265,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", type=int, default=15, help="timed localize calls per round and version (default 15)")
     ap.add_argument("--rounds", type=int, default=3, help="alternations of before and after (default 3)")
-    ap.add_argument("--before", default="57bb2bd", help="git revision of the 'before' code (default 57bb2bd)")
+    ap.add_argument("--before", default="c3bf5da", help="git revision of the 'before' code (default c3bf5da)")
     ap.add_argument("--seed", type=int, default=0, help="phantom seed (default 0)")
     ap.add_argument("--no-slicer", action="store_true", help="skip the 3D Slicer comparison")
     ap.add_argument("--worker", type=Path, help=argparse.SUPPRESS)

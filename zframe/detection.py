@@ -913,9 +913,8 @@ def _slice_maps(img: np.ndarray, g: _Geometry, p: DetectionParams) -> _SliceMaps
     sub = _subsample(contrast).ravel()
     k = int(p.scale_quantile * (sub.size - 1))
     scale = float(np.partition(sub, k)[k])
-    maps = _SliceMaps(img, smooth32, contrast, matched, bg, sigma, scale, n_imp)
     if not scale > 0:
-        return maps
+        return _SliceMaps(img, smooth32, contrast, matched, bg, sigma, scale, n_imp)
     # Local noise of both maps, with floors from the raw noise and the intensity scale.
     floor = p.relative_floor * scale
     floor_c = max(p.noise_floor_fraction * sigma * g.gain_smooth, floor)
@@ -924,7 +923,7 @@ def _slice_maps(img: np.ndarray, g: _Geometry, p: DetectionParams) -> _SliceMaps
         (contrast, matched), g.block_px, p.noise_quantile, (floor_c, floor_m), (p.support_snr, p.seed_snr))
     grids = np.array([med_c, sig_c, med_m, sig_m], np.float64)
     support, seeds = _support_and_seeds(contrast, matched, thr_c, thr_m)
-    return replace(maps, support=support, seeds=seeds, grids=grids, level_support=lvl_c, level_seed=lvl_m)
+    return _SliceMaps(img, smooth32, contrast, matched, bg, sigma, scale, n_imp, support, seeds, grids, lvl_c, lvl_m)
 
 
 def _all_zero(img: np.ndarray, bg: float, sigma: float) -> bool:
@@ -1732,6 +1731,27 @@ def _measure(kept: list, labels: np.ndarray, maps: _SliceMaps, g: _Geometry, p: 
         return []
     pt = _patches(kept, labels, maps, g, p)
     flip = _flip_suspects(pt, kept, p) if centre_method == "flip" else [False] * len(kept)
+    return _blobs(kept, pt, _flip_centres(pt, kept, flip, maps, g, p), maps, g)
+
+
+def _flip_centres(pt: _Patches, kept: list, flip: list, maps: _SliceMaps, g: _Geometry, p: DetectionParams) -> list:
+    """The flip method's ``(centre_rc, damage_fraction)`` for each suspect with positive
+    mass (:func:`_flip_centre`), ``None`` for the others and where it finds the blob
+    intact."""
+    mass = pt.sums[0].tolist()
+    out = []
+    for i, (_, reg, _) in enumerate(kept):
+        if not flip[i] or not math.isfinite(mass[i]) or mass[i] <= 0:
+            out.append(None)
+            continue
+        bg, peak = pt.local_bg[i], pt.peak[i]
+        out.append(_flip_centre(*_flip_patch(pt, i, reg, maps, g), bg + p.flip_level * (peak - bg), bg, p))
+    return out
+
+
+def _blobs(kept: list, pt: _Patches, flipped: list, maps: _SliceMaps, g: _Geometry) -> list[Blob]:
+    """The :class:`Blob` of each kept candidate with positive mass, from its patch's sums
+    and its flipped centre (``flipped[i]``, or ``None``: the centroid)."""
     origins = pt.mosaic.boxes[:, [0, 2]].tolist()
     bboxes = pt.bbox.tolist()
     sig2 = maps.noise_sigma ** 2
@@ -1745,12 +1765,8 @@ def _measure(kept: list, labels: np.ndarray, maps: _SliceMaps, g: _Geometry, p: 
         cov, (vyy, vxx, vxy) = _centroid_spread(cy, cx, sums[3:], sig2, mass)
         r0, c0 = origins[i]
         centroid = np.array([cy + r0, cx + c0])
-        centre, damage = centroid, None
+        centre, damage = (centroid, None) if flipped[i] is None else flipped[i]
         bg, peak = pt.local_bg[i], pt.peak[i]
-        if flip[i]:
-            flipped = _flip_centre(*_flip_patch(pt, i, reg, maps, g), bg + p.flip_level * (peak - bg), bg, p)
-            if flipped is not None:
-                centre, damage = flipped
         # Semi-axes of a uniform ellipse with these second moments (mm): a = 2 sqrt(lambda).
         axes, angle = _ellipse_axes(vyy * sr * sr, vxx * sc * sc, vxy * sr * sc)
         by, bx, by1, bx1 = bboxes[i]

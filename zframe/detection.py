@@ -83,9 +83,11 @@ from dataclasses import dataclass, field, replace
 from functools import lru_cache
 
 import numpy as np
-from scipy import ndimage as ndi
 
 from .choices import CENTRE_METHODS
+
+# scipy.ndimage (a third of a second to import) is imported where the rare paths need it:
+# sections run together, fragments joined, the flip repair.
 
 __all__ = [
     "CENTRE_METHODS",
@@ -1372,6 +1374,8 @@ def _split_sections(reg: _Region, cvals, zpatch, g: _Geometry, p: DetectionParam
     import cv2
     from skimage.segmentation import watershed
 
+    from scipy import ndimage as ndi
+
     dt = ndi.distance_transform_edt(reg.core, sampling=(g.sr, g.sc))
     peaks = _split_markers(reg, dt, cvals, g, p)
     if len(peaks) < 2:
@@ -1448,6 +1452,8 @@ def _join_parts(pairs: list, peaks: np.ndarray, dt: np.ndarray, cvals: np.ndarra
         n = max(_LINE_MIN_SAMPLES, int(_LINE_SAMPLES_PER_PX * np.abs(b - a).max()) + 1)
         lines.append(a[:, None] + (b - a)[:, None] * np.linspace(0.0, 1.0, n)[None])
     # Every line sampled in one call per map (each sample is interpolated on its own).
+    from scipy import ndimage as ndi
+
     ends = np.cumsum([line.shape[1] for line in lines])[:-1]
     every = np.concatenate(lines, axis=1) if lines else np.zeros((2, 0))
     d_lines = np.split(ndi.map_coordinates(dt, every, order=1), ends)
@@ -1538,6 +1544,8 @@ def _union(ra: _Region, rb: _Region, gap_px, g: _Geometry, p: DetectionParams) -
     if axes[1] > p.union_axis_factor * g.r or axes[0] > p.union_axis_factor * g.r * g.max_elongation:
         return None
     # The band between the fragments belongs to the section: close the gap in the mask.
+    from scipy import ndimage as ndi
+
     mask = ndi.binary_closing(ma | mb, structure=_ellipse_struct(*gap_px), border_value=0) | ma | mb
     return _Region(sl, mask, core, max(ra.peak, rb.peak), max(ra.snr, rb.snr), axes, solidity, area,
                    float(mask.sum()) * g.sr * g.sc, merged=True)
@@ -2019,6 +2027,7 @@ def _flip_repair(patch, inner, deficit, ellipse, local_bg: float, p: DetectionPa
     centre until it settles (``flip_iterations``, ``flip_tolerance_px``). The centre,
     patch (row, col), or ``None`` without mass."""
     import cv2
+    from scipy import ndimage as ndi
 
     ex, ey, ax1, ax2, ang = ellipse
     c = np.array([ey, ex], float)  # patch (row, col)

@@ -70,8 +70,10 @@ the number of candidates; intensity moments are sums over the masks' pixel lists
 Only what is rare goes through a per-candidate path: a component that falls apart when
 re-cut, sections run together, fragments joined, the flip method's repair. The results
 are those of the per-candidate computation (``tests/test_detection.py`` holds the two
-to each other); ``benchmarks/bench_detection.py`` prints the time per slice against the
-per-candidate detector of git revision 57bb2bd.
+to each other). A slice of exact zeros (the masked-out slices of a masked scan) returns
+at once; scipy.ndimage is imported by the rare paths only. ``benchmarks/bench_detection.py``
+prints the time per slice against git revision c3bf5da (and 57bb2bd on request), stage by
+stage.
 """
 
 from __future__ import annotations

@@ -276,6 +276,44 @@ def match_slice(
     return _refine(pts, frame, par_idx, diag_idx, best[1], tol)
 
 
+#: Relative margin (of the larger singular value) within which the closed-form singular
+#: values of :func:`_plausible_stretch` are not trusted to fall on the same side of a
+#: limit as LAPACK's: those maps are decided by ``numpy.linalg.svd`` itself. Both are
+#: within a few ulps (about 1e-15 relative) of the exact values, so 1e-9 is far wider
+#: than any disagreement could be.
+_STRETCH_EXACT_MARGIN = 1e-9
+
+
+def _plausible_stretch(m: np.ndarray, max_stretch: float) -> np.ndarray:
+    """Which of the 2 x 2 maps ``m`` ``(T, 2, 2)`` stretch by at most ``max_stretch``
+    and shrink by at most ``1 / max_stretch`` (largest singular value <= max_stretch,
+    smallest >= its inverse): the same mask as ``numpy.linalg.svd``'s singular values
+    give, at a fraction of its cost (one LAPACK call per map).
+
+    The singular values of ``[[a, b], [c, d]]`` are ``q + r`` and ``|q - r|`` with
+    ``q = |((a + d) / 2, (c - b) / 2)|`` and ``r = |((a - d) / 2, (c + b) / 2)|``; a map
+    whose value lies within ``_STRETCH_EXACT_MARGIN`` of a limit is decided by
+    ``numpy.linalg.svd``, so the mask is LAPACK's exactly.
+
+    >>> rng = np.random.default_rng(3); m = rng.normal(size=(500, 2, 2))
+    >>> sv = np.linalg.svd(m, compute_uv=False)
+    >>> bool(np.array_equal(_plausible_stretch(m, 1.6), (sv[:, 0] <= 1.6) & (sv[:, 1] >= 1 / 1.6)))
+    True
+    """
+    a, b, c, d = m[:, 0, 0], m[:, 0, 1], m[:, 1, 0], m[:, 1, 1]
+    q = np.hypot(0.5 * (a + d), 0.5 * (c - b))
+    r = np.hypot(0.5 * (a - d), 0.5 * (c + b))
+    big, small = q + r, np.abs(q - r)
+    lo = 1.0 / max_stretch
+    ok = (big <= max_stretch) & (small >= lo)
+    slack = _STRETCH_EXACT_MARGIN * np.maximum(big, 1.0)
+    unsure = (np.abs(big - max_stretch) <= slack) | (np.abs(small - lo) <= slack) | ~np.isfinite(big)
+    if unsure.any():
+        sv = np.linalg.svd(m[unsure], compute_uv=False)
+        ok[unsure] = (sv[:, 0] <= max_stretch) & (sv[:, 1] >= lo)
+    return ok
+
+
 def _best_of_triple(pts, aff, frame: FrameModel, par_xy, diag_idx, params: MatchParams, prefer_orientation: int,
                     hint) -> tuple[float, np.ndarray, bool] | None:
     """The best of the affine maps ``aff`` ``(T, 2, 3)`` (frame xy mm -> slice uv mm, one
@@ -283,8 +321,7 @@ def _best_of_triple(pts, aff, frame: FrameModel, par_xy, diag_idx, params: Match
     plus the tie-breaks), the map, and whether it explains every tube with the preferred
     orientation. None when no map's stretch is plausible."""
     tol = params.tolerance_mm
-    sv = np.linalg.svd(aff[:, :, :2], compute_uv=False)
-    ok = (sv[:, 0] <= params.max_stretch) & (sv[:, 1] >= 1.0 / params.max_stretch)
+    ok = _plausible_stretch(aff[:, :, :2], params.max_stretch)
     if not ok.any():
         return None
     aff = aff[ok]

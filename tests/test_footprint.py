@@ -45,3 +45,147 @@ def test_the_tail_probabilities_are_scipy_stats_bit_for_bit():
     # the scalar calls of the tracker and the update (float in, float out)
     assert float(chi2_sf(17.3, 14)) == float(stats.chi2.sf(17.3, 14))
     assert float(f_sf(2.2, 6, 31.0)) == float(stats.f.sf(2.2, 6, 31.0))
+
+
+# ---------------------------------------------------------------- what a localization costs the process
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REAL = Path(os.environ.get("ZFRAME_REAL_DATA", Path(__file__).resolve().parents[2] / "shared" / "data" / "real"))
+ROOT = Path(__file__).resolve().parents[1]
+
+#: Modules a localization from a NRRD or NIfTI volume has no use for: the plotting stack
+#: (only the QA report draws), scipy's statistics and optimizers (the pipeline takes its
+#: tail probabilities from scipy.special and solves by its own Levenberg-Marquardt),
+#: pydicom (a DICOM input's reader only), and the parts of zframe that are not on the
+#: path (report drawing, phantoms, studies, the node, the tracker).
+NOT_ON_THE_PATH = ("matplotlib", "scipy.stats", "scipy.optimize", "pydicom", "zframe.qa", "zframe.figures",
+                   "zframe.phantom", "zframe.bench", "zframe.scanner", "zframe.tracking", "zframe.calibration")
+
+# Run in a fresh interpreter: load the volume, localize it once (caches and lazy imports
+# filled), then again under tracemalloc (every numpy allocation is traced); print what the
+# process imported, the traced peak of that second call, and the arrays the result holds.
+_CHILD = r"""
+import dataclasses, json, sys, tracemalloc
+import numpy as np
+import zframe
+path, frame = sys.argv[1], sys.argv[2]
+volume = zframe.load(path)
+loc = zframe.localize(volume, frame=frame)
+tracemalloc.start()
+loc = zframe.localize(volume, frame=frame)
+peak = tracemalloc.get_traced_memory()[1]
+tracemalloc.stop()
+
+arrays, seen = [], set()
+def walk(o, where):
+    if id(o) in seen:
+        return
+    seen.add(id(o))
+    if isinstance(o, np.ndarray):
+        arrays.append((where, list(o.shape), int(o.nbytes), o is volume.voxels or o.base is volume.voxels))
+    elif isinstance(o, dict):
+        for k, v in o.items():
+            walk(v, f"{where}[{k!r}]")
+    elif isinstance(o, (list, tuple)):
+        for i, v in enumerate(o):
+            walk(v, f"{where}[{i}]")
+    elif dataclasses.is_dataclass(o) and not isinstance(o, type):
+        for f in dataclasses.fields(o):
+            walk(getattr(o, f.name), f"{where}.{f.name}")
+walk(loc, "loc")
+print(json.dumps({"ok": loc.ok, "modules": sorted(sys.modules), "peak": peak, "arrays": arrays,
+                  "voxels": int(volume.voxels.size), "shape": list(volume.voxels.shape)}))
+"""
+
+
+def _footprint(path: Path, frame: str) -> dict:
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT)] + [p for p in [os.environ.get("PYTHONPATH")] if p]))
+    proc = subprocess.run([sys.executable, "-c", _CHILD, str(path), frame], capture_output=True, text=True,
+                          env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout.splitlines()[-1])
+
+
+@pytest.fixture(scope="module")
+def twenty_slices(tmp_path_factory) -> Path:
+    """A 20-slice 256 x 256 scan of the z001 frame (the issue's size), as NRRD in LPS
+    (nibabel, a NIfTI reader, imports pydicom itself), checked to load back as rendered."""
+    import nrrd
+
+    import zframe
+    from zframe import phantom as P
+
+    vol = P.render(P.load_scenario("paper", n_slices=20, slice_thickness_mm=2.4), 0).volume
+    assert vol.voxels.shape == (20, 256, 256)
+    a = vol.affine_kji_to_lps  # columns: slice k, row j, column i, origin (LPS mm)
+    path = tmp_path_factory.mktemp("footprint") / "twenty.nrrd"
+    nrrd.write(str(path), np.transpose(vol.voxels, (2, 1, 0)).astype(np.float32),
+               {"space": "left-posterior-superior", "space directions": np.stack([a[:3, 2], a[:3, 1], a[:3, 0]]),
+                "space origin": a[:3, 3], "encoding": "gzip"})
+    back = zframe.load(path)
+    assert np.array_equal(back.voxels, vol.voxels.astype(np.float32))
+    assert np.allclose(back.affine_kji_to_lps, a, atol=1e-9)
+    return path
+
+
+def _cases():
+    yield pytest.param("phantom", "z001", id="phantom-20x256x256")
+    for name, frame in (("CoverTemplateMasked.nrrd", "z001"), ("BRP2021_2_AX_TSE_T2_COVER_TEMPLATE_z003.nrrd", "z003")):
+        yield pytest.param(REAL / name, frame, id=name, marks=pytest.mark.skipif(
+            not (REAL / name).is_file(), reason=f"the real scan {name} is not in {REAL}"))
+
+
+@pytest.mark.parametrize("path, frame", list(_cases()))
+def test_a_localization_imports_keeps_and_allocates_only_what_it_needs(path, frame, twenty_slices):
+    """Issue 21's memory target (peak RSS of localize on a 20-slice 256 x 256 volume <= 150 MB,
+    benchmarks/bench_memory.py measures it) guarded by what decides it and does not vary
+    with the machine: the modules imported, the arrays the result keeps and the memory one
+    localization allocates at its peak (tracemalloc)."""
+    path = twenty_slices if path == "phantom" else path
+    got = _footprint(path, frame)
+    assert got["ok"], path
+    assert got["shape"][0] == 20 and got["shape"][1:] == [256, 256]
+    loaded = [m for m in got["modules"] if any(m == bad or m.startswith(bad + ".") for bad in NOT_ON_THE_PATH)]
+    assert loaded == [], f"a localization of {path.name} imported {loaded}"
+    # The result keeps the pose, centres and figures, not images: no array as large as a
+    # slice, none of the volume's own voxels, and all together less than one slice's bytes.
+    slice_px = got["shape"][1] * got["shape"][2]
+    big = [a for a in got["arrays"] if a[2] >= slice_px or a[3]]
+    assert big == [], f"the result holds image-sized arrays: {big}"
+    held = sum(a[2] for a in got["arrays"])
+    assert held < 4 * slice_px, f"the result holds {held} bytes of arrays"
+    # One localization never allocates as much as a float64 copy of the volume at once
+    # (slices are detected one at a time; the stages after detection work on centres).
+    assert got["peak"] < 8 * got["voxels"], (
+        f"localize allocated {got['peak'] / 2**20:.1f} MiB at its peak, a float64 copy of the volume is "
+        f"{8 * got['voxels'] / 2**20:.1f} MiB")
+
+
+def test_the_footprint_guard_sees_a_float64_copy_and_a_kept_map(tmp_path, twenty_slices):
+    """The guard above can fail: the same child, with localize made to keep a float64 copy
+    of the volume on its result, reports the copy (the kept array and the traced peak)."""
+    patch = tmp_path / "sitecustomize.py"
+    patch.write_text(
+        "import dataclasses, numpy as np\n"
+        "import zframe.localization as L\n"
+        "_run = L._localize\n"
+        "def leaky(volume, *a, **k):\n"
+        "    copy = np.asarray(volume.voxels, np.float64) * 1.0\n"
+        "    loc = _run(volume, *a, **k)\n"
+        "    return dataclasses.replace(loc, stages=dataclasses.replace(loc.stages, timings_s=dict(\n"
+        "        loc.stages.timings_s, leaked=copy)))\n"
+        "L._localize = leaky\n")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), str(ROOT)]))
+    proc = subprocess.run([sys.executable, "-c", _CHILD, str(twenty_slices), "z001"], capture_output=True, text=True,
+                          env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    got = json.loads(proc.stdout.splitlines()[-1])
+    assert got["peak"] >= 8 * got["voxels"]
+    assert any(a[2] >= 8 * got["voxels"] for a in got["arrays"])

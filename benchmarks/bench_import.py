@@ -16,13 +16,17 @@ Prints, over ``--repeat`` fresh interpreter processes each (median and minimum):
 - the CLI's answer to a missing path (``zframe localize MISSING``) and to a bad option
   (``--slices 6:2``), against the 0.2 s target, and ``zframe localize`` of the demo's
   DICOM series end to end (a fresh process: imports, loading, localizing, the summary)
-  against the 0.5 s target;
+  against the 0.5 s target, each as wall and as CPU time (user + system, the figure an
+  idle core would show as wall), and beside it the cost of importing that path's
+  libraries alone (numpy, pydicom, OpenCV, the scipy subpackages);
 - the QA report drawn (``zframe.qa.html_report``, in this process, min of ``--repeat``) of
   the demo and of the real scan ``CoverTemplateMasked.nrrd`` when ``../shared/data/real``
   holds it, against the 0.3 s target.
 
 The machine's load average is printed first: on a shared machine every wall time grows
-with it.
+with it. Every process runs with its bytecode cached (a temporary ``PYTHONPYCACHEPREFIX``
+written by a warm-up process), as an installed package has it, even where
+``PYTHONDONTWRITEBYTECODE`` is set.
 
 ``--src PATH`` measures the zframe package found in PATH instead (e.g. an older checkout:
 ``--src ../main``), put first on ``sys.path`` (an editable install's import hook set
@@ -45,6 +49,10 @@ TARGET_S = 0.2
 ANSWER_TARGET_S = 0.2  # the CLI's answer to a missing path or a bad option
 LOCALIZE_TARGET_S = 0.5  # zframe localize of the demo, end to end
 REPORT_TARGET_S = 0.3  # the QA report drawn
+#: The packages ``zframe localize`` of a DICOM series imports besides zframe (issue 21:
+#: scipy 1.17's array-API layer, which scipy.special, scipy.ndimage and scipy.spatial all
+#: import, is the largest part).
+PATH_LIBRARIES = ("numpy", "pydicom", "cv2", "scipy.special", "scipy.ndimage", "scipy.spatial.transform")
 REAL = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared", "data", "real",
                     "CoverTemplateMasked.nrrd")
 
@@ -58,10 +66,34 @@ def _prelude(src: str | None) -> str:
             f"getattr(f, '__module__', type(f).__module__)]; sys.path.insert(0, {os.path.abspath(src)!r}); ")
 
 
+#: The child processes' environment: bytecode cached in a temporary PYTHONPYCACHEPREFIX
+#: (as an installed package has it: ``pip install`` compiles it, an editable install writes
+#: it on first import), even where PYTHONDONTWRITEBYTECODE is set, which would have every
+#: process compile zframe's sources again (0.1-0.5 s). Set by ``main``.
+_ENV: dict | None = None
+#: CPU seconds (user + system) of the last process ``_wall`` ran.
+_LAST_CPU = [0.0]
+
+
 def _wall(cmd: list[str], check: bool = True) -> float:
+    """Wall seconds of a fresh process running ``cmd`` (its CPU seconds in ``_LAST_CPU``)."""
     t0 = time.perf_counter()
-    subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=check)
-    return time.perf_counter() - t0
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=_ENV)
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t0
+    _LAST_CPU[0] = usage.ru_utime + usage.ru_stime
+    if check and os.waitstatus_to_exitcode(status) != 0:
+        raise subprocess.CalledProcessError(os.waitstatus_to_exitcode(status), cmd)
+    return wall
+
+
+def _timed(cmd: list[str], n: int, check: bool = True) -> tuple[list[float], list[float]]:
+    """Wall and CPU seconds of ``n`` fresh processes running ``cmd``."""
+    walls, cpus = [], []
+    for _ in range(n):
+        walls.append(_wall(cmd, check))
+        cpus.append(_LAST_CPU[0])
+    return walls, cpus
 
 
 def _cli(pre: str, argv: list[str]) -> list[str]:
@@ -76,17 +108,26 @@ def _cli_and_report(pre: str, n: int) -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         demo = os.path.join(tmp, "demo")
-        subprocess.run(_cli(pre, ["demo", demo]), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=True)
+        subprocess.run(_cli(pre, ["demo", demo]), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=True,
+                       env=_ENV)
         dicom = os.path.join(demo, "dicom")
-        missing = [_wall(_cli(pre, ["localize", os.path.join(tmp, "no-such-scan")]), check=False) for _ in range(n)]
+        missing, cpu = _timed(_cli(pre, ["localize", os.path.join(tmp, "no-such-scan")]), n, check=False)
         print(_row("zframe localize MISSING (wall)", missing,
                    f"target {ANSWER_TARGET_S} s: min is {min(missing) / ANSWER_TARGET_S:.2f} x the target"))
-        bad = [_wall(_cli(pre, ["localize", dicom, "--slices", "6:2"]), check=False) for _ in range(n)]
+        print(_row("  the same, CPU", cpu, f"min is {min(cpu) / ANSWER_TARGET_S:.2f} x the target"))
+        bad, cpu = _timed(_cli(pre, ["localize", dicom, "--slices", "6:2"]), n, check=False)
         print(_row("zframe localize DEMO --slices 6:2 (wall)", bad,
                    f"target {ANSWER_TARGET_S} s: min is {min(bad) / ANSWER_TARGET_S:.2f} x the target"))
-        loc = [_wall(_cli(pre, ["localize", dicom])) for _ in range(n)]
+        print(_row("  the same, CPU", cpu, f"min is {min(cpu) / ANSWER_TARGET_S:.2f} x the target"))
+        loc, cpu = _timed(_cli(pre, ["localize", dicom]), n)
         print(_row("zframe localize DEMO (wall, end to end)", loc,
                    f"target {LOCALIZE_TARGET_S} s: min is {min(loc) / LOCALIZE_TARGET_S:.2f} x the target"))
+        print(_row("  the same, CPU", cpu, f"min is {min(cpu) / LOCALIZE_TARGET_S:.2f} x the target"))
+        # What the libraries that path imports cost alone (numpy, pydicom, OpenCV and the
+        # scipy subpackages), in a fresh process: zframe cannot answer in less.
+        libs, cpu = _timed([sys.executable, "-c", "import " + ", ".join(PATH_LIBRARIES)], n)
+        print(_row("  its libraries alone (wall)", libs, "import " + ", ".join(PATH_LIBRARIES)))
+        print(_row("  its libraries alone, CPU", cpu, f"min is {min(cpu) / LOCALIZE_TARGET_S:.2f} x the target"))
         code = pre + (
             "import sys, time, zframe\nfrom zframe.qa import html_report\n"
             f"for path in {[dicom] + ([REAL] if os.path.exists(REAL) else [])!r}:\n"
@@ -95,7 +136,8 @@ def _cli_and_report(pre: str, n: int) -> None:
             f"    for _ in range({n}):\n"
             "        t0 = time.perf_counter(); page = html_report(v, loc); ts.append(time.perf_counter() - t0)\n"
             "    print(path, min(ts), sorted(ts)[len(ts) // 2], len(page))\n")
-        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                             env=_ENV).stdout
         for line in out.splitlines():
             path, best, median, size = line.rsplit(" ", 3)
             name = "demo" if path == dicom else os.path.basename(path)
@@ -107,7 +149,7 @@ def _cli_and_report(pre: str, n: int) -> None:
 def _importtime(prelude: str) -> float:
     """Cumulative seconds of the ``zframe`` line of ``-X importtime``."""
     proc = subprocess.run([sys.executable, "-X", "importtime", "-c", prelude + "import zframe"],
-                          capture_output=True, text=True, check=True)
+                          capture_output=True, text=True, check=True, env=_ENV)
     for line in proc.stderr.splitlines():
         m = re.match(r"import time:\s*(\d+)\s*\|\s*(\d+)\s*\|\s*zframe$", line)
         if m:
@@ -124,12 +166,21 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--repeat", type=int, default=9, help="fresh processes per figure (default 9)")
     ap.add_argument("--src", help="measure the zframe package in this folder (default: the installed one)")
     args = ap.parse_args(argv)
+    import tempfile
+
+    global _ENV
+    cache = tempfile.mkdtemp(prefix="zframe-bench-pycache-")
+    _ENV = dict(os.environ, PYTHONPYCACHEPREFIX=cache)
+    no_bytecode = _ENV.pop("PYTHONDONTWRITEBYTECODE", None)
     pre = _prelude(args.src)
+    subprocess.run([sys.executable, "-c", pre + "import zframe.localization, zframe.cli, zframe.report, zframe.qa"],
+                   check=True, env=_ENV)  # the warm-up: bytecode written once
     where = subprocess.run([sys.executable, "-c", pre + "import zframe; print(zframe.__file__)"],
-                           capture_output=True, text=True, check=True).stdout.strip()
+                           capture_output=True, text=True, check=True, env=_ENV).stdout.strip()
     load = " ".join(f"{v:.2f}" for v in os.getloadavg())
     print(f"zframe from {where}; Python {sys.version.split()[0]}; {args.repeat} fresh processes per figure; "
-          f"load average {load} on {os.cpu_count()} cores")
+          f"load average {load} on {os.cpu_count()} cores; bytecode cached in {cache}"
+          + (" (PYTHONDONTWRITEBYTECODE was set here: lifted for the measured processes)" if no_bytecode else ""))
     n = args.repeat
     imp = [_importtime(pre) for _ in range(n)]
     print(_row("import zframe (-X importtime)", imp,
@@ -146,11 +197,7 @@ def main(argv: list[str]) -> int:
         label = "python -c ... main(['--help'])"
     else:
         help_cmd, label = [script, "--help"], script
-    helps = []
-    for _ in range(n):
-        t0 = time.perf_counter()
-        subprocess.run(help_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False)
-        helps.append(time.perf_counter() - t0)
+    helps = [_wall(help_cmd, check=False) for _ in range(n)]
     print(_row("zframe --help (wall)", helps, label))
     numpy = [_wall([py, "-c", "import numpy"]) for _ in range(n)]
     print(_row('python -c "import numpy" (wall)', numpy,
@@ -158,6 +205,7 @@ def main(argv: list[str]) -> int:
     # The commands read the shipped scenarios, which an editable install maps in with its
     # import hook: keep the hook there, with SRC first on sys.path (the zframe package).
     _cli_and_report(f"import sys; sys.path.insert(0, {os.path.abspath(args.src)!r}); " if args.src else "", n)
+    shutil.rmtree(cache, ignore_errors=True)
     return 0
 
 

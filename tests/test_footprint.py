@@ -189,3 +189,42 @@ def test_the_footprint_guard_sees_a_float64_copy_and_a_kept_map(tmp_path, twenty
     got = json.loads(proc.stdout.splitlines()[-1])
     assert got["peak"] >= 8 * got["voxels"]
     assert any(a[2] >= 8 * got["voxels"] for a in got["arrays"])
+
+
+_ANSWER = r"""
+import json, sys
+from zframe.cli import main
+code = main(sys.argv[1:])
+print(json.dumps({"code": code, "modules": sorted(sys.modules)}))
+"""
+
+
+def _unreadable_inputs(tmp_path: Path):
+    nifti = tmp_path / "not-a-scan.nii"
+    nifti.write_bytes(b"not a nifti header" * 30)
+    folder = tmp_path / "no-dicom"
+    folder.mkdir()
+    (folder / "a.dcm").write_bytes(b"garbage, not DICOM")
+    nrrd = tmp_path / "truncated.nrrd"
+    nrrd.write_text("NRRD0004\ntype: float\ndimension: 3\nsizes: 64 64 4\nencoding: raw\nspace: left-posterior-superior\n"
+                    "space directions: (1,0,0) (0,1,0) (0,0,2)\nspace origin: (0,0,0)\n\n" + "x" * 100)
+    return {"NIfTI": nifti, "DICOM folder": folder, "NRRD": nrrd}
+
+
+def test_an_unreadable_scan_is_answered_before_the_pipeline_is_imported(tmp_path):
+    """``zframe localize`` of a file it cannot read (not a NIfTI, a folder without DICOM,
+    an NRRD shorter than its header says) answers exit 2 having imported only the readers:
+    not the pipeline, OpenCV or (but for nibabel's own import) scipy: 0.3-0.5 s of CPU
+    and 30-40 MB less than when the pipeline came first (issue 21)."""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT)] + [p for p in [os.environ.get("PYTHONPATH")] if p]))
+    for what, path in _unreadable_inputs(tmp_path).items():
+        proc = subprocess.run([sys.executable, "-c", _ANSWER, "localize", str(path)], capture_output=True,
+                              text=True, env=env, timeout=300)
+        got = json.loads(proc.stdout.splitlines()[-1])
+        assert got["code"] == 2, (what, proc.stderr)
+        assert "zframe: error:" in proc.stderr and str(path.name) in proc.stderr, (what, proc.stderr)
+        # (nibabel, the NIfTI reader, imports scipy itself)
+        libraries = ("cv2", "skimage", "matplotlib") + (() if what == "NIfTI" else ("scipy",))
+        heavy = [m for m in got["modules"] if m.split(".")[0] in libraries
+                 or m in ("zframe.localization", "zframe.pipeline", "zframe.detection", "zframe.report")]
+        assert heavy == [], f"{what}: the answer imported {heavy[:8]}"

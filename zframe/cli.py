@@ -660,13 +660,15 @@ def _run_localize(args) -> int:
 
         check_device_name(args.igtl_name)
     t0 = time.perf_counter()
-    from . import io, report
+    from . import io  # the readers only: a file that cannot be read is answered before the pipeline is imported
 
     _check_outputs(args)
     _check_output_names(args)
     _check_sro_arguments(args)
     _log.info("checked the arguments and outputs in %.3f s (imports included)", time.perf_counter() - t0)
     volume, loc = _localize_any_series(args)
+    from . import report
+
     sro_series = _sro_series(args, volume)
     if not loc.ok:  # the likelier cause first: another shipped model that fits
         from .localization import suggest_frame

@@ -68,55 +68,74 @@ ROOT = Path(__file__).resolve().parents[1]
 NOT_ON_THE_PATH = ("matplotlib", "scipy.stats", "scipy.optimize", "pydicom", "zframe.qa", "zframe.figures",
                    "zframe.phantom", "zframe.bench", "zframe.scanner", "zframe.tracking", "zframe.calibration")
 
-# Run in a fresh interpreter: load the volume, localize it once (caches and lazy imports
-# filled), then again under tracemalloc (every numpy allocation is traced); print what the
-# process imported, the traced peak of that second call, and the arrays the result holds.
+# One fresh interpreter for every case: each volume loaded and localized once (caches and
+# lazy imports filled), then again under tracemalloc (every numpy allocation is traced);
+# what the process imported is read before the last case, which makes localize keep a
+# float64 copy of the volume on its result (the guard's own check that it can fail).
 _CHILD = r"""
 import dataclasses, json, sys, tracemalloc
 import numpy as np
 import zframe
-path, frame = sys.argv[1], sys.argv[2]
-volume = zframe.load(path)
-loc = zframe.localize(volume, frame=frame)
-tracemalloc.start()
-loc = zframe.localize(volume, frame=frame)
-peak = tracemalloc.get_traced_memory()[1]
-tracemalloc.stop()
+import zframe.localization as L
 
-arrays, seen = [], set()
-def walk(o, where):
-    if id(o) in seen:
-        return
-    seen.add(id(o))
-    if isinstance(o, np.ndarray):
-        arrays.append((where, list(o.shape), int(o.nbytes), o is volume.voxels or o.base is volume.voxels))
-    elif isinstance(o, dict):
-        for k, v in o.items():
-            walk(v, f"{where}[{k!r}]")
-    elif isinstance(o, (list, tuple)):
-        for i, v in enumerate(o):
-            walk(v, f"{where}[{i}]")
-    elif dataclasses.is_dataclass(o) and not isinstance(o, type):
-        for f in dataclasses.fields(o):
-            walk(getattr(o, f.name), f"{where}.{f.name}")
-walk(loc, "loc")
-print(json.dumps({"ok": loc.ok, "modules": sorted(sys.modules), "peak": peak, "arrays": arrays,
-                  "voxels": int(volume.voxels.size), "shape": list(volume.voxels.shape)}))
+
+def footprint(path, frame):
+    volume = zframe.load(path)
+    loc = zframe.localize(volume, frame=frame)
+    tracemalloc.start()
+    loc = zframe.localize(volume, frame=frame)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    arrays, seen = [], set()
+
+    def walk(o, where):
+        if id(o) in seen:
+            return
+        seen.add(id(o))
+        if isinstance(o, np.ndarray):
+            arrays.append((where, list(o.shape), int(o.nbytes), o is volume.voxels or o.base is volume.voxels))
+        elif isinstance(o, dict):
+            for k, v in o.items():
+                walk(v, f"{where}[{k!r}]")
+        elif isinstance(o, (list, tuple)):
+            for i, v in enumerate(o):
+                walk(v, f"{where}[{i}]")
+        elif dataclasses.is_dataclass(o) and not isinstance(o, type):
+            for f in dataclasses.fields(o):
+                walk(getattr(o, f.name), f"{where}.{f.name}")
+
+    walk(loc, "loc")
+    return {"ok": loc.ok, "peak": peak, "arrays": arrays, "voxels": int(volume.voxels.size),
+            "shape": list(volume.voxels.shape)}
+
+
+cases = json.loads(sys.argv[1])
+out = {name: footprint(path, frame) for name, path, frame in cases}
+out["modules"] = sorted(sys.modules)
+_localize = L._localize
+
+
+def leaky(volume, *a, **k):  # keeps a float64 copy of the volume on the result
+    copy = np.asarray(volume.voxels, np.float64) * 1.0
+    loc = _localize(volume, *a, **k)
+    return dataclasses.replace(loc, stages=dataclasses.replace(loc.stages, timings_s=dict(loc.stages.timings_s,
+                                                                                          leaked=copy)))
+
+
+L._localize = leaky
+out["leaky"] = footprint(cases[0][1], cases[0][2])
+print(json.dumps(out))
 """
 
-
-def _footprint(path: Path, frame: str) -> dict:
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT)] + [p for p in [os.environ.get("PYTHONPATH")] if p]))
-    proc = subprocess.run([sys.executable, "-c", _CHILD, str(path), frame], capture_output=True, text=True,
-                          env=env, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return json.loads(proc.stdout.splitlines()[-1])
+_REAL_CASES = (("CoverTemplateMasked.nrrd", "z001"), ("BRP2021_2_AX_TSE_T2_COVER_TEMPLATE_z003.nrrd", "z003"))
 
 
 @pytest.fixture(scope="module")
-def twenty_slices(tmp_path_factory) -> Path:
-    """A 20-slice 256 x 256 scan of the z001 frame (the issue's size), as NRRD in LPS
-    (nibabel, a NIfTI reader, imports pydicom itself), checked to load back as rendered."""
+def footprints(tmp_path_factory) -> dict:
+    """What localize imports, keeps and allocates on 20-slice 256 x 256 volumes: a phantom
+    of the z001 frame (the issue's size) written as NRRD in LPS (nibabel, a NIfTI reader,
+    imports pydicom itself) and checked to load back as rendered, and the two real scans
+    when present; one child process for all."""
     import nrrd
 
     import zframe
@@ -132,28 +151,36 @@ def twenty_slices(tmp_path_factory) -> Path:
     back = zframe.load(path)
     assert np.array_equal(back.voxels, vol.voxels.astype(np.float32))
     assert np.allclose(back.affine_kji_to_lps, a, atol=1e-9)
-    return path
+    cases = [("phantom", str(path), "z001")] + [(name, str(REAL / name), frame) for name, frame in _REAL_CASES
+                                                 if (REAL / name).is_file()]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT)] + [p for p in [os.environ.get("PYTHONPATH")] if p]))
+    proc = subprocess.run([sys.executable, "-c", _CHILD, json.dumps(cases)], capture_output=True, text=True,
+                          env=env, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout.splitlines()[-1])
 
 
 def _cases():
-    yield pytest.param("phantom", "z001", id="phantom-20x256x256")
-    for name, frame in (("CoverTemplateMasked.nrrd", "z001"), ("BRP2021_2_AX_TSE_T2_COVER_TEMPLATE_z003.nrrd", "z003")):
-        yield pytest.param(REAL / name, frame, id=name, marks=pytest.mark.skipif(
+    yield pytest.param("phantom", id="phantom-20x256x256")
+    for name, _ in _REAL_CASES:
+        yield pytest.param(name, id=name, marks=pytest.mark.skipif(
             not (REAL / name).is_file(), reason=f"the real scan {name} is not in {REAL}"))
 
 
-@pytest.mark.parametrize("path, frame", list(_cases()))
-def test_a_localization_imports_keeps_and_allocates_only_what_it_needs(path, frame, twenty_slices):
+def test_a_localization_imports_only_what_it_needs(footprints):
+    loaded = [m for m in footprints["modules"] if any(m == bad or m.startswith(bad + ".") for bad in NOT_ON_THE_PATH)]
+    assert loaded == [], f"localizing NRRD volumes imported {loaded}"
+
+
+@pytest.mark.parametrize("name", list(_cases()))
+def test_a_localization_keeps_and_allocates_no_image(name, footprints):
     """Issue 21's memory target (peak RSS of localize on a 20-slice 256 x 256 volume <= 150 MB,
     benchmarks/bench_memory.py measures it) guarded by what decides it and does not vary
-    with the machine: the modules imported, the arrays the result keeps and the memory one
-    localization allocates at its peak (tracemalloc)."""
-    path = twenty_slices if path == "phantom" else path
-    got = _footprint(path, frame)
-    assert got["ok"], path
+    with the machine: the arrays the result keeps and the memory one localization
+    allocates at its peak (tracemalloc); the modules, in the test above."""
+    got = footprints[name]
+    assert got["ok"], name
     assert got["shape"][0] == 20 and got["shape"][1:] == [256, 256]
-    loaded = [m for m in got["modules"] if any(m == bad or m.startswith(bad + ".") for bad in NOT_ON_THE_PATH)]
-    assert loaded == [], f"a localization of {path.name} imported {loaded}"
     # The result keeps the pose, centres and figures, not images: no array as large as a
     # slice, none of the volume's own voxels, and all together less than one slice's bytes.
     slice_px = got["shape"][1] * got["shape"][2]
@@ -168,25 +195,10 @@ def test_a_localization_imports_keeps_and_allocates_only_what_it_needs(path, fra
         f"{8 * got['voxels'] / 2**20:.1f} MiB")
 
 
-def test_the_footprint_guard_sees_a_float64_copy_and_a_kept_map(tmp_path, twenty_slices):
+def test_the_footprint_guard_sees_a_float64_copy_kept_on_the_result(footprints):
     """The guard above can fail: the same child, with localize made to keep a float64 copy
     of the volume on its result, reports the copy (the kept array and the traced peak)."""
-    patch = tmp_path / "sitecustomize.py"
-    patch.write_text(
-        "import dataclasses, numpy as np\n"
-        "import zframe.localization as L\n"
-        "_run = L._localize\n"
-        "def leaky(volume, *a, **k):\n"
-        "    copy = np.asarray(volume.voxels, np.float64) * 1.0\n"
-        "    loc = _run(volume, *a, **k)\n"
-        "    return dataclasses.replace(loc, stages=dataclasses.replace(loc.stages, timings_s=dict(\n"
-        "        loc.stages.timings_s, leaked=copy)))\n"
-        "L._localize = leaky\n")
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), str(ROOT)]))
-    proc = subprocess.run([sys.executable, "-c", _CHILD, str(twenty_slices), "z001"], capture_output=True, text=True,
-                          env=env, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    got = json.loads(proc.stdout.splitlines()[-1])
+    got = footprints["leaky"]
     assert got["peak"] >= 8 * got["voxels"]
     assert any(a[2] >= 8 * got["voxels"] for a in got["arrays"])
 

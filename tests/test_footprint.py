@@ -240,3 +240,28 @@ def test_an_unreadable_scan_is_answered_before_the_pipeline_is_imported(tmp_path
         heavy = [m for m in got["modules"] if m.split(".")[0] in libraries
                  or m in ("zframe.localization", "zframe.pipeline", "zframe.detection", "zframe.report")]
         assert heavy == [], f"{what}: the answer imported {heavy[:8]}"
+
+
+def test_the_matchers_stretch_check_is_lapacks_at_its_limits():
+    """matching._plausible_stretch (closed-form 2 x 2 singular values, LAPACK near a limit)
+    gives numpy.linalg.svd's mask exactly, also for maps whose singular values sit on the
+    limits or within a few ulps of them, mirrored maps, and degenerate ones."""
+    from zframe.matching import MatchParams, _plausible_stretch
+
+    rng = np.random.default_rng(21)
+    limit = MatchParams().max_stretch
+    near = []
+    for s in (limit, 1.0 / limit):
+        for k in range(-6, 7):
+            near.append(s + k * np.spacing(s))
+    big = rng.choice(near + list(rng.uniform(0.3, 2.5, 40)), 4000)
+    small = np.minimum(big, rng.choice(near + list(rng.uniform(0.3, 2.5, 40)), 4000))
+    a, b = rng.uniform(0, 2 * np.pi, (2, 4000))
+    rot = lambda t: np.stack([np.stack([np.cos(t), -np.sin(t)], -1), np.stack([np.sin(t), np.cos(t)], -1)], -2)
+    m = rot(a) @ (np.eye(2) * np.stack([big, small], -1)[:, None, :]) @ rot(b)
+    m[::7, :, 0] *= -1  # mirrored
+    m = np.concatenate([m, np.zeros((3, 2, 2)), np.ones((3, 2, 2)), rng.normal(size=(2000, 2, 2))])
+    sv = np.linalg.svd(m, compute_uv=False)
+    for lim in (limit, 1.25, 2.0):
+        want = (sv[:, 0] <= lim) & (sv[:, 1] >= 1.0 / lim)
+        assert np.array_equal(_plausible_stretch(m, lim), want), lim

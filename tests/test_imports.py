@@ -9,6 +9,7 @@ the function runs) but not from a reader: data must flow one way. Every ``import
 from __future__ import annotations
 
 import ast
+from functools import lru_cache
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -23,8 +24,10 @@ def _modules() -> dict[str, tuple[Path, bool]]:
     return out
 
 
+@lru_cache(maxsize=1)
 def import_graph() -> dict[str, set[str]]:
-    """Module -> the zframe modules it imports (anywhere in its code)."""
+    """Module -> the zframe modules it imports (anywhere in its code); parsed once per
+    test session (about 1 s) and shared by the tests below, which only read it."""
     mods = _modules()
     graph: dict[str, set[str]] = {m: set() for m in mods}
     for name, (path, is_package) in mods.items():

@@ -265,3 +265,17 @@ def test_the_matchers_stretch_check_is_lapacks_at_its_limits():
     for lim in (limit, 1.25, 2.0):
         want = (sv[:, 0] <= lim) & (sv[:, 1] >= 1.0 / lim)
         assert np.array_equal(_plausible_stretch(m, lim), want), lim
+
+
+def test_the_pipeline_imports_without_scipy_spatial():
+    """``import zframe.localization`` (a tracker's, a node's or a script's first line) does
+    not import scipy.spatial: RigidTransform imports scipy's Rotation only for the
+    conversions that need it (quaternions, rotation vectors, Euler angles), which the
+    pipeline does not call (0.14 s of CPU and 11 MB here)."""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT)] + [p for p in [os.environ.get("PYTHONPATH")] if p]))
+    code = "import json, sys, zframe.localization; print(json.dumps(sorted(sys.modules)))"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    modules = json.loads(proc.stdout.splitlines()[-1])
+    assert [m for m in modules if m.startswith("scipy.spatial")] == []
+    assert [m for m in modules if m.split(".")[0] in ("matplotlib", "skimage", "pydicom", "nibabel")] == []

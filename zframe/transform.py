@@ -38,7 +38,6 @@ import os
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from .errors import InputError
 
@@ -52,6 +51,16 @@ __all__ = [
     "rotation_error_deg",
     "write_itk_tfm",
 ]
+
+
+def _rotation():
+    """scipy's ``Rotation`` class, imported when first needed: the pipeline itself never
+    calls it (its solvers and checks work on matrices), so ``import zframe.localization``
+    and a localization do without scipy.spatial (about 0.1 s and 10 MB; issue 21)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation
+
 
 #: Matrix converting LPS coordinates to RAS coordinates (and back: it is its own inverse).
 LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
@@ -316,7 +325,7 @@ class RigidTransform:
             raise ValueError(f"quaternion must be 4 finite numbers, not all zero: {quat_xyzw!r}")
         if _flag(scalar_first, "scalar_first"):
             q = np.roll(q, -1)  # (w, x, y, z) -> (x, y, z, w), scipy's order
-        return cls(Rotation.from_quat(q).as_matrix(), translation, source, target)
+        return cls(_rotation().from_quat(q).as_matrix(), translation, source, target)
 
     @classmethod
     def from_rotvec(
@@ -335,7 +344,7 @@ class RigidTransform:
         v = _real_array(rotvec_rad, "rotation vector")
         if v.shape != (3,) or not np.isfinite(v).all():
             raise ValueError(f"rotation vector must be 3 finite numbers, got {rotvec_rad!r}")
-        return cls(Rotation.from_rotvec(v).as_matrix(), translation, source, target)
+        return cls(_rotation().from_rotvec(v).as_matrix(), translation, source, target)
 
     @classmethod
     def from_rotvec_deg(
@@ -398,7 +407,7 @@ class RigidTransform:
             raise ValueError(f"angles_deg must be 3 finite numbers, got {angles_deg!r}")
         # scipy: upper-case sequence = intrinsic, lower-case = extrinsic.
         seq = seq.upper() if _flag(intrinsic, "intrinsic") else seq
-        return cls(Rotation.from_euler(seq, ang, degrees=True).as_matrix(), translation,
+        return cls(_rotation().from_euler(seq, ang, degrees=True).as_matrix(), translation,
                    source, target)
 
     # ----------------------------------------------------------------- conversions
@@ -420,13 +429,13 @@ class RigidTransform:
         >>> quarter_turn.as_quaternion(scalar_first=True).round(6).tolist()
         [0.707107, 0.0, 0.0, 0.707107]
         """
-        q = Rotation.from_matrix(self.rotation).as_quat()
+        q = _rotation().from_matrix(self.rotation).as_quat()
         q = q if q[3] >= 0 else -q
         return np.roll(q, 1) if _flag(scalar_first, "scalar_first") else q
 
     def as_rotvec(self) -> np.ndarray:
         """Rotation vector in **radians** (axis times angle, angle in [0, pi])."""
-        return Rotation.from_matrix(self.rotation).as_rotvec()
+        return _rotation().from_matrix(self.rotation).as_rotvec()
 
     def as_rotvec_deg(self) -> np.ndarray:
         """Rotation vector in **degrees** (axis times angle, angle in [0, 180]).
@@ -448,7 +457,7 @@ class RigidTransform:
         """
         seq = _check_euler_axes(axes)
         seq = seq.upper() if _flag(intrinsic, "intrinsic") else seq
-        return Rotation.from_matrix(self.rotation).as_euler(seq, degrees=True)
+        return _rotation().from_matrix(self.rotation).as_euler(seq, degrees=True)
 
     @property
     def rotation_angle_deg(self) -> float:

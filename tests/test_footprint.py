@@ -279,3 +279,23 @@ def test_the_pipeline_imports_without_scipy_spatial():
     modules = json.loads(proc.stdout.splitlines()[-1])
     assert [m for m in modules if m.startswith("scipy.spatial")] == []
     assert [m for m in modules if m.split(".")[0] in ("matplotlib", "skimage", "pydicom", "nibabel")] == []
+
+
+def test_the_matchers_written_out_products_are_einsums_bit_for_bit():
+    """matching._affine_from_triples and _map_points write numpy.einsum's sums out term by
+    term (half its cost): the same bits on random patterns, so no label moves."""
+    from itertools import permutations
+
+    from zframe.matching import _affine_from_triples, _map_points
+
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        n = int(rng.integers(3, 16))
+        pts = rng.normal(0, 30, (n, 2))
+        image3 = pts[np.array(list(permutations(range(n), 3)))]
+        model3 = rng.normal(0, 30, (3, 2))
+        inv = np.linalg.inv(np.hstack([model3, np.ones((3, 1))]))
+        aff = _affine_from_triples(model3, image3)
+        assert np.array_equal(aff, np.transpose(np.einsum("ij,tjk->tik", inv, image3), (0, 2, 1)))
+        xy = rng.normal(0, 40, (int(rng.integers(1, 6)), 2))
+        assert np.array_equal(_map_points(aff, xy), np.einsum("tij,pj->tpi", aff[:, :, :2], xy) + aff[:, None, :, 2])

@@ -186,10 +186,21 @@ def _parallel_xy(frame: FrameModel, idx) -> np.ndarray:
 
 
 def _affine_from_triples(model3: np.ndarray, image3: np.ndarray) -> np.ndarray:
-    """Batched exact 2D affine maps: model3 (3, 2) -> image3 (T, 3, 2). Returns (T, 2, 3)."""
-    m = np.hstack([model3, np.ones((3, 1))])
-    at = np.einsum("ij,tjk->tik", np.linalg.inv(m), image3)
+    """Batched exact 2D affine maps: model3 (3, 2) -> image3 (T, 3, 2). Returns (T, 2, 3).
+
+    ``inv(m) @ image3`` written out term by term (``einsum("ij,tjk->tik")``'s sums in its
+    order, so the same bits, at half its cost)."""
+    inv = np.linalg.inv(np.hstack([model3, np.ones((3, 1))]))
+    at = (inv[None, :, 0, None] * image3[:, None, 0, :] + inv[None, :, 1, None] * image3[:, None, 1, :]
+          + inv[None, :, 2, None] * image3[:, None, 2, :])
     return np.transpose(at, (0, 2, 1))
+
+
+def _map_points(aff: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Points ``xy`` ``(P, 2)`` under each affine map ``aff`` ``(T, 2, 3)``: ``(T, P, 2)``
+    (``einsum("tij,pj->tpi", aff[:, :, :2], xy) + aff[:, None, :, 2]`` term by term: the
+    same bits)."""
+    return (aff[:, None, :, 0] * xy[None, :, None, 0] + aff[:, None, :, 1] * xy[None, :, None, 1]) + aff[:, None, :, 2]
 
 
 def _segment_distance(points, a, b):
@@ -326,14 +337,14 @@ def _best_of_triple(pts, aff, frame: FrameModel, par_xy, diag_idx, params: Match
         return None
     aff = aff[ok]
     det = np.linalg.det(aff[:, :, :2])
-    pred_par = np.einsum("tij,pj->tpi", aff[:, :, :2], par_xy) + aff[:, None, :, 2]  # (T, P, 2)
+    pred_par = _map_points(aff, par_xy)  # (T, P, 2)
     dpar = np.linalg.norm(pred_par[:, :, None, :] - pts[None, None], axis=-1)  # (T, P, n)
     score = (dpar.min(-1) < tol).sum(-1).astype(float)
     if diag_idx:
         pat = _pattern(frame)
         d_start, d_end = pat.diag_start, pat.diag_end
-        a = np.einsum("tij,pj->tpi", aff[:, :, :2], d_start) + aff[:, None, :, 2]
-        b = np.einsum("tij,pj->tpi", aff[:, :, :2], d_end) + aff[:, None, :, 2]
+        a = _map_points(aff, d_start)
+        b = _map_points(aff, d_end)
         dd, tt = _segment_distance(pts, a, b)
         # Stay clear of the segment ends: those are the parallel tubes themselves.
         margin = tol / np.maximum(np.linalg.norm(b - a, axis=-1), 1e-9)[..., None]

@@ -624,6 +624,63 @@ class IgtlLink:
                                f"pose; do not move")
         return echoed
 
+    def send(self, *messages) -> int:
+        """Send OpenIGTLink messages of any type over the link, in one write.
+
+        Parameters
+        ----------
+        *messages : pyigtl.MessageBase or bytes
+            pyigtl messages (packed here) or messages already packed (header and body).
+            They go out together, in this order, as one ``sendall`` on a socket with
+            Nagle's algorithm off (``TCP_NODELAY``): a small message (a STRING after a
+            TRANSFORM) is not held back waiting for the receiver's acknowledgement of the
+            one before.
+
+        Returns
+        -------
+        int
+            Bytes sent.
+
+        Raises
+        ------
+        IgtlError
+            Cannot connect, the receiver did not accept the bytes within ``timeout_s``,
+            or sending fails also over a new connection (a link whose receiver went away
+            since the last message reconnects once, as :meth:`send_transform` does).
+            Unlike :meth:`send_transform`, delivery is not confirmed (no wait for the
+            receiver's TCP acknowledgement): this is for streams (a tracker's poses and
+            states), where the next message follows at once.
+        """
+        parts = []
+        for m in messages:
+            if isinstance(m, (bytes, bytearray, memoryview)):
+                parts.append(bytes(m))
+            elif isinstance(m, pyigtl.MessageBase):
+                parts.append(m.pack())
+            else:
+                raise TypeError(f"send takes pyigtl messages or packed bytes, not {type(m).__name__}")
+        payload = b"".join(parts)
+        if not payload:
+            return 0
+        for attempt in (1, 2):
+            sock = self._ensure_connected()
+            try:
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                sock.sendall(payload)
+                return len(payload)
+            except TimeoutError:
+                self._drop()
+                raise IgtlError(f"OpenIGTLink server at {self._where} did not accept a message within "
+                                f"{self.timeout_s:g} s") from None
+            except OSError as exc:
+                with self._cond:
+                    self._lost_reason = f"sending failed ({exc.strerror or exc})"
+                self._drop()
+                if attempt == 2:
+                    raise IgtlError(f"connection to OpenIGTLink server at {self._where} failed while sending "
+                                    f"({exc.strerror or exc})") from None
+        return 0  # (not reached)
+
     def _is_current(self, sock, reset_only: bool = False) -> bool:
         """``sock`` is the open connection (``reset_only``: it was at least not reset; a
         receiver that closed its side after reading did take what was sent)."""

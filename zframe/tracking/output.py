@@ -138,8 +138,7 @@ class PoseStream:
     def send(self, update) -> bool:
         """Send one update; a failure is logged and counted (the track goes on)."""
         try:
-            for payload in self._payloads(update):
-                _send_payload(self.link, payload)
+            self.link.send(*self._payloads(update))  # one write: the TRANSFORM (if any) and the state
             self.sent += 1
             return True
         except InputError as exc:
@@ -149,28 +148,6 @@ class PoseStream:
 
     def close(self) -> None:
         self.link.close()
-
-
-def _send_payload(link, payload: bytes) -> None:
-    """One packed OpenIGTLink message over ``link`` (an :class:`zframe.igtl.IgtlLink`),
-    reconnecting once when the receiver went away, as ``IgtlLink.send_transform`` does.
-    (IgtlLink sends TRANSFORMs only; this sends any message it is handed.)"""
-    from ..igtl import IgtlError
-
-    for attempt in (1, 2):
-        sock = link._ensure_connected()
-        try:
-            sock.sendall(payload)
-            return
-        except TimeoutError:
-            link._drop()
-            raise IgtlError(f"OpenIGTLink server at {link._where} did not accept a message within "
-                            f"{link.timeout_s:g} s") from None
-        except OSError as exc:
-            link._drop()
-            if attempt == 2:
-                raise IgtlError(f"connection to OpenIGTLink server at {link._where} failed while sending "
-                                f"({exc.strerror or exc})") from None
 
 
 def matrix_of(update) -> np.ndarray | None:

@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import os
 import socket
-import struct
 import threading
 import time
 from collections import Counter
@@ -128,117 +127,174 @@ def cpu_by_stage(tp, n: int = 30) -> dict:
     return parts, full
 
 
-class _Receiver(threading.Thread):
-    """A bare OpenIGTLink receiver: reads messages, timestamps each TRANSFORM's arrival."""
+def cpu_by_module(tp, n_updates: int = 28) -> tuple[dict, dict]:
+    """Where the CPU of the settled updates goes, by zframe module: ``cProfile`` over
+    ``n_updates`` settled updates, each function's own time given to the zframe module
+    that spent it, time inside numpy / OpenCV / builtins given to the zframe functions
+    that called them (in proportion to the time of each call edge, up the callers until
+    a zframe function). Shares of the profiled total (the profiler's overhead inflates
+    small Python calls, so shares, not milliseconds)."""
+    import cProfile
+    import pstats
 
-    def __init__(self):
-        super().__init__(daemon=True)
-        self.sock = socket.create_server(("127.0.0.1", 0))
-        self.port = self.sock.getsockname()[1]
-        self.arrivals: dict[int, float] = {}
-        self.cond = threading.Condition()
+    from zframe.tracking import Tracker
 
-    def run(self):
-        conn, _ = self.sock.accept()
-        buf = b""
-        while True:
-            chunk = conn.recv(1 << 16)
-            if not chunk:
-                return
-            buf += chunk
-            while len(buf) >= 58:
-                mtype = buf[2:14].rstrip(b"\0").decode()
-                size = struct.unpack("> Q", buf[42:50])[0]
-                if len(buf) < 58 + size:
-                    break
-                body, buf = buf[58:58 + size], buf[58 + size:]
-                if mtype == "TRANSFORM":
-                    now = time.perf_counter()
-                    idx = _meta_index(body)
-                    with self.cond:
-                        self.arrivals[idx] = now
-                        self.cond.notify_all()
+    tr = Tracker("z001")
+    ims = list(zip(tp.images, tp.times_s))
+    for im, t in ims[:7]:
+        tr.update(im.volume.voxels[0], _geo(im.volume), float(t))
+    prof = cProfile.Profile()
+    prof.enable()
+    for im, t in ims[7:7 + n_updates]:
+        tr.update(im.volume.voxels[0], _geo(im.volume), float(t))
+    prof.disable()
+    stats = pstats.Stats(prof).stats  # func -> (cc, nc, tt, ct, callers{func: (cc, nc, tt, ct)})
 
-    def wait(self, idx: int, timeout: float = 30.0) -> float | None:
-        end = time.monotonic() + timeout
-        with self.cond:
-            while idx not in self.arrivals:
-                left = end - time.monotonic()
-                if left <= 0:
-                    return None
-                self.cond.wait(left)
-            return self.arrivals[idx]
+    def module(func):
+        path = func[0].replace(os.sep, "/")
+        if "/zframe/" not in path or "site-packages" in path:
+            return None
+        return "zframe." + path.rsplit("/zframe/", 1)[1][:-3].replace("/", ".")
+
+    shares: Counter = Counter()
+    funcs: Counter = Counter()
+
+    def give(func, amount, depth=0):
+        mod = module(func)
+        if mod is not None:
+            shares[mod] += amount
+            funcs[f"{mod}.{func[2]}"] += amount
+            return
+        callers = stats.get(func, (0, 0, 0, 0, {}))[4]
+        total = sum(edge[3] for edge in callers.values())
+        if depth > 30 or not callers or total <= 0:
+            shares["(outside zframe, caller unknown)"] += amount
+            return
+        for caller, edge in callers.items():
+            give(caller, amount * edge[3] / total, depth + 1)
+
+    for func, (_cc, _nc, tt, _ct, _callers) in stats.items():
+        if tt > 0:
+            give(func, tt)
+    whole = sum(shares.values())
+    return ({k: v / whole for k, v in shares.most_common()}, {k: v / whole for k, v in funcs.most_common(12)})
 
 
-def _meta_index(body: bytes) -> int:
-    ext, mh, mb, _ = struct.unpack("> H H I I", body[:12])
-    meta = body[len(body) - (mh + mb):]
-    count = struct.unpack("> H", meta[:2])[0]
-    pos = 2 + 8 * count
-    for i in range(count):
-        kl, _enc, vl = struct.unpack("> H H I", meta[2 + 8 * i:10 + 8 * i])
-        key = meta[pos:pos + kl].decode()
-        pos += kl
-        val = meta[pos:pos + vl].decode()
-        pos += vl
-        if key == "ZFrameIndex":
-            return int(val)
-    return -1
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _timed_receiver(port: int):
+    """A pyigtl ``OpenIGTLinkServer`` (3D Slicer's role) that notes when each TRANSFORM
+    arrives (``time.perf_counter()`` as pyigtl's thread has unpacked it), by its
+    ``ZFrameIndex`` metadata."""
+    import signal
+
+    import pyigtl
+
+    class Timed(pyigtl.OpenIGTLinkServer):
+        def __init__(self, *a, **kw):
+            self.arrivals: dict[int, float] = {}
+            self.states: dict[int, float] = {}
+            self.cond = threading.Condition()
+            super().__init__(*a, **kw)
+
+        def _receive_message_from_socket(self, ssocket):
+            got = super()._receive_message_from_socket(ssocket)
+            if got:
+                now = time.perf_counter()
+                with self.lock_incoming_messages:
+                    tf = self.incoming_messages.pop("ZFrameToScanner", None)
+                    st = self.incoming_messages.pop("ZFrameToScannerState", None)
+                with self.cond:
+                    if tf is not None:
+                        self.arrivals[int(tf.metadata.get("ZFrameIndex", -1))] = now
+                    if st is not None:  # "<state> index=<i> ...": after every update, pose or not
+                        self.states[int(st.string.split("index=")[1].split()[0])] = now
+                    self.cond.notify_all()
+            return got
+
+        def wait(self, idx: int, timeout: float = 60.0) -> float | None:
+            """When the TRANSFORM of image ``idx`` arrived (None: its update had no pose
+            to send, or nothing within ``timeout``)."""
+            end = time.monotonic() + timeout
+            with self.cond:
+                while idx not in self.states:
+                    left = end - time.monotonic()
+                    if left <= 0:
+                        return None
+                    self.cond.wait(left)
+                return self.arrivals.get(idx)
+
+    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    server = Timed(port=port, local_server=True)
+    for s, h in old.items():  # (pyigtl's server takes over SIGINT / SIGTERM)
+        signal.signal(s, h)
+    return server
 
 
 def bench_igtl(tp, n_messages: int) -> dict:
+    """IMAGE in -> TRANSFORM out end to end: a pyigtl ``OpenIGTLinkClient`` sends IMAGE
+    messages to ``zframe track --igtl-listen`` (a subprocess, as deployed; ``--igtl-every``,
+    ``--out`` JSONL), a pyigtl ``OpenIGTLinkServer`` receives the TRANSFORMs. One
+    message at a time: the next is sent once the TRANSFORM of the last one arrived, so
+    nothing queues. Latency: from the call of pyigtl's ``send_message`` to the TRANSFORM
+    unpacked by the receiver. The JSONL says, per image, the tracker's update
+    (``latency_ms``) and receipt of the IMAGE's last byte to the TRANSFORM written
+    (``delivery_ms``); the rest is pyigtl's sender (it writes from a thread polling every
+    10 ms), loopback and pyigtl's receiver."""
+    import json
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
     import pyigtl
 
-    from zframe.tracking import Tracker
-    from zframe.tracking.igtl_server import ImageServer
-    from zframe.tracking.output import PoseStream
-
-    recv = _Receiver()
-    recv.start()
-    stream = PoseStream("127.0.0.1", recv.port, every=True)
-    tracker = Tracker("z001")
-    sent_at: dict[int, float] = {}
-    marks: dict[int, list] = {}  # image -> [received, tracked, sent] perf_counter times
-    stop = threading.Event()
-    with ImageServer(0, queue_size=4) as server:
-        def worker():
-            while not stop.is_set():
-                item = server.get(0.1)
-                if item is None:
-                    continue
-                up = tracker.update(item.pixels, item.geometries, item.time_s)
-                mark = marks[up.index] = [item.received_at, time.perf_counter(), None]
-                stream.send(up)
-                mark[2] = time.perf_counter()
-
-        th = threading.Thread(target=worker, daemon=True)
-        th.start()
-        sock = socket.create_connection(("127.0.0.1", server.port))
-        lat, parts = [], []
+    p_in, p_out = _free_port(), _free_port()
+    receiver = _timed_receiver(p_out)
+    tmp = Path(tempfile.mkdtemp(prefix="zframe-bench-igtl-"))
+    jsonl = tmp / "live.jsonl"
+    proc = subprocess.Popen([sys.executable, "-m", "zframe.cli", "track", "--igtl-listen", str(p_in), "--igtl",
+                             f"127.0.0.1:{p_out}", "--igtl-every", "--out", str(jsonl), "--max-images",
+                             str(n_messages)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    sender = None
+    lat = {}
+    try:
+        deadline = time.monotonic() + 120
+        while True:  # wait for the listener
+            try:
+                socket.create_connection(("127.0.0.1", p_in), timeout=0.5).close()
+                break
+            except OSError:
+                if time.monotonic() > deadline or proc.poll() is not None:
+                    raise RuntimeError("zframe track --igtl-listen did not start") from None
+                time.sleep(0.1)
+        sender = pyigtl.OpenIGTLinkClient(host="127.0.0.1", port=p_in)
         for i in range(n_messages):
             im = tp.images[i % len(tp.images)].volume
-            m = _geo(im).ijk_to_lps()
-            msg = pyigtl.ImageMessage(im.voxels[0][None].astype(np.float32), ijk_to_world_matrix=m,
+            msg = pyigtl.ImageMessage(im.voxels[0][None].astype(np.float32), ijk_to_world_matrix=_geo(im).ijk_to_lps(),
                                       world_coordinate_system="lps", timestamp=1000.0 + i, device_name="Image")
-            payload = msg.pack()
             t0 = time.perf_counter()
-            sock.sendall(payload)
-            sent_at[i] = t0
-            got = recv.wait(i)
-            if got is None:
-                raise RuntimeError(f"no TRANSFORM for image {i}")
-            if i >= 7:
-                lat.append(1e3 * (got - t0))
-                while marks.get(i, [0, 0, None])[2] is None:  # the worker notes its send after it
-                    time.sleep(0.0005)
-                rcv, trk, snt = marks[i]
-                parts.append((rcv - t0, trk - rcv, snt - trk, got - snt))
-        sock.close()
-        stop.set()
-        th.join(2)
-    stream.close()
-    parts = 1e3 * np.array(parts)
-    return {"latency": np.array(lat), "dropped": server.dropped, "parts": np.median(parts, axis=0)}
+            sender.send_message(msg, wait=False)
+            got = receiver.wait(i)
+            if got is not None:
+                lat[i] = 1e3 * (got - t0)
+        proc.communicate(timeout=120)
+    finally:
+        if sender is not None:
+            sender.stop()
+        if proc.poll() is None:
+            proc.kill()
+        receiver.stop()
+    lines = [json.loads(x) for x in jsonl.read_text().splitlines()]
+    keep = [x for x in lines if x["index"] >= 7 and x["index"] in lat]  # the first pass fills the window
+    return {"latency": np.array([lat[x["index"]] for x in keep]),
+            "update": np.array([x["latency_ms"] for x in keep]),
+            "delivery": np.array([x["delivery_ms"] for x in keep]),
+            "states": Counter(x["state"] for x in keep)}
 
 
 def main(argv=None) -> int:
@@ -280,14 +336,27 @@ def main(argv=None) -> int:
           "median target)")
     print(f"      {full[0]:7.2f} {full[1]:7.2f} ms  (not in the sum) the whole pipeline on the window, the route "
           "when the warm one is closed (localize_detections with the ranking)")
+    mods, funcs = cpu_by_module(tp)
+    print(f"  CPU of the settled update by zframe module (cProfile over 28 updates; numpy / OpenCV time given to the "
+          f"zframe function that called it; share of the whole; {_load()}):")
+    cmed = float(np.median(r["cpu"]))
+    for k, v in mods.items():
+        if v >= 0.01:
+            print(f"      {100 * v:5.1f} %  ~{v * cmed:5.1f} ms  {k}")
+    print(f"      (ms: the share times this run's median CPU per update, {cmed:.1f} ms)")
+    print("    the functions that spend most of it (own time and the numpy / OpenCV time of their calls):")
+    for k, v in funcs.items():
+        print(f"      {100 * v:5.1f} %  {k}")
     g = bench_igtl(tp, args.messages)
     lat = g["latency"]
-    p50, p95 = float(np.median(lat)), float(np.percentile(lat, 95))
-    print(f"  IGTL IMAGE in -> TRANSFORM out over loopback, {lat.size} messages: median {p50:.1f} ms, p95 {p95:.1f} ms "
-          f"({p95 / 20.0:.1f}x the 20 ms p95 target); {g['dropped']} dropped")
-    a, b, c, _ = g["parts"]
-    print(f"    where the time goes (median ms): IMAGE sent -> received, checked and decoded {a:.1f}; tracker update "
-          f"{b:.1f}; TRANSFORM and state STRING packed and sent {c:.1f} (the receiver reads the TRANSFORM meanwhile)")
+    p50, p95, p99 = (float(np.percentile(lat, q)) for q in (50, 95, 99))
+    print(f"  IGTL IMAGE in -> TRANSFORM out over loopback (pyigtl sender -> zframe track --igtl-listen -> pyigtl "
+          f"receiver), {lat.size} messages ({dict(g['states'])}): p50 {p50:.1f} ms, p95 {p95:.1f} ms, p99 {p99:.1f} ms "
+          f"({p95 / 20.0:.1f}x the 20 ms p95 target)")
+    upd, dlv = np.median(g["update"]), np.median(g["delivery"])
+    print(f"    where the time goes (median ms): the tracker's update {upd:.1f}; IMAGE received -> TRANSFORM written "
+          f"{dlv:.1f} (update included: {dlv - upd:.1f} in decoding, the queue and sending); pyigtl's sender, "
+          f"loopback and pyigtl's receiver {float(np.median(lat - g['delivery'])):.1f}")
     print(f"  ({_load()})")
     return 0
 

@@ -380,6 +380,58 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def test_igtl_link_send_writes_any_messages_together_and_reconnects():
+    """IgtlLink.send (PoseStream's way out): pyigtl messages and packed bytes, in order,
+    on a socket with Nagle off; a receiver that closed is reconnected once."""
+    import threading
+
+    import pyigtl
+
+    from zframe.igtl import IgtlError, IgtlLink
+
+    srv = socket.create_server(("127.0.0.1", 0))
+    port = srv.getsockname()[1]
+    got: list[bytes] = []
+
+    def serve(n_conns):
+        for k in range(n_conns):
+            conn, _ = srv.accept()
+            data = b""
+            conn.settimeout(5)
+            while len(data) < sizes[k]:
+                chunk = conn.recv(1 << 16)
+                if not chunk:
+                    break
+                data += chunk
+            got.append(data)
+            conn.close()
+
+    string = pyigtl.StringMessage("settled index=3", device_name="ZFrameToScannerState")
+    tf = pyigtl.TransformMessage(np.eye(4), device_name="ZFrameToScanner").pack()
+    sizes = [len(tf) + len(string.pack()), len(tf)]
+    th = threading.Thread(target=serve, args=(2,), daemon=True)
+    th.start()
+    with IgtlLink("127.0.0.1", port, timeout_s=5) as link:
+        assert link.send(tf, string) == sizes[0]
+        assert link._sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY)
+        deadline = time.monotonic() + 5
+        while link.connected and time.monotonic() < deadline:  # the receiver closes after reading
+            time.sleep(0.01)
+        assert link.send(tf) == sizes[1]  # over a new connection
+        th.join(5)
+        assert link.connections == 2
+        with pytest.raises(TypeError):
+            link.send("not a message")
+    assert [len(g) for g in got] == sizes
+    first = pyigtl.MessageBase.parse_header(got[0][:58])
+    assert first["message_type"] == "TRANSFORM" and got[0][:len(tf)] == tf
+    second = pyigtl.MessageBase.parse_header(got[0][len(tf):len(tf) + 58])
+    assert second["message_type"] == "STRING" and second["device_name"] == "ZFrameToScannerState"
+    srv.close()
+    with pytest.raises(IgtlError, match="no OpenIGTLink server"):
+        IgtlLink("127.0.0.1", port, timeout_s=1).send(tf)
+
+
 @pytest.mark.slow
 def test_live_igtl_stream_matches_the_replay_of_the_same_images(tmp_path):
     """pyigtl sends IMAGE messages of a moving phantom to ``zframe track --igtl-listen``;

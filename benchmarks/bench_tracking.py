@@ -259,7 +259,8 @@ def bench_igtl(tp, n_messages: int) -> dict:
     jsonl = tmp / "live.jsonl"
     proc = subprocess.Popen([sys.executable, "-m", "zframe.cli", "track", "--igtl-listen", str(p_in), "--igtl",
                              f"127.0.0.1:{p_out}", "--igtl-every", "--out", str(jsonl), "--max-images",
-                             str(n_messages)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                             str(n_messages)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            cwd=tmp)  # (not the checkout: ``-m`` would import zframe from the working directory)
     sender = None
     lat = {}
     try:

@@ -235,6 +235,39 @@ def _timed_receiver(port: int):
     return server
 
 
+def igtl_cpu(tp, n: int = 30) -> dict:
+    """CPU (ms per call, median of ``n``) of the server's own work per message: the
+    IMAGE's CRC-64 check, its decoding (:func:`~zframe.tracking.igtl_server.decode_image`),
+    and packing the TRANSFORM and state STRING (:class:`~zframe.tracking.output.PoseStream`)."""
+    import pyigtl
+    import pyigtl.messages as pm
+
+    from zframe.tracking import Tracker
+    from zframe.tracking.igtl_server import decode_image
+    from zframe.tracking.output import PoseStream
+
+    im = tp.images[0].volume
+    msg = pyigtl.ImageMessage(im.voxels[0][None].astype(np.float32), ijk_to_world_matrix=_geo(im).ijk_to_lps(),
+                              world_coordinate_system="lps", timestamp=1000.0, device_name="Image")
+    body = msg.pack()[58:]
+    tr = Tracker("z001")
+    for k in range(3):
+        v = tp.images[k].volume
+        up = tr.update(v.voxels[0], _geo(v), float(k))
+    stream = PoseStream("127.0.0.1", 9, every=True)  # (packing only: nothing is sent, no connection opened)
+
+    def cpu(fn):
+        ts = []
+        for _ in range(n):
+            t = time.process_time()
+            fn()
+            ts.append(time.process_time() - t)
+        return 1e3 * float(np.median(ts))
+
+    return {"CRC-64": cpu(lambda: pm.CRC64(body)), "decoding": cpu(lambda: decode_image({"version": 1}, body)),
+            "packing": cpu(lambda: stream._payloads(up))}
+
+
 def bench_igtl(tp, n_messages: int) -> dict:
     """IMAGE in -> TRANSFORM out end to end: a pyigtl ``OpenIGTLinkClient`` sends IMAGE
     messages to ``zframe track --igtl-listen`` (a subprocess, as deployed; ``--igtl-every``,
@@ -358,6 +391,10 @@ def main(argv=None) -> int:
     print(f"    where the time goes (median ms): the tracker's update {upd:.1f}; IMAGE received -> TRANSFORM written "
           f"{dlv:.1f} (update included: {dlv - upd:.1f} in decoding, the queue and sending); pyigtl's sender, "
           f"loopback and pyigtl's receiver {float(np.median(lat - g['delivery'])):.1f}")
+    own = igtl_cpu(tp)
+    print("    the server's own CPU per message (ms, median of 30): " + ", ".join(f"{k} {v:.2f}" for k, v in own.items())
+          + f"; in all {sum(own.values()):.2f} (the rest of the time between receipt and sending is the hand-off "
+          "between threads and waiting for a core)")
     print(f"  ({_load()})")
     return 0
 

@@ -295,7 +295,7 @@ def bench_igtl(tp, n_messages: int) -> dict:
                              str(n_messages)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             cwd=tmp)  # (not the checkout: ``-m`` would import zframe from the working directory)
     sender = None
-    lat = {}
+    lat, gap = {}, {}
     try:
         deadline = time.monotonic() + 120
         while True:  # wait for the listener
@@ -316,6 +316,7 @@ def bench_igtl(tp, n_messages: int) -> dict:
             got = receiver.wait(i)
             if got is not None:
                 lat[i] = 1e3 * (got - t0)
+                gap[i] = 1e3 * (receiver.states[i] - got)
         proc.communicate(timeout=120)
     finally:
         if sender is not None:
@@ -328,7 +329,8 @@ def bench_igtl(tp, n_messages: int) -> dict:
     return {"latency": np.array([lat[x["index"]] for x in keep]),
             "update": np.array([x["latency_ms"] for x in keep]),
             "delivery": np.array([x["delivery_ms"] for x in keep]),
-            "states": Counter(x["state"] for x in keep)}
+            "states": Counter(x["state"] for x in keep),
+            "string_after_ms": np.array([gap[x["index"]] for x in keep])}
 
 
 def main(argv=None) -> int:
@@ -391,6 +393,9 @@ def main(argv=None) -> int:
     print(f"    where the time goes (median ms): the tracker's update {upd:.1f}; IMAGE received -> TRANSFORM written "
           f"{dlv:.1f} (update included: {dlv - upd:.1f} in decoding, the queue and sending); pyigtl's sender, "
           f"loopback and pyigtl's receiver {float(np.median(lat - g['delivery'])):.1f}")
+    gap = g["string_after_ms"]
+    print(f"    the state STRING arrived {np.median(gap):.2f} ms after its TRANSFORM (median; max {gap.max():.2f} ms: a "
+          "STRING held back by Nagle's algorithm until the TRANSFORM is acknowledged would show here)")
     own = igtl_cpu(tp)
     print("    the server's own CPU per message (ms, median of 30): " + ", ".join(f"{k} {v:.2f}" for k, v in own.items())
           + f"; in all {sum(own.values()):.2f} (the rest of the time between receipt and sending is the hand-off "

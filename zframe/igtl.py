@@ -383,8 +383,10 @@ def send_transform(
 
 
 class IgtlLink:
-    """A lasting OpenIGTLink client connection that sends TRANSFORM messages and reads
-    what the receiver sends back (to find its acknowledgements).
+    """A lasting OpenIGTLink client connection that sends TRANSFORM messages
+    (:meth:`send_transform`, with their delivery confirmed) or any messages
+    (:meth:`send`, a stream's), and reads what the receiver sends back (to find its
+    acknowledgements).
 
     Parameters
     ----------

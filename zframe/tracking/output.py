@@ -19,6 +19,10 @@ OpenIGTLinkIF, a robot controller) over one lasting connection
   ``lost``): ``"<state> index=<i> time_s=<t> pose=<sent|none>"``, so a receiver that
   reads version-1 headers only still knows the state, and no receiver ever takes the
   last pose it got for the current one without being told otherwise.
+
+The two leave together, in one write with Nagle's algorithm off (:meth:`IgtlLink.send
+<zframe.igtl.IgtlLink.send>`): the STRING never waits behind the TRANSFORM's
+acknowledgement.
 """
 
 from __future__ import annotations

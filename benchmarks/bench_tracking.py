@@ -4,12 +4,15 @@
    scanned repeatedly, frame still, window full): median and 99th percentile of
    ``Tracker.update`` wall time, and where the time goes (detection, the move test,
    the window's refit by stage), against the targets median <= 5 ms, p99 <= 15 ms.
-2. **IGTL IMAGE in to TRANSFORM out** over loopback: a sender thread sends one IMAGE
-   message at a time (the next one after the TRANSFORM of the last arrived, so nothing
-   queues), the :class:`~zframe.tracking.igtl_server.ImageServer` receives it, the
-   tracker updates, :class:`~zframe.tracking.output.PoseStream` sends the TRANSFORM
-   (``--igtl-every``) to a receiver thread; the time from just before the IMAGE is
-   sent to the TRANSFORM's last byte read, p50 / p95, against the target p95 <= 20 ms.
+2. **IGTL IMAGE in to TRANSFORM out** over loopback, as deployed: a pyigtl
+   ``OpenIGTLinkClient`` sends one IMAGE message at a time (the next one after the
+   TRANSFORM of the last arrived, so nothing queues) to ``zframe track --igtl-listen``
+   (a subprocess, ``--igtl-every``), a pyigtl ``OpenIGTLinkServer`` receives the
+   TRANSFORMs; the time from pyigtl's ``send_message`` to the TRANSFORM unpacked, p50 /
+   p95 / p99, against the target p95 <= 20 ms, with the update and receipt-to-sent times
+   from the run's JSONL, the server's own CPU per message, and how long after its
+   TRANSFORM the state STRING arrives.
+3. **Where the CPU goes** by zframe module and function (cProfile).
 
 Wall-clock figures on a shared machine are noisy: each figure is printed with the load
 average beside it; the update loop is repeated (``--repeat``) and the per-image minimum

@@ -505,6 +505,26 @@ def test_live_igtl_stream_matches_the_replay_of_the_same_images(tmp_path):
     assert all(x["delivery_ms"] > 0 for x in lines)
 
 
+@pytest.mark.parametrize("seed", [21, 24, 27])
+def test_a_second_step_soon_after_a_first_is_never_settled_at_the_old_pose(seed):
+    """Two 0.5 mm steps two images apart: after the first the window holds one or two
+    images, too little to tell a second step from an artefact (its test is weak), so the
+    image that spoils its fit is left out without the old pose vouched for at it. Every
+    settled pose is within the issue's 0.3 mm of the truth at its image (before: the old
+    pose was called settled at the first image after the second step, 0.50 mm off)."""
+    step = {"kind": "step", "shift_mm": [0.5, 0, 0], "rotate_deg": [0, 0, 0]}
+    traj = [{"kind": "still", "images": 10}, step, {"kind": "still", "images": 2}, step,
+            {"kind": "still", "images": 6}]
+    tp = render_trajectory("paper", traj, seed=seed, **SMALL)
+    _, ups = _run(tp)
+    settled = [u for u in ups if u.ok]
+    assert len(settled) >= 12 and ups[-1].ok
+    worst = max(_err(tp, u)[0] for u in settled)
+    assert worst < 0.3, [(u.index, u.state, round(_err(tp, u)[0], 3)) for u in settled]
+    left = [u for u in ups if u.state == "acquiring" and u.index > 10]
+    assert all(u.frame_to_lps is None and "rests on too little" in u.reason for u in left)
+
+
 def test_an_image_that_cannot_show_the_frame_is_lost_and_the_track_relocks_at_once():
     tp = render_trajectory("paper", [{"kind": "still", "images": 6}], seed=3, **SMALL)
     tracker, ups = _run(tp)

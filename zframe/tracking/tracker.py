@@ -20,7 +20,11 @@ The state says what the pose is worth:
 
 ``acquiring``
     No pose yet, or a pose from fewer than ``settle_images`` images since the stream
-    started (or since the frame was lost).
+    started (or since the frame was lost); or, for one image, none: the image spoilt the
+    fit of a settled window whose pose rests on too little to tell an artefact from a
+    move (a parameter on one slice's centres, :mod:`zframe.support`), so that pose is
+    not vouched for at this image (a well-supported window leaves such an image out
+    once and stays settled; two in a row restart it).
 ``settled``
     The window holds ``settle_images`` or more images that agree on one pose, and it
     passed ``localize``'s quality checks. The window never holds images from before and
@@ -430,6 +434,17 @@ class Tracker:
                 self._spoilt = e
                 vol, ordered, _ = self._volume()
                 self._image_of = np.array([im.index for im in ordered], int)
+                thin = _thin(self._fit.uncertainty)
+                if self._state == "settled" and thin:
+                    # A window whose pose rests on too little (a parameter on one slice's
+                    # centres: its uncertainty is widened, zframe.support) cannot tell an
+                    # artefact from a move its test is too weak to see: its pose is not
+                    # vouched for at this image. The next image decides (it agrees: settled
+                    # again; it spoils the fit too: a move).
+                    return self._report(e, "acquiring", f"image {e.image.index} left out: with it the window's pose "
+                                        f"failed its checks ({why}), and the window's pose rests on too little "
+                                        f"({thin}) to tell an artefact from a move; no pose until the next image",
+                                        test, pose_ok=False, keep_state=True)
                 return self._report(e, self._state, f"image {e.image.index} left out: with it the window's pose "
                                     f"failed its checks ({why}); the pose is the window's without it", test)
             if self._spoilt is not None:
@@ -619,6 +634,13 @@ class Tracker:
                            fit.uncertainty if has else None, slices, 0.0, reason, test,
                            self._moved_at if state == "moving" else None,
                            fit.n_centres if has else 0, fit.rms_mm if has else None)
+
+
+def _thin(uncertainty) -> str:
+    """The pose parameters ``uncertainty`` says rest on too little (one slice's
+    centres: :attr:`zframe.support.PoseSupport.thin`), named, or "" when none does."""
+    support = getattr(uncertainty, "support", None)
+    return ", ".join(str(getattr(p, "name", p)) for p in (getattr(support, "thin", None) or ()))
 
 
 def _with(update: TrackUpdate, **changes) -> TrackUpdate:

@@ -380,6 +380,58 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def test_igtl_link_send_writes_any_messages_together_and_reconnects():
+    """IgtlLink.send (PoseStream's way out): pyigtl messages and packed bytes, in order,
+    on a socket with Nagle off; a receiver that closed is reconnected once."""
+    import threading
+
+    import pyigtl
+
+    from zframe.igtl import IgtlError, IgtlLink
+
+    srv = socket.create_server(("127.0.0.1", 0))
+    port = srv.getsockname()[1]
+    got: list[bytes] = []
+
+    def serve(n_conns):
+        for k in range(n_conns):
+            conn, _ = srv.accept()
+            data = b""
+            conn.settimeout(5)
+            while len(data) < sizes[k]:
+                chunk = conn.recv(1 << 16)
+                if not chunk:
+                    break
+                data += chunk
+            got.append(data)
+            conn.close()
+
+    string = pyigtl.StringMessage("settled index=3", device_name="ZFrameToScannerState")
+    tf = pyigtl.TransformMessage(np.eye(4), device_name="ZFrameToScanner").pack()
+    sizes = [len(tf) + len(string.pack()), len(tf)]
+    th = threading.Thread(target=serve, args=(2,), daemon=True)
+    th.start()
+    with IgtlLink("127.0.0.1", port, timeout_s=5) as link:
+        assert link.send(tf, string) == sizes[0]
+        assert link._sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY)
+        deadline = time.monotonic() + 5
+        while link.connected and time.monotonic() < deadline:  # the receiver closes after reading
+            time.sleep(0.01)
+        assert link.send(tf) == sizes[1]  # over a new connection
+        th.join(5)
+        assert link.connections == 2
+        with pytest.raises(TypeError):
+            link.send("not a message")
+    assert [len(g) for g in got] == sizes
+    first = pyigtl.MessageBase.parse_header(got[0][:58])
+    assert first["message_type"] == "TRANSFORM" and got[0][:len(tf)] == tf
+    second = pyigtl.MessageBase.parse_header(got[0][len(tf):len(tf) + 58])
+    assert second["message_type"] == "STRING" and second["device_name"] == "ZFrameToScannerState"
+    srv.close()
+    with pytest.raises(IgtlError, match="no OpenIGTLink server"):
+        IgtlLink("127.0.0.1", port, timeout_s=1).send(tf)
+
+
 @pytest.mark.slow
 def test_live_igtl_stream_matches_the_replay_of_the_same_images(tmp_path):
     """pyigtl sends IMAGE messages of a moving phantom to ``zframe track --igtl-listen``;
@@ -451,6 +503,26 @@ def test_live_igtl_stream_matches_the_replay_of_the_same_images(tmp_path):
     lines = [json.loads(x) for x in jsonl.read_text().splitlines()]
     assert [x["state"] for x in lines] == [e.state for e in expected]
     assert all(x["delivery_ms"] > 0 for x in lines)
+
+
+@pytest.mark.parametrize("seed", [21, 24, 27])
+def test_a_second_step_soon_after_a_first_is_never_settled_at_the_old_pose(seed):
+    """Two 0.5 mm steps two images apart: after the first the window holds one or two
+    images, too little to tell a second step from an artefact (its test is weak), so the
+    image that spoils its fit is left out without the old pose vouched for at it. Every
+    settled pose is within the issue's 0.3 mm of the truth at its image (before: the old
+    pose was called settled at the first image after the second step, 0.50 mm off)."""
+    step = {"kind": "step", "shift_mm": [0.5, 0, 0], "rotate_deg": [0, 0, 0]}
+    traj = [{"kind": "still", "images": 10}, step, {"kind": "still", "images": 2}, step,
+            {"kind": "still", "images": 6}]
+    tp = render_trajectory("paper", traj, seed=seed, **SMALL)
+    _, ups = _run(tp)
+    settled = [u for u in ups if u.ok]
+    assert len(settled) >= 12 and ups[-1].ok
+    worst = max(_err(tp, u)[0] for u in settled)
+    assert worst < 0.3, [(u.index, u.state, round(_err(tp, u)[0], 3)) for u in settled]
+    left = [u for u in ups if u.state == "acquiring" and u.index > 10]
+    assert all(u.frame_to_lps is None and "rests on too little" in u.reason for u in left)
 
 
 def test_an_image_that_cannot_show_the_frame_is_lost_and_the_track_relocks_at_once():

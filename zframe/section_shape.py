@@ -49,6 +49,7 @@ each estimate rests on is kept (:class:`StackShape`).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -107,15 +108,15 @@ class Section:
     tan2: float
     radius_mm: float
 
-    @property
+    @cached_property
     def along(self) -> float:
-        """Measured second moment along ``d``, mm^2."""
+        """Measured second moment along ``d``, mm^2 (computed once per section)."""
         d = self.direction
         return float(d @ self.moments @ d)
 
-    @property
+    @cached_property
     def across(self) -> float:
-        """Measured second moment across ``d`` (in the plane), mm^2."""
+        """Measured second moment across ``d`` (in the plane), mm^2 (computed once per section)."""
         w = np.array([-self.direction[1], self.direction[0]])
         return float(w @ self.moments @ w)
 
@@ -213,18 +214,19 @@ def _consensus_q(tilted: list[Section], c: np.ndarray, q_votes: list, q_prior: f
     """
     if not tilted:
         return q_prior
+    # Per-section terms once; every candidate's test is then elementwise, in the same
+    # floating-point operations (and order) as the per-section formula.
+    dcd = np.array([float(s.direction @ c @ s.direction) for s in tilted])
+    sh = np.array([shift(s) for s in tilted])
+    t2 = np.array([s.tan2 for s in tilted])
+    along = np.array([s.along for s in tilted])
 
     def on_shape(q: float) -> np.ndarray:
-        ok = []
-        for s in tilted:
-            d = s.direction
-            pred = float(d @ c @ d) + shift(s) + (q + shift(s)) * s.tan2
-            ratio = s.along / max(pred, 1e-9)
-            ok.append(1 / tol <= ratio <= tol)
-        return np.array(ok)
+        ratio = along / np.maximum(dcd + sh + (q + sh) * t2, 1e-9)
+        return (1 / tol <= ratio) & (ratio <= tol)
 
     tan2 = float(np.median([s.tan2 for s in tilted]))
-    base = float(np.median([float(s.direction @ c @ s.direction) for s in tilted]))
+    base = float(np.median(dcd))
 
     def prior_agrees(q: float) -> bool:
         ratio = (base + q_prior * tan2) / max(base + q * tan2, 1e-9)

@@ -158,15 +158,17 @@ def _information_shares(jac: np.ndarray, groups: np.ndarray) -> np.ndarray:
     norm = np.outer(scale, scale)
     var = np.diag(np.linalg.pinv(a / norm)) / scale**2
     labels = np.unique(groups)
-    out = np.ones((len(labels), jac.shape[1]))
-    for gi, g in enumerate(labels):
-        jg = jac[groups == g]
-        evals, evecs = np.linalg.eigh((a - jg.T @ jg) / norm)
-        null = evals < 1e-10 * max(float(evals.max()), 1e-300)
-        undetermined = (np.abs(evecs[:, null]) > 1e-6).any(axis=1)
-        live = evecs[:, ~null]
-        var_without = np.einsum("jk,k,jk->j", live, 1.0 / evals[~null], live) / scale**2
-        out[gi] = np.where(undetermined, 1.0, 1.0 - var / np.maximum(var_without, 1e-300))
+    # Every group's information without it at once (one batched eigh; LAPACK per matrix).
+    without = np.stack([(a - jac[groups == g].T @ jac[groups == g]) / norm for g in labels])
+    evals, evecs = np.linalg.eigh(without)
+    null = evals < 1e-10 * np.maximum(evals.max(axis=1, keepdims=True), 1e-300)
+    undetermined = ((np.abs(evecs) > 1e-6) & null[:, None, :]).any(axis=2)
+    inv = np.where(null, 0.0, 1.0 / np.where(null, 1.0, evals))
+    var_without = np.einsum("gjk,gk,gjk->gj", evecs, inv, evecs) / scale**2
+    # An undetermined parameter's ratio is computed and discarded (np.where evaluates both
+    # sides): its overflow is not a warning the caller can act on.
+    with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+        out = np.where(undetermined, 1.0, 1.0 - var / np.maximum(var_without, 1e-300))
     return np.clip(out, 0.0, 1.0)
 
 

@@ -106,6 +106,15 @@ _MIN_GROUP_CENTRES = 4
 #: The per-tube error is estimated when some tube is seen in at least this many slices
 #: (two centres always lie on a line: no residual shows it).
 _TUBE_MIN_SLICES = 3
+#: Fewest slices for the delete-one-slice jackknife (:func:`_slice_jackknife_excess`): with
+#: fewer its own degrees of freedom (slices - 1) are too few to say anything.
+_JACKKNIFE_MIN_SLICES = 4
+#: False-alarm probability of the jackknife's excess over the model (family-wise over the
+#: 6 pose directions): below it the slices show nothing the model does not, and the
+#: model's estimate (more degrees of freedom) stands alone.
+_JACKKNIFE_ALPHA = 0.05
+#: Draws and seed of the largest-root quantile's fixed Monte-Carlo sample.
+_ROOT_SAMPLES, _ROOT_SEED = 4000, 20261221
 #: Condition number of the normal matrix beyond which the centres do not determine the
 #: pose (its covariance would be meaningless).
 _MAX_CONDITION = 1e12
@@ -146,10 +155,15 @@ class UncertaintyParams:
         Also estimate an error shared by all centres of one tube, the same in every
         slice (intensity shading, a tube off its model position): it does not average
         down over slices.
+    slice_jackknife : bool
+        Also hold the covariance to at least the delete-one-slice jackknife's (errors of
+        a few slices' own that the variance components spread over all centres: cut
+        sections at a tube end, an air pocket; see :func:`_slice_jackknife_excess`).
     """
 
     group_by_kind: bool = True
     tube_effect: bool = True
+    slice_jackknife: bool = True
 
 
 @dataclass(frozen=True, eq=False)
@@ -399,6 +413,18 @@ def _error_components(frame, obs: Observations, w: np.ndarray, kind: np.ndarray,
             basis = np.zeros((n, 2, len(tubes), 2))
             basis[np.arange(n), :, np.searchsorted(tubes, obs.tube), :] = w
             comps.append(_Component("tube", basis=basis.reshape(2 * n, 2 * len(tubes))))
+            # The same per tube, growing linearly along the slab normal (mm per mm of
+            # the slice's position from the tube's mean): a tube whose sections drift
+            # across the slab (shading or a fill that changes along it, a tube off its
+            # model direction). Only for tubes in 3+ slices (a line through two centres
+            # leaves no residual).
+            pos = np.einsum("ni,ni->n", obs.plane_point_lps, obs.normal)
+            slope = np.zeros((n, 2, len(tubes), 2))
+            for ti, t in enumerate(tubes):
+                m = obs.tube == t
+                if counts[t] >= _TUBE_MIN_SLICES:
+                    slope[np.flatnonzero(m), :, ti, :] = w[m] * (pos[m] - pos[m].mean())[:, None, None]
+            comps.append(_Component("tube slope", basis=slope.reshape(2 * n, 2 * len(tubes))))
     return comps
 
 
@@ -458,6 +484,7 @@ def pose_uncertainty(
     whitening: np.ndarray | None = None,
     group_by_kind: bool = True,
     tube_effect: bool = True,
+    slice_jackknife: bool = True,
 ) -> PoseUncertainty:
     """The covariance of a fitted pose and the TRE at a target (module docstring).
 
@@ -483,6 +510,9 @@ def pose_uncertainty(
     tube_effect : bool
         Also estimate an error shared by all centres of a tube (constant across slices:
         intensity shading, a tube off its model position), default true.
+    slice_jackknife : bool
+        Hold the covariance to at least the delete-one-slice jackknife's, direction by
+        direction (default true; 4+ slices).
 
     Returns
     -------
@@ -526,17 +556,109 @@ def pose_uncertainty(
     for sc, name in zip(scales, (c.name for c in components)):
         if name == "tube":
             tube_sd = float(np.sqrt(sc))
+        elif name == "tube slope":
+            continue
         else:
             # In mm: undo the whitening's average gain so the figure reads as a centre error.
             wg = w if name == "all" else w[kind == name]
             gain2 = float(np.mean(np.einsum("nij,nij->n", wg, wg)) / 2.0)
             noise_sd[name] = float(np.sqrt(sc / gain2))
+    if slice_jackknife:  # errors the variance components miss, as the slices show them
+        excess = _slice_jackknife_excess(res, jac, jtj, obs.slice_index, scales, components)
+        if excess is not None:
+            cov_excess, dof_excess = excess
+            parts = np.concatenate([parts, cov_excess[None]])
+            scales = np.r_[scales, 1.0]
+            scale_cov = np.pad(scale_cov, ((0, 1), (0, 1)))
+            scale_cov[-1, -1] = 2.0 / dof_excess  # a chi-square of dof_excess degrees, scaled
     model = _model_covariance(frame, obs, pose, w, jac, jtj_inv)
     if model is not None:  # a calibrated frame's own error: known, not estimated here
         parts = np.concatenate([parts, model[None]])
         scales = np.r_[scales, 1.0]
         scale_cov = np.pad(scale_cov, ((0, 1), (0, 1)))
     return _summary(_Parts(scales, scale_cov, parts), pose, target, noise_sd, tube_sd, n)
+
+
+def _slice_jackknife_excess(res: np.ndarray, jac: np.ndarray, jtj: np.ndarray, slice_index: np.ndarray,
+                            scales: np.ndarray, components: list) -> tuple[np.ndarray, float] | None:
+    """The pose covariance the slices show beyond what the variance components make of
+    them: ``(excess, G - 1)``, or None when there is none to speak of, fewer than
+    :data:`_JACKKNIFE_MIN_SLICES` slices, or a slice without which the pose is
+    undetermined.
+
+    ``V_J`` is the delete-one-slice jackknife covariance of the pose (Shao & Tu, *The
+    Jackknife and Bootstrap*, 1995, ch. 2; linearised: without slice ``s`` the pose moves
+    by ``d_s = (J^T J - J_s^T J_s)^-1 J_s^T r_s``, the one-step deletion of the
+    Gauss-Newton fit), ``V_J = (G - 1) / G sum_s (d_s - mean d)(d_s - mean d)^T`` over
+    the ``G`` slices. It assumes nothing about the errors inside a slice (their size,
+    shape, correlation) and holds them independent **between** slices only: the
+    slice-level counterpart of the cluster-robust sandwich. What ``V_J`` would be if
+    the model's slice-to-slice components (the per-kind noise; not the per-tube error,
+    which every slice shares and a slice jackknife cannot see) were the whole error is
+    computed exactly, ``W = E[V_J]`` (the ``d_s`` are linear in the residuals, whose
+    covariance is ``M E M``). In ``W``'s whitened parameters ``V_J`` is about a Wishart
+    matrix of ``G - 1`` degrees over ``G - 1`` under the model, so its largest
+    eigenvalue is compared with that of such a matrix (:func:`_largest_root_quantile`,
+    Roy's largest root); a direction beyond its
+    ``1 - _JACKKNIFE_ALPHA`` quantile shows errors the model
+    misses, and there ``V_J - W`` is added: where the model's errors are the slices'
+    (the home phantoms) nothing is; where some slices carry errors of their own that
+    the model spreads over all centres (the sections at a tube end, an air pocket, a
+    slab edge: on the issue-23 clinical scans a few end slices' centres 0.1-0.25 mm off
+    in one direction, a tilt of the pose that no residual shows as such) what the
+    slices show is. Its degrees of freedom are ``G - 1``.
+    """
+    labels, group = np.unique(np.asarray(slice_index), return_inverse=True)
+    g_n = len(labels)
+    if g_n < _JACKKNIFE_MIN_SLICES:
+        return None
+    rows = np.repeat(group, 2)
+    n_p = jac.shape[1]
+    gains = np.zeros((g_n, n_p, len(res)))  # d_s = gains[s] @ r
+    for k in range(g_n):
+        m = rows == k
+        a_without = jtj - jac[m].T @ jac[m]
+        if np.linalg.cond(a_without) > _MAX_CONDITION:
+            return None
+        gains[k][:, m] = np.linalg.solve(a_without, jac[m].T)
+    centred = gains - gains.mean(axis=0)
+    dev = centred @ res
+    v_jack = (g_n - 1) / g_n * (dev.T @ dev)
+    # W = (G-1)/G sum_s C_s M E M C_s^T, E the slice-to-slice components (diagonal).
+    e_diag = sum((scales[i] * c.diag for i, c in enumerate(components) if c.diag is not None),
+                 np.zeros(len(res)))
+    if not np.any(e_diag > 0):
+        return None
+    q, _ = np.linalg.qr(jac)
+    flat = centred.reshape(g_n * n_p, -1)
+    cm = flat - (flat @ q) @ q.T  # C M (M = I - Q Q^T)
+    w_exp = (g_n - 1) / g_n * np.einsum("sik,k,sjk->ij", cm.reshape(g_n, n_p, -1), e_diag, cm.reshape(g_n, n_p, -1))
+    evals_w, evecs_w = np.linalg.eigh(0.5 * (w_exp + w_exp.T))
+    if evals_w.min() <= 0:
+        return None
+    half = evecs_w * np.sqrt(evals_w)  # W = half half^T
+    inv_half = evecs_w / np.sqrt(evals_w)
+    ratio = inv_half.T @ v_jack @ inv_half
+    mu, vec = np.linalg.eigh(0.5 * (ratio + ratio.T))
+    limit = _largest_root_quantile(len(mu), g_n - 1)
+    over = mu > limit
+    if not over.any():
+        return None
+    qs = half @ vec[:, over]
+    excess = (qs * (mu[over] - 1.0)) @ qs.T
+    return 0.5 * (excess + excess.T), float(g_n - 1)
+
+
+@lru_cache(maxsize=64)
+def _largest_root_quantile(p: int, dof: int) -> float:
+    """The ``1 - _JACKKNIFE_ALPHA`` quantile of the largest eigenvalue of ``Z^T Z / dof``,
+    ``Z`` a ``dof x p`` standard normal matrix (Roy's largest root of a Wishart matrix
+    with identity scale), from a fixed sample of :data:`_ROOT_SAMPLES` draws (seeded:
+    the same number every time; Monte-Carlo error about 1 %)."""
+    rng = np.random.default_rng(_ROOT_SEED)
+    z = rng.standard_normal((_ROOT_SAMPLES, dof, p))
+    roots = np.linalg.eigvalsh(np.einsum("kij,kil->kjl", z, z) / dof)[:, -1]
+    return float(np.quantile(roots, 1.0 - _JACKKNIFE_ALPHA))
 
 
 def _model_covariance(frame, obs, pose, w, jac, jtj_inv) -> np.ndarray | None:
@@ -682,7 +804,7 @@ def fit_uncertainty(frame: FrameModel, obs: Observations, fit, method: str, targ
     has it). ``None`` when the centres are too few or do not determine the pose."""
     try:
         u = pose_uncertainty(frame, obs, fit.pose, fit.inliers, target_frame_mm, group_by_kind=params.group_by_kind,
-                             tube_effect=params.tube_effect)
+                             tube_effect=params.tube_effect, slice_jackknife=params.slice_jackknife)
     except ValueError:  # too few centres to measure the noise, or a singular fit
         return None
     if method != "multi-slice":

@@ -250,15 +250,28 @@ def test_a_move_seen_through_one_tube_is_named_in_the_refusal():
     fill's end make slices 2-11 and 12-17 want poses 0.28 mm / 0.29 deg apart. Without
     tube P6 no move is found, but the other tubes alone do not decide every pose
     parameter (z rests on few diagonal centres), so it may be motion: still refused,
-    and the result now names P6 and what to check (before: "the frame moved" alone)."""
+    and the result now names P6 and what to check (before: "the frame moved" alone).
+    That was the classical F test's alarm; the shipped test (its null from the measured
+    error model) calls this still frame still."""
+    from zframe.consistency import ConsistencyParams
+    from zframe.pipeline import LocalizeParams
+
     ph = phantom.render(phantom.load_scenario("paper", **FEW_DIAGONAL_CROSSINGS), 6)
-    loc = localize(ph.volume)
+    # The test as it was (the classical F test, any pull of 0.05 mm harmful) found the split; the shipped
+    # test, whose null holds the errors a tube's centres share, finds none: a still frame.
+    classical = LocalizeParams(consistency=ConsistencyParams(error_model=False, harm_confidence=None))
+    loc = localize(ph.volume, params=classical)
     if loc.ok:
         assert _tre(loc, ph) <= loc.uncertainty.tre_95_mm
     else:
         assert "moved between slices 11 and 12" in loc.error
     said = [w for w in loc.warnings if "without tube P6's centres no move is found" in w]
     assert said and "check that P6 is filled" in said[0] and "scan more slices" in said[0], loc.warnings
+    shipped = localize(ph.volume)
+    assert not any("want different poses" in w for w in shipped.warnings), shipped.warnings
+    assert shipped.motion is None or not shipped.motion.moved
+    if shipped.ok:
+        assert _tre(shipped, ph) <= shipped.uncertainty.tre_95_mm
 
 
 def test_a_move_made_by_one_tube_alone_is_not_motion():
@@ -279,11 +292,21 @@ def test_a_move_made_by_one_tube_alone_is_not_motion():
                                      + rng.standard_normal((len(obs), 1)) * obs.v_dir)
     import dataclasses as dc
 
+    from zframe.consistency import ConsistencyParams
+
     biased = dc.replace(obs, centre_lps=noisy + shift)
-    motion = detect_motion(loc.frame_model, biased, loc.pose)
+    # The test as it was (the classical F test, any pull harmful) calls it a move; leaving P4
+    # out clears it.
+    classical = ConsistencyParams(error_model=False, harm_confidence=None)
+    motion = detect_motion(loc.frame_model, biased, loc.pose, classical)
     assert motion.moved, motion.describe()
-    kept, note = confirm_motion(loc.frame_model, biased, loc.pose, motion)
+    kept, note = confirm_motion(loc.frame_model, biased, loc.pose, motion, classical)
     assert not kept.moved and "only through tube" in note and "P4" in note.split("centres")[0], note
+    # The shipped test (its null from the split fit's measured error model, the pull
+    # judged against the pose's own uncertainty) with the same confirmation: not motion.
+    shipped = detect_motion(loc.frame_model, biased, loc.pose)
+    kept, note = confirm_motion(loc.frame_model, biased, loc.pose, shipped)
+    assert not kept.moved, (shipped.describe(), note)
 
 
 def test_a_real_move_survives_leaving_any_tube_out():

@@ -87,6 +87,22 @@ class ConsistencyParams:
         far their pose is from the others') when they hold at least this many centres...
     group_min_share : float
         ...and their own fit keeps at least this share of them.
+    error_model : bool
+        The null distribution of a split from the residuals' measured error model (the
+        variance components of :mod:`zframe.uncertainty`: noise per tube kind, errors a
+        tube's centres share), not from independent noise of one scale: on still
+        clinical-look frames the latter called 1e-6-level splits in about a fifth of
+        them (errors a tube's centres share are no move). False: the classical F test.
+    harm_confidence : float or None
+        A significant split that is not a robust move (``min_effect_se``) counts as
+        motion through its pull on the common pose only when the larger group's own
+        pose lies outside the common pose's confidence region of this level (its
+        covariance from :func:`zframe.uncertainty.pose_uncertainty`, slices' jackknife
+        included): within it, the pose and its reported uncertainty already cover the
+        larger group's pose (on still clinical-look frames a slice or a few at the
+        slab's end, whose sections a tube end or an air pocket biases, pulled the pose
+        by 0.04-0.08 mm and were called moved). None: any pull of ``min_effect_mm`` /
+        ``min_effect_deg``.
     """
 
     alpha: float = 1e-6
@@ -97,6 +113,8 @@ class ConsistencyParams:
     min_centres: int = 8
     group_min_centres: int = 4
     group_min_share: float = 0.7
+    error_model: bool = True
+    harm_confidence: float | None = 0.95
 
 
 @dataclass(frozen=True)
@@ -147,17 +165,75 @@ class MotionTest:
                 f"{self.threshold_p:.1e})")
 
 
-def _projection_gain(j: np.ndarray, r: np.ndarray) -> tuple[float, int, np.ndarray]:
+def _projection_gain(j: np.ndarray, r: np.ndarray, basis: bool = False):
     """``r' H r`` for the projection H onto the column space of j, its rank, and the
-    least-squares solution."""
+    least-squares solution (and, with ``basis``, an orthonormal basis of that space)."""
     if j.shape[0] == 0:
-        return 0.0, 0, np.zeros(j.shape[1])
+        out = (0.0, 0, np.zeros(j.shape[1]))
+        return out + (np.zeros((0, 0)),) if basis else out
     u, s, vt = np.linalg.svd(j, full_matrices=False)
     keep = s > s.max() * 1e-8 if s.size and s.max() > 0 else np.zeros(0, bool)
     u, s, vt = u[:, keep], s[keep], vt[keep]
     proj = u.T @ r
     sol = vt.T @ (proj / s)
-    return float(proj @ proj), int(keep.sum()), sol
+    out = (float(proj @ proj), int(keep.sum()), sol)
+    return out + (u,) if basis else out
+
+
+@dataclass(frozen=True, eq=False)
+class _ErrorModel:
+    """The residuals' error covariance as :mod:`zframe.uncertainty` measures it (its
+    variance components: independent noise per tube kind, an error shared by a tube's
+    centres, one growing along the slab), for the null distribution of a split.
+
+    A still frame's split gain is ``g = r^T P r`` (``P`` the projection onto the two
+    groups' own pose corrections beyond the common one), ``r = M e``. With ``e`` of
+    covariance ``E = sum_k s_k C_k``, ``E[g] = tr(B^T E B)`` and ``var g = 2 tr((B^T E
+    B)^2)`` (``B = M U``, ``U`` an orthonormal basis of the groups' Jacobian columns), so
+    ``g / E[g]`` is about ``chi2(nu1) / nu1`` (Satterthwaite, ``nu1 = 2 E[g]^2 / var g``);
+    the scales are estimated, with ``nu2`` degrees of freedom of their own (from the
+    variance components' covariance), so the test is ``F(nu1, nu2)``. With independent
+    noise of one scale this is the classical F test of the module docstring (``nu1 = q``);
+    with errors that a tube's centres share, it no longer mistakes them for a move (a
+    per-tube offset pulls the two groups' poses apart by different amounts, since the
+    groups see the tubes at different places).
+    """
+
+    q: np.ndarray
+    components: list
+    r: np.ndarray
+
+    @classmethod
+    def of(cls, frame: FrameModel, obs: Observations, w: np.ndarray, r: np.ndarray, j: np.ndarray) -> _ErrorModel:
+        from .uncertainty import error_components
+
+        components = error_components(frame, obs, w)
+        return cls(np.linalg.qr(j)[0], components, r)
+
+    def split_test(self, gain: float, in_a: np.ndarray, ua: np.ndarray, ub: np.ndarray) -> tuple[float, float]:
+        """``(g / E[g], p)`` of one split (rows ``in_a`` in the first group; ``ua``,
+        ``ub`` orthonormal bases of the groups' Jacobian columns, in their own rows)."""
+        n = len(in_a)
+        u = np.zeros((n, ua.shape[1] + ub.shape[1]))
+        u[in_a, :ua.shape[1]] = ua
+        u[~in_a, ua.shape[1]:] = ub
+        b = u - self.q @ (self.q.T @ u)
+        # The scales from the split fit's own residuals (what is left when each group has
+        # its own pose): a move between the groups does not inflate them.
+        from .uncertainty import variance_components
+
+        scales, scale_cov = variance_components(self.r - u @ (u.T @ self.r), u, self.components)
+        terms = [b.T @ c.times(b) for c in self.components]
+        t = np.array([float(np.trace(x)) for x in terms])
+        mean = float(scales @ t)
+        if mean <= 0:
+            return float("inf"), 0.0
+        beb = sum(sc * x for sc, x in zip(scales, terms))
+        nu1 = 2.0 * mean**2 / max(2.0 * float(np.sum(beb * beb)), 1e-300)  # var g = 2 tr((B^T E B)^2)
+        var_mean = float(t @ scale_cov @ t)
+        nu2 = 2.0 * mean**2 / var_mean if var_mean > 0 else 1e6
+        f_stat = gain / mean
+        return f_stat, float(fdtrc(nu1, min(nu2, 1e6), f_stat))
 
 
 def _effect(frame: FrameModel, pose: RigidTransform, delta: np.ndarray) -> tuple[float, float]:
@@ -213,18 +289,22 @@ def detect_motion(frame: FrameModel, obs: Observations, pose: RigidTransform,
     n = r.size
     n_splits = len(slices) - 1
     threshold = params.alpha / n_splits
+    null = _ErrorModel.of(frame, obs, w, r, j) if params.error_model else None
     best = None
     for i in range(n_splits):
         a = rows_place <= i
-        gain_a, pa, da = _projection_gain(j[a], r[a])
-        gain_b, pb, db = _projection_gain(j[~a], r[~a])
+        gain_a, pa, da, ua = _projection_gain(j[a], r[a], basis=True)
+        gain_b, pb, db, ub = _projection_gain(j[~a], r[~a], basis=True)
         q = pa + pb - 6
         dof = n - pa - pb
         if pa < 6 or pb < 6 or dof <= 0:
             continue  # a group that does not determine a pose of its own cannot show a move
-        rss_split = max(rss0 - gain_a - gain_b, 1e-30)
-        f_stat = ((gain_a + gain_b) / q) / (rss_split / dof)
-        p = float(fdtrc(q, dof, f_stat))
+        if null is not None:
+            f_stat, p = null.split_test(gain_a + gain_b, a, ua, ub)
+        else:
+            rss_split = max(rss0 - gain_a - gain_b, 1e-30)
+            f_stat = ((gain_a + gain_b) / q) / (rss_split / dof)
+            p = float(fdtrc(q, dof, f_stat))
         if best is None or p < best[1]:
             best = (i, p, f_stat, da, db)
     if best is None:
@@ -240,9 +320,34 @@ def detect_motion(frame: FrameModel, obs: Observations, pose: RigidTransform,
     big = effect_mm >= params.min_effect_mm or effect_deg >= params.min_effect_deg
     robust_move = big and effect_mm >= params.min_effect_se * se_mm
     harmful = major_mm >= params.min_effect_mm or major_deg >= params.min_effect_deg
+    if p < threshold and harmful and not robust_move and params.harm_confidence is not None:
+        # The pull harms the reported pose only beyond what its own uncertainty says.
+        harmful = _outside_confidence(frame, obs, pose, db if (~a).sum() >= a.sum() else da, params.harm_confidence)
     moved = p < threshold and (robust_move or harmful)
     return MotionTest(bool(moved), slices[i], tuple(slices[: i + 1]), tuple(slices[i + 1:]), float(f_stat), p,
                       threshold, effect_mm, effect_deg, se_mm, major_mm, major_deg)
+
+
+def _outside_confidence(frame: FrameModel, obs: Observations, pose: RigidTransform, delta: np.ndarray,
+                        confidence: float) -> bool:
+    """Is the pose change ``delta`` (the larger group's own pose from the common one,
+    :mod:`zframe.uncertainty`'s parameters) outside the common pose's ``confidence``
+    region, as :func:`zframe.uncertainty.pose_uncertainty` measures it on these centres
+    (Mahalanobis distance against the chi-square quantile of 6 degrees)? True when
+    that covariance cannot be had."""
+    from scipy.special import chdtri  # scipy.stats.chi2.isf
+
+    from .uncertainty import pose_uncertainty
+
+    try:
+        cov = pose_uncertainty(frame, obs, pose).covariance
+    except ValueError:
+        return True
+    try:
+        d2 = float(delta @ np.linalg.solve(cov, delta))
+    except np.linalg.LinAlgError:
+        return True
+    return d2 > float(chdtri(6, 1.0 - confidence))
 
 
 def _jackknife_se(frame, pose, j, r, in_a, obs) -> float:

@@ -86,6 +86,8 @@ from .transform import RigidTransform
 
 __all__ = [
     "DEFAULT_TARGET_FRAME_MM",
+    "error_components",
+    "variance_components",
     "PoseUncertainty",
     "UncertaintyParams",
     "fit_uncertainty",
@@ -426,6 +428,23 @@ def _error_components(frame, obs: Observations, w: np.ndarray, kind: np.ndarray,
                     slope[np.flatnonzero(m), :, ti, :] = w[m] * (pos[m] - pos[m].mean())[:, None, None]
             comps.append(_Component("tube slope", basis=slope.reshape(2 * n, 2 * len(tubes))))
     return comps
+
+
+def error_components(frame: FrameModel, obs: Observations, w: np.ndarray, group_by_kind: bool = True,
+                     tube_effect: bool = True) -> list[_Component]:
+    """The error covariance structures of :func:`pose_uncertainty` for centres ``obs``
+    (LPS mm) with whitening maps ``w`` ``(N, 2, 2)``: whitened, ``2N x 2N``, as objects
+    with ``times(x)`` (``C @ x``), ``quad(r)`` and ``dense()``; their scales come from
+    :func:`variance_components`."""
+    kind = np.array([_kind(t) for t in frame.tubes])[obs.tube]
+    return _error_components(frame, obs, w, kind, group_by_kind, tube_effect)
+
+
+def variance_components(res: np.ndarray, jac: np.ndarray, components: list) -> tuple[np.ndarray, np.ndarray]:
+    """The scales of ``components`` measured from whitened residuals ``res`` of a fit
+    with whitened Jacobian ``jac`` (``2N x 6``), and their covariance (unbiased moment
+    estimates; see :func:`pose_uncertainty`)."""
+    return _variance_components(res, jac, components)
 
 
 def _variance_components(res: np.ndarray, jac: np.ndarray, components: list[_Component]

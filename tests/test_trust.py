@@ -334,3 +334,83 @@ def test_a_real_move_survives_leaving_any_tube_out():
         obs = plain.stages.observations.select(np.asarray(plain.stages.fit.inliers, bool))
         kept, note = confirm_motion(plain.frame_model, obs, plain.pose, plain.motion)
         assert kept.moved and note == ""
+
+
+def _still_with_a_biased_end_slice(rng, n_slices=13, shift_mm=0.2, noise_mm=0.05):
+    """Synthetic centres of a still frame (z001) whose first slice's centres all share one
+    in-plane error (a tube end or an air pocket biasing that slice's sections the same
+    way, as on the issue-23 clinical scans: 0.1-0.25 mm there, noise-free)."""
+    import dataclasses as dc
+
+    from synthetic_obs import crossing_observations
+
+    from zframe.geometry import load_frame
+    from zframe.transform import RigidTransform
+
+    frame = load_frame("z001")
+    truth = RigidTransform.from_euler_deg("xyz", [4.0, -6.0, 25.0], [3.0, -2.0, 1.5], intrinsic=False)
+    planes = np.linspace(-12.0, 12.0, n_slices)
+    obs = crossing_observations(frame, truth, planes, noise_mm, rng)
+    first = obs.slice_index == obs.slice_index.min()
+    ang = rng.uniform(0.0, 2.0 * np.pi)
+    shift = shift_mm * (np.cos(ang) * obs.u_dir + np.sin(ang) * obs.v_dir)
+    return frame, truth, dc.replace(obs, centre_lps=obs.centre_lps + np.where(first[:, None], shift, 0.0))
+
+
+def test_an_end_slice_with_an_error_of_its_own_is_covered_and_not_called_motion():
+    """Issue 23: one slice whose centres share an error (no residual shows it as such:
+    the pose tilts to meet it). The bound held in about 2/3 of such frames and the motion
+    test called about 3/4 of them moved; the slice jackknife (zframe.uncertainty) and the
+    error-model null with the pull judged against the pose's own uncertainty
+    (zframe.consistency) keep the coverage and call them still."""
+    from zframe.consistency import ConsistencyParams, detect_motion
+    from zframe.robust import plain_fit
+    from zframe.solving import MultiSlice
+    from zframe.uncertainty import pose_uncertainty
+
+    rng = np.random.default_rng(11)
+    target = np.array([0.0, 0.0, 100.0])
+    old_motion = ConsistencyParams(error_model=False, harm_confidence=None)
+    n, covered, covered_old, alarms, alarms_old = 30, 0, 0, 0, 0
+    for _ in range(n):
+        frame, truth, obs = _still_with_a_biased_end_slice(rng)
+        fit = plain_fit(MultiSlice, frame, obs, truth)
+        err = np.linalg.norm(fit.pose.apply(target) - truth.apply(target))
+        covered += err <= pose_uncertainty(frame, obs, fit.pose, fit.inliers, target).tre_95_mm
+        covered_old += err <= pose_uncertainty(frame, obs, fit.pose, fit.inliers, target,
+                                               slice_jackknife=False).tre_95_mm
+        alarms += detect_motion(frame, obs, fit.pose).moved
+        alarms_old += detect_motion(frame, obs, fit.pose, old_motion).moved
+    assert covered >= 0.93 * n and covered_old <= 0.8 * n, (covered, covered_old)
+    assert alarms <= 1 and alarms_old >= 0.5 * n, (alarms, alarms_old)
+
+
+def test_a_move_of_the_frame_is_still_found():
+    """Recall of the shipped motion test on synthetic centres (13 slices, 0.05 mm noise):
+    the frame moved 0.5 mm after the 7th slice."""
+    import dataclasses as dc
+
+    from synthetic_obs import crossing_observations
+
+    from zframe.consistency import detect_motion
+    from zframe.geometry import load_frame
+    from zframe.robust import plain_fit
+    from zframe.solving import MultiSlice
+    from zframe.transform import RigidTransform
+
+    frame = load_frame("z001")
+    truth = RigidTransform.from_euler_deg("xyz", [4.0, -6.0, 25.0], [3.0, -2.0, 1.5], intrinsic=False)
+    moved = RigidTransform.from_rotvec_deg([0.0, 0.0, 0.0], [0.5, 0.0, 0.0]) @ truth
+    planes = np.linspace(-12.0, 12.0, 13)
+    rng = np.random.default_rng(7)
+    found = 0
+    for _ in range(20):
+        a = crossing_observations(frame, truth, planes, 0.05, rng)
+        b = crossing_observations(frame, moved, planes, 0.05, rng)
+        late = a.slice_index > np.unique(a.slice_index)[6]
+        late_b = b.slice_index > np.unique(b.slice_index)[6]
+        obs = dc.replace(a, centre_lps=a.centre_lps.copy())
+        obs.centre_lps[late] = b.centre_lps[late_b]  # the same crossings, the frame moved
+        fit = plain_fit(MultiSlice, frame, obs, truth)
+        found += detect_motion(frame, obs, fit.pose).moved
+    assert found >= 18, found

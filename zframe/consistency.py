@@ -21,6 +21,14 @@ false-alarm probability ``alpha / (number of splits)`` (Bonferroni). The noise s
 the fit's own: on a real scan whose frame differs from its model by a few tenths of a
 millimetre the residuals are larger and only a correspondingly larger step counts.
 
+That F test holds for independent noise of one scale. The shipped null
+(``ConsistencyParams.error_model``, :class:`_ErrorModel`) is the residuals' measured
+error model instead, the variance components of :mod:`zframe.uncertainty` (noise per tube
+kind, an offset and a drift shared by a tube's centres) estimated from the split fit's
+own residuals (so that a move does not inflate them), with the split gain's mean and
+variance under it and a Satterthwaite ``F(nu1, nu2)``: it reduces to the F test above
+for one independent scale.
+
 Only splits whose two groups each determine a full pose (Jacobian rank 6) are tested:
 a slice or two at the slab's end with a couple of centres cannot tell a move from a
 biased section (an air pocket at a tube's end). A significant split is reported as
@@ -32,6 +40,9 @@ jackknife standard error (a move survives leaving any centre out; a few biased
 sections do not), and the two groups' poses differ by at
 least ``min_effect_mm`` at the frame's tubes (RMS displacement of the tube end points)
 or ``min_effect_deg``: the test is exact enough on clean phantoms to flag a micrometre.
+The pull counts only when the larger group's own pose lies outside the common pose's
+``harm_confidence`` region (:func:`zframe.uncertainty.pose_uncertainty` on the same
+centres): within it, the reported pose and its bound already cover the larger group's.
 """
 
 from __future__ import annotations

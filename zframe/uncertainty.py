@@ -25,7 +25,18 @@ variance components (an unbiased moment estimator: ``E[r^T A r] = tr(A M E M)`` 
 - an error **shared by all centres of one tube**, the same in every slice (intensity
   shading across a section shifts its centroid; a tube off its model position). Such
   an error does not average down over slices; treating it as independent noise
-  would understate the pose error by up to the square root of the number of slices.
+  would understate the pose error by up to the square root of the number of slices;
+- an error of one tube's centres that **grows linearly along the slab** (``tube
+  slope``: the position of a centre's slice along the normal, from the tube's mean: a
+  tube whose sections drift across the slab, shading or a fill that changes along it, a
+  tube off its model direction), likewise shared across slices.
+
+The covariance is then held to at least the **delete-one-slice jackknife**'s
+(:func:`_slice_jackknife_excess`): errors that a few slices carry of their own (the
+sections at a tube end, an air pocket, a slab edge) are spread by the components above
+over every centre and do not show as such, yet tilt the pose; the jackknife holds the
+slices independent of each other and nothing more, and where it exceeds its expectation
+under the components (Roy's largest root beyond its 95 % quantile) the excess is added.
 
 The pose covariance is then the sandwich ``(J^T J)^-1 J^T E J (J^T J)^-1`` (whitened
 ``J``), ``E`` the estimated error covariance. Only the fit's inliers count, so a

@@ -250,15 +250,28 @@ def test_a_move_seen_through_one_tube_is_named_in_the_refusal():
     fill's end make slices 2-11 and 12-17 want poses 0.28 mm / 0.29 deg apart. Without
     tube P6 no move is found, but the other tubes alone do not decide every pose
     parameter (z rests on few diagonal centres), so it may be motion: still refused,
-    and the result now names P6 and what to check (before: "the frame moved" alone)."""
+    and the result now names P6 and what to check (before: "the frame moved" alone).
+    That was the classical F test's alarm; the shipped test (its null from the measured
+    error model) calls this still frame still."""
+    from zframe.consistency import ConsistencyParams
+    from zframe.pipeline import LocalizeParams
+
     ph = phantom.render(phantom.load_scenario("paper", **FEW_DIAGONAL_CROSSINGS), 6)
-    loc = localize(ph.volume)
+    # The test as it was (the classical F test, any pull of 0.05 mm harmful) found the split; the shipped
+    # test, whose null holds the errors a tube's centres share, finds none: a still frame.
+    classical = LocalizeParams(consistency=ConsistencyParams(error_model=False, harm_confidence=None))
+    loc = localize(ph.volume, params=classical)
     if loc.ok:
         assert _tre(loc, ph) <= loc.uncertainty.tre_95_mm
     else:
         assert "moved between slices 11 and 12" in loc.error
     said = [w for w in loc.warnings if "without tube P6's centres no move is found" in w]
     assert said and "check that P6 is filled" in said[0] and "scan more slices" in said[0], loc.warnings
+    shipped = localize(ph.volume)
+    assert not any("want different poses" in w for w in shipped.warnings), shipped.warnings
+    assert shipped.motion is None or not shipped.motion.moved
+    if shipped.ok:
+        assert _tre(shipped, ph) <= shipped.uncertainty.tre_95_mm
 
 
 def test_a_move_made_by_one_tube_alone_is_not_motion():
@@ -279,11 +292,21 @@ def test_a_move_made_by_one_tube_alone_is_not_motion():
                                      + rng.standard_normal((len(obs), 1)) * obs.v_dir)
     import dataclasses as dc
 
+    from zframe.consistency import ConsistencyParams
+
     biased = dc.replace(obs, centre_lps=noisy + shift)
-    motion = detect_motion(loc.frame_model, biased, loc.pose)
+    # The test as it was (the classical F test, any pull harmful) calls it a move; leaving P4
+    # out clears it.
+    classical = ConsistencyParams(error_model=False, harm_confidence=None)
+    motion = detect_motion(loc.frame_model, biased, loc.pose, classical)
     assert motion.moved, motion.describe()
-    kept, note = confirm_motion(loc.frame_model, biased, loc.pose, motion)
+    kept, note = confirm_motion(loc.frame_model, biased, loc.pose, motion, classical)
     assert not kept.moved and "only through tube" in note and "P4" in note.split("centres")[0], note
+    # The shipped test (its null from the split fit's measured error model, the pull
+    # judged against the pose's own uncertainty) with the same confirmation: not motion.
+    shipped = detect_motion(loc.frame_model, biased, loc.pose)
+    kept, note = confirm_motion(loc.frame_model, biased, loc.pose, shipped)
+    assert not kept.moved, (shipped.describe(), note)
 
 
 def test_a_real_move_survives_leaving_any_tube_out():
@@ -311,3 +334,83 @@ def test_a_real_move_survives_leaving_any_tube_out():
         obs = plain.stages.observations.select(np.asarray(plain.stages.fit.inliers, bool))
         kept, note = confirm_motion(plain.frame_model, obs, plain.pose, plain.motion)
         assert kept.moved and note == ""
+
+
+def _still_with_a_biased_end_slice(rng, n_slices=13, shift_mm=0.2, noise_mm=0.05):
+    """Synthetic centres of a still frame (z001) whose first slice's centres all share one
+    in-plane error (a tube end or an air pocket biasing that slice's sections the same
+    way, as on the issue-23 clinical scans: 0.1-0.25 mm there, noise-free)."""
+    import dataclasses as dc
+
+    from synthetic_obs import crossing_observations
+
+    from zframe.geometry import load_frame
+    from zframe.transform import RigidTransform
+
+    frame = load_frame("z001")
+    truth = RigidTransform.from_euler_deg("xyz", [4.0, -6.0, 25.0], [3.0, -2.0, 1.5], intrinsic=False)
+    planes = np.linspace(-12.0, 12.0, n_slices)
+    obs = crossing_observations(frame, truth, planes, noise_mm, rng)
+    first = obs.slice_index == obs.slice_index.min()
+    ang = rng.uniform(0.0, 2.0 * np.pi)
+    shift = shift_mm * (np.cos(ang) * obs.u_dir + np.sin(ang) * obs.v_dir)
+    return frame, truth, dc.replace(obs, centre_lps=obs.centre_lps + np.where(first[:, None], shift, 0.0))
+
+
+def test_an_end_slice_with_an_error_of_its_own_is_covered_and_not_called_motion():
+    """Issue 23: one slice whose centres share an error (no residual shows it as such:
+    the pose tilts to meet it). The bound held in about 2/3 of such frames and the motion
+    test called about 3/4 of them moved; the slice jackknife (zframe.uncertainty) and the
+    error-model null with the pull judged against the pose's own uncertainty
+    (zframe.consistency) keep the coverage and call them still."""
+    from zframe.consistency import ConsistencyParams, detect_motion
+    from zframe.robust import plain_fit
+    from zframe.solving import MultiSlice
+    from zframe.uncertainty import pose_uncertainty
+
+    rng = np.random.default_rng(11)
+    target = np.array([0.0, 0.0, 100.0])
+    old_motion = ConsistencyParams(error_model=False, harm_confidence=None)
+    n, covered, covered_old, alarms, alarms_old = 30, 0, 0, 0, 0
+    for _ in range(n):
+        frame, truth, obs = _still_with_a_biased_end_slice(rng)
+        fit = plain_fit(MultiSlice, frame, obs, truth)
+        err = np.linalg.norm(fit.pose.apply(target) - truth.apply(target))
+        covered += err <= pose_uncertainty(frame, obs, fit.pose, fit.inliers, target).tre_95_mm
+        covered_old += err <= pose_uncertainty(frame, obs, fit.pose, fit.inliers, target,
+                                               slice_jackknife=False).tre_95_mm
+        alarms += detect_motion(frame, obs, fit.pose).moved
+        alarms_old += detect_motion(frame, obs, fit.pose, old_motion).moved
+    assert covered >= 0.93 * n and covered_old <= 0.8 * n, (covered, covered_old)
+    assert alarms <= 1 and alarms_old >= 0.5 * n, (alarms, alarms_old)
+
+
+def test_a_move_of_the_frame_is_still_found():
+    """Recall of the shipped motion test on synthetic centres (13 slices, 0.05 mm noise):
+    the frame moved 0.5 mm after the 7th slice."""
+    import dataclasses as dc
+
+    from synthetic_obs import crossing_observations
+
+    from zframe.consistency import detect_motion
+    from zframe.geometry import load_frame
+    from zframe.robust import plain_fit
+    from zframe.solving import MultiSlice
+    from zframe.transform import RigidTransform
+
+    frame = load_frame("z001")
+    truth = RigidTransform.from_euler_deg("xyz", [4.0, -6.0, 25.0], [3.0, -2.0, 1.5], intrinsic=False)
+    moved = RigidTransform.from_rotvec_deg([0.0, 0.0, 0.0], [0.5, 0.0, 0.0]) @ truth
+    planes = np.linspace(-12.0, 12.0, 13)
+    rng = np.random.default_rng(7)
+    found = 0
+    for _ in range(20):
+        a = crossing_observations(frame, truth, planes, 0.05, rng)
+        b = crossing_observations(frame, moved, planes, 0.05, rng)
+        late = a.slice_index > np.unique(a.slice_index)[6]
+        late_b = b.slice_index > np.unique(b.slice_index)[6]
+        obs = dc.replace(a, centre_lps=a.centre_lps.copy())
+        obs.centre_lps[late] = b.centre_lps[late_b]  # the same crossings, the frame moved
+        fit = plain_fit(MultiSlice, frame, obs, truth)
+        found += detect_motion(frame, obs, fit.pose).moved
+    assert found >= 18, found

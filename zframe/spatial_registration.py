@@ -176,6 +176,13 @@ COPY_AGREEMENT = 1e-6
 #: matrix further off is not the RIGID transform it claims to be.
 _RIGID_TOL = 1e-6
 
+#: Largest Spatial Registration file read, bytes (on disk and once inflated, for a
+#: deflated transfer syntax): 16 MiB. An object is a few kilobytes plus about 250 bytes
+#: per referenced image, so 16 MiB holds tens of thousands of images; more is not a
+#: registration, and reading it whole (pydicom inflates a deflated data set at once)
+#: could take gigabytes.
+MAX_REGISTRATION_BYTES = 16 * 2**20
+
 # Namespace of the name-based UUIDs of Z-frame frames of reference and REG series: a
 # fixed UUID derived once from a URL naming the idea (never change it: every UID moves).
 _NAMESPACE = uuid.uuid5(uuid.NAMESPACE_URL, "https://github.com/zframe/zframe#frame-of-reference")
@@ -611,11 +618,31 @@ def load_registration(path: str | os.PathLike) -> SpatialRegistration:
     import pydicom
 
     _register_private_dictionary()
+    from .io._common import MAX_HEADER_BYTES
+    from .io.dicom import _dcmread
+
     p = Path(path)
     try:
-        ds = pydicom.dcmread(p)
+        size = p.stat().st_size
     except FileNotFoundError:
         raise InputError(f"{p}: no such file") from None
+    except OSError as exc:
+        raise InputError(f"{p}: cannot be read ({exc.strerror or exc})") from None
+    if size > MAX_REGISTRATION_BYTES:
+        raise InputError(f"{p}: {size:,} bytes, more than a Spatial Registration object holds "
+                         f"({MAX_REGISTRATION_BYTES:,} at most): not read")
+    try:
+        # bounded: a deflated data set is measured (inflated in chunks, nothing kept)
+        # before pydicom inflates it whole; the limit is MAX_REGISTRATION_BYTES
+        ds = _dcmread(p, max(MAX_REGISTRATION_BYTES - MAX_HEADER_BYTES, 0))
+    except FileNotFoundError:
+        raise InputError(f"{p}: no such file") from None
+    except InputError as exc:
+        if "inflates to more than" in str(exc):
+            raise InputError(f"{p}: its deflated data set inflates to more than {MAX_REGISTRATION_BYTES:,} bytes, "
+                             "more than a Spatial Registration object holds: refused before decoding (a "
+                             "decompression bomb)") from None
+        raise InputError(str(exc) if str(exc).startswith(str(p)) else f"{p}: {exc}") from None
     except Exception as exc:
         raise InputError(f"{p}: not a readable DICOM file ({exc})") from None
     try:
@@ -696,8 +723,9 @@ def _item_matrix(item, p: Path) -> np.ndarray:
         raise InputError(f"{p}: FrameOfReferenceTransformationMatrix (3006,00C6) is not 16 numbers: "
                          f"{values!r}") from None
     if m.shape != (16,) or not np.isfinite(m).all():
+        got = f"{m.size} values" if m.shape != (16,) else f"{int((~np.isfinite(m)).sum())} NaN or infinite values"
         raise InputError(f"{p}: FrameOfReferenceTransformationMatrix (3006,00C6) must hold 16 finite numbers, "
-                         f"got {m.size}")
+                         f"got {got}")
     return m.reshape(4, 4)
 
 

@@ -57,6 +57,9 @@ def add_track_parser(sub, handler=None) -> None:
     p.add_argument("--z-toward", default="S", help="patient direction frame +z points toward (default S)")
     p.add_argument("--x-toward", default=None, help="patient direction frame +x points toward (optional)")
     p.add_argument("--series", metavar="UID", help="SeriesInstanceUID when the folder holds several series")
+    p.add_argument("--nifti-transform", choices=["sform", "qform"],
+                   help="with --replay of a NIfTI whose sform and qform disagree: the one that holds the scanner "
+                   "geometry (default: refuse such a file)")
     p.add_argument("--slice-thickness", type=float, metavar="MM",
                    help="slice thickness of received images, mm (default: the IMAGE k spacing)")
     p.add_argument("--queue", type=int, default=32, metavar="N",
@@ -136,10 +139,17 @@ def run_track(args, check_outputs=None, emit=print, wrote=None) -> int:
     _check_args(args, check_outputs)
     _log_to_stderr(getattr(args, "verbose", False))
     tracker = _tracker(args)
+    replay = None
+    if args.replay:  # the headers are checked before any output is opened (or replaced)
+        from .replay import replay_images
+
+        warnings: list = []
+        replay = (replay_images(args.input, series=args.series, warnings=warnings,
+                                nifti_transform=getattr(args, "nifti_transform", None)), warnings)
     sinks = _Sinks(args)
     try:
         if args.replay:
-            n = _replay(args, tracker, sinks)
+            n = _replay(args, tracker, sinks, *replay)
         else:
             n = _listen(args, tracker, sinks)
     finally:
@@ -187,12 +197,9 @@ def _log_to_stderr(verbose: bool) -> None:
     lg.propagate = False
 
 
-def _replay(args, tracker, sinks) -> int:
+def _replay(args, tracker, sinks, images, warnings) -> int:
     from ..errors import InputError
-    from .replay import replay_images
 
-    warnings: list = []
-    images = replay_images(args.input, series=args.series, warnings=warnings)
     n = 0
     for im in images:
         for w in warnings:

@@ -14,10 +14,12 @@ larger than ``max_body_bytes`` (the connection is closed: the stream cannot be t
 past it), a sender that disconnects or stalls mid-message. Other message types
 (STATUS, GET_*, TRANSFORM, ...) are ignored.
 
-Received images wait in a bounded queue (``queue_size``); when the tracker falls
-behind, the **oldest** waiting image is dropped, counted and logged, so the socket is
-always read (never blocked by the tracker) and the pose is as fresh as the tracker can
-make it. The listening socket binds ``127.0.0.1`` by default.
+Received images wait in a bounded queue (``queue_size`` images, ``max_queue_bytes`` of
+pixels); when the tracker falls behind, the **oldest** waiting image is dropped, counted
+and logged, so the socket is always read (never blocked by the tracker) and the pose is
+as fresh as the tracker can make it. An image of more voxels than the loaders' limit
+(``zframe.io.MAX_VOXELS``) is refused before it is decoded, and at most
+``max_connections`` senders are served at once, so memory stays bounded. The listening socket binds ``127.0.0.1`` by default.
 """
 
 from __future__ import annotations
@@ -50,6 +52,14 @@ SCALAR_TYPES = {2: np.int8, 3: np.uint8, 4: np.int16, 5: np.uint16, 6: np.int32,
 MAX_BODY_BYTES = 128 * 1024 * 1024
 #: A sender that sends nothing for this long in the middle of a message is dropped, s.
 BODY_TIMEOUT_S = 5.0
+#: Images waiting in the queue hold at most this many bytes (their float32 pixels):
+#: beyond it the oldest are dropped as when the queue is full, so a flood of large
+#: images cannot exhaust memory (256 MiB: 32 waiting images of 1024 x 1024 x 2).
+MAX_QUEUE_BYTES = 256 * 1024 * 1024
+#: Senders connected at once; one more is closed at once with a log line (each holds a
+#: thread and up to ``max_body_bytes`` of a message being received). 8: a scanner
+#: bridge, Slicer and a few tools.
+MAX_CONNECTIONS = 8
 
 
 @dataclass(frozen=True, eq=False)
@@ -71,11 +81,18 @@ def _ts(sec: int, frac: int) -> float:
     return sec + frac / 2.0**32
 
 
-def decode_image(header: dict, body: bytes, slice_thickness_mm: float | None = None) -> tuple:
+def decode_image(header: dict, body: bytes, slice_thickness_mm: float | None = None,
+                 max_voxels: int | None = None) -> tuple:
     """``(pixels (n, rows, cols) float32, [SliceGeometry per slice])`` of an IMAGE body.
+
+    ``max_voxels``: the most voxels an image may have (default: the loaders' limit,
+    ``zframe.io.MAX_VOXELS`` or ``ZFRAME_MAX_VOXELS``), checked before any is decoded.
 
     Raises :class:`~zframe.errors.InputError` naming what is wrong.
     """
+    from ..io._common import MAX_VOXELS_ENV, _voxel_limit
+
+    limit = _voxel_limit(max_voxels)
     version = header["version"]
     meta = {}
     start, end = 0, len(body)
@@ -111,6 +128,9 @@ def decode_image(header: dict, body: bytes, slice_thickness_mm: float | None = N
     if tuple(sub_off) != (0, 0, 0) or (sub_size != size).any():
         raise InputError(f"IMAGE holds a subvolume (offset {list(sub_off)}, size {sub_size.tolist()} of "
                          f"{size.tolist()}); send whole images")
+    if int(np.prod(size)) > limit:
+        raise InputError(f"IMAGE of {size[0]}x{size[1]}x{size[2]} = {int(np.prod(size)):,} voxels, more than "
+                         f"zframe's limit of {limit:,} (raise {MAX_VOXELS_ENV} if such images are real)")
     dtype = np.dtype(SCALAR_TYPES[stype]).newbyteorder(">" if endian == 1 else "<")
     n_bytes = int(np.prod(size)) * dtype.itemsize
     data = content[_IMAGE_HEAD.size:]
@@ -166,7 +186,8 @@ class ImageServer:
 
     def __init__(self, port: int, host: str = "127.0.0.1", queue_size: int = 32,
                  slice_thickness_mm: float | None = None, max_body_bytes: int = MAX_BODY_BYTES,
-                 body_timeout_s: float = BODY_TIMEOUT_S):
+                 body_timeout_s: float = BODY_TIMEOUT_S, max_queue_bytes: int = MAX_QUEUE_BYTES,
+                 max_connections: int = MAX_CONNECTIONS, max_voxels: int | None = None):
         if not (isinstance(port, int) and 0 <= port <= 65535):
             raise InputError(f"--igtl-listen: port must be an integer in 0-65535, got {port!r}")
         if not (isinstance(queue_size, int) and queue_size >= 1):
@@ -176,6 +197,10 @@ class ImageServer:
         self.slice_thickness_mm = slice_thickness_mm
         self.max_body_bytes = int(max_body_bytes)
         self.body_timeout_s = float(body_timeout_s)
+        self.max_queue_bytes = int(max_queue_bytes)
+        self.max_connections = int(max_connections)
+        self.max_voxels = max_voxels
+        self._queued_bytes = 0
         self._queue: collections.deque = collections.deque()
         self._cond = threading.Condition()
         self._sock: socket.socket | None = None
@@ -243,7 +268,9 @@ class ImageServer:
                 if left is not None and left <= 0:
                     return None
                 self._cond.wait(left if left is not None else 0.5)
-            return self._queue.popleft()
+            item = self._queue.popleft()
+            self._queued_bytes -= item.pixels.nbytes
+            return item
 
     @property
     def waiting(self) -> int:
@@ -252,12 +279,15 @@ class ImageServer:
 
     def _put(self, item: ReceivedImage) -> None:
         with self._cond:
-            if len(self._queue) >= self.queue_size:
+            while self._queue and (len(self._queue) >= self.queue_size
+                                   or self._queued_bytes + item.pixels.nbytes > self.max_queue_bytes):
                 old = self._queue.popleft()
+                self._queued_bytes -= old.pixels.nbytes
                 self.dropped += 1
                 log.warning("the tracker is behind: dropped the oldest waiting image (%s #%d; %d dropped so far)",
                             old.device, old.sequence, self.dropped)
             self._queue.append(item)
+            self._queued_bytes += item.pixels.nbytes
             self.received += 1
             self._cond.notify_all()
 
@@ -270,8 +300,17 @@ class ImageServer:
                 continue
             except OSError:
                 return
-            self.connections += 1
             peer = f"{addr[0]}:{addr[1]}"
+            open_now = sum(1 for c in list(self._conns) if c.fileno() != -1)  # (readers discard their own)
+            if open_now >= self.max_connections:
+                log.warning("OpenIGTLink sender %s refused: %d senders are connected already (the most at once)",
+                            peer, open_now)
+                try:
+                    conn.close()
+                except OSError:
+                    pass
+                continue
+            self.connections += 1
             log.info("OpenIGTLink sender connected from %s", peer)
             t = threading.Thread(target=self._read_loop, args=(conn, peer), name=f"zframe-igtl-{peer}", daemon=True)
             self._conns.add(conn)
@@ -342,7 +381,8 @@ class ImageServer:
                     log.warning("%s: IMAGE '%s' #%d has a CRC mismatch: dropped", peer, dev, self._seq)
                     continue
                 try:
-                    pixels, geos = decode_image({"version": version}, body, self.slice_thickness_mm)
+                    pixels, geos = decode_image({"version": version}, body, self.slice_thickness_mm,
+                                                self.max_voxels)
                 except InputError as exc:
                     self.rejected += 1
                     log.warning("%s: IMAGE '%s' #%d refused: %s", peer, dev, self._seq, exc)

@@ -85,8 +85,9 @@ def _dt_seconds(text) -> float | None:
     return None if tm is None else day * 86400.0 + tm
 
 
-def _times(ds) -> dict:
-    """Candidate acquisition times (s) of one header, by rule."""
+def _times(ds, dates: bool = True) -> dict:
+    """Candidate acquisition times (s) of one header, by rule (``dates=False``: times of
+    day only)."""
     out = {}
     v = _dt_seconds(ds.get("AcquisitionDateTime", "")) if "AcquisitionDateTime" in ds else None
     if v is not None:
@@ -94,7 +95,7 @@ def _times(ds) -> dict:
     for date_kw, time_kw in (("AcquisitionDate", "AcquisitionTime"), ("ContentDate", "ContentTime")):
         t = _tm_seconds(ds.get(time_kw, "")) if time_kw in ds else None
         if t is not None:
-            d = _da_days(ds.get(date_kw, "")) if date_kw in ds else None
+            d = _da_days(ds.get(date_kw, "")) if (dates and date_kw in ds) else None
             out[time_kw] = t + (d * 86400.0 if d is not None else 0.0)
     return out
 
@@ -116,6 +117,26 @@ def acquisition_order(headers: list) -> tuple[list[int], list[float | None], str
             inst.append(None)
     key = [((c[rule] if rule else 0.0), (n if n is not None else np.inf), i)
            for i, (c, n) in enumerate(zip(cands, inst))]
+    dated = [_has_date(ds, rule) for ds in headers] if rule is not None else []
+    if dated and any(dated) and not all(dated):  # dates on some only: times of day for all
+        cands = [_times(ds, dates=False) for ds in headers]
+        key = [(c[rule], (n if n is not None else np.inf), i) for i, (c, n) in enumerate(zip(cands, inst))]
+        dated = [False]
+    if dated and not any(dated):
+        # Times of day without dates: a series that runs past midnight has its last
+        # images at small times. The largest gap in the times of day (> 12 h) is where
+        # the day ended: those before it are the next day's.
+        times = sorted({c[rule] for c in cands})
+        if len(times) > 1 and times[-1] - times[0] > _HALF_DAY_S:
+            gaps = np.diff(times)
+            j = int(np.argmax(gaps))
+            if gaps[j] > _HALF_DAY_S:
+                cut = times[j]
+                for c in cands:
+                    if c[rule] <= cut:
+                        c[rule] += 86400.0
+                key = [((c[rule] if rule else 0.0), (n if n is not None else np.inf), i)
+                       for i, (c, n) in enumerate(zip(cands, inst))]
     order = sorted(range(len(headers)), key=lambda i: key[i])
     if rule is None:
         return order, [None] * len(order), None
@@ -123,13 +144,25 @@ def acquisition_order(headers: list) -> tuple[list[int], list[float | None], str
     return order, [cands[i][rule] - t0 for i in order], rule
 
 
+#: Half a day, s: times of day (without dates) further apart than this in one series
+#: are taken to straddle midnight.
+_HALF_DAY_S = 43200.0
+
+
+def _has_date(ds, rule: str) -> bool:
+    if rule == "AcquisitionDateTime":
+        return True
+    kw = {"AcquisitionTime": "AcquisitionDate", "ContentTime": "ContentDate"}[rule]
+    return _da_days(ds.get(kw, "")) is not None if kw in ds else False
+
+
 def _geometry_of(volume, k: int) -> SliceGeometry:
     return SliceGeometry(volume.origins_lps[k], volume.row_dir, volume.col_dir, volume.pixel_spacing_mm,
                          volume.slice_thickness_mm)
 
 
-def replay_images(path: str | os.PathLike, series: str | None = None, warnings: list | None = None
-                  ) -> Iterator[ReplayImage]:
+def replay_images(path: str | os.PathLike, series: str | None = None, warnings: list | None = None,
+                  nifti_transform: str | None = None) -> Iterator[ReplayImage]:
     """The images of a recorded series in acquisition order (module docstring).
 
     Parameters
@@ -140,6 +173,9 @@ def replay_images(path: str | os.PathLike, series: str | None = None, warnings: 
         SeriesInstanceUID when the folder holds several series.
     warnings : list, optional
         Receives what was skipped or assumed (unreadable files, no time tags).
+    nifti_transform : {"sform", "qform"}, optional
+        For a NIfTI whose sform and qform disagree: the one to use (as
+        ``zframe.io.load(nifti_transform=)``); without it such a file is refused.
 
     Raises
     ------
@@ -155,10 +191,10 @@ def replay_images(path: str | os.PathLike, series: str | None = None, warnings: 
     if not p.exists():
         raise InputError(f"{p}: no such file or folder")
     if p.is_file() and _file_kind(p) == "nifti":
-        return _nifti_images(p, warnings)
+        return _nifti_images(p, warnings, nifti_transform)
     if p.is_file() and _file_kind(p) == "nrrd":
         raise InputError(f"{p}: an NRRD file holds one volume; replay needs a DICOM series or a NIfTI time series")
-    return _dicom_images(p, series, warnings)
+    return _dicom_images(p, series, warnings, nifti_transform)
 
 
 def _lone_nifti(folder: Path) -> Path | None:
@@ -187,7 +223,8 @@ def _one_stream(series: dict) -> list | None:
     return items if len(keys) == 1 and next(iter(keys))[1] is not None else None
 
 
-def _dicom_images(p: Path, series: str | None, warnings: list) -> Iterator[ReplayImage]:
+def _dicom_images(p: Path, series: str | None, warnings: list, nifti_transform: str | None = None
+                  ) -> Iterator[ReplayImage]:
     from ..io._common import _VoxelBudget, _voxel_limit
     from ..io.dicom import MultipleSeriesError, _dcmread, _load_dicom_files, _scan_folder, _series_infos
 
@@ -197,7 +234,7 @@ def _dicom_images(p: Path, series: str | None, warnings: list) -> Iterator[Repla
         nifti = None if scan.series else _lone_nifti(p)
         if nifti is not None:
             warnings.append(f"{p}: no DICOM images; replaying the NIfTI file {nifti.name}")
-            return _nifti_images(nifti, warnings)
+            return _nifti_images(nifti, warnings, nifti_transform)
         if not scan.series:
             what = f"{len(scan.non_dicom)} non-DICOM file(s)" if scan.non_dicom else "no DICOM image"
             raise InputError(f"{p}: no DICOM images found to replay ({what})")
@@ -223,6 +260,7 @@ def _dicom_images(p: Path, series: str | None, warnings: list) -> Iterator[Repla
             raise
         except Exception as exc:
             raise InputError(f"{p}: not a readable DICOM file ({exc})") from None
+    _check_one_frame_of_reference(p, items, warnings)
     order, times, rule = acquisition_order([ds for _, ds in items])
     if rule is None and len(items) > 1:
         warnings.append(f"{p}: no acquisition time common to all {len(items)} images (AcquisitionDateTime, "
@@ -249,6 +287,26 @@ def _dicom_images(p: Path, series: str | None, warnings: list) -> Iterator[Repla
     return gen()
 
 
+def _check_one_frame_of_reference(p: Path, items: list, warnings: list) -> None:
+    """Refuse a stream whose images lie in several frames of reference: positions in one
+    mean nothing in another (the patient table or landmark was reset), so one track
+    across them would carry a pose into a space it does not belong to."""
+    groups: dict = {}
+    for f, ds in items:
+        groups.setdefault(str(ds.get("FrameOfReferenceUID", "") or "").strip(), []).append(f)
+    named = {uid: fs for uid, fs in groups.items() if uid}
+    if len(named) > 1:
+        parts = "; ".join(f"{uid}: {len(fs)} image(s), e.g. {Path(fs[0]).name}" for uid, fs in sorted(named.items()))
+        raise InputError(f"{p}: the images lie in {len(named)} frames of reference (FrameOfReferenceUID "
+                         f"(0020,0052): {parts}); positions in one mean nothing in another, so one track "
+                         "cannot follow the frame across them: replay the images of each frame of reference "
+                         "on their own (one folder each)")
+    if named and "" in groups:
+        warnings.append(f"{p}: {len(groups[''])} image(s) have no FrameOfReferenceUID (0020,0052), e.g. "
+                        f"{Path(groups[''][0]).name}; they are taken to share the others' "
+                        f"({next(iter(named))})")
+
+
 _SLICE_CODES = {0: "seq_inc", 1: "seq_inc", 2: "seq_dec", 3: "alt_inc", 4: "alt_dec", 5: "alt_inc2", 6: "alt_dec2"}
 
 
@@ -273,7 +331,7 @@ def slice_acquisition_order(n: int, code: int) -> list[int]:
     return (inc[::-1])[1::2] + (inc[::-1])[0::2]
 
 
-def _nifti_images(p: Path, warnings: list) -> Iterator[ReplayImage]:
+def _nifti_images(p: Path, warnings: list, nifti_transform: str | None = None) -> Iterator[ReplayImage]:
     """A 3D or 4D NIfTI, volume by volume, slices in the header's acquisition order."""
     import nibabel as nib
 
@@ -289,7 +347,7 @@ def _nifti_images(p: Path, warnings: list) -> Iterator[ReplayImage]:
     budget.claim(_prod(shape), p, f"the NIfTI header (dim {' x '.join(map(str, shape))})")
     _check_nifti_extensions(p, 540 if magic in (b"n+2", b"ni2") else 348,
                             None if magic in (b"ni1", b"ni2") else int(float(hdr["vox_offset"])))
-    affine_ras, extra = _nifti_world(p, hdr)
+    affine_ras, extra = _nifti_world(p, hdr, nifti_transform)
     warnings.extend(extra)
     lps = np.diag([-1.0, -1.0, 1.0, 1.0]) @ affine_ras
     n_t = shape[3] if len(shape) == 4 else 1
@@ -303,10 +361,26 @@ def _nifti_images(p: Path, warnings: list) -> Iterator[ReplayImage]:
     if slice_dim not in (None, 2):
         warnings.append(f"{p}: the NIfTI slice dimension is {slice_dim}; slices are taken along the third axis")
     code = int(hdr["slice_code"]) if slice_dim == 2 else 0
+    if slice_dim is None and int(hdr["slice_code"]) != 0:
+        warnings.append(f"{p}: the NIfTI slice_code is {int(hdr['slice_code'])} but dim_info names no slice "
+                        "dimension, so it does not apply (nifti1.h); slices replayed in file order (sequential "
+                        "increasing): set dim_info's slice dimension if the code is meant")
+    if code not in _SLICE_CODES:
+        warnings.append(f"{p}: the NIfTI slice_code {code} is none of nifti1.h's (0-6); slices replayed in file "
+                        "order (sequential increasing), so their times may be wrong")
+        code = 0
     duration = float(hdr["slice_duration"] or 0.0) * {"msec": 1e-3, "usec": 1e-6}.get(unit, 1.0)
     if n_t > 1 and not (np.isfinite(tr) and tr > 0):
         warnings.append(f"{p}: pixdim[4] (the time between volumes) is {hdr['pixdim'][4]}; time_s unknown")
         tr = float("nan")
+    n_k = shape[2]
+    if duration != 0.0 and not (np.isfinite(duration) and duration > 0
+                                and (n_t == 1 or not np.isfinite(tr) or duration * n_k <= tr * (1 + 1e-6))):
+        spread = tr / n_k if (n_t > 1 and np.isfinite(tr)) else 0.0
+        warnings.append(f"{p}: the NIfTI slice_duration {hdr['slice_duration']} is not a time in which "
+                        f"{n_k} slices fit within a volume's {hdr['pixdim'][4]} (pixdim[4]); the slices are "
+                        f"taken {spread:g} s apart, spread over the volume's time")
+        duration = spread
     ci, cj, ck = lps[:3, 0], lps[:3, 1], lps[:3, 2]
     flipped = float(ck @ np.cross(ci, cj)) < 0  # the Volume stores such slices in reverse
     img = nib.load(str(p))

@@ -295,3 +295,19 @@ def test_one_wild_timestamp_does_not_stop_the_track():
         except InputError:
             refused += 1
     assert refused <= 2 and tracker.state == "settled"
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--slice-thickness", "nan"], "--slice-thickness nan: nan is not a finite number"),
+    (["--slice-thickness", "0"], "outside the plausible range"),
+    (["--igtl", "no-such-host.invalid:18944"], "does not resolve"),
+    (["--igtl", "localhost:99999"], "--igtl|port"),
+])
+def test_live_arguments_that_cannot_work_are_refused_at_once(args, message):
+    """Before: a NaN thickness was accepted and every message then refused one by one;
+    an unresolvable --igtl receiver failed each send while the track ran."""
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    r = subprocess.run([sys.executable, "-m", "zframe.cli", "track", "--igtl-listen", "0", "--max-images", "1",
+                        *args], capture_output=True, text=True, timeout=60, env=env)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert any(m in r.stderr for m in message.split("|")), r.stderr

@@ -271,3 +271,32 @@ def test_a_nifti_input_is_never_written_over(nifti, tmp_path):
     before = path.read_bytes()
     r = _cli("track", path, "--replay", "--out", path, "--force")
     assert r.returncode == 2 and "never writes over an input" in r.stderr and path.read_bytes() == before
+
+
+def test_a_time_series_longer_than_the_voxel_limit_is_replayed_volume_by_volume(nifti, monkeypatch):
+    """The limit bounds one volume (one is in memory at a time), not the series: before,
+    a series of more voxels in all than ``ZFRAME_MAX_VOXELS`` was refused whole."""
+    make, data, _ = nifti
+    path = make("long.nii.gz")
+    per_volume = int(np.prod(data.shape[:3]))
+    monkeypatch.setenv("ZFRAME_MAX_VOXELS", str(int(per_volume * 1.5)))
+    assert len(list(replay_images(path))) == 2 * N_SLICES
+    monkeypatch.setenv("ZFRAME_MAX_VOXELS", str(per_volume - 1))
+    with pytest.raises(InputError, match="per volume"):
+        replay_images(path)
+
+
+def test_a_truncated_nifti_series_is_refused_before_the_first_image(nifti, tmp_path):
+    import nibabel as nib
+
+    make, data, _ = nifti
+    gz = make("full.nii.gz")
+    raw_path = tmp_path / "full.nii"
+    nib.save(nib.load(gz), raw_path)
+    cut = tmp_path / "cut.nii"
+    cut.write_bytes(raw_path.read_bytes()[: raw_path.stat().st_size - 1000])
+    with pytest.raises(InputError, match="cut.nii: the header claims .* truncated"):
+        replay_images(cut)
+    out = tmp_path / "t.jsonl"
+    r = _cli("track", cut, "--replay", "--out", out)
+    assert r.returncode == 2 and not out.exists()

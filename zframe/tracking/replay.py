@@ -307,6 +307,28 @@ def _check_one_frame_of_reference(p: Path, items: list, warnings: list) -> None:
                         f"({next(iter(named))})")
 
 
+def _check_nifti_size(p: Path, hdr, magic: bytes, shape) -> None:
+    """Refuse an uncompressed single-file NIfTI shorter than its header's data (a truncated
+    file would fail only at the volume it lacks, after a part of the track)."""
+    from ..io._common import _prod
+
+    try:
+        itemsize = hdr.get_data_dtype().itemsize
+        offset = int(float(hdr["vox_offset"]))
+    except Exception as exc:
+        raise InputError(f"{p}: NIfTI datatype {int(hdr['datatype'])} or vox_offset cannot be read ({exc})") from None
+    if magic not in (b"n+1", b"n+2"):
+        return
+    with open(p, "rb") as fh:
+        if fh.read(2) == b"\x1f\x8b":
+            return
+    need = offset + _prod(shape) * itemsize
+    if p.stat().st_size < need:
+        raise InputError(f"{p}: the header claims {need:,} bytes (dim {' x '.join(map(str, shape))} of "
+                         f"{hdr.get_data_dtype()} at offset {offset}) but the file holds {p.stat().st_size:,}: "
+                         "truncated, or the header is wrong")
+
+
 _SLICE_CODES = {0: "seq_inc", 1: "seq_inc", 2: "seq_dec", 3: "alt_inc", 4: "alt_dec", 5: "alt_inc2", 6: "alt_dec2"}
 
 
@@ -344,7 +366,10 @@ def _nifti_images(p: Path, warnings: list, nifti_transform: str | None = None) -
     if not 3 <= len(shape) <= 4 or any(d < 1 for d in shape):
         raise InputError(f"{p}: NIfTI dim {dim}: replay needs a 3D volume or a 4D (x, y, z, t) time series")
     budget = _VoxelBudget(_voxel_limit(None))
-    budget.claim(_prod(shape), p, f"the NIfTI header (dim {' x '.join(map(str, shape))})")
+    # One volume is in memory at a time (they are read one by one), so the voxel limit
+    # bounds a volume, not the whole series: a long time series is replayable.
+    budget.claim(_prod(shape[:3]), p, f"the NIfTI header (dim {' x '.join(map(str, shape[:3]))} per volume)")
+    _check_nifti_size(p, hdr, magic, shape)
     _check_nifti_extensions(p, 540 if magic in (b"n+2", b"ni2") else 348,
                             None if magic in (b"ni1", b"ni2") else int(float(hdr["vox_offset"])))
     affine_ras, extra = _nifti_world(p, hdr, nifti_transform)
@@ -383,7 +408,7 @@ def _nifti_images(p: Path, warnings: list, nifti_transform: str | None = None) -
         duration = spread
     ci, cj, ck = lps[:3, 0], lps[:3, 1], lps[:3, 2]
     flipped = float(ck @ np.cross(ci, cj)) < 0  # the Volume stores such slices in reverse
-    img = nib.load(str(p))
+    img = nib.load(str(p), keep_file_open=True)  # (a .gz is then read on, not again from its start per volume)
 
     def gen():
         for t in range(n_t):

@@ -120,3 +120,25 @@ def test_the_end_of_each_still_phase_is_settled_and_close(replayed):
         assert x["state"] == "settled", (end, x["state"], x["reason"])
         dt, ang = _pose_error(x["frame_to_lps"], images[end][2])
         assert dt <= 0.05 and ang <= 0.1, (end, dt, ang)
+
+
+@pytest.mark.xfail(strict=True, reason="trackfast (zframe/tracking/tracker.py Tracker._moved): a move noticed in an "
+                   "image whose centres alone cannot be solved for a pose (5 centres of an oblique slice at the "
+                   "slab's edge) is reported 'lost' (moved_at None) though the image shows the frame and the reason "
+                   "says 'moved: ...'; the next image is 'settled' at once, so the step is never reported as a move "
+                   "('moving' / moved_at) within 2 images")
+def test_a_step_noticed_in_an_image_too_thin_for_a_pose_is_reported_moving():
+    from zframe.tracking import SliceGeometry, Tracker
+
+    rng = np.random.default_rng(1003)
+    start = ir.random_pose(rng)
+    slices = ir.slab(start[:3, 3], (0.25, 0.1, 1.0), (1, 0, 0), 7)  # oblique: 15 deg off the frame's z
+    images, steps = ir.moving_sequence("z001", start, [("still", 14), ("step", [0, 0, 0.5], [0, 0, 0]),
+                                                       ("still", 2)], slices, rng)
+    tracker = Tracker("z001")
+    ups = [tracker.update(p, SliceGeometry(sl.origin, sl.row_dir, sl.col_dir, sl.spacing, sl.thickness_mm), float(i))
+           for i, (p, sl, _) in enumerate(images)]
+    s = steps[0]
+    assert ups[s - 1].state == "settled"
+    assert "moved" in ups[s].reason  # the tracker did notice it ...
+    assert any(u.state == "moving" or u.moved_at is not None for u in ups[s:s + 2])  # ... and must say so

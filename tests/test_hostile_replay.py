@@ -300,3 +300,18 @@ def test_a_truncated_nifti_series_is_refused_before_the_first_image(nifti, tmp_p
     out = tmp_path / "t.jsonl"
     r = _cli("track", cut, "--replay", "--out", out)
     assert r.returncode == 2 and not out.exists()
+
+
+def test_an_instance_stored_twice_is_replayed_once(still, tmp_path):
+    """Before: a file copied into the folder (or a subfolder) was two images at one
+    position, and counted twice toward 'images agree'."""
+    src, _, _ = still
+    series = tmp_path / "dup"
+    shutil.copytree(src, series)
+    shutil.copy(series / "img_0003.dcm", series / "copy_of_3.dcm")
+    (series / "sub").mkdir()
+    shutil.copy(series / "img_0004.dcm", series / "sub" / "img_0004.dcm")
+    warnings = []
+    images = list(replay_images(series, warnings=warnings))
+    assert len(images) == 2 * N_SLICES
+    assert sum("the same SOPInstanceUID (0008,0018)" in w for w in warnings) == 2

@@ -261,6 +261,7 @@ def _dicom_images(p: Path, series: str | None, warnings: list, nifti_transform: 
         except Exception as exc:
             raise InputError(f"{p}: not a readable DICOM file ({exc})") from None
     _check_one_frame_of_reference(p, items, warnings)
+    items = _one_per_instance(items, warnings)
     order, times, rule = acquisition_order([ds for _, ds in items])
     if rule is None and len(items) > 1:
         warnings.append(f"{p}: no acquisition time common to all {len(items)} images (AcquisitionDateTime, "
@@ -285,6 +286,24 @@ def _dicom_images(p: Path, series: str | None, warnings: list, nifti_transform: 
                                   inst)
 
     return gen()
+
+
+def _one_per_instance(items: list, warnings: list) -> list:
+    """Each SOPInstanceUID once: a file copied twice into the folder is one acquisition,
+    not two images that agree (it would count twice toward settling). The first file (by
+    path) is kept; the others are named in a warning."""
+    seen: dict = {}
+    out = []
+    for f, ds in sorted(items, key=lambda it: str(it[0])):
+        uid = str(ds.get("SOPInstanceUID", "") or "").strip()
+        if uid and uid in seen:
+            warnings.append(f"skipped {f}: the same SOPInstanceUID (0008,0018) {uid} as {seen[uid]} (one instance "
+                            "stored twice); replayed once")
+            continue
+        if uid:
+            seen[uid] = f
+        out.append((f, ds))
+    return out
 
 
 def _check_one_frame_of_reference(p: Path, items: list, warnings: list) -> None:

@@ -142,3 +142,25 @@ def test_a_step_noticed_in_an_image_too_thin_for_a_pose_is_reported_moving():
     assert ups[s - 1].state == "settled"
     assert "moved" in ups[s].reason  # the tracker did notice it ...
     assert any(u.state == "moving" or u.moved_at is not None for u in ups[s:s + 2])  # ... and must say so
+
+
+@pytest.mark.xfail(strict=True, reason="trackfast (zframe/tracking/motion.py test_split, via Tracker._step) / trust3 "
+                   "(the noise scale it uses): on a still z003 frame cut by a slab 15 deg oblique, the window's "
+                   "split test calls image 7 (the first of the second pass, the slab's edge slice) a move: 'the "
+                   "images from 7 on want a pose 0.072 mm / 0.054 deg from the ones before (F = 7.8, p = 5.4e-07, "
+                   "limit 1.7e-05)'; a false move on a still frame restarts the window, and a still phase can end "
+                   "'moving' (seen again at image 13 of this sequence)")
+def test_a_still_z003_frame_in_an_oblique_slab_is_never_called_moving():
+    from zframe.tracking import SliceGeometry, Tracker
+
+    rng = np.random.default_rng(216616087)
+    start = ir.random_pose(rng)
+    tubes = ir.frame_tubes("z003")
+    ends = np.vstack(tubes[:2])
+    centre = start[:3, :3] @ ((ends.max(0) + ends.min(0)) / 2) + start[:3, 3]
+    slices = ir.slab(centre, (0.25, 0.1, 1.0), (1, 0, 0), 7, shape=(416, 416))
+    images, _ = ir.moving_sequence("z003", start, [("still", 8)], slices, rng)
+    tracker = Tracker("z003")
+    states = [tracker.update(p, SliceGeometry(sl.origin, sl.row_dir, sl.col_dir, sl.spacing, sl.thickness_mm),
+                             float(i)).state for i, (p, sl, _) in enumerate(images)]
+    assert states[1:] == ["settled"] * 7, states

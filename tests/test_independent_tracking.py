@@ -164,3 +164,27 @@ def test_a_still_z003_frame_in_an_oblique_slab_is_never_called_moving():
     states = [tracker.update(p, SliceGeometry(sl.origin, sl.row_dir, sl.col_dir, sl.spacing, sl.thickness_mm),
                              float(i)).state for i, (p, sl, _) in enumerate(images)]
     assert states[1:] == ["settled"] * 7, states
+
+
+@pytest.mark.xfail(strict=True, reason="trackfast (zframe/tracking/tracker.py Tracker._step / stages): after a 0.5 deg "
+                   "tilt of a z003 frame in a 15-deg oblique slab, the first image after the step passes the move "
+                   "test, the window's robust refit rejects that image's centres as outliers (n_centres 56 -> 49) "
+                   "and the update is 'settled' with that image in its window: the pose is the old one, 0.61 mm "
+                   "(tube end points) off the truth at that image; the move is noticed one image later")
+def test_a_settled_pose_never_rests_on_the_old_images_alone_after_a_tilt():
+    from zframe.tracking import SliceGeometry, Tracker
+
+    rng = np.random.default_rng(1675291434)
+    start = ir.random_pose(rng)
+    tubes = ir.frame_tubes("z003")
+    ends = np.vstack(tubes[:2])
+    centre = start[:3, :3] @ ((ends.max(0) + ends.min(0)) / 2) + start[:3, 3]
+    slices = ir.slab(centre, (0.25, 0.1, 1.0), (1, 0, 0), 7, shape=(416, 416))
+    images, steps = ir.moving_sequence("z003", start, [("still", 14), ("step", [0, 0, 0], [0, 0.5, 0]),
+                                                       ("still", 1)], slices, rng)
+    tracker = Tracker("z003")
+    for i, (p, sl, truth) in enumerate(images):
+        up = tracker.update(p, SliceGeometry(sl.origin, sl.row_dir, sl.col_dir, sl.spacing, sl.thickness_mm), float(i))
+        if up.state == "settled":
+            err = _endpoint_error_mm(up.frame_to_lps.matrix, truth, tubes)
+            assert err <= 0.3, (i, err, up.n_centres, up.reason)

@@ -13,11 +13,22 @@ ordered by their acquisition time:
    time without a date is taken on one day);
 2. then ``InstanceNumber``; then the file name.
 
-``time_s`` is seconds since the first image (None when no instance has a time). A
-multi-frame (Enhanced MR) file gives its frames in their order. A NIfTI time series
-(4D, ``x y z t``) gives, for each volume ``t``, its slices in the acquisition order the
-header states (``slice_code``: sequential or alternating, increasing or decreasing;
-default sequential increasing), at ``t * pixdim[4] + slice time`` (``slice_duration``).
+``time_s`` is seconds since the first image (None when no instance has a time). Times
+of day without dates that straddle midnight (a gap of more than 12 h) are taken across
+it; when only some instances have dates, times of day are used for all. A multi-frame
+(Enhanced MR) file gives its frames in their order. The images must share one
+``FrameOfReferenceUID`` (positions in one frame of reference mean nothing in another: a
+series in several is refused), and an instance stored twice (one SOPInstanceUID in two
+files) is replayed once.
+
+A NIfTI time series (4D, ``x y z t``) gives, for each volume ``t``, its slices in the
+acquisition order the header states (``slice_code``: sequential or alternating,
+increasing or decreasing; default, and with a warning for a code outside 0-6 or one
+without a slice dimension in ``dim_info``, sequential increasing), at
+``t * pixdim[4] + slice time`` (``slice_duration``; one that is not positive or does
+not fit the slices within ``pixdim[4]`` is replaced, with a warning, by the slices
+spread evenly over it). One volume is read at a time, so the voxel limit
+(``zframe.io.MAX_VOXELS``) bounds a volume, not the series.
 """
 
 from __future__ import annotations

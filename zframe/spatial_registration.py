@@ -619,7 +619,7 @@ def load_registration(path: str | os.PathLike) -> SpatialRegistration:
 
     _register_private_dictionary()
     from .io._common import MAX_HEADER_BYTES
-    from .io.dicom import _dcmread
+    from .io.dicom import _dcmread, _NotDicom
 
     p = Path(path)
     try:
@@ -637,6 +637,8 @@ def load_registration(path: str | os.PathLike) -> SpatialRegistration:
         ds = _dcmread(p, max(MAX_REGISTRATION_BYTES - MAX_HEADER_BYTES, 0))
     except FileNotFoundError:
         raise InputError(f"{p}: no such file") from None
+    except _NotDicom:
+        raise InputError(f"{p}: not a readable DICOM file (no 'DICM' preamble at byte 128)") from None
     except InputError as exc:
         if "inflates to more than" in str(exc):
             raise InputError(f"{p}: its deflated data set inflates to more than {MAX_REGISTRATION_BYTES:,} bytes, "

@@ -297,3 +297,61 @@ def volume_of(images):
     return Volume(np.stack([images[i][0] for i in order]).astype(np.float32),
                   np.array([images[i][1].origin for i in order]), s0.row_dir, s0.col_dir, s0.spacing,
                   s0.thickness_mm, source="<independent renderer>")
+
+
+def write_enhanced(images, path, image_time_s=1.0, seed=0, start=None) -> Path:
+    """Write ``(pixels, Slice, ...)`` items as ONE Enhanced MR Image Storage file (a
+    real-time series in one object), frames in the order given, each with its own Plane
+    Position and FrameAcquisitionDateTime; orientation and pixel measures shared (the
+    slices must share them)."""
+    from pydicom.dataset import Dataset, FileDataset, FileMetaDataset
+    from pydicom.sequence import Sequence
+    from pydicom.uid import ExplicitVRLittleEndian, generate_uid
+
+    path = Path(path)
+    start = start or _dt.datetime(2025, 3, 4, 10, 0, 0)
+    ent = [f"independent-renderer-enhanced-{seed}"]
+    meta = FileMetaDataset()
+    meta.MediaStorageSOPClassUID = "1.2.840.10008.5.1.4.1.1.4.1"
+    meta.MediaStorageSOPInstanceUID = generate_uid(entropy_srcs=ent + ["sop"])
+    meta.TransferSyntaxUID = ExplicitVRLittleEndian
+    ds = FileDataset(str(path), {}, file_meta=meta, preamble=b"\0" * 128)
+    ds.SOPClassUID, ds.SOPInstanceUID = meta.MediaStorageSOPClassUID, meta.MediaStorageSOPInstanceUID
+    ds.StudyInstanceUID, ds.SeriesInstanceUID, ds.FrameOfReferenceUID = (
+        generate_uid(entropy_srcs=ent + [w]) for w in ("study", "series", "for"))
+    ds.Modality, ds.PatientName, ds.PatientID = "MR", "INDEPENDENT^RENDER", "IR0001"
+    ds.AcquisitionDateTime = start.strftime("%Y%m%d%H%M%S.%f")
+    ds.InstanceNumber = 1
+    s0 = images[0][1]
+    ds.Rows, ds.Columns = s0.shape
+    ds.NumberOfFrames = len(images)
+    ds.SamplesPerPixel, ds.PhotometricInterpretation = 1, "MONOCHROME2"
+    ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 16, 12, 11, 0
+    slope = max(float(max(np.max(it[0]) for it in images)), 1e-6) / 4095.0
+    shared = Dataset()
+    orient = Dataset()
+    orient.ImageOrientationPatient = [_ds(v) for v in list(s0.row_dir) + list(s0.col_dir)]
+    shared.PlaneOrientationSequence = Sequence([orient])
+    measures = Dataset()
+    measures.PixelSpacing = [_ds(v) for v in s0.spacing]
+    measures.SliceThickness = _ds(s0.thickness_mm)
+    shared.PixelMeasuresSequence = Sequence([measures])
+    value = Dataset()
+    value.RescaleIntercept, value.RescaleSlope, value.RescaleType = "0", _ds(slope), "US"
+    shared.PixelValueTransformationSequence = Sequence([value])
+    ds.SharedFunctionalGroupsSequence = Sequence([shared])
+    per = []
+    for i, item in enumerate(images):
+        group = Dataset()
+        position = Dataset()
+        position.ImagePositionPatient = [_ds(v) for v in item[1].origin]
+        group.PlanePositionSequence = Sequence([position])
+        content = Dataset()
+        content.FrameAcquisitionDateTime = (start + _dt.timedelta(seconds=i * image_time_s)).strftime("%Y%m%d%H%M%S.%f")
+        group.FrameContentSequence = Sequence([content])
+        per.append(group)
+    ds.PerFrameFunctionalGroupsSequence = Sequence(per)
+    stored = [np.clip(np.rint(it[0] / float(_ds(slope))), 0, 4095).astype(np.uint16) for it in images]
+    ds.PixelData = np.stack(stored).tobytes()
+    ds.save_as(str(path), enforce_file_format=True)
+    return path

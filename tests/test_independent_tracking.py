@@ -188,3 +188,24 @@ def test_a_settled_pose_never_rests_on_the_old_images_alone_after_a_tilt():
         if up.state == "settled":
             err = _endpoint_error_mm(up.frame_to_lps.matrix, truth, tubes)
             assert err <= 0.3, (i, err, up.n_centres, up.reason)
+
+
+def test_an_enhanced_mr_file_of_a_moving_frame_is_replayed_frame_by_frame(tmp_path):
+    """One Enhanced MR object holding the whole real-time series (repeated positions,
+    interleaved order, a 0.5 mm step): an update per frame in frame order at its
+    FrameAcquisitionDateTime. Before: refused ('at the same position ... holds a
+    different image'), and without repeats its frames came sorted by position."""
+    images, steps, tubes = _sequence("z001", 13, [("still", 10), ("step", [0.0, 0.5, 0.0], [0, 0, 0]), ("still", 8)],
+                                     "interleaved", n_slices=5, shape=(192, 192))
+    path = ir.write_enhanced(images, tmp_path / "realtime.dcm", image_time_s=0.5)
+    r, lines = _track(path, tmp_path / "track.jsonl")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert [x["index"] for x in lines] == list(range(len(images)))
+    assert [x["time_s"] for x in lines] == pytest.approx([0.5 * i for i in range(len(images))])
+    assert [x["source"].rsplit(" frame ", 1)[1] for x in lines] == [str(i + 1) for i in range(len(images))]
+    s = steps[0]
+    assert "moving" in [lines[i]["state"] for i in (s, s + 1)]
+    for x in lines:
+        if x["state"] == "settled":
+            assert _endpoint_error_mm(x["frame_to_lps"], images[x["index"]][2], tubes) <= 0.3
+    assert lines[-1]["state"] == "settled"

@@ -16,7 +16,8 @@ ordered by their acquisition time:
 ``time_s`` is seconds since the first image (None when no instance has a time). Times
 of day without dates that straddle midnight (a gap of more than 12 h) are taken across
 it; when only some instances have dates, times of day are used for all. A multi-frame
-(Enhanced MR) file gives its frames in their order. The images must share one
+(Enhanced MR) file gives its frames in frame order (repeated positions allowed), each
+at the file's time plus its FrameAcquisitionDateTime after the first frame's. The images must share one
 ``FrameOfReferenceUID`` (positions in one frame of reference mean nothing in another: a
 series in several is refused), and an instance stored twice (one SOPInstanceUID in two
 files) is replayed once.
@@ -281,6 +282,18 @@ def _dicom_images(p: Path, series: str | None, warnings: list, nifti_transform: 
     def gen():
         for i, t in zip(order, times):
             f, ds = items[i]
+            if "PerFrameFunctionalGroupsSequence" in ds and _int_or(ds.get("NumberOfFrames"), 1) > 1:
+                # An Enhanced MR file of a real-time series: its frames in frame order (not
+                # sorted by position), repeated positions allowed, each at its own time.
+                try:
+                    frames = _enhanced_file_frames(f, t, warnings)
+                except InputError as exc:
+                    if len(items) == 1:
+                        raise
+                    warnings.append(f"skipped {f}: {exc}")
+                    continue
+                yield from frames
+                continue
             try:
                 vol = _load_dicom_files([f], source=str(f), headers={f: ds})
             except InputError as exc:
@@ -297,6 +310,57 @@ def _dicom_images(p: Path, series: str | None, warnings: list, nifti_transform: 
                                   inst)
 
     return gen()
+
+
+def _int_or(value, default: int) -> int:
+    try:
+        return int(value)
+    except (TypeError, ValueError):
+        return default
+
+
+def _enhanced_file_frames(f: Path, t: float | None, warnings: list) -> list:
+    """The frames of one multi-frame (Enhanced) file as ReplayImages, in frame order, with
+    ``zframe.io``'s own bounded read and per-frame checks. Each frame's time is ``t`` plus
+    its FrameAcquisitionDateTime (Frame Content) after the first frame's, when every frame
+    has one; else ``t``."""
+    from ..io._common import _VoxelBudget, _voxel_limit
+    from ..io.dicom import _dcmread, _enhanced_frames, _pixel_claim
+
+    budget = _VoxelBudget(_voxel_limit(None))
+    head = _dcmread(f, budget.max_bytes, stop_before_pixels=True)
+    voxels, _, what = _pixel_claim(head, f)
+    budget.claim(voxels, f, f"its header ({what})")
+    try:
+        ds = _dcmread(f, budget.limit * 8)
+    except InputError:
+        raise
+    except Exception as exc:
+        raise InputError(f"{f}: not a readable DICOM file ({exc})") from None
+    frames, (row_dir, col_dir, spacing, _shape), thickness = _enhanced_frames(ds, f)
+    if thickness is None:
+        thickness = 1.0
+        warnings.append(f"{f}: no SliceThickness in its functional groups; assuming 1 mm")
+    stamps = []
+    for group in ds.PerFrameFunctionalGroupsSequence:
+        content = group.get("FrameContentSequence")
+        text = content[0].get("FrameAcquisitionDateTime", "") if content else ""
+        stamps.append(_dt_seconds(text) if text else None)
+    if all(v is not None for v in stamps) and stamps:
+        offsets = [v - stamps[0] for v in stamps]
+        if any(b < a for a, b in zip(offsets, offsets[1:])):
+            warnings.append(f"{f}: the frames' FrameAcquisitionDateTime (0018,9074) are not in frame order; "
+                            "the frames are replayed in frame order at the file's time")
+            offsets = [0.0] * len(stamps)
+    else:
+        offsets = [0.0] * len(stamps)
+    inst = _int_or(ds.get("InstanceNumber"), None)
+    out = []
+    for k, ((origin, img), dt) in enumerate(zip(frames, offsets)):
+        geo = SliceGeometry(origin, row_dir, col_dir, spacing, thickness)
+        out.append(ReplayImage(np.asarray(img, np.float32), geo, None if t is None else t + dt,
+                               f"{f} frame {k + 1}", inst))
+    return out
 
 
 def _one_per_instance(items: list, warnings: list) -> list:

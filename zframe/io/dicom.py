@@ -110,7 +110,9 @@ def _dcmread(path: Path, limit_bytes: int, stop_before_pixels: bool = False):
         ts = str(getattr(meta, "TransferSyntaxUID", "") or "") if meta is not None else ""
         if ts == _DEFLATED:
             _inflated_size(fp, "deflate", limit_bytes + MAX_HEADER_BYTES, path, "the deflated dataset")
-    return pydicom.dcmread(path, stop_before_pixels=stop_before_pixels)
+    # Values longer than MAX_HEADER_BYTES (a huge private element, say) stay on disk until
+    # read: a header's size does not become memory (a 300 MB private OB took 700 MB).
+    return pydicom.dcmread(path, stop_before_pixels=stop_before_pixels, defer_size=MAX_HEADER_BYTES)
 
 
 def _scan_folder(folder: Path, budget: _VoxelBudget | None = None) -> _Scan:

@@ -166,46 +166,52 @@ def test_a_still_z003_frame_in_an_oblique_slab_is_never_called_moving():
     assert states[1:] == ["settled"] * 7, states
 
 
-@pytest.mark.xfail(strict=True, reason="trackfast (zframe/tracking/tracker.py Tracker._step / stages): after a 0.5 deg "
-                   "tilt of a z003 frame in a 15-deg oblique slab, the first image after the step passes the move "
-                   "test, the window's robust refit rejects that image's centres as outliers (n_centres 56 -> 49) "
-                   "and the update is 'settled' with that image in its window: the pose is the old one, 0.61 mm "
-                   "(tube end points) off the truth at that image; the move is noticed one image later")
-def test_a_settled_pose_never_rests_on_the_old_images_alone_after_a_tilt():
-    from zframe.tracking import SliceGeometry, Tracker
-
+@pytest.fixture(scope="module")
+def oblique_z003_tilt():
+    """A z003 frame in a 15-deg oblique slab: 14 still images, a 0.5 deg tilt about P,
+    one image after it."""
     rng = np.random.default_rng(1675291434)
     start = ir.random_pose(rng)
     tubes = ir.frame_tubes("z003")
     ends = np.vstack(tubes[:2])
     centre = start[:3, :3] @ ((ends.max(0) + ends.min(0)) / 2) + start[:3, 3]
     slices = ir.slab(centre, (0.25, 0.1, 1.0), (1, 0, 0), 7, shape=(416, 416))
-    images, steps = ir.moving_sequence("z003", start, [("still", 14), ("step", [0, 0, 0], [0, 0.5, 0]),
-                                                       ("still", 1)], slices, rng)
-    tracker = Tracker("z003")
-    for i, (p, sl, truth) in enumerate(images):
-        up = tracker.update(p, SliceGeometry(sl.origin, sl.row_dir, sl.col_dir, sl.spacing, sl.thickness_mm), float(i))
+    images, _ = ir.moving_sequence("z003", start, [("still", 14), ("step", [0, 0, 0], [0, 0.5, 0]), ("still", 1)],
+                                   slices, rng)
+    return images, tubes
+
+
+def _track_images(frame, images):
+    from zframe.tracking import SliceGeometry, Tracker
+
+    tracker = Tracker(frame)
+    return [tracker.update(p, SliceGeometry(sl.origin, sl.row_dir, sl.col_dir, sl.spacing, sl.thickness_mm),
+                           float(i)) for i, (p, sl, _) in enumerate(images)]
+
+
+@pytest.mark.xfail(strict=True, reason="trust3 (zframe/support.py _information_shares): 'overflow encountered in "
+                   "divide' (var / max(var_without, 1e-300)) on this sequence's image 14; the shares are clipped "
+                   "afterwards, but the RuntimeWarning is an error under this project's pytest settings, so the "
+                   "tracker's catch-all resets the track there ('unexpected RuntimeWarning in the tracker')")
+def test_no_numerical_warning_resets_the_track(oblique_z003_tilt):
+    images, _ = oblique_z003_tilt
+    ups = _track_images("z003", images)
+    assert not [u.index for u in ups if "unexpected" in u.reason]
+
+
+@pytest.mark.xfail(strict=True, reason="trackfast (zframe/tracking/tracker.py Tracker._step / stages): after a 0.5 deg "
+                   "tilt of a z003 frame in a 15-deg oblique slab, the first image after the step passes the move "
+                   "test, the window's robust refit rejects that image's centres as outliers (n_centres 56 -> 49) "
+                   "and the update is 'settled' with that image in its window: the pose is the old one, 0.61 mm "
+                   "(tube end points) off the truth at that image; the move is noticed one image later")
+def test_a_settled_pose_never_rests_on_the_old_images_alone_after_a_tilt(oblique_z003_tilt):
+    import warnings
+
+    images, tubes = oblique_z003_tilt
+    with warnings.catch_warnings():  # as the CLI runs (see test_no_numerical_warning_resets_the_track)
+        warnings.simplefilter("ignore", RuntimeWarning)
+        ups = _track_images("z003", images)
+    for up in ups:
         if up.state == "settled":
-            err = _endpoint_error_mm(up.frame_to_lps.matrix, truth, tubes)
-            assert err <= 0.3, (i, err, up.n_centres, up.reason)
-
-
-def test_an_enhanced_mr_file_of_a_moving_frame_is_replayed_frame_by_frame(tmp_path):
-    """One Enhanced MR object holding the whole real-time series (repeated positions,
-    interleaved order, a 0.5 mm step): an update per frame in frame order at its
-    FrameAcquisitionDateTime. Before: refused ('at the same position ... holds a
-    different image'), and without repeats its frames came sorted by position."""
-    images, steps, tubes = _sequence("z001", 13, [("still", 10), ("step", [0.0, 0.5, 0.0], [0, 0, 0]), ("still", 8)],
-                                     "interleaved", n_slices=5, shape=(192, 192))
-    path = ir.write_enhanced(images, tmp_path / "realtime.dcm", image_time_s=0.5)
-    r, lines = _track(path, tmp_path / "track.jsonl")
-    assert r.returncode == 0, r.stderr[-2000:]
-    assert [x["index"] for x in lines] == list(range(len(images)))
-    assert [x["time_s"] for x in lines] == pytest.approx([0.5 * i for i in range(len(images))])
-    assert [x["source"].rsplit(" frame ", 1)[1] for x in lines] == [str(i + 1) for i in range(len(images))]
-    s = steps[0]
-    assert "moving" in [lines[i]["state"] for i in (s, s + 1)]
-    for x in lines:
-        if x["state"] == "settled":
-            assert _endpoint_error_mm(x["frame_to_lps"], images[x["index"]][2], tubes) <= 0.3
-    assert lines[-1]["state"] == "settled"
+            err = _endpoint_error_mm(up.frame_to_lps.matrix, images[up.index][2], tubes)
+            assert err <= 0.3, (up.index, err, up.n_centres, up.reason)

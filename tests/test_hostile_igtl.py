@@ -230,6 +230,9 @@ def test_the_live_tracker_survives_a_hostile_stream(tmp_path):
                 s.sendall(_raw("IMAGE", _body(matrix=[0.5, 0, 0, 0.5, 0, 0, 0, 0, 3, 0, 0, 0]), sec=1001))
                 s.sendall(_raw("IMAGE", _body(), crc=1))
                 s.sendall(_raw("TRANSFORM", b"\0" * 48))
+                s.sendall(_raw("IMAGE", _body(size=(64, 1, 1)), sec=1001))  # a 1-pixel-high image
+                s.sendall(_raw("IMAGE", _body(size=(8, 8, 1), stype=10,  # float32 values near its limit
+                                              data=np.full(64, 3e38, "<f4").tobytes()), sec=1001))
             if i == 3:  # a big claim on another connection, and a sender that vanishes mid-message
                 with socket.create_connection(("127.0.0.1", port)) as big:
                     big.sendall(struct.pack("> H 12s 20s I I Q Q", 1, b"IMAGE", b"Big", 0, 0, 1 << 50, 0))
@@ -247,7 +250,7 @@ def test_the_live_tracker_survives_a_hostile_stream(tmp_path):
     assert proc.returncode == 0, stderr[-3000:]
     assert "Traceback" not in stderr
     for text in ("scalar type 12", "needs 256 bytes", "singular", "CRC mismatch", "claims a", "disconnected in the "
-                 "middle", "before the previous image"):
+                 "middle", "before the previous image", "too small to show a tube", "beyond any grey level"):
         assert text in stderr, text
     lines = [json.loads(x) for x in out.read_text().splitlines()]
     assert len(lines) == n_good and [x["index"] for x in lines] == list(range(n_good))
@@ -311,3 +314,18 @@ def test_live_arguments_that_cannot_work_are_refused_at_once(args, message):
                         *args], capture_output=True, text=True, timeout=60, env=env)
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert any(m in r.stderr for m in message.split("|")), r.stderr
+
+
+def test_images_too_small_or_with_absurd_values_are_refused():
+    """Before: a 1 x 64 image reached the detector, whose ValueError escaped
+    ``Tracker.update`` (not an InputError) and ended ``zframe track --igtl-listen``."""
+    from zframe.tracking import SliceGeometry, Tracker
+
+    for size in [(64, 1, 1), (1, 64, 1), (2, 2, 1)]:
+        with pytest.raises(InputError, match="too small to show a tube"):
+            _decode(_body(size=size))
+    with pytest.raises(InputError, match="beyond any grey level"):
+        _decode(_body(data=np.full(64, 3e38, "<f4").tobytes()))
+    geo = SliceGeometry([0.0, 0.0, 0.0], [1, 0, 0], [0, 1, 0], (0.5, 0.5), 3.0)
+    with pytest.raises(InputError, match="too small"):
+        Tracker("z001").update(np.zeros((2, 64)), geo, 0.0)

@@ -56,6 +56,12 @@ BODY_TIMEOUT_S = 5.0
 #: beyond it the oldest are dropped as when the queue is full, so a flood of large
 #: images cannot exhaust memory (256 MiB: 32 waiting images of 1024 x 1024 x 2).
 MAX_QUEUE_BYTES = 256 * 1024 * 1024
+#: Largest pixel magnitude accepted: MR grey levels are far below it; beyond it (up to
+#: float32's 3.4e38) differences between pixels overflow, and such values come from a
+#: scalar type or byte order that does not match the data.
+MAX_ABS_PIXEL = 1e30
+#: Smallest image side accepted, pixels (the blob detector's 3 x 3 minimum).
+MIN_IMAGE_SIDE = 3
 #: Senders connected at once; one more is closed at once with a log line (each holds a
 #: thread and up to ``max_body_bytes`` of a message being received). 8: a scanner
 #: bridge, Slicer and a few tools.
@@ -125,6 +131,9 @@ def decode_image(header: dict, body: bytes, slice_thickness_mm: float | None = N
         raise InputError(f"IMAGE coordinate system code {coord} is neither 1 (RAS) nor 2 (LPS)")
     if (size < 1).any():
         raise InputError(f"IMAGE size {size.tolist()} has an empty axis")
+    if min(size[0], size[1]) < MIN_IMAGE_SIDE:
+        raise InputError(f"IMAGE of {size[0]}x{size[1]} pixels per slice: too small to show a tube (at least "
+                         f"{MIN_IMAGE_SIDE}x{MIN_IMAGE_SIDE})")
     if tuple(sub_off) != (0, 0, 0) or (sub_size != size).any():
         raise InputError(f"IMAGE holds a subvolume (offset {list(sub_off)}, size {sub_size.tolist()} of "
                          f"{size.tolist()}); send whole images")
@@ -143,7 +152,8 @@ def decode_image(header: dict, body: bytes, slice_thickness_mm: float | None = N
     if not np.any(axes):
         raise InputError("IMAGE has no placement (an all-zero matrix): the image cannot be put in the scanner's space")
     centre = mat[9:12]
-    origin = centre - axes @ ((size - 1) / 2.0)
+    with np.errstate(over="ignore", invalid="ignore"):  # an absurd placement is refused below, by name
+        origin = centre - axes @ ((size - 1) / 2.0)
     m = np.eye(4)
     m[:3, :3], m[:3, 3] = axes, origin
     if coord == 1:  # RAS -> LPS
@@ -155,9 +165,14 @@ def decode_image(header: dict, body: bytes, slice_thickness_mm: float | None = N
         except ValueError:
             raise InputError(f"IMAGE metadata SliceThickness {meta['SliceThickness']!r} is not a number") from None
     geos = [SliceGeometry.from_ijk_to_lps(m, thickness, k=k) for k in range(int(size[2]))]
-    pixels = np.frombuffer(data, dtype=dtype).reshape(int(size[2]), int(size[1]), int(size[0])).astype(np.float32)
+    with np.errstate(over="ignore", invalid="ignore"):  # float64 beyond float32's range -> inf -> zeroed below
+        pixels = np.frombuffer(data, dtype=dtype).reshape(int(size[2]), int(size[1]), int(size[0])).astype(np.float32)
     if not np.isfinite(pixels).all():
         pixels = np.where(np.isfinite(pixels), pixels, 0.0).astype(np.float32)
+    peak = float(np.abs(pixels).max())
+    if peak > MAX_ABS_PIXEL:
+        raise InputError(f"IMAGE pixel values reach {peak:.3g}, beyond any grey level ({MAX_ABS_PIXEL:g}): "
+                         "the scalar type or byte order does not match the data")
     return pixels, geos
 
 

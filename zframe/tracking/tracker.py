@@ -326,6 +326,9 @@ class Tracker:
         if pixels.dtype.kind not in "iuf" or pixels.ndim not in (2, 3) or min(pixels.shape) < 1:
             raise InputError(f"image must be a 2D (rows, cols) or 3D (n, rows, cols) array of real numbers, got "
                              f"{pixels.dtype} {pixels.shape}")
+        if min(pixels.shape[-2:]) < 3:  # (the blob detector's minimum)
+            raise InputError(f"image of {pixels.shape[-2]}x{pixels.shape[-1]} pixels: too small to show a tube "
+                             "(at least 3x3)")
         pixels = pixels.reshape((-1,) + pixels.shape[-2:]).astype(np.float32)
         geos = [geometry] if isinstance(geometry, SliceGeometry) else list(geometry)
         if len(geos) != len(pixels) or not all(isinstance(g, SliceGeometry) for g in geos):

@@ -109,3 +109,30 @@ def test_slices_parallel_to_the_tubes_or_beyond_them_are_refused(kw):
     truth, images = _scan("z001", 40, **kw)
     loc = localize(ir.volume_of(images), frame="z001")
     assert not loc.ok and loc.error
+
+
+@pytest.mark.slow
+def test_the_95_percent_bound_covers_the_error_on_independent_phantoms():
+    """Coverage of ``uncertainty.tre_95_mm`` over 80 still frames from the independent
+    renderer (z001 and z003, axial and oblique slabs, SNR 6-20, PSF 0-1.2 mm, coil
+    fields, thinner slices): at least 70 of 80 errors within the bound (a calibrated
+    95 % bound gives 76 on average; 70 or fewer happens with probability 1.5 %), every
+    one of the 80 localized, none beyond twice its bound."""
+    rng = np.random.default_rng(2026)
+    within, worst, n = 0, 0.0, 80
+    for i in range(n):
+        frame = "z001" if i % 4 else "z003"
+        normal = (0, 0, 1) if i % 2 else tuple(np.r_[rng.uniform(-0.25, 0.25, 2), 1.0])
+        kw = dict(snr=float(rng.uniform(6, 20)), psf_fwhm_mm=float(rng.uniform(0, 1.2)),
+                  coil=float(rng.uniform(0, 0.4)))
+        truth, images = _scan(frame, 9000 + i, normal=normal, shape=(416, 416) if frame == "z003" else (256, 256),
+                              thickness=float(rng.choice([2.0, 3.0])))
+        # re-render with this case's imaging chain
+        tubes = ir.frame_tubes(frame)
+        images = [(ir.render_slice(s, truth, tubes, rng, **kw), s) for _, s in images]
+        loc = localize(ir.volume_of(images), frame=frame)
+        assert loc.ok, (i, frame, normal, kw, loc.error)
+        ratio = _error_at_target(loc, truth) / loc.uncertainty.tre_95_mm
+        within += ratio <= 1.0
+        worst = max(worst, ratio)
+    assert within >= 70 and worst <= 2.0, (within, worst)

@@ -329,3 +329,16 @@ def test_images_too_small_or_with_absurd_values_are_refused():
     geo = SliceGeometry([0.0, 0.0, 0.0], [1, 0, 0], [0, 1, 0], (0.5, 0.5), 3.0)
     with pytest.raises(InputError, match="too small"):
         Tracker("z001").update(np.zeros((2, 64)), geo, 0.0)
+
+
+def test_a_device_name_cannot_forge_a_log_line(caplog):
+    """Before: a device name holding a newline or an ANSI escape went into the log as is."""
+    from zframe.tracking.igtl_server import ImageServer
+
+    caplog.set_level(logging.INFO, logger="zframe.tracking")
+    with ImageServer(0) as server:
+        with socket.create_connection(("127.0.0.1", server.port)) as s:
+            s.sendall(_raw("IMAGE", _body(stype=12), device="X\nFAKE INFO: ok\x1b[2J"))
+            assert _wait(lambda: server.rejected == 1)
+    line = next(r.getMessage() for r in caplog.records if "scalar type 12" in r.getMessage())
+    assert "\n" not in line and "\x1b" not in line and "X\\x0aFAKE INFO: ok\\x1b[2J" in line

@@ -83,6 +83,14 @@ class ReceivedImage:
     sequence: int = 0
 
 
+def _log_safe(raw: bytes) -> str:
+    """A name from the network (message type, device) as printable ASCII: any other byte
+    as ``\\xNN`` (a backslash doubled), so a newline or an ANSI escape in it cannot forge
+    or hide a log line."""
+    return "".join(chr(b) if 0x20 <= b < 0x7F and b != 0x5C else ("\\\\" if b == 0x5C else f"\\x{b:02x}")
+                   for b in raw)
+
+
 def _ts(sec: int, frac: int) -> float:
     return sec + frac / 2.0**32
 
@@ -375,8 +383,8 @@ class ImageServer:
                 if raw is None:
                     return
                 version, mtype, dev, sec, frac, size, crc = _HEADER.unpack(raw)
-                mtype = mtype.rstrip(b"\0 ").decode("ascii", "replace")
-                dev = dev.rstrip(b"\0 ").decode("ascii", "replace")
+                mtype = _log_safe(mtype.rstrip(b"\0 "))
+                dev = _log_safe(dev.rstrip(b"\0 "))
                 if size > self.max_body_bytes:
                     self.rejected += 1
                     log.warning("%s: a %s message '%s' claims a %d-byte body, more than %d: connection closed "

@@ -342,3 +342,17 @@ def test_a_device_name_cannot_forge_a_log_line(caplog):
             assert _wait(lambda: server.rejected == 1)
     line = next(r.getMessage() for r in caplog.records if "scalar type 12" in r.getMessage())
     assert "\n" not in line and "\x1b" not in line and "X\\x0aFAKE INFO: ok\\x1b[2J" in line
+
+
+def test_a_port_in_use_leaves_the_users_file_alone(tmp_path):
+    """Before: --out (with --force) was emptied, then the listener failed to bind."""
+    mine = tmp_path / "mine.jsonl"
+    mine.write_text("the user's own track\n")
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        env = dict(os.environ, PYTHONPATH=str(REPO))
+        r = subprocess.run([sys.executable, "-m", "zframe.cli", "track", "--igtl-listen", str(taken.getsockname()[1]),
+                            "--out", str(mine), "--force"], capture_output=True, text=True, timeout=60, env=env)
+    assert r.returncode == 2 and "cannot listen" in r.stderr and "Traceback" not in r.stderr
+    assert mine.read_text() == "the user's own track\n"

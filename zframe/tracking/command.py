@@ -156,12 +156,23 @@ def run_track(args, check_outputs=None, emit=print, wrote=None) -> int:
         warnings: list = []
         replay = (replay_images(args.input, series=args.series, warnings=warnings,
                                 nifti_transform=getattr(args, "nifti_transform", None)), warnings)
-    sinks = _Sinks(args)
+    server = None
+    if not args.replay:  # the port is taken before any output is opened (or replaced)
+        from .igtl_server import ImageServer
+
+        server = ImageServer(args.igtl_listen, host=args.host, queue_size=args.queue,
+                             slice_thickness_mm=args.slice_thickness).start()
+    try:
+        sinks = _Sinks(args)
+    except BaseException:
+        if server is not None:
+            server.stop()
+        raise
     try:
         if args.replay:
             n = _replay(args, tracker, sinks, *replay)
         else:
-            n = _listen(args, tracker, sinks)
+            n = _listen(args, tracker, sinks, server)
     finally:
         sinks.close()
     ups = sinks.updates
@@ -229,12 +240,11 @@ def _replay(args, tracker, sinks, images, warnings) -> int:
     return n
 
 
-def _listen(args, tracker, sinks) -> int:
+def _listen(args, tracker, sinks, server) -> int:
     import signal
     import threading
 
     from ..errors import InputError
-    from .igtl_server import ImageServer
 
     stop = threading.Event()
 
@@ -244,8 +254,7 @@ def _listen(args, tracker, sinks) -> int:
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     n = 0
     try:
-        with ImageServer(args.igtl_listen, host=args.host, queue_size=args.queue,
-                         slice_thickness_mm=args.slice_thickness) as server:
+        with server:  # (started by run_track; stopped on the way out)
             log.info("tracking images received on %s:%d (Ctrl-C to stop)", args.host, server.port)
             while not stop.is_set():
                 item = server.get(timeout_s=0.2)

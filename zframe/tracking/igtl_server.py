@@ -274,7 +274,7 @@ class ImageServer:
             self._cond.notify_all()
 
     def __enter__(self):
-        return self.start()
+        return self if self._sock is not None else self.start()  # (already started: just managed)
 
     def __exit__(self, *exc):
         self.stop()

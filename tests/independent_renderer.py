@@ -18,7 +18,8 @@ column index, ``col_dir`` of increasing row index, ``origin`` the LPS centre of 
 
 :func:`write_series` writes one MR Image Storage file per image with pydicom directly
 (DS strings formatted here to at most 16 characters), with AcquisitionDate/Time,
-ContentTime and InstanceNumber in the order given.
+ContentTime and InstanceNumber in the order given; :func:`write_enhanced` writes them
+as one Enhanced MR object (frames in that order, each with its FrameAcquisitionDateTime).
 """
 
 from __future__ import annotations
@@ -242,7 +243,6 @@ def _ds(x: float) -> str:
 
 def write_series(images, out_dir, image_time_s=1.0, seed=0, start=None) -> list:
     """Write ``(pixels, Slice)`` pairs (or triples) as MR instances in the order given."""
-    import pydicom
     from pydicom.dataset import FileDataset, FileMetaDataset
     from pydicom.uid import ExplicitVRLittleEndian, generate_uid
 
@@ -282,7 +282,6 @@ def write_series(images, out_dir, image_time_s=1.0, seed=0, start=None) -> list:
         ds.PixelData = stored.tobytes()
         ds.save_as(str(path), enforce_file_format=True)
         paths.append(path)
-    _ = pydicom  # (imported for FileDataset's module)
     return paths
 
 

@@ -315,3 +315,20 @@ def test_an_instance_stored_twice_is_replayed_once(still, tmp_path):
     images = list(replay_images(series, warnings=warnings))
     assert len(images) == 2 * N_SLICES
     assert sum("the same SOPInstanceUID (0008,0018)" in w for w in warnings) == 2
+
+
+def test_a_series_none_of_whose_images_can_be_read_writes_nothing(still, tmp_path):
+    """Before: --out was created (or, with --force, emptied) before the first image was
+    read, so a series whose every image is refused left an empty track behind."""
+    def edit(i, ds):
+        del ds.ImagePositionPatient
+
+    series = _variant(still, tmp_path, edit)
+    mine = tmp_path / "mine.jsonl"
+    mine.write_text("the user's own track\n")
+    r = _cli("track", series, "--replay", "--out", mine, "--force")
+    assert r.returncode == 2 and "no image could be replayed" in r.stderr and "ImagePositionPatient" in r.stderr
+    assert mine.read_text() == "the user's own track\n"
+    one = sorted(series.glob("*.dcm"))[0]
+    r = _cli("track", one, "--replay", "--out", tmp_path / "new.jsonl")
+    assert r.returncode == 2 and "ImagePositionPatient" in r.stderr and not (tmp_path / "new.jsonl").exists()

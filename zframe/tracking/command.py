@@ -153,9 +153,15 @@ def run_track(args, check_outputs=None, emit=print, wrote=None) -> int:
     if args.replay:  # the headers are checked before any output is opened (or replaced)
         from .replay import replay_images
 
+        import itertools
+
         warnings: list = []
-        replay = (replay_images(args.input, series=args.series, warnings=warnings,
-                                nifti_transform=getattr(args, "nifti_transform", None)), warnings)
+        images = iter(replay_images(args.input, series=args.series, warnings=warnings,
+                                    nifti_transform=getattr(args, "nifti_transform", None)))
+        first = next(images, None)  # (a single file's pixels, an unreadable first volume: refused here)
+        if first is None:
+            raise InputError(f"{args.input}: no image could be replayed" + "".join(f"; {w}" for w in warnings[:3]))
+        replay = (itertools.chain([first], images), warnings)
     server = None
     if not args.replay:  # the port is taken before any output is opened (or replaced)
         from .igtl_server import ImageServer

@@ -332,3 +332,18 @@ def test_a_series_none_of_whose_images_can_be_read_writes_nothing(still, tmp_pat
     one = sorted(series.glob("*.dcm"))[0]
     r = _cli("track", one, "--replay", "--out", tmp_path / "new.jsonl")
     assert r.returncode == 2 and "ImagePositionPatient" in r.stderr and not (tmp_path / "new.jsonl").exists()
+
+
+def test_a_bad_direction_hint_is_refused_at_once(still):
+    """Before: ``--z-toward Q`` was accepted and every image then ended 'lost' with an
+    'unexpected ValueError in the tracker' (exit 1)."""
+    from zframe.tracking import Tracker
+
+    src, _, _ = still
+    for flag in ("--z-toward", "--x-toward"):
+        r = _cli("track", src, "--replay", flag, "Q")
+        assert r.returncode == 2 and "invalid choice: 'Q'" in r.stderr
+    with pytest.raises(ValueError, match="z_toward must be one of"):
+        Tracker("z001", z_toward="Q")
+    with pytest.raises(ValueError, match="x_toward"):
+        Tracker("z001", x_toward=[0, 0, 0])

@@ -54,8 +54,12 @@ def add_track_parser(sub, handler=None) -> None:
                    help="send a TRANSFORM for every update with a pose (default: settled poses only)")
     p.add_argument("--frame", default="z001", metavar="NAME", help="frame model: a shipped name or a JSON file")
     p.add_argument("--centre-method", default="flip", choices=["flip", "centroid"], help="blob centre method")
-    p.add_argument("--z-toward", default="S", help="patient direction frame +z points toward (default S)")
-    p.add_argument("--x-toward", default=None, help="patient direction frame +x points toward (optional)")
+    from ..choices import DIRECTIONS  # (no heavy import: --help stays fast)
+
+    p.add_argument("--z-toward", default="S", type=str.upper, choices=DIRECTIONS, metavar="{L,R,A,P,S,I}",
+                   help="patient direction frame +z points toward (default S)")
+    p.add_argument("--x-toward", default=None, type=str.upper, choices=DIRECTIONS, metavar="{L,R,A,P,S,I}",
+                   help="patient direction frame +x points toward (optional)")
     p.add_argument("--series", metavar="UID", help="SeriesInstanceUID when the folder holds several series")
     p.add_argument("--nifti-transform", choices=["sform", "qform"],
                    help="with --replay of a NIfTI whose sform and qform disagree: the one that holds the scanner "

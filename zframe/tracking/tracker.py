@@ -254,6 +254,9 @@ class Tracker:
 
         if centre_method not in CENTRE_METHODS:
             raise ValueError(f"centre_method must be one of {', '.join(CENTRE_METHODS)}, got {centre_method!r}")
+        from ..hypotheses import PoseHints
+
+        PoseHints.from_args(z_toward, x_toward)  # a bad hint is a ValueError now, not one per image
         self.params = params
         self.frame_model = load_frame(frame)
         self.settings = stages.Settings(self.frame_model, centre_method, params.localize, z_toward=z_toward,

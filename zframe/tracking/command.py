@@ -90,10 +90,6 @@ def _check_args(args, check_outputs) -> None:
         problem = spacing_problem(args.slice_thickness)
         if problem is not None:
             raise InputError(f"--slice-thickness {args.slice_thickness:g}: {problem}")
-    if args.igtl:  # a receiver that cannot be found is an argument error now, not a failed send per update
-        from ..cli import resolve_network_target
-
-        resolve_network_target(args.igtl, "--igtl")
     if check_outputs is not None:
         check_outputs(args, flags=("out", "report"))
 

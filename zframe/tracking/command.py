@@ -54,9 +54,16 @@ def add_track_parser(sub, handler=None) -> None:
                    help="send a TRANSFORM for every update with a pose (default: settled poses only)")
     p.add_argument("--frame", default="z001", metavar="NAME", help="frame model: a shipped name or a JSON file")
     p.add_argument("--centre-method", default="flip", choices=["flip", "centroid"], help="blob centre method")
-    p.add_argument("--z-toward", default="S", help="patient direction frame +z points toward (default S)")
-    p.add_argument("--x-toward", default=None, help="patient direction frame +x points toward (optional)")
+    from ..choices import DIRECTIONS  # (no heavy import: --help stays fast)
+
+    p.add_argument("--z-toward", default="S", type=str.upper, choices=DIRECTIONS, metavar="{L,R,A,P,S,I}",
+                   help="patient direction frame +z points toward (default S)")
+    p.add_argument("--x-toward", default=None, type=str.upper, choices=DIRECTIONS, metavar="{L,R,A,P,S,I}",
+                   help="patient direction frame +x points toward (optional)")
     p.add_argument("--series", metavar="UID", help="SeriesInstanceUID when the folder holds several series")
+    p.add_argument("--nifti-transform", choices=["sform", "qform"],
+                   help="with --replay of a NIfTI whose sform and qform disagree: the one that holds the scanner "
+                   "geometry (default: refuse such a file)")
     p.add_argument("--slice-thickness", type=float, metavar="MM",
                    help="slice thickness of received images, mm (default: the IMAGE k spacing)")
     p.add_argument("--queue", type=int, default=32, metavar="N",
@@ -77,6 +84,12 @@ def _check_args(args, check_outputs) -> None:
         raise InputError(f"--max-images must be at least 1, got {args.max_images}")
     if args.queue < 1:
         raise InputError(f"--queue must be at least 1, got {args.queue}")
+    if args.slice_thickness is not None:
+        from ..volume import spacing_problem
+
+        problem = spacing_problem(args.slice_thickness)
+        if problem is not None:
+            raise InputError(f"--slice-thickness {args.slice_thickness:g}: {problem}")
     if check_outputs is not None:
         check_outputs(args, flags=("out", "report"))
 
@@ -136,12 +149,36 @@ def run_track(args, check_outputs=None, emit=print, wrote=None) -> int:
     _check_args(args, check_outputs)
     _log_to_stderr(getattr(args, "verbose", False))
     tracker = _tracker(args)
-    sinks = _Sinks(args)
+    replay = None
+    if args.replay:  # the headers are checked before any output is opened (or replaced)
+        from .replay import replay_images
+
+        import itertools
+
+        warnings: list = []
+        images = iter(replay_images(args.input, series=args.series, warnings=warnings,
+                                    nifti_transform=getattr(args, "nifti_transform", None)))
+        first = next(images, None)  # (a single file's pixels, an unreadable first volume: refused here)
+        if first is None:
+            raise InputError(f"{args.input}: no image could be replayed" + "".join(f"; {w}" for w in warnings[:3]))
+        replay = (itertools.chain([first], images), warnings)
+    server = None
+    if not args.replay:  # the port is taken before any output is opened (or replaced)
+        from .igtl_server import ImageServer
+
+        server = ImageServer(args.igtl_listen, host=args.host, queue_size=args.queue,
+                             slice_thickness_mm=args.slice_thickness).start()
+    try:
+        sinks = _Sinks(args)
+    except BaseException:
+        if server is not None:
+            server.stop()
+        raise
     try:
         if args.replay:
-            n = _replay(args, tracker, sinks)
+            n = _replay(args, tracker, sinks, *replay)
         else:
-            n = _listen(args, tracker, sinks)
+            n = _listen(args, tracker, sinks, server)
     finally:
         sinks.close()
     ups = sinks.updates
@@ -187,12 +224,9 @@ def _log_to_stderr(verbose: bool) -> None:
     lg.propagate = False
 
 
-def _replay(args, tracker, sinks) -> int:
+def _replay(args, tracker, sinks, images, warnings) -> int:
     from ..errors import InputError
-    from .replay import replay_images
 
-    warnings: list = []
-    images = replay_images(args.input, series=args.series, warnings=warnings)
     n = 0
     for im in images:
         for w in warnings:
@@ -212,12 +246,11 @@ def _replay(args, tracker, sinks) -> int:
     return n
 
 
-def _listen(args, tracker, sinks) -> int:
+def _listen(args, tracker, sinks, server) -> int:
     import signal
     import threading
 
     from ..errors import InputError
-    from .igtl_server import ImageServer
 
     stop = threading.Event()
 
@@ -227,8 +260,7 @@ def _listen(args, tracker, sinks) -> int:
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     n = 0
     try:
-        with ImageServer(args.igtl_listen, host=args.host, queue_size=args.queue,
-                         slice_thickness_mm=args.slice_thickness) as server:
+        with server:  # (started by run_track; stopped on the way out)
             log.info("tracking images received on %s:%d (Ctrl-C to stop)", args.host, server.port)
             while not stop.is_set():
                 item = server.get(timeout_s=0.2)

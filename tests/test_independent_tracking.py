@@ -189,10 +189,6 @@ def _track_images(frame, images):
                            float(i)) for i, (p, sl, _) in enumerate(images)]
 
 
-@pytest.mark.xfail(strict=True, reason="trust3 (zframe/support.py _information_shares): 'overflow encountered in "
-                   "divide' (var / max(var_without, 1e-300)) on this sequence's image 14; the shares are clipped "
-                   "afterwards, but the RuntimeWarning is an error under this project's pytest settings, so the "
-                   "tracker's catch-all resets the track there ('unexpected RuntimeWarning in the tracker')")
 def test_no_numerical_warning_resets_the_track(oblique_z003_tilt):
     images, _ = oblique_z003_tilt
     ups = _track_images("z003", images)

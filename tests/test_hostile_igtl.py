@@ -303,11 +303,7 @@ def test_one_wild_timestamp_does_not_stop_the_track():
 @pytest.mark.parametrize("args, message", [
     (["--slice-thickness", "nan"], "--slice-thickness nan: nan is not a finite number"),
     (["--slice-thickness", "0"], "outside the plausible range"),
-    pytest.param(["--igtl", "no-such-host.invalid:18944"], "does not resolve", marks=pytest.mark.xfail(
-        strict=True, reason="trackfast (zframe/tracking/command.py): the --igtl receiver's host is not resolved "
-        "before the track starts (localize and the node do, with zframe.cli.resolve_network_target; importing it "
-        "from zframe.tracking would be an import cycle: it belongs in zframe.igtl), so every send fails while the "
-        "track runs")),
+    (["--igtl", "no-such-host.invalid:18944"], "does not resolve"),
     (["--igtl", "localhost:99999"], "--igtl|port"),
 ])
 def test_live_arguments_that_cannot_work_are_refused_at_once(args, message):

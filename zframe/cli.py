@@ -582,43 +582,13 @@ def _check_slices_text(text: str) -> None:
                          f"slice {start} alone")
 
 
-#: Seconds a host name may take to resolve at start before the command gives up on it.
-RESOLVE_TIMEOUT_S = 5.0
+def resolve_network_target(text: str, flag: str, timeout_s: float | None = None) -> tuple[str, int]:
+    """:func:`zframe.igtl.resolve_network_target` (imported when a command needs it: the
+    CLI answers argument errors before heavy imports)."""
+    from .igtl import RESOLVE_TIMEOUT_S, resolve_network_target as resolve
 
+    return resolve(text, flag, RESOLVE_TIMEOUT_S if timeout_s is None else timeout_s)
 
-def resolve_network_target(text: str, flag: str, timeout_s: float = RESOLVE_TIMEOUT_S) -> tuple[str, int]:
-    """``HOST:PORT`` of a receiver, parsed and its host name resolved now, at start: a name
-    that does not resolve is an argument error (exit 2) before any work, not a failure at
-    the first pose. Shared by ``localize --igtl`` and the node's ``listen`` / ``watch``.
-
-    Returns ``(host, port)`` as given (the connection resolves it again when it is made).
-    Raises :class:`~zframe.errors.InputError` naming ``flag``.
-    """
-    import socket
-    import threading
-
-    from .igtl import parse_host_port
-
-    host, port = parse_host_port(text)  # an InputError naming the form expected
-    outcome: list = []
-
-    def look_up():
-        try:
-            outcome.append(socket.getaddrinfo(host, port, type=socket.SOCK_STREAM))
-        except (OSError, UnicodeError) as exc:
-            outcome.append(exc)
-
-    worker = threading.Thread(target=look_up, daemon=True)  # getaddrinfo has no timeout of its own
-    worker.start()
-    worker.join(timeout_s)
-    if not outcome:
-        raise InputError(f"{flag} {text}: the host name {host!r} did not resolve within {timeout_s:g} s; check the "
-                         "name and this machine's DNS, or give the receiver's IP address")
-    if isinstance(outcome[0], Exception):
-        why = getattr(outcome[0], "strerror", None) or outcome[0]
-        raise InputError(f"{flag} {text}: the host name {host!r} does not resolve ({why}); check the name, or give "
-                         "the receiver's IP address")
-    return host, port
 
 
 def _log_stages(loc) -> None:

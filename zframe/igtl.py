@@ -50,6 +50,7 @@ __all__ = [
     "ack_name",
     "check_device_name",
     "parse_host_port",
+    "resolve_network_target",
     "send_transform",
 ]
 
@@ -709,3 +710,37 @@ class IgtlLink:
                     raise IgtlAckError(f"no {ack} from {self._where} within {wait_s:g} s: the robot did "
                                        f"not confirm the pose; do not move until it does")
                 self._cond.wait(left)
+
+
+#: Seconds a host name may take to resolve at start before the command gives up on it.
+RESOLVE_TIMEOUT_S = 5.0
+
+
+def resolve_network_target(text: str, flag: str, timeout_s: float = RESOLVE_TIMEOUT_S) -> tuple[str, int]:
+    """``HOST:PORT`` of a receiver, parsed and its host name resolved now, at start: a name
+    that does not resolve is an argument error (exit 2) before any work, not a failure at
+    the first pose. Shared by ``localize --igtl``, ``track --igtl`` and the node's ``listen`` / ``watch``.
+
+    Returns ``(host, port)`` as given (the connection resolves it again when it is made).
+    Raises :class:`~zframe.errors.InputError` naming ``flag``.
+    """
+    host, port = parse_host_port(text)  # an InputError naming the form expected
+    outcome: list = []
+
+    def look_up():
+        try:
+            outcome.append(socket.getaddrinfo(host, port, type=socket.SOCK_STREAM))
+        except (OSError, UnicodeError) as exc:
+            outcome.append(exc)
+
+    worker = threading.Thread(target=look_up, daemon=True)  # getaddrinfo has no timeout of its own
+    worker.start()
+    worker.join(timeout_s)
+    if not outcome:
+        raise InputError(f"{flag} {text}: the host name {host!r} did not resolve within {timeout_s:g} s; check the "
+                         "name and this machine's DNS, or give the receiver's IP address")
+    if isinstance(outcome[0], Exception):
+        why = getattr(outcome[0], "strerror", None) or outcome[0]
+        raise InputError(f"{flag} {text}: the host name {host!r} does not resolve ({why}); check the name, or give "
+                         "the receiver's IP address")
+    return host, port

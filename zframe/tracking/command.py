@@ -90,6 +90,10 @@ def _check_args(args, check_outputs) -> None:
         problem = spacing_problem(args.slice_thickness)
         if problem is not None:
             raise InputError(f"--slice-thickness {args.slice_thickness:g}: {problem}")
+    if args.igtl:  # a receiver that cannot be reached is an argument error now, not a failure per pose
+        from ..igtl import resolve_network_target
+
+        resolve_network_target(args.igtl, "--igtl")
     if check_outputs is not None:
         check_outputs(args, flags=("out", "report"))
 
@@ -105,7 +109,7 @@ class _Sinks:
         if args.igtl:
             from ..igtl import parse_host_port
 
-            host, port = parse_host_port(args.igtl)
+            host, port = parse_host_port(args.igtl)  # (resolved at start: _check_args)
             self.stream = PoseStream(host, port, args.igtl_name, every=args.igtl_every)
         self.updates = []
         self.delivery_ms = []

@@ -272,9 +272,6 @@ def _connects(port) -> bool:
 # ---------------------------------------------------------------------- timestamps
 
 
-@pytest.mark.xfail(strict=True, reason="trackfast (zframe/tracking/tracker.py): one image stamped far in the "
-                   "future is accepted and then every later image is refused as out of order, so the tracker "
-                   "never updates again; a clock that jumps back should restart the track (logged), not stop it")
 def test_one_wild_timestamp_does_not_stop_the_track():
     from zframe.tracking import SliceGeometry, Tracker
 

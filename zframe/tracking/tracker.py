@@ -99,6 +99,12 @@ class TrackParams:
         fewer than ``motion.min_centres`` of them, says the frame is not where the pose
         puts it: the frame is looked for in that image alone, and lost if not found (4:
         the fewest tubes that fix a slice's pattern; fewer may just be tube ends or air).
+    clock_jump_images : int
+        Images in a row stamped before the last accepted image after which the tracker
+        takes the clock as having jumped (one wild timestamp, a sender restarted with
+        its own clock) rather than the images as out of order: the earlier ones are
+        refused (a log line each), this one restarts the track and is taken (3: one or
+        two late images are reordering; three in a row are a clock).
     localize : LocalizeParams
         ``localize``'s settings, used by every stage.
     warm : bool
@@ -112,11 +118,13 @@ class TrackParams:
     max_window_images: int = 16
     lost_after_images: int = 8
     min_expected_tubes: int = 4
+    clock_jump_images: int = 3
     localize: LocalizeParams = LocalizeParams()
     warm: bool = True
 
     def __post_init__(self):
-        for name in ("settle_images", "max_window_images", "lost_after_images", "min_expected_tubes"):
+        for name in ("settle_images", "max_window_images", "lost_after_images", "min_expected_tubes",
+                     "clock_jump_images"):
             v = getattr(self, name)
             if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1):
                 raise ValueError(f"TrackParams.{name} must be a positive integer, got {v!r}")
@@ -285,6 +293,7 @@ class Tracker:
         self._moved_at: int | None = None
         self._image_of = np.zeros(0, int)
         self._spoilt: _Entry | None = None  # the image left out of the window last (if the one before)
+        self._late = 0  # images refused in a row as stamped before the last accepted one
         self.last: TrackUpdate | None = None
 
     @property
@@ -326,7 +335,8 @@ class Tracker:
         Raises
         ------
         InputError
-            An image or placement that cannot be used (the tracker's state is unchanged).
+            An image or placement that cannot be used (the track is unchanged; an image
+            stamped before the last one is counted toward ``clock_jump_images``).
         """
         t0 = time.perf_counter()
         pixels = np.asarray(image)
@@ -348,8 +358,18 @@ class Tracker:
             if not np.isfinite(time_s):
                 raise InputError(f"time_s must be finite, got {time_s!r}")
             if self._last_time is not None and time_s < self._last_time:
-                raise InputError(f"time {time_s:.6f} s is before the previous image's {self._last_time:.6f} s: "
-                                 "images must arrive in acquisition order (image dropped)")
+                self._late += 1
+                if self._late < self.params.clock_jump_images:
+                    raise InputError(f"time {time_s:.6f} s is before the previous image's {self._last_time:.6f} s: "
+                                     "images must arrive in acquisition order (image dropped; "
+                                     f"{self.params.clock_jump_images} in a row restart the track)")
+                log.warning("image %d: %d images in a row stamped before %.6f s: the clock jumped (a wild "
+                            "timestamp or a restarted sender); the track starts afresh", self._n, self._late,
+                            self._last_time)
+                n = self._n
+                self.reset()
+                self._n = n
+            self._late = 0
         bad = ~np.isfinite(pixels)
         if bad.any():
             pixels = np.where(bad, 0.0, pixels).astype(np.float32)

@@ -122,11 +122,6 @@ def test_the_end_of_each_still_phase_is_settled_and_close(replayed):
         assert dt <= 0.05 and ang <= 0.1, (end, dt, ang)
 
 
-@pytest.mark.xfail(strict=True, reason="trackfast (zframe/tracking/tracker.py Tracker._moved): a move noticed in an "
-                   "image whose centres alone cannot be solved for a pose (5 centres of an oblique slice at the "
-                   "slab's edge) is reported 'lost' (moved_at None) though the image shows the frame and the reason "
-                   "says 'moved: ...'; the next image is 'settled' at once, so the step is never reported as a move "
-                   "('moving' / moved_at) within 2 images")
 def test_a_step_noticed_in_an_image_too_thin_for_a_pose_is_reported_moving():
     from zframe.tracking import SliceGeometry, Tracker
 

@@ -620,13 +620,16 @@ class Tracker:
         if fit is None or not fit.ok:
             # Not enough in the new images alone for a pose that passes the checks.
             found = fit is not None and fit.pose is not None and fit.n_centres >= self.params.motion.min_centres
+            # An image whose centres the move test measured shows the frame, moved, even
+            # when they are too few for a pose of their own (an edge slice): moving, no pose.
+            seen = test is not None and test.evidence and test.moved
             self._fit = None
-            if not found:  # (the new images stay: the next ones may complete the view)
+            if not (found or seen):  # (the new images stay: the next ones may complete the view)
                 self._state = "lost"
                 return self._report(e, "lost", f"{reason}; the frame was not found again "
                                     f"({fit.error if fit is not None else 'no fit'})", test, pose_ok=False)
             return self._report(e, "moving", f"{reason}; the new images do not yet give a pose "
-                                f"({fit.error})", test, pose_ok=False)
+                                f"({fit.error if fit is not None else 'no fit'})", test, pose_ok=False)
         self._fit = fit
         self._prev = None
         return self._report(e, self._settle_state(), reason, test)

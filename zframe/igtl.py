@@ -586,34 +586,13 @@ class IgtlLink:
         msg = pyigtl.TransformMessage(pose.matrix, timestamp=time.time(), device_name=name)
         payload = msg.pack()
         wire = np.asarray(msg.matrix, dtype=np.float32).astype(float)  # what the receiver reads
-        for attempt in (1, 2):
-            sock = self._ensure_connected()
-            with self._cond:
-                start = self._seq
-            try:
-                sock.sendall(payload)
-                if ack is None:
-                    self.tcp_confirmed = _confirm_taken(
-                        sock, self.timeout_s, self._where, name,
-                        alive=lambda reset_only=False, sock=sock: self._is_current(sock, reset_only))
-            except IgtlError:
-                with self._cond:
-                    self._lost_reason = "closed by the receiver before it took a message"
-                self._drop()
-                raise
-            except TimeoutError:
-                self._drop()
-                raise IgtlError(f"OpenIGTLink server at {self._where} did not accept the {name} message "
-                                f"within {self.timeout_s:g} s") from None
-            except OSError as exc:
-                with self._cond:
-                    self._lost_reason = f"sending failed ({exc.strerror or exc})"
-                self._drop()
-                if attempt == 1:
-                    continue  # the receiver went away since the last message: reconnect once
-                raise IgtlError(f"connection to OpenIGTLink server at {self._where} failed while sending "
-                                f"{name} ({exc.strerror or exc})") from None
-            break
+        def confirm(sock):
+            if ack is None:
+                self.tcp_confirmed = _confirm_taken(
+                    sock, self.timeout_s, self._where, name,
+                    alive=lambda reset_only=False, sock=sock: self._is_current(sock, reset_only))
+
+        start = self._write(payload, f"the {name} message", f" {name}", confirm)
         if ack is None:
             return None
         echoed = self._wait_ack(ack, start, wait_ack_s)
@@ -665,24 +644,44 @@ class IgtlLink:
         payload = b"".join(parts)
         if not payload:
             return 0
+        self._write(payload, "a message", "", nodelay=True)
+        return len(payload)
+
+    def _write(self, payload: bytes, what: str, sending: str, confirm=None, nodelay: bool = False) -> int:
+        """``sendall(payload)`` over the connection, reconnecting once when the receiver
+        went away since the last message; ``confirm(sock)`` runs after the write (its
+        :class:`IgtlError` drops the connection: the receiver closed before it took the
+        message). Returns the received-message sequence number at the write (for the
+        acknowledgement that follows it). ``what`` / ``sending`` name the message in the
+        errors."""
         for attempt in (1, 2):
             sock = self._ensure_connected()
+            with self._cond:
+                start = self._seq
             try:
-                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                if nodelay:
+                    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
                 sock.sendall(payload)
-                return len(payload)
+                if confirm is not None:
+                    confirm(sock)
+                return start
+            except IgtlError:
+                with self._cond:
+                    self._lost_reason = "closed by the receiver before it took a message"
+                self._drop()
+                raise
             except TimeoutError:
                 self._drop()
-                raise IgtlError(f"OpenIGTLink server at {self._where} did not accept a message within "
-                                f"{self.timeout_s:g} s") from None
+                raise IgtlError(f"OpenIGTLink server at {self._where} did not accept {what} "
+                                f"within {self.timeout_s:g} s") from None
             except OSError as exc:
                 with self._cond:
                     self._lost_reason = f"sending failed ({exc.strerror or exc})"
                 self._drop()
                 if attempt == 2:
-                    raise IgtlError(f"connection to OpenIGTLink server at {self._where} failed while sending "
-                                    f"({exc.strerror or exc})") from None
-        return 0  # (not reached)
+                    raise IgtlError(f"connection to OpenIGTLink server at {self._where} failed while sending"
+                                    f"{sending} ({exc.strerror or exc})") from None
+        raise AssertionError("not reached")
 
     def _is_current(self, sock, reset_only: bool = False) -> bool:
         """``sock`` is the open connection (``reset_only``: it was at least not reset; a

@@ -474,33 +474,79 @@ def _variance_components(res: np.ndarray, jac: np.ndarray, components: list[_Com
     C_k Q) + tr(Q^T C_j Q Q^T C_k Q)``: products with the few columns of ``Q``.
     """
     q, _ = np.linalg.qr(jac)
-    cq = [c.times(q) for c in components]
-    qcq = [q.T @ x for x in cq]
     k_n = len(components)
-    a = np.array([[components[j].trace_with(components[k]) - 2.0 * float(np.sum(cq[j] * cq[k]))
-                   + float(np.sum(qcq[j] * qcq[k])) for k in range(k_n)] for j in range(k_n)])
+    cq = np.stack([c.times(q) for c in components])  # (K, 2N, p): C_k Q
+    qcq = q.T @ cq  # (K, p, p): Q^T C_k Q
+    flat_cq, flat_qcq = cq.reshape(k_n, -1), qcq.reshape(k_n, -1)
+    a = _pair_traces(components, None) - 2.0 * (flat_cq @ flat_cq.T) + flat_qcq @ flat_qcq.T
     b = np.array([c.quad(res) for c in components])
-    active = list(range(k_n))
-    scales = np.zeros(k_n)
-    while active:
-        sub = np.linalg.lstsq(a[np.ix_(active, active)], b[active], rcond=None)[0]
-        if (sub >= 0).all():
-            scales[active] = sub
-            break
-        # Drop the most negative component (the residuals show no sign of it), re-solve.
-        active.pop(int(np.argmin(sub)))
+    scales, active, a_inv = _nonnegative_scales(a, b)
     scale_cov = np.zeros((k_n, k_n))
     if active:
-        mem = np.zeros((len(res), len(res)))  # M E M
-        for k in active:
-            c = components[k].dense()
-            mem += scales[k] * (c - q @ cq[k].T - cq[k] @ q.T + q @ qcq[k] @ q.T)
-        cm = [components[k].times(mem) for k in active]
-        q_cov = np.array([[2.0 * float(np.sum(x * y.T)) for y in cm] for x in cm])
-        a_inv = np.linalg.pinv(a[np.ix_(active, active)])
+        # M E M (E = sum_k s_k C_k, M = I - Q Q^T), symmetric.
+        e = sum(scales[k] * components[k].dense() for k in active)
+        eq = e @ q
+        h = (eq - 0.5 * (q @ (q.T @ eq))) @ q.T  # M E M = E - h - h^T (Q^T E Q symmetric)
+        mem = e - h - h.T
+        mem = 0.5 * (mem + mem.T)
+        sub = [components[k] for k in active]
+        q_cov = 2.0 * _pair_traces(sub, mem)  # 2 tr(C_j MEM C_k MEM)
         scale_cov[np.ix_(active, active)] = a_inv @ q_cov @ a_inv.T
     return scales, scale_cov
 
+
+def _nonnegative_scales(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, list, np.ndarray]:
+    """Solve ``a s = b`` for the scales (least squares, minimum norm), dropping the most
+    negative component and re-solving until none is negative: ``(scales, active,
+    pinv(a[active, active]))``. One SVD per active set (``numpy.linalg.lstsq``'s and
+    ``pinv``'s cutoffs: ``eps max(shape)`` and ``1e-15`` of the largest singular value)."""
+    k_n = len(b)
+    active = list(range(k_n))
+    scales = np.zeros(k_n)
+    a_inv = np.zeros((0, 0))
+    while active:
+        u, sv, vt = np.linalg.svd(a[np.ix_(active, active)])
+        top = sv[0] if sv.size else 0.0
+        inv_ls = np.where(sv > np.finfo(float).eps * len(active) * top, 1.0 / np.where(sv > 0, sv, 1.0), 0.0)
+        sub = vt.T @ (inv_ls * (u.T @ b[active]))
+        if (sub >= 0).all():
+            scales[active] = sub
+            inv_pi = np.where(sv > 1e-15 * top, 1.0 / np.where(sv > 0, sv, 1.0), 0.0)
+            a_inv = (vt.T * inv_pi) @ u.T
+            break
+        # Drop the most negative component (the residuals show no sign of it), re-solve.
+        active.pop(int(np.argmin(sub)))
+    return scales, active, a_inv
+
+
+def _pair_traces(components: list, x: np.ndarray | None) -> np.ndarray:
+    """``tr(C_j X C_k X)`` for every pair of ``components`` (``X`` symmetric ``2N x 2N``;
+    ``None``: the identity, ``tr(C_j C_k)``), from their diagonal and low-rank forms:
+    ``d_j^T (X o X) d_k``, ``d^T rowsq(X V)``, ``|V_j^T X V_k|_F^2``; nothing larger
+    than ``X`` is formed."""
+    k_n = len(components)
+    di = [i for i, c in enumerate(components) if c.diag is not None]
+    bi = [i for i, c in enumerate(components) if c.diag is None]
+    n_d = len(di)
+    out = np.empty((k_n, k_n))
+    if di:
+        d = np.array([components[i].diag for i in di])
+        out[:n_d, :n_d] = (d if x is None else d @ (x * x)) @ d.T
+    if bi:
+        allv = np.hstack([components[i].basis for i in bi])
+        xv = allv if x is None else x @ allv  # X V, every basis' columns side by side
+        starts = np.cumsum([0] + [components[i].basis.shape[1] for i in bi[:-1]])
+        if di:
+            rowsq = np.add.reduceat(xv * xv, starts, axis=1)  # (2N, B): |row of X V_b|^2
+            out[:n_d, n_d:] = d @ rowsq
+            out[n_d:, :n_d] = out[:n_d, n_d:].T
+        gram = allv.T @ xv  # blocks V_j^T X V_k
+        out[n_d:, n_d:] = np.add.reduceat(np.add.reduceat(gram * gram, starts, axis=0), starts, axis=1)
+    order = di + bi
+    if order != list(range(k_n)):  # back to the components' own order
+        back = np.argsort(order)
+        out = out[back][:, back]
+    return out
 
 # ---------------------------------------------------------------------- main entry
 

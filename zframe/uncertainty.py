@@ -128,6 +128,29 @@ _JACKKNIFE_MIN_SLICES = 4
 _JACKKNIFE_ALPHA = 0.05
 #: Draws and seed of the largest-root quantile's fixed Monte-Carlo sample.
 _ROOT_SAMPLES, _ROOT_SEED = 4000, 20261221
+#: That quantile for ``p = 6`` (the pose's parameters) and ``dof`` = 3, 4, ... (4 to
+#: 64 slices), as the fixed sample gives it (:func:`_sampled_largest_root_quantile`;
+#: tests/test_uncertainty_tables.py checks them, bit for bit): drawing the sample costs
+#: 15-40 ms per ``dof`` in every new process.
+_ROOT_QUANTILES_P6_FROM_DOF = 3
+_ROOT_QUANTILES_P6 = (
+    6.515614430779827, 5.341574346481971, 4.75961221290735, 4.387105547596206,
+    4.053772554434482, 3.7541757735780976, 3.5881178100098903, 3.4378888070631333,
+    3.309034297449039, 3.1616271988470004, 3.081062526362064, 2.992023690675016,
+    2.8513128514870942, 2.817408729776248, 2.734503821308722, 2.6617341127323573,
+    2.5953774018572546, 2.560211154303573, 2.5386592187372705, 2.4647808566683733,
+    2.451226632116556, 2.384072568002542, 2.377006443846612, 2.3434229948188636,
+    2.307687767584882, 2.2769713504075315, 2.253669525096244, 2.2178354903295903,
+    2.196943456866724, 2.177347772403341, 2.1529561286047567, 2.1307715642992355,
+    2.115878424573612, 2.1013886504448456, 2.0705214133347933, 2.0528830694200804,
+    2.0401412274367607, 2.039121914932788, 2.014326448560649, 2.009013800838924,
+    1.9840572078699554, 1.9876219159854334, 1.9620047541866055, 1.9449382672472475,
+    1.937270062271374, 1.9311160832867489, 1.9160022390723128, 1.908296359113162,
+    1.8900853140009737, 1.8817144765942744, 1.882802716254973, 1.867893772821004,
+    1.859553754709553, 1.8557772733925921, 1.835586154313163, 1.833366552092304,
+    1.8253569791915296, 1.8128784043610997, 1.809348227468816, 1.8059486535797569,
+    1.792194183191305,
+)
 #: Condition number of the normal matrix beyond which the centres do not determine the
 #: pose (its covariance would be meaningless).
 _MAX_CONDITION = 1e12
@@ -690,13 +713,14 @@ def _slice_jackknife_excess(res: np.ndarray, jac: np.ndarray, jtj: np.ndarray, s
         return None
     rows = np.repeat(group, 2)
     n_p = jac.shape[1]
-    gains = np.zeros((g_n, n_p, len(res)))  # d_s = gains[s] @ r
-    for k in range(g_n):
-        m = rows == k
-        a_without = jtj - jac[m].T @ jac[m]
-        if np.linalg.cond(a_without) > _MAX_CONDITION:
-            return None
-        gains[k][:, m] = np.linalg.solve(a_without, jac[m].T)
+    # Every slice's normal matrix without it, at once: J^T J - J_s^T J_s.
+    one_hot = np.zeros((g_n, len(res)))
+    one_hot[rows, np.arange(len(res))] = 1.0
+    a_without = jtj - (one_hot @ (jac[:, :, None] * jac[:, None, :]).reshape(len(res), -1)).reshape(g_n, n_p, n_p)
+    if (np.linalg.cond(a_without) > _MAX_CONDITION).any():
+        return None
+    gains = np.zeros((g_n, n_p, len(res)))  # d_s = gains[s] @ r: (A_s^-1 J_s^T) in slice s's rows
+    gains[rows, :, np.arange(len(res))] = np.einsum("rij,rj->ri", np.linalg.inv(a_without)[rows], jac)
     centred = gains - gains.mean(axis=0)
     dev = centred @ res
     v_jack = (g_n - 1) / g_n * (dev.T @ dev)
@@ -708,7 +732,8 @@ def _slice_jackknife_excess(res: np.ndarray, jac: np.ndarray, jtj: np.ndarray, s
     q, _ = np.linalg.qr(jac)
     flat = centred.reshape(g_n * n_p, -1)
     cm = flat - (flat @ q) @ q.T  # C M (M = I - Q Q^T)
-    w_exp = (g_n - 1) / g_n * np.einsum("sik,k,sjk->ij", cm.reshape(g_n, n_p, -1), e_diag, cm.reshape(g_n, n_p, -1))
+    cm = cm.reshape(g_n, n_p, -1).transpose(1, 0, 2).reshape(n_p, -1)  # (p, G 2N): every slice's rows side by side
+    w_exp = (g_n - 1) / g_n * ((cm * np.tile(e_diag, g_n)) @ cm.T)
     evals_w, evecs_w = np.linalg.eigh(0.5 * (w_exp + w_exp.T))
     if evals_w.min() <= 0:
         return None
@@ -725,12 +750,21 @@ def _slice_jackknife_excess(res: np.ndarray, jac: np.ndarray, jtj: np.ndarray, s
     return 0.5 * (excess + excess.T), float(g_n - 1)
 
 
-@lru_cache(maxsize=64)
 def _largest_root_quantile(p: int, dof: int) -> float:
     """The ``1 - _JACKKNIFE_ALPHA`` quantile of the largest eigenvalue of ``Z^T Z / dof``,
     ``Z`` a ``dof x p`` standard normal matrix (Roy's largest root of a Wishart matrix
     with identity scale), from a fixed sample of :data:`_ROOT_SAMPLES` draws (seeded:
-    the same number every time; Monte-Carlo error about 1 %)."""
+    the same number every time; Monte-Carlo error about 1 %): read from
+    :data:`_ROOT_QUANTILES_P6` where it holds it, else drawn (once per process)."""
+    i = dof - _ROOT_QUANTILES_P6_FROM_DOF
+    if p == 6 and 0 <= i < len(_ROOT_QUANTILES_P6):
+        return _ROOT_QUANTILES_P6[i]
+    return _sampled_largest_root_quantile(p, dof)
+
+
+@lru_cache(maxsize=64)
+def _sampled_largest_root_quantile(p: int, dof: int) -> float:
+    """:func:`_largest_root_quantile` from its fixed sample."""
     rng = np.random.default_rng(_ROOT_SEED)
     z = rng.standard_normal((_ROOT_SAMPLES, dof, p))
     roots = np.linalg.eigvalsh(np.einsum("kij,kil->kjl", z, z) / dof)[:, -1]

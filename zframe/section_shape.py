@@ -48,8 +48,7 @@ each estimate rests on is kept (:class:`StackShape`).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from functools import cached_property
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -107,18 +106,36 @@ class Section:
     direction: np.ndarray
     tan2: float
     radius_mm: float
+    #: Measured second moment along ``d``, mm^2 (``d^T moments d``; computed from
+    #: ``moments`` and ``direction`` unless given).
+    along: float = field(default=None, compare=False)
+    #: Measured second moment across ``d`` (in the plane), mm^2 (likewise).
+    across: float = field(default=None, compare=False)
 
-    @cached_property
-    def along(self) -> float:
-        """Measured second moment along ``d``, mm^2 (computed once per section)."""
-        d = self.direction
-        return float(d @ self.moments @ d)
+    def __post_init__(self):
+        if self.along is None:
+            d = self.direction
+            object.__setattr__(self, "along", float(d @ self.moments @ d))
+        if self.across is None:
+            w = np.array([-self.direction[1], self.direction[0]])
+            object.__setattr__(self, "across", float(w @ self.moments @ w))
 
-    @cached_property
-    def across(self) -> float:
-        """Measured second moment across ``d`` (in the plane), mm^2 (computed once per section)."""
-        w = np.array([-self.direction[1], self.direction[0]])
-        return float(w @ self.moments @ w)
+
+def _quad_forms(m, d: np.ndarray) -> np.ndarray:
+    """``d_i^T m_i d_i`` for stacked ``d`` ``(n, 2)`` and ``m`` ``(n, 2, 2)`` or one ``(2, 2)``:
+    stacked ``matmul``, the same products and sums (bit for bit) as ``float(d @ m @ d)``
+    per row."""
+    return (np.matmul(d[:, None, :], m) @ d[:, :, None])[:, 0, 0]
+
+
+def _normal_dirs(d: np.ndarray) -> np.ndarray:
+    """The in-plane normals ``(-d_v, d_u)`` of unit directions ``(n, 2)``."""
+    return np.stack([-d[:, 1], d[:, 0]], axis=1)
+
+
+def _outer2(d: np.ndarray) -> np.ndarray:
+    """``np.outer(d_i, d_i)`` for every row of ``d`` ``(n, 2)``: ``(n, 2, 2)``."""
+    return d[:, :, None] * d[:, None, :]
 
 
 @dataclass(frozen=True)
@@ -161,6 +178,17 @@ class StackShape:
         w = np.array([-d[1], d[0]])
         return s.along / max(float(d @ p @ d), 1e-9), s.across / max(float(w @ p @ w), 1e-9)
 
+    def ratios_of(self, sections: list[Section]) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`ratios` of every section at once (the same values, bit for bit)."""
+        d = np.array([s.direction for s in sections], float).reshape(-1, 2)
+        dr = np.array([(s.radius_mm**2 - self.r_ref_mm**2) / 4.0 for s in sections])
+        tan2 = np.array([s.tan2 for s in sections], float)
+        p = (self.c + dr[:, None, None] * np.eye(2)) + ((self.q + dr) * tan2)[:, None, None] * _outer2(d)
+        along = np.array([s.along for s in sections], float)
+        across = np.array([s.across for s in sections], float)
+        return (along / np.maximum(_quad_forms(p, d), 1e-9),
+                across / np.maximum(_quad_forms(p, _normal_dirs(d)), 1e-9))
+
 
 def measure_sections(k: int, assignment, blobs, frame: FrameModel, pose: RigidTransform,
                      plane: SlicePlane) -> list[Section]:
@@ -183,16 +211,15 @@ def measure_sections(k: int, assignment, blobs, frame: FrameModel, pose: RigidTr
     uv = np.stack([ip @ plane.u_dir, ip @ plane.v_dir], axis=1)
     norm = np.linalg.norm(uv, axis=1, keepdims=True)
     uv = np.where(norm > 1e-6, uv / np.maximum(norm, 1e-12), [1.0, 0.0])
-    out = []
-    for i, t in enumerate(ts):
-        b = blobs[assignment[t]]
-        lam = (np.asarray(b.axes_mm, float) / 2.0) ** 2
-        a = np.radians(float(b.angle_deg))
-        e1 = np.array([np.cos(a), np.sin(a)])
-        e2 = np.array([-e1[1], e1[0]])
-        m = lam[0] * np.outer(e1, e1) + lam[1] * np.outer(e2, e2)
-        out.append(Section(int(k), int(t), m, uv[i], float(tan2[i]), float(frame.radii_mm[t])))
-    return out
+    chosen = [blobs[assignment[t]] for t in ts]
+    lam = (np.array([b.axes_mm for b in chosen], float) / 2.0) ** 2  # (n, 2)
+    a = np.radians(np.array([float(b.angle_deg) for b in chosen]))
+    e1 = np.stack([np.cos(a), np.sin(a)], axis=1)
+    e2 = _normal_dirs(e1)
+    m = lam[:, 0, None, None] * _outer2(e1) + lam[:, 1, None, None] * _outer2(e2)
+    along, across = _quad_forms(m, uv), _quad_forms(m, _normal_dirs(uv))
+    return [Section(int(k), int(t), m[i], uv[i], float(tan2[i]), float(frame.radii_mm[t]), float(along[i]),
+                    float(across[i])) for i, t in enumerate(ts)]
 
 
 def _nominal_blur(sections: list[Section]) -> float:
@@ -216,7 +243,7 @@ def _consensus_q(tilted: list[Section], c: np.ndarray, q_votes: list, q_prior: f
         return q_prior
     # Per-section terms once; every candidate's test is then elementwise, in the same
     # floating-point operations (and order) as the per-section formula.
-    dcd = np.array([float(s.direction @ c @ s.direction) for s in tilted])
+    dcd = _quad_forms(c, np.array([s.direction for s in tilted], float))
     sh = np.array([shift(s) for s in tilted])
     t2 = np.array([s.tan2 for s in tilted])
     along = np.array([s.along for s in tilted])
@@ -250,12 +277,13 @@ def _consensus_q(tilted: list[Section], c: np.ndarray, q_votes: list, q_prior: f
 
 def _agreeing_share(tilted: list[Section], c: np.ndarray, q: float, shift, tol: float) -> float:
     """Share of the tilted sections on-shape under ``(c, q)``."""
-    ok = 0
-    for s in tilted:
-        d = s.direction
-        pred = float(d @ c @ d) + shift(s) + (q + shift(s)) * s.tan2
-        ok += 1 / tol <= s.along / max(pred, 1e-9) <= tol
-    return ok / max(len(tilted), 1)
+    if not tilted:
+        return 0.0
+    sh = np.array([shift(s) for s in tilted])
+    pred = (_quad_forms(c, np.array([s.direction for s in tilted], float)) + sh) + (q + sh) * np.array(
+        [s.tan2 for s in tilted])
+    ratio = np.array([s.along for s in tilted]) / np.maximum(pred, 1e-9)
+    return int(np.count_nonzero((1 / tol <= ratio) & (ratio <= tol))) / max(len(tilted), 1)
 
 
 def stack_shape(sections: list[Section], thickness_mm: float, tol: float = 1.33) -> StackShape:
@@ -285,16 +313,24 @@ def stack_shape(sections: list[Section], thickness_mm: float, tol: float = 1.33)
     perp = [s for s in sections if s.tan2 < PERPENDICULAR_TAN2]
     # C: element-wise medians of the near-perpendicular sections' moments (their small
     # elongation term removed with the prior's Q), plus the prior's vote.
-    votes = [s.moments - shift(s) * np.eye(2) - (q_prior + shift(s)) * s.tan2 * np.outer(s.direction, s.direction)
-             for s in perp] + [c_prior] * PRIOR_WEIGHT
-    c = np.median(np.array(votes), axis=0)
+    if perp:
+        sh = np.array([shift(s) for s in perp])
+        votes = ((np.array([s.moments for s in perp], float) - sh[:, None, None] * np.eye(2))
+                 - ((q_prior + sh) * np.array([s.tan2 for s in perp]))[:, None, None]
+                 * _outer2(np.array([s.direction for s in perp], float)))
+        votes = np.concatenate([votes, np.broadcast_to(c_prior, (PRIOR_WEIGHT, 2, 2))])
+    else:
+        votes = np.array([c_prior] * PRIOR_WEIGHT)
+    c = np.median(votes, axis=0)
     c = 0.5 * (c + c.T)
     # Q: each tilted section's along-excess over C, per unit tan^2, plus the prior's vote.
     tilted = [s for s in sections if s.tan2 >= PERPENDICULAR_TAN2]
     q_votes = []
-    for s in tilted:
-        d = s.direction
-        q_votes.append((s.along - float(d @ c @ d) - shift(s)) / s.tan2 - shift(s))
+    if tilted:
+        sh = np.array([shift(s) for s in tilted])
+        dcd = _quad_forms(c, np.array([s.direction for s in tilted], float))
+        q_votes = (((np.array([s.along for s in tilted]) - dcd) - sh) / np.array([s.tan2 for s in tilted])
+                   - sh).tolist()
     q = _consensus_q(tilted, c, q_votes, q_prior, shift, tol)
     # Keep the model physical: positive cross-section, elongation at least the disc's.
     evals, evecs = np.linalg.eigh(c)
@@ -330,9 +366,10 @@ def off_shape_nominal(sections: list[Section], thickness_mm: float, tol: float):
 
 def _judge(sections: list[Section], model: StackShape, tol: float) -> tuple[dict[int, set], StackShape]:
     bad: dict[int, set] = {}
-    for s in sections:
-        ra, rx = model.ratios(s)
-        if not (1 / tol <= ra <= tol and 1 / tol <= rx <= tol):
+    ra, rx = model.ratios_of(sections)
+    good = (1 / tol <= ra) & (ra <= tol) & (1 / tol <= rx) & (rx <= tol)
+    for s, ok in zip(sections, good.tolist()):
+        if not ok:
             bad.setdefault(s.slice_index, set()).add(s.tube)
     return bad, model
 

@@ -248,28 +248,27 @@ def _consensus_q(tilted: list[Section], c: np.ndarray, q_votes: list, q_prior: f
     t2 = np.array([s.tan2 for s in tilted])
     along = np.array([s.along for s in tilted])
 
-    def on_shape(q: float) -> np.ndarray:
-        ratio = along / np.maximum(dcd + sh + (q + sh) * t2, 1e-9)
-        return (1 / tol <= ratio) & (ratio <= tol)
-
     tan2 = float(np.median([s.tan2 for s in tilted]))
     base = float(np.median(dcd))
+    cands = np.array([q for q in sorted(set(q_votes) | {q_prior}) if not q <= 0], float)
+    if not len(cands):
+        return q_prior
+    # Every candidate's test at once (elementwise: the same operations as one at a time).
+    ratio = along / np.maximum(dcd + sh + (cands[:, None] + sh) * t2, 1e-9)  # (candidates, sections)
+    on = (1 / tol <= ratio) & (ratio <= tol)
+    prior_ratio = (base + q_prior * tan2) / np.maximum(base + cands * tan2, 1e-9)
+    prior_ok = ((1 / tol <= prior_ratio) & (prior_ratio <= tol)).tolist()
+    counts = (on.sum(axis=1) + np.where(prior_ok, PRIOR_WEIGHT, 0)).tolist()
 
     def prior_agrees(q: float) -> bool:
         ratio = (base + q_prior * tan2) / max(base + q * tan2, 1e-9)
         return 1 / tol <= ratio <= tol
 
     best = None
-    for cand in sorted(set(q_votes) | {q_prior}):
-        if cand <= 0:
-            continue
-        members = on_shape(cand)
-        count = int(members.sum()) + (PRIOR_WEIGHT if prior_agrees(cand) else 0)
-        key = (count, -abs(np.log(cand / q_prior)))
+    for i, cand in enumerate(cands.tolist()):
+        key = (counts[i], -abs(np.log(cand / q_prior)))
         if best is None or key > best[0]:
-            best = (key, cand, members)
-    if best is None:
-        return q_prior
+            best = (key, cand, on[i])
     _, cand, members = best
     votes = [v for v, m in zip(q_votes, members) if m] + ([q_prior] * PRIOR_WEIGHT if prior_agrees(cand) else [])
     return float(np.median(votes)) if votes else float(cand)

@@ -157,9 +157,13 @@ def _information_shares(jac: np.ndarray, groups: np.ndarray) -> np.ndarray:
     scale = np.sqrt(np.maximum(np.diag(a), 1e-300))  # rad and mm columns on one footing
     norm = np.outer(scale, scale)
     var = np.diag(np.linalg.pinv(a / norm)) / scale**2
-    labels = np.unique(groups)
-    # Every group's information without it at once (one batched eigh; LAPACK per matrix).
-    without = np.stack([(a - jac[groups == g].T @ jac[groups == g]) / norm for g in labels])
+    labels, group = np.unique(groups, return_inverse=True)
+    # Every group's information without it at once (one batched eigh; LAPACK per matrix):
+    # each group's J_g^T J_g as the sum of its rows' outer products.
+    order = np.argsort(group, kind="stable")
+    starts = np.searchsorted(group[order], np.arange(len(labels)))
+    own = np.add.reduceat((jac[:, :, None] * jac[:, None, :])[order].reshape(len(jac), -1), starts, axis=0)
+    without = (a - own.reshape(len(labels), *a.shape)) / norm
     evals, evecs = np.linalg.eigh(without)
     null = evals < 1e-10 * np.maximum(evals.max(axis=1, keepdims=True), 1e-300)
     undetermined = ((np.abs(evecs) > 1e-6) & null[:, None, :]).any(axis=2)

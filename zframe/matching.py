@@ -41,7 +41,7 @@ import numpy as np
 
 from .geometry import SECTION_COS_FLOOR, FrameModel
 from .plane import SlicePlane
-from .section_shape import measure_sections, off_shape
+from .section_shape import measure_stack_sections, off_shape
 from .transform import RigidTransform
 
 __all__ = ["CrossingStatus", "MatchParams", "PoseLabels", "Seeding", "SliceMatch", "agree_orientation", "find_seeds",
@@ -639,10 +639,9 @@ def label_by_pose(
     _assign_nearest_stack(g, blobs, [planes[k] for k in ks], status, assignment, params.tolerance_mm)
     if params.shape_tolerance is not None:
         # The expected shape is measured from the stack's own sections (zframe.section_shape).
-        sections = []
-        for i, k in enumerate(ks):
-            sections.extend(measure_sections(i, [None if c < 0 else c for c in assignment[i].tolist()], blobs[i],
-                                             frame, pose, planes[k]))
+        sections = measure_stack_sections(range(len(ks)), [[None if c < 0 else c for c in row]
+                                                           for row in assignment.tolist()], blobs, frame, pose,
+                                          [planes[k] for k in ks])
         for i, bad in off_shape(sections, thickness_mm, params.shape_tolerance)[0].items():
             for t in bad:
                 assignment[i, t] = -1

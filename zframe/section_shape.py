@@ -56,7 +56,7 @@ from .geometry import FrameModel
 from .plane import SlicePlane
 from .transform import RigidTransform
 
-__all__ = ["MIN_AGREEING_SHARE", "MIN_SECTIONS", "PERPENDICULAR_TAN2", "PRIOR_BAND", "PRIOR_WEIGHT", "Section", "StackShape", "measure_sections", "nominal_shape",
+__all__ = ["MIN_AGREEING_SHARE", "MIN_SECTIONS", "PERPENDICULAR_TAN2", "PRIOR_BAND", "PRIOR_WEIGHT", "Section", "StackShape", "measure_sections", "measure_stack_sections", "nominal_shape",
            "off_shape", "off_shape_nominal", "stack_shape"]
 
 #: Sections whose tube makes less than about 10 degrees with the slice normal (``tan^2``
@@ -198,28 +198,47 @@ def measure_sections(k: int, assignment, blobs, frame: FrameModel, pose: RigidTr
     blob's ``axes_mm`` are the semi-axes ``2 sqrt(lambda)`` of its intensity-moment
     ellipse and ``angle_deg`` the major axis from the column axis (``u``) toward rows.
     """
-    ts = [t for t, c in enumerate(assignment)
-          if c is not None and getattr(blobs[c], "axes_mm", None) is not None and len(blobs[c].axes_mm) == 2
-          and np.isfinite(blobs[c].axes_mm).all()]
-    if not ts:
+    return measure_stack_sections([k], [assignment], [blobs], frame, pose, [plane])
+
+
+def measure_stack_sections(ks, assignments, blobs, frame: FrameModel, pose: RigidTransform, planes) -> list[Section]:
+    """:func:`measure_sections` of several slices (``ks[i]``, its ``assignments[i]``,
+    ``blobs[i]``, ``planes[i]``) at once: the sections of each in turn, the same values
+    bit for bit (each slice's products with its plane's axes are its own; the rest is
+    elementwise over all sections)."""
+    all_dirs = pose.apply_vector(frame.directions)  # row by row: the same as posing each slice's tubes
+    rows_k, rows_t, chosen, cos_parts, ip_parts, uv_parts = [], [], [], [], [], []
+    for k, assignment, bl, plane in zip(ks, assignments, blobs, planes):
+        ts = [t for t, c in enumerate(assignment)
+              if c is not None and getattr(bl[c], "axes_mm", None) is not None and len(bl[c].axes_mm) == 2
+              and np.isfinite(bl[c].axes_mm).all()]
+        if not ts:
+            continue
+        n = plane.normal
+        dirs = all_dirs[ts]
+        dn = dirs @ n
+        ip = dirs - dn[:, None] * n
+        cos_parts.append(dn)
+        uv_parts.append(np.stack([ip @ plane.u_dir, ip @ plane.v_dir], axis=1))
+        rows_k.extend([int(k)] * len(ts))
+        rows_t.extend(ts)
+        chosen.extend(bl[assignment[t]] for t in ts)
+    if not chosen:
         return []
-    n = plane.normal
-    dirs = pose.apply_vector(frame.directions[ts])
-    cos_t = np.minimum(1.0, np.abs(dirs @ n))
+    cos_t = np.minimum(1.0, np.abs(np.concatenate(cos_parts)))
     tan2 = (1.0 - cos_t**2) / np.maximum(cos_t, 1e-6) ** 2
-    ip = dirs - (dirs @ n)[:, None] * n
-    uv = np.stack([ip @ plane.u_dir, ip @ plane.v_dir], axis=1)
+    uv = np.concatenate(uv_parts)
     norm = np.linalg.norm(uv, axis=1, keepdims=True)
     uv = np.where(norm > 1e-6, uv / np.maximum(norm, 1e-12), [1.0, 0.0])
-    chosen = [blobs[assignment[t]] for t in ts]
     lam = (np.array([b.axes_mm for b in chosen], float) / 2.0) ** 2  # (n, 2)
     a = np.radians(np.array([float(b.angle_deg) for b in chosen]))
     e1 = np.stack([np.cos(a), np.sin(a)], axis=1)
     e2 = _normal_dirs(e1)
     m = lam[:, 0, None, None] * _outer2(e1) + lam[:, 1, None, None] * _outer2(e2)
     along, across = _quad_forms(m, uv), _quad_forms(m, _normal_dirs(uv))
-    return [Section(int(k), int(t), m[i], uv[i], float(tan2[i]), float(frame.radii_mm[t]), float(along[i]),
-                    float(across[i])) for i, t in enumerate(ts)]
+    radii = frame.radii_mm
+    return [Section(k, t, m[i], uv[i], float(tan2[i]), float(radii[t]), float(along[i]), float(across[i]))
+            for i, (k, t) in enumerate(zip(rows_k, rows_t))]
 
 
 def _nominal_blur(sections: list[Section]) -> float:

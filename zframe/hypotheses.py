@@ -515,7 +515,9 @@ def _blobs_fill_new_tubes(sym: Symmetry, first_pose: RigidTransform, frame: Fram
     image = {j for j in sym.mapping if j is not None}
     new = [t for t in range(len(frame.tubes)) if t not in image]
     lost = [i for i, j in enumerate(sym.mapping) if j is None]
-    n_lost = int(np.count_nonzero(np.isin(inlier_tubes, lost)))
+    is_lost = np.zeros(len(frame.tubes), bool)
+    is_lost[lost] = True
+    n_lost = int(np.count_nonzero(is_lost[inlier_tubes]))
     if not new or n_lost < margin:
         return True  # nothing (or too little) to lose: the full evaluation decides
     if len(free.uv) <= n_lost - margin:

@@ -74,16 +74,25 @@ class Observations:
     def select(self, mask) -> Observations:
         """The rows picked by a boolean mask or an index array."""
         m = np.asarray(mask)
-        return Observations(
+        out = Observations(
             self.slice_index[m], self.tube[m], self.centre_lps[m], self.plane_point_lps[m],
             self.u_dir[m], self.v_dir[m], None if self.cov_uv is None else self.cov_uv[m],
             None if self.candidate is None else self.candidate[m],
         )
+        return self._normals_to(out, m)
 
     def with_tubes(self, tube) -> Observations:
         """The same observations relabelled with other tube indices."""
-        return Observations(self.slice_index, np.asarray(tube, int), self.centre_lps, self.plane_point_lps,
-                            self.u_dir, self.v_dir, self.cov_uv, self.candidate)
+        out = Observations(self.slice_index, np.asarray(tube, int), self.centre_lps, self.plane_point_lps,
+                           self.u_dir, self.v_dir, self.cov_uv, self.candidate)
+        return self._normals_to(out, slice(None))
+
+    def _normals_to(self, other: Observations, rows) -> Observations:
+        """``other`` (rows ``rows`` of these) with these normals' rows, when already
+        computed: each row's normal is its own (the same values as computing them)."""
+        if "normal" in self.__dict__:
+            other.__dict__["normal"] = self.__dict__["normal"][rows]
+        return other
 
     @classmethod
     def concat(cls, parts) -> Observations:

@@ -324,11 +324,12 @@ def _sobol_sample() -> np.ndarray:
     directions = np.array(_SOBOL_DIRECTIONS, dtype=np.uint32).T  # (16, 3)
     if n > 1 << len(directions):
         raise ValueError(f"the generator holds {1 << len(directions)} points, not {n}")
-    index = np.arange(n, dtype=np.uint32)
-    gray = index ^ (index >> 1)
-    points = np.tile(np.array(_SOBOL_SHIFT, dtype=np.uint32), (n, 1))
-    for bit, column in enumerate(directions):
-        points ^= np.where(((gray >> bit) & 1).astype(bool)[:, None], column, np.uint32(0))
+    # Gray codes of consecutive i differ in the bit of i's lowest set bit: each point is
+    # the previous one XOR that bit's direction numbers (integers: exact).
+    index = np.arange(1, n, dtype=np.int64)
+    lowest = np.log2(index & -index).astype(np.intp)  # exact: powers of two
+    steps = np.vstack([np.array(_SOBOL_SHIFT, dtype=np.uint32)[None], directions[lowest]])
+    points = np.bitwise_xor.accumulate(steps, axis=0)
     return points * (1.0 / 2**_SOBOL_BITS)
 
 

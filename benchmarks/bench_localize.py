@@ -79,13 +79,15 @@ def _worker(data: Path, runs: int) -> dict:
     if REAL.is_file():
         cases["real"] = (zio.load(REAL), {})
     for name, (vol, kw) in cases.items():
-        first = localize(vol, **kw)  # warm-up
+        first = localize(vol, **kw)  # warm-up (its stage times: a fresh process's first call)
         if not first.ok:
             out["cases"][name] = {"error": first.error}
             continue
         rows = [_timings(localize(vol, **kw)) for _ in range(runs)]
         out["cases"][name] = {k: [r.get(k, float("nan")) for r in rows] for k in rows[0]}
         out["cases"][name]["n_slices"] = vol.n_slices
+        t = _timings(first)
+        out["cases"][name]["first_post_s"] = [t["total"] - t["detect"]]
     return out
 
 
@@ -259,6 +261,9 @@ def _table(before: dict, after: dict, case: str) -> list[str]:
                  f"{_stat(post)[0]:.2f} ms median (min {_stat(post)[1]:.2f}), before "
                  f"{_stat([t - d for t, d in zip(b['total'], b['detect'])])[0]:.2f} ms "
                  f"(min {_stat([t - d for t, d in zip(b['total'], b['detect'])])[1]:.2f})")
+    if "first_post_s" in a and "first_post_s" in b:
+        lines.append(f"  a fresh process's first call, the stages after detection (one per round): before "
+                     f"{_stat(b['first_post_s'])[0]:.1f} ms median, after {_stat(a['first_post_s'])[0]:.1f} ms")
     return lines
 
 

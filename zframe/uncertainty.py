@@ -515,7 +515,10 @@ def _variance_components(res: np.ndarray, jac: np.ndarray, components: list[_Com
         mem = 0.5 * (mem + mem.T)
         sub = [components[k] for k in active]
         q_cov = 2.0 * _pair_traces(sub, mem)  # 2 tr(C_j MEM C_k MEM)
-        scale_cov[np.ix_(active, active)] = a_inv @ q_cov @ a_inv.T
+        if len(active) == k_n:
+            scale_cov = a_inv @ q_cov @ a_inv.T
+        else:
+            scale_cov[np.ix_(active, active)] = a_inv @ q_cov @ a_inv.T
     return scales, scale_cov
 
 
@@ -527,20 +530,21 @@ def _nonnegative_scales(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, list,
     k_n = len(b)
     active = list(range(k_n))
     scales = np.zeros(k_n)
-    a_inv = np.zeros((0, 0))
     while active:
-        u, sv, vt = np.linalg.svd(a[np.ix_(active, active)])
-        top = sv[0] if sv.size else 0.0
-        inv_ls = np.where(sv > np.finfo(float).eps * len(active) * top, 1.0 / np.where(sv > 0, sv, 1.0), 0.0)
+        sub_a = a if len(active) == k_n else a[active][:, active]
+        u, sv, vt = np.linalg.svd(sub_a)
+        values = sv.tolist()
+        top = values[0] if values else 0.0
+        cut_ls, cut_pi = np.finfo(float).eps * len(active) * top, 1e-15 * top
+        inv_ls = np.array([1.0 / x if x > cut_ls else 0.0 for x in values])
         sub = vt.T @ (inv_ls * (u.T @ b[active]))
         if (sub >= 0).all():
             scales[active] = sub
-            inv_pi = np.where(sv > 1e-15 * top, 1.0 / np.where(sv > 0, sv, 1.0), 0.0)
-            a_inv = (vt.T * inv_pi) @ u.T
-            break
+            inv_pi = np.array([1.0 / x if x > cut_pi else 0.0 for x in values])
+            return scales, active, (vt.T * inv_pi) @ u.T
         # Drop the most negative component (the residuals show no sign of it), re-solve.
         active.pop(int(np.argmin(sub)))
-    return scales, active, a_inv
+    return scales, active, np.zeros((0, 0))
 
 
 def _pair_traces(components: list, x: np.ndarray | None) -> np.ndarray:

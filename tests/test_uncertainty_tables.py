@@ -77,6 +77,25 @@ def test_variance_components_equal_their_dense_definition(seed, n_slices, tube_s
     np.testing.assert_allclose(c2, cov[np.ix_(order, order)], rtol=1e-8, atol=1e-12 * np.abs(cov).max())
 
 
+@pytest.mark.parametrize("group_by_kind,tube_effect", [(False, True), (True, False), (False, False)])
+def test_variance_components_of_fewer_components_equal_their_dense_definition(group_by_kind, tube_effect):
+    obs, w, res, jac = _whitened(8, 6, 0.2)
+    components = U.error_components(FRAME, obs, w, group_by_kind=group_by_kind, tube_effect=tube_effect)
+    scales, cov = U.variance_components(res, jac, components)
+    ref_scales, ref_cov = _dense_variance_components(res, jac, components)
+    np.testing.assert_allclose(scales, ref_scales, rtol=1e-9, atol=1e-12 * np.abs(ref_scales).max())
+    np.testing.assert_allclose(cov, ref_cov, rtol=1e-8, atol=1e-12 * np.abs(ref_cov).max())
+
+
+def test_variance_components_with_no_sign_of_any_component_are_zero():
+    """Residuals that no component explains (all in the fit's own directions): every
+    scale comes out negative or zero and is dropped."""
+    obs, w, res, jac = _whitened(9, 6, 0.0)
+    components = U.error_components(FRAME, obs, w)
+    scales, cov = U.variance_components(np.zeros_like(res), jac, components)
+    assert np.array_equal(scales, np.zeros(len(components))) and np.array_equal(cov, np.zeros_like(cov))
+
+
 def _looped_jackknife_excess(res, jac, slice_index, scales, components):
     """The delete-one-slice jackknife's excess as the docstring defines it, slice by
     slice: ``d_s = (J^T J - J_s^T J_s)^-1 J_s^T r``, ``V_J``, ``W = E[V_J]`` under the

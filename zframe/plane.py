@@ -26,6 +26,19 @@ import numpy as np
 __all__ = ["SlicePlane", "SliceStack"]
 
 
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``numpy.cross`` of two 3-vectors, its products and differences in its order (the
+    same bits), without its per-call overhead (about 50 us, more under load; it ran once
+    per slice plane and per symmetry candidate of every localization).
+
+    >>> cross3(np.array([1.0, 0, 0]), np.array([0, 1.0, 0]))
+    array([0., 0., 1.])
+    """
+    a0, a1, a2 = np.asarray(a, float).tolist()
+    b0, b1, b2 = np.asarray(b, float).tolist()
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
 @dataclass(frozen=True, eq=False)
 class SlicePlane:
     """One slice's centre plane and pixel grid (see the module docstring).
@@ -63,7 +76,7 @@ class SlicePlane:
     @cached_property
     def normal(self) -> np.ndarray:
         """Unit normal ``u_dir x v_dir`` (LPS)."""
-        n = np.cross(self.u_dir, self.v_dir)
+        n = cross3(self.u_dir, self.v_dir)
         return n / np.linalg.norm(n)
 
     # ------------------------------------------------------------ pixel <-> uv

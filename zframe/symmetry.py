@@ -43,6 +43,7 @@ from itertools import permutations
 import numpy as np
 
 from .geometry import FrameModel
+from .plane import cross3
 from .transform import RigidTransform
 
 __all__ = ["Symmetry", "frame_symmetries"]
@@ -161,15 +162,6 @@ def _candidate_linear_maps(frame: FrameModel, tol_mm: float, z0: float):
     return out
 
 
-def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``numpy.cross`` of two 3-vectors, its products and differences in its order (the
-    same bits), without its per-call overhead (about 50 us: it was most of the time
-    :func:`frame_symmetries` takes, which every new process pays once per frame)."""
-    a0, a1, a2 = a.tolist()
-    b0, b1, b2 = b.tolist()
-    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
-
-
 def _z_shifts(frame: FrameModel, lin: np.ndarray, t_xy: np.ndarray, z0: float, tol_mm: float) -> list[float]:
     """Frame-z shifts that carry some diagonal onto another diagonal's line."""
     diag = [i for i, t in enumerate(frame.tubes) if not t.is_parallel]
@@ -179,7 +171,7 @@ def _z_shifts(frame: FrameModel, lin: np.ndarray, t_xy: np.ndarray, z0: float, t
         d = lin @ frame.directions[i]
         for j in diag:
             pj, dj = frame.starts[j], frame.directions[j]
-            if np.linalg.norm(_cross3(d, dj)) > 1e-3:
+            if np.linalg.norm(cross3(d, dj)) > 1e-3:
                 continue
             dxy = dj[:2]
             n2 = float(dxy @ dxy)

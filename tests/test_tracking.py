@@ -34,11 +34,19 @@ def _geo(v, k=0):
 
 
 def _run(tp, tracker=None):
+    """Track ``tp`` image by image as ``zframe track`` does: each update (the answer),
+    then the window's refit with its image when it was deferred (``Tracker.refit``)."""
     tracker = tracker or Tracker(tp.scenario.frame)
     ups = []
     for im, t in zip(tp.images, tp.times_s):
         ups.append(tracker.update(im.volume.voxels[0], _geo(im.volume), float(t)))
+        tracker.refit()
     return tracker, ups
+
+
+def _last(tracker, ups):
+    """The last image's update after its refit (the refit's, when it was deferred)."""
+    return tracker.refitted if ups[-1].pending else ups[-1]
 
 
 def _err(tp, up):
@@ -67,8 +75,8 @@ def _steps(tp):
 def test_still_frame_settled_pose_equals_localize_on_the_same_slices():
     tp = render_trajectory("paper", [{"kind": "still", "images": 5}], seed=7, **SMALL)
     tracker, ups = _run(tp)
-    last = ups[-1]
-    assert last.state == "settled" and last.slices == (0, 1, 2, 3, 4)
+    last = _last(tracker, ups)
+    assert last.state == "settled" and last.slices == (0, 1, 2, 3, 4) and last.pending == ()
     vol, idx = tracker.window_volume()
     assert idx == [0, 1, 2, 3, 4]
     _check_equals_localize(tp, last, vol)
@@ -77,12 +85,13 @@ def test_still_frame_settled_pose_equals_localize_on_the_same_slices():
 def test_after_repeated_passes_the_window_is_the_newest_image_per_position_and_equals_localize():
     tp = render_trajectory("paper", [{"kind": "still", "images": 8}], seed=8, **SMALL)
     tracker, ups = _run(tp)
-    assert ups[-1].state == "settled" and ups[-1].slices == (3, 4, 5, 6, 7)
+    last = _last(tracker, ups)
+    assert last.state == "settled" and last.slices == (3, 4, 5, 6, 7)
     vol, idx = tracker.window_volume()
     assert sorted(idx) == [3, 4, 5, 6, 7]
     pts = np.vstack([tracker.frame_model.starts, tracker.frame_model.ends])
     loc = localize(vol, frame="z001")
-    assert loc.ok and np.abs(loc.pose.apply(pts) - ups[-1].frame_to_lps.apply(pts)).max() < 1e-6
+    assert loc.ok and np.abs(loc.pose.apply(pts) - last.frame_to_lps.apply(pts)).max() < 1e-6
 
 
 def _check_equals_localize(tp, last, vol):
@@ -635,7 +644,12 @@ def test_an_unexpected_failure_inside_the_tracker_costs_one_lost_update(monkeypa
     monkeypatch.setattr(stages, "warm", broken)
     caplog.set_level(logging.ERROR, logger="zframe.tracking")
     up = tracker.update(tp.images[0].volume.voxels[0], _geo(tp.images[0].volume), 10.0)
+    # A still image of a settled window is answered before the refit that fails (the
+    # answer's pose is the window's before it); the failure costs the refit's update.
+    assert up.pending == (4,) and up.state == "settled" and tracker.pending
+    up = tracker.refit()
     assert up.state == "lost" and up.frame_to_lps is None and "boom" in up.reason and "boom" in caplog.text
+    assert not tracker.pending and tracker._fit is None  # (the track starts afresh)
     monkeypatch.undo()
     again = [tracker.update(im.volume.voxels[0], _geo(im.volume), 11.0 + i) for i, im in enumerate(tp.images)]
     assert again[-1].state == "settled" and again[-1].index == 8
@@ -668,6 +682,7 @@ def test_still_frames_are_refitted_by_the_warm_route_and_equal_localize(order):
         for im, t in zip(tp.images, tp.times_s):
             warm_before, before = tracker.route_counts["warm"], sum(tracker.route_counts.values())
             up = tracker.update(im.volume.voxels[0], _geo(im.volume), float(t))
+            up = tracker.refit() or up  # (the refit of a still image answered before it)
             if sum(tracker.route_counts.values()) == before:
                 continue
             routes.append("warm" if tracker.route_counts["warm"] > warm_before else "localize")
@@ -735,6 +750,7 @@ def test_an_image_whose_candidates_the_ranking_would_cut_is_refitted_by_localize
             dots[(yy - r) ** 2 + (xx - c) ** 2 <= r_px**2] = 1.0
     img = img + gaussian_filter(dots, 1.0) * float(np.percentile(img, 99.5))
     up = tracker.update(img, _geo(v), 10.0)
+    up = tracker.refit() or up
     assert len(tracker._window[-1].detections.blobs) > tracker.settings.detection.max_candidates
     assert any(k.startswith("localize: more than") for k in tracker.route_counts), dict(tracker.route_counts)
     assert up.state == "settled"

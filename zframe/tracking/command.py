@@ -242,6 +242,7 @@ def _replay(args, tracker, sinks, images, warnings) -> int:
             log.warning("%s: %s", im.source, exc)
             continue
         sinks.emit(up, {"source": im.source})
+        tracker.refit()  # (a still image answered before the window's refit with it: the refit now, as live)
         n += 1
         if args.max_images is not None and n >= args.max_images:
             break
@@ -279,6 +280,8 @@ def _listen(args, tracker, sinks, server) -> int:
                 n += 1
                 log.info("image %d: %s%s (%.1f ms to track, %.1f ms from receipt to sent)", up.index, up.state,
                          "" if up.frame_to_lps is None else " pose", up.latency_ms, sinks.delivery_ms[-1])
+                if not server.waiting():  # the answer is out: the window's refit with it while the link is idle
+                    tracker.refit()  # (else the next update runs it first, on its own clock)
                 if args.max_images is not None and n >= args.max_images:
                     break
             if server.dropped:

@@ -111,6 +111,16 @@ class TrackParams:
         Refit the window of a still image by the warm route when it is open
         (:func:`zframe.tracking.stages.warm`: the same pose as ``localize`` on the
         window, without its ranking, seeding and refining); False: always ``localize``.
+    defer_refit : bool
+        Answer a still image of a settled, well-supported window before refitting the
+        window with it (:meth:`Tracker.update` returns once the image passed the move
+        tests against the window's pose: that pose, the window's refit without this
+        image, with its images as ``slices`` and this one as ``pending``); the refit runs
+        in :meth:`Tracker.refit` (a caller's idle time) or, at the latest, at the start
+        of the next update. The states the tracker goes through are the same either way;
+        what the refit finds (the window split in time, the image spoiling the fit) is
+        reported with the next image instead of this one. False: every update refits
+        before it returns (``slices`` then include the image).
     """
 
     motion: MotionParams = MotionParams()
@@ -121,6 +131,7 @@ class TrackParams:
     clock_jump_images: int = 3
     localize: LocalizeParams = LocalizeParams()
     warm: bool = True
+    defer_refit: bool = True
 
     def __post_init__(self):
         for name in ("settle_images", "max_window_images", "lost_after_images", "min_expected_tubes",
@@ -128,8 +139,9 @@ class TrackParams:
             v = getattr(self, name)
             if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1):
                 raise ValueError(f"TrackParams.{name} must be a positive integer, got {v!r}")
-        if not isinstance(self.warm, (bool, np.bool_)):
-            raise ValueError(f"TrackParams.warm must be True or False, got {self.warm!r}")
+        for name in ("warm", "defer_refit"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"TrackParams.{name} must be True or False, got {getattr(self, name)!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -163,6 +175,13 @@ class TrackUpdate:
     residual_rms_mm : float or None
     images : tuple of int
         Indices of the images of this update (a multi-slice message gives several).
+    pending : tuple of int
+        Images tested against the pose (the move tests let them pass) but not yet in
+        its fit: the update was answered before the window's refit with them
+        (``TrackParams.defer_refit``). Empty: the pose is the window's refit with every
+        image of the update (or there is no pose).
+    timings_ms : dict
+        Milliseconds per stage of this update.
     """
 
     index: int
@@ -179,6 +198,17 @@ class TrackUpdate:
     residual_rms_mm: float | None = None
     images: tuple = ()
     timings_ms: dict = field(default_factory=dict)
+    pending: tuple = ()
+
+    @property
+    def pose_from(self) -> str | None:
+        """Where the pose comes from: ``"refit"`` (the window's refit with this update's
+        image(s): ``localize`` on ``slices``), ``"refit before this image"`` (the
+        window's refit without the ``pending`` image(s), which passed the move tests
+        against it: still ``localize`` on ``slices``), or None (no pose)."""
+        if self.frame_to_lps is None:
+            return None
+        return "refit before this image" if self.pending else "refit"
 
     @property
     def frame_to_ras(self) -> RigidTransform | None:
@@ -214,6 +244,8 @@ class TrackUpdate:
             "n_centres": int(self.n_centres),
             "residual_rms_mm": None if self.residual_rms_mm is None else round(float(self.residual_rms_mm), 6),
             "images": [int(i) for i in self.images],
+            "pose_from": self.pose_from,
+            "pending": [int(i) for i in self.pending],
             "timings_ms": {k: round(float(v), 3) for k, v in self.timings_ms.items()},
         }
 
@@ -244,14 +276,16 @@ class Tracker:
     >>> import numpy as np
     >>> from zframe.phantom import load_scenario, render
     >>> from zframe.tracking import SliceGeometry, Tracker
-    >>> ph = render(load_scenario("paper", n_slices=3), seed=1)
+    >>> ph = render(load_scenario("paper", n_slices=5), seed=1)
     >>> v = ph.volume
     >>> tracker = Tracker("z001")
     >>> for k in range(v.n_slices):
     ...     geo = SliceGeometry(v.origins_lps[k], v.row_dir, v.col_dir, v.pixel_spacing_mm, v.slice_thickness_mm)
     ...     up = tracker.update(v.voxels[k], geo, time_s=float(k))
-    >>> up.state, up.slices
-    ('settled', (0, 1, 2))
+    >>> up.state, up.slices, up.pending  # answered before the window's refit with image 4
+    ('settled', (0, 1, 2, 3), (4,))
+    >>> tracker.refit().slices  # the refit (in the caller's idle time; else the next update runs it first)
+    (0, 1, 2, 3, 4)
     >>> bool(np.linalg.norm(up.frame_to_lps.translation - ph.frame_to_lps.translation) < 0.1)
     True
     """
@@ -294,7 +328,10 @@ class Tracker:
         self._image_of = np.zeros(0, int)
         self._spoilt: _Entry | None = None  # the image left out of the window last (if the one before)
         self._late = 0  # images refused in a row as stamped before the last accepted one
+        self._pending: tuple | None = None  # a still image answered before the window's refit with it
         self.last: TrackUpdate | None = None
+        #: The update the last deferred refit gave (:meth:`refit`), or None.
+        self.refitted: TrackUpdate | None = None
 
     @property
     def state(self) -> str:
@@ -306,9 +343,43 @@ class Tracker:
         """Images received so far."""
         return self._n
 
+    @property
+    def pending(self) -> bool:
+        """An image was answered before the window's refit with it (:meth:`refit` runs it)."""
+        return self._pending is not None
+
+    def refit(self) -> TrackUpdate | None:
+        """Run the deferred refit of the window with the last still image, if one is
+        pending (``TrackParams.defer_refit``); :meth:`update` runs it first otherwise.
+
+        Returns
+        -------
+        TrackUpdate or None
+            What the update of that image would have said had it waited for the refit
+            (its pose is the refit's, ``pending`` empty; its state may differ from the
+            answer's: the window's split test or an image that spoils its fit), or None
+            when nothing was pending. The next update goes on from it.
+        """
+        if self._pending is None:
+            return None
+        t0 = time.perf_counter()
+        e, args = self._pending
+        self._pending = None
+        try:
+            update = self._complete(e, *args)
+        except Exception as exc:  # noqa: BLE001 - as in update(): the stream goes on, without a doubtful pose
+            update = self._failed(e, exc)
+        t1 = time.perf_counter()
+        update = _with(update, latency_ms=1e3 * (t1 - t0), images=(e.image.index,),
+                       timings_ms={"refit": 1e3 * (t1 - t0), **self._fit_timings()})
+        self.refitted = update
+        return update
+
     def window_volume(self):
         """The window's images as a Volume (sorted by position) and their stream indices:
-        ``localize`` on this volume is what a settled pose equals."""
+        ``localize`` on this volume is what a settled pose equals (after :meth:`refit`,
+        or of an update's ``slices`` when it has ``pending`` images: the window of its
+        pose)."""
         if not self._window:
             return None, []
         vol, ordered = window_volume([e.image for e in self._window])
@@ -339,6 +410,8 @@ class Tracker:
             stamped before the last one is counted toward ``clock_jump_images``).
         """
         t0 = time.perf_counter()
+        before = self.refit()  # (the last image's refit, if the caller's idle time did not run it)
+        t_refit = time.perf_counter()
         pixels = np.asarray(image)
         if pixels.dtype.kind not in "iuf" or pixels.ndim not in (2, 3) or min(pixels.shape) < 1:
             raise InputError(f"image must be a 2D (rows, cols) or 3D (n, rows, cols) array of real numbers, got "
@@ -383,29 +456,40 @@ class Tracker:
         if time_s is not None:
             self._last_time = time_s
         update = None
-        for e in entries:
+        for k, e in enumerate(entries):
             try:
-                update = self._step(e)
+                # (only the last image of an update may be answered before its refit)
+                update = self._step(e, defer=self.params.defer_refit and k == len(entries) - 1)
             except Exception as exc:  # noqa: BLE001 - a stream must not die, nor keep a doubtful pose
-                # A failure inside the stages is a bug, but the images keep coming: say so,
-                # report no pose for this image, and start the track afresh.
-                log.error("image %d: unexpected %s in the tracker (%s); the track starts afresh", e.image.index,
-                          type(exc).__name__, exc, exc_info=log.isEnabledFor(logging.DEBUG))
-                n, last_time = self._n, self._last_time
-                self.reset()
-                self._n, self._last_time = n, last_time
-                update = TrackUpdate(e.image.index, e.image.time_s, "lost", None, None, (), 0.0,
-                                     f"unexpected {type(exc).__name__} in the tracker: {exc}; the track starts afresh")
+                self._pending = None
+                update = self._failed(e, exc)
         t1 = time.perf_counter()
+        timings = {"detect": 1e3 * (t_det - t_refit), "track": 1e3 * (t1 - t_det)}
+        if before is not None:
+            timings["refit of the image before"] = 1e3 * (t_refit - t0)
+        if not update.pending:  # (an answer before the refit: the last fit's stage times are not this update's)
+            timings.update(self._fit_timings())
         update = _with(update, latency_ms=1e3 * (t1 - t0), images=tuple(e.image.index for e in entries),
-                       timings_ms={"detect": 1e3 * (t_det - t0), "track": 1e3 * (t1 - t_det),
-                                   **{k: 1e3 * v for k, v in (self._fit.timings_s if self._fit else {}).items()
-                                      if isinstance(v, float)}})
+                       timings_ms=timings)
         self.last = update
         return update
 
+    def _fit_timings(self) -> dict:
+        return {k: 1e3 * v for k, v in (self._fit.timings_s if self._fit else {}).items() if isinstance(v, float)}
+
+    def _failed(self, e: _Entry, exc: Exception) -> TrackUpdate:
+        """A failure inside the stages is a bug, but the images keep coming: say so,
+        report no pose for this image, and start the track afresh."""
+        log.error("image %d: unexpected %s in the tracker (%s); the track starts afresh", e.image.index,
+                  type(exc).__name__, exc, exc_info=log.isEnabledFor(logging.DEBUG))
+        n, last_time = self._n, self._last_time
+        self.reset()
+        self._n, self._last_time = n, last_time
+        return TrackUpdate(e.image.index, e.image.time_s, "lost", None, None, (), 0.0,
+                           f"unexpected {type(exc).__name__} in the tracker: {exc}; the track starts afresh")
+
     # ------------------------------------------------------------------ one image
-    def _step(self, e: _Entry) -> TrackUpdate:
+    def _step(self, e: _Entry, defer: bool = False) -> TrackUpdate:
         if self._window:
             why = same_grid(self._window[0].image.geometry, e.image.geometry, self._window[0].image.shape,
                             e.image.shape)
@@ -443,6 +527,30 @@ class Tracker:
             if pair.moved:
                 return self._moved(e, pair, f"moved (the last two images together): {pair.describe()}",
                                    also=prev_entry)
+        if defer and self._can_defer():
+            # The question that matters is answered: this image agrees with the settled
+            # window's pose. Report that pose now; the window's refit with this image
+            # follows (refit(), or the next update), and goes on exactly as below.
+            self._pending = (e, (prior, test, obs, assignment))
+            window = self._report(e, "settled", "", test)
+            return _with(window, pending=(e.image.index,),
+                         reason=f"still: image {e.image.index} agrees with the settled pose of images "
+                                f"{_span(window.slices)} (move tests alone and with the image before); the window's "
+                                "refit with it follows")
+        return self._complete(e, prior, test, obs, assignment)
+
+    def _can_defer(self) -> bool:
+        """The answer may come before the refit: the window is settled, its pose is its
+        refit (the window unchanged since), it rests on enough that an image spoiling
+        its fit leaves the pose as it is (not a thin window: ``zframe.support``), and
+        no image was left out just before (the next one decides a move then)."""
+        fit = self._fit
+        return (self._state == "settled" and fit is not None and fit.ok and self._spoilt is None
+                and bool(self._window) and tuple(sorted(fit.images)) == tuple(sorted(w.image.index for w in self._window))
+                and not _thin(fit.uncertainty))
+
+    def _complete(self, e: _Entry, prior: RigidTransform, test: MoveTest, obs, assignment) -> TrackUpdate:
+        """A still image (its move tests passed) joins the window, which is refitted."""
         before = (list(self._window), self._since_change, self._prev)
         self._prev = (e, self._fit, obs)
         self._add(e)
@@ -670,6 +778,10 @@ def _thin(uncertainty) -> str:
     centres: :attr:`zframe.support.PoseSupport.thin`), named, or "" when none does."""
     support = getattr(uncertainty, "support", None)
     return ", ".join(str(getattr(p, "name", p)) for p in (getattr(support, "thin", None) or ()))
+
+
+def _span(images) -> str:
+    return ", ".join(str(int(i)) for i in images)
 
 
 def _with(update: TrackUpdate, **changes) -> TrackUpdate:

@@ -52,32 +52,90 @@ def _geo(v):
     return SliceGeometry(v.origins_lps[0], v.row_dir, v.col_dir, v.pixel_spacing_mm, v.slice_thickness_mm)
 
 
+MODES = {"answer first": True, "refit first": False}  # TrackParams.defer_refit
+
+
 def bench_updates(tp, repeat: int) -> dict:
-    from zframe.tracking import Tracker
+    """Per mode (``MODES``: a still image of a settled window answered before the
+    window's refit with it, then :meth:`Tracker.refit` as ``zframe track`` runs it after
+    sending; or the refit before the answer, as before), runs alternated so that both
+    see the same machine: wall time and CPU of each ``update`` (slice in, pose out) and
+    CPU of each deferred refit."""
+    from zframe.tracking import Tracker, TrackParams
 
     warm = 7  # the first pass fills the window (and the first image is found from scratch)
-    runs, parts, cpu = [], [], []
-    routes = Counter()
+    out = {m: {"runs": [], "parts": [], "cpu": [], "refit_cpu": [], "pending": 0, "routes": Counter()} for m in MODES}
     for _ in range(repeat):
-        tr = Tracker("z001")
-        times, breakdown = [], []
-        for i, (im, t) in enumerate(zip(tp.images, tp.times_s)):
-            c0 = time.process_time()
-            up = tr.update(im.volume.voxels[0], _geo(im.volume), float(t))
-            c1 = time.process_time()
-            if i >= warm:
-                times.append(up.latency_ms)
-                breakdown.append(up.timings_ms)
-                cpu.append(1e3 * (c1 - c0))
-            assert i < warm or up.state == "settled", (i, up.state, up.reason)
-        runs.append(times)
-        parts.extend(breakdown)
-        routes.update(tr.route_counts)
-    arr = np.array(runs)  # (repeat, images)
-    best = arr.min(axis=0)
-    keys = sorted({k for b in parts for k in b})
-    share = {k: float(np.median([b.get(k, 0.0) for b in parts])) for k in keys}
-    return {"all": arr.ravel(), "best": best, "parts": share, "cpu": np.array(cpu), "routes": routes}
+        for mode, defer in MODES.items():
+            r = out[mode]
+            tr = Tracker("z001", params=TrackParams(defer_refit=defer))
+            times = []
+            for i, (im, t) in enumerate(zip(tp.images, tp.times_s)):
+                c0 = time.process_time()
+                up = tr.update(im.volume.voxels[0], _geo(im.volume), float(t))
+                c1 = time.process_time()
+                tr.refit()  # (nothing when the update refitted first)
+                c2 = time.process_time()
+                if i >= warm:
+                    times.append(up.latency_ms)
+                    r["parts"].append(up.timings_ms)
+                    r["cpu"].append(1e3 * (c1 - c0))
+                    if up.pending:
+                        r["pending"] += 1
+                        r["refit_cpu"].append(1e3 * (c2 - c1))
+                assert i < warm or up.state == "settled", (i, up.state, up.reason)
+            r["runs"].append(times)
+            r["routes"].update(tr.route_counts)
+    for r in out.values():
+        arr = np.array(r["runs"])  # (repeat, images)
+        keys = sorted({k for b in r["parts"] for k in b})
+        r.update({"all": arr.ravel(), "best": arr.min(axis=0), "cpu": np.array(r["cpu"]),
+                  "refit_cpu": np.array(r["refit_cpu"]),
+                  "parts": {k: float(np.median([b.get(k, 0.0) for b in r["parts"]])) for k in keys}})
+    return out
+
+
+def answer_cpu_by_stage(tp, n: int = 30) -> dict:
+    """CPU (ms per call, median and minimum of ``n``) of what an answer before the
+    refit runs, on a full settled window: detection of the new image, its labelling by
+    the pose, the two move tests, and the update as a whole (``Tracker.update`` on a
+    copy of the tracker each time, the refit not run)."""
+    import copy
+
+    from zframe.tracking import Tracker, motion, stages
+
+    tr = Tracker("z001")
+    for im, t in zip(tp.images[:8], tp.times_s[:8]):
+        tr.update(im.volume.voxels[0], _geo(im.volume), float(t))
+        tr.refit()
+    fit, e = tr._fit, tr._window[-1]
+    obs, _, _ = tr._label(e, fit.pose)
+    nxt = tp.images[8].volume
+
+    def cpu(fn, reps=n):
+        ts = []
+        for _ in range(reps):
+            t = time.process_time()
+            fn()
+            ts.append(time.process_time() - t)
+        return 1e3 * float(np.median(ts)), 1e3 * float(np.min(ts))
+
+    def one_answer():
+        c = copy.deepcopy(tr)
+        t = time.process_time()
+        up = c.update(nxt.voxels[0], _geo(nxt), 100.0)
+        dt = time.process_time() - t
+        assert up.pending, up.reason
+        return dt
+
+    answers = [one_answer() for _ in range(n)]
+    return {
+        "detect the new image (detection.detect_slice)": cpu(
+            lambda: stages.detect(e.image.pixels, e.image.geometry.pixel_spacing_mm, tr.settings)),
+        "label it by the pose (matching.label_by_pose)": cpu(lambda: tr._label(e, fit.pose)),
+        "move tests, alone and with the image before (tracking.motion)": tuple(2 * v for v in cpu(
+            lambda: motion.test_move(tr.frame_model, fit.pose, fit.uncertainty, obs))),
+    }, (1e3 * float(np.median(answers)), 1e3 * float(np.min(answers)))
 
 
 def cpu_by_stage(tp, n: int = 30) -> dict:
@@ -92,6 +150,7 @@ def cpu_by_stage(tp, n: int = 30) -> dict:
     tr = Tracker("z001")
     for i, (im, t) in enumerate(zip(tp.images[:8], tp.times_s[:8])):
         tr.update(im.volume.voxels[0], _geo(im.volume), float(t))
+        tr.refit()
     fit, e = tr._fit, tr._window[-1]
     obs, _, assignment = tr._label(e, fit.pose)
     kept = fit.observations.select(fit.inliers)
@@ -146,10 +205,12 @@ def cpu_by_module(tp, n_updates: int = 28) -> tuple[dict, dict]:
     ims = list(zip(tp.images, tp.times_s))
     for im, t in ims[:7]:
         tr.update(im.volume.voxels[0], _geo(im.volume), float(t))
+        tr.refit()
     prof = cProfile.Profile()
     prof.enable()
-    for im, t in ims[7:7 + n_updates]:
+    for im, t in ims[7:7 + n_updates]:  # (the answer and the deferred refit: all the CPU of an image)
         tr.update(im.volume.voxels[0], _geo(im.volume), float(t))
+        tr.refit()
     prof.disable()
     stats = pstats.Stats(prof).stats  # func -> (cc, nc, tt, ct, callers{func: (cc, nc, tt, ct)})
 
@@ -271,7 +332,7 @@ def igtl_cpu(tp, n: int = 30) -> dict:
             "packing": cpu(lambda: stream._payloads(up))}
 
 
-def bench_igtl(tp, n_messages: int) -> dict:
+def bench_igtl(tp, n_messages: int, refit_first: bool = False, interval_s: float = 0.0) -> dict:
     """IMAGE in -> TRANSFORM out end to end: a pyigtl ``OpenIGTLinkClient`` sends IMAGE
     messages to ``zframe track --igtl-listen`` (a subprocess, as deployed; ``--igtl-every``,
     ``--out`` JSONL), a pyigtl ``OpenIGTLinkServer`` receives the TRANSFORMs. One
@@ -280,7 +341,11 @@ def bench_igtl(tp, n_messages: int) -> dict:
     unpacked by the receiver. The JSONL says, per image, the tracker's update
     (``latency_ms``) and receipt of the IMAGE's last byte to the TRANSFORM written
     (``delivery_ms``); the rest is pyigtl's sender (it writes from a thread polling every
-    10 ms), loopback and pyigtl's receiver."""
+    10 ms), loopback and pyigtl's receiver. ``refit_first``: ``zframe track --refit-first``
+    (the window refitted before each update goes out); ``interval_s``: the next IMAGE is
+    sent that long after the last one was (at the earliest once its TRANSFORM arrived),
+    a scanner's image rate; 0: at once (back to back: the next image then arrives while
+    the last one's deferred refit runs, and waits for it)."""
     import json
     import subprocess
     import sys
@@ -295,7 +360,7 @@ def bench_igtl(tp, n_messages: int) -> dict:
     jsonl = tmp / "live.jsonl"
     proc = subprocess.Popen([sys.executable, "-m", "zframe.cli", "track", "--igtl-listen", str(p_in), "--igtl",
                              f"127.0.0.1:{p_out}", "--igtl-every", "--out", str(jsonl), "--max-images",
-                             str(n_messages)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                             str(n_messages)] + (["--refit-first"] if refit_first else []), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             cwd=tmp)  # (not the checkout: ``-m`` would import zframe from the working directory)
     sender = None
     lat, gap = {}, {}
@@ -314,6 +379,8 @@ def bench_igtl(tp, n_messages: int) -> dict:
             im = tp.images[i % len(tp.images)].volume
             msg = pyigtl.ImageMessage(im.voxels[0][None].astype(np.float32), ijk_to_world_matrix=_geo(im).ijk_to_lps(),
                                       world_coordinate_system="lps", timestamp=1000.0 + i, device_name="Image")
+            if i and interval_s > 0:
+                time.sleep(max(0.0, t0 + interval_s - time.perf_counter()))
             t0 = time.perf_counter()
             sender.send_message(msg, wait=False)
             got = receiver.wait(i)
@@ -329,80 +396,105 @@ def bench_igtl(tp, n_messages: int) -> dict:
         receiver.stop()
     lines = [json.loads(x) for x in jsonl.read_text().splitlines()]
     keep = [x for x in lines if x["index"] >= 7 and x["index"] in lat]  # the first pass fills the window
-    return {"latency": np.array([lat[x["index"]] for x in keep]),
+    return {"latency": np.array([lat[x["index"]] for x in keep]), "pending": sum(bool(x["pending"]) for x in keep),
             "update": np.array([x["latency_ms"] for x in keep]),
             "delivery": np.array([x["delivery_ms"] for x in keep]),
             "states": Counter(x["state"] for x in keep),
             "string_after_ms": np.array([gap[x["index"]] for x in keep])}
 
 
+def _pct(a, q):
+    return float(np.percentile(a, q)) if len(a) else float("nan")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--images", type=int, default=42, help="images per run (the first 7 fill the window)")
-    ap.add_argument("--repeat", type=int, default=3, help="runs of the update loop")
-    ap.add_argument("--messages", type=int, default=40, help="IMAGE messages over loopback")
+    ap.add_argument("--repeat", type=int, default=3, help="runs of the update loop per mode (alternated)")
+    ap.add_argument("--messages", type=int, default=40, help="IMAGE messages over loopback per IGTL run")
+    ap.add_argument("--igtl-runs", type=int, default=1, help="IGTL runs per mode and interval (alternated)")
+    ap.add_argument("--intervals", default="0,0.1",
+                    help="seconds between IMAGE messages, comma-separated (0: back to back; default 0,0.1)")
     args = ap.parse_args(argv)
     tp = _images(args.images)
     print(f"zframe tracking speed: 256x256 paper slices, 7-slice slab scanned repeatedly, frame still ({_load()})")
-    r = bench_updates(tp, args.repeat)
-    med, p99 = float(np.median(r["all"])), float(np.percentile(r["all"], 99))
-    bmed, bp99 = float(np.median(r["best"])), float(np.percentile(r["best"], 99))
-    print(f"  one update (slice in, pose out), {r['all'].size} updates: median {med:.1f} ms, p99 {p99:.1f} ms; "
-          f"best of {args.repeat} per image: median {bmed:.1f} ms, p99 {bp99:.1f} ms")
-    print(f"    against the targets: median {bmed / 5.0:.1f}x the 5 ms target, p99 {bp99 / 15.0:.1f}x the 15 ms target")
-    cmed, cp99 = float(np.median(r["cpu"])), float(np.percentile(r["cpu"], 99))
-    print(f"    CPU time of this process per update (less sensitive to the load): median {cmed:.1f} ms, p99 {cp99:.1f} ms "
-          f"({cmed / 5.0:.1f}x / {cp99 / 15.0:.1f}x the targets)")
-    parts = r["parts"]
-    total = parts.get("detect", 0) + parts.get("track", 0)
-    print(f"    how the still images' windows were refitted: {dict(r['routes'])}")
-    print("    where the time goes (median ms per update, wall):")
-    for k in ("detect", "track", "warm", "warm start", "refine", "match", "solve", "hypotheses", "consistency",
-              "uncertainty", "judge"):
-        if k in parts:
-            print(f"      {k:12s} {parts[k]:7.2f} ms  ({100 * parts[k] / max(total, 1e-9):4.0f} % of the update)")
-    print("      (track = move tests + window refit + split test; warm = the refit by the warm route: warm start "
-          "(refit from the pose, relabel, checks), then localize's stages after refine: hypotheses, consistency "
-          "(motion test), uncertainty, judge; refine / match / solve: the whole pipeline, where it ran)")
-    print(f"  ({_load()})")
+    print("  modes: 'answer first' = a still image of a settled window is answered once it passed the move tests "
+          "(the pose: the window's refit without it; the refit with it runs after, Tracker.refit, as zframe track "
+          "runs it once the answer is sent); 'refit first' = TrackParams(defer_refit=False), every update refitted "
+          "before it returns (the tracker before this change). Runs alternated.")
+    res = bench_updates(tp, args.repeat)
+    for mode, r in res.items():
+        med, p99 = float(np.median(r["all"])), _pct(r["all"], 99)
+        cmed, cp99 = float(np.median(r["cpu"])), _pct(r["cpu"], 99)
+        print(f"  {mode}: one update (slice in, pose out), {r['all'].size} updates ({r['pending']} answered before "
+              f"their refit): wall median {med:.1f} ms, p99 {p99:.1f} ms; CPU median {cmed:.1f} ms, p99 {cp99:.1f} ms "
+              f"({cmed / 5.0:.2f}x the 5 ms median target, {cp99 / 15.0:.2f}x the 15 ms p99 target)")
+        if len(r["refit_cpu"]):
+            rc = r["refit_cpu"]
+            print(f"    the deferred refit, after the answer: CPU median {np.median(rc):.1f} ms, p99 {_pct(rc, 99):.1f} ms;"
+                  f" answer + refit {np.median(r['cpu']) + np.median(rc):.1f} ms per image (median + median)")
+        print(f"    how the still images' windows were refitted: {dict(r['routes'])}")
+        parts = r["parts"]
+        print("    median ms per update (wall, the update's own timings): " + ", ".join(
+            f"{k} {v:.2f}" for k, v in parts.items() if k != "total"))
+    a, b = res["answer first"], res["refit first"]
+    print(f"  answer first / refit first, CPU per update: median {np.median(a['cpu']) / np.median(b['cpu']):.2f}, "
+          f"p99 {_pct(a['cpu'], 99) / _pct(b['cpu'], 99):.2f}; wall median "
+          f"{np.median(a['all']) / np.median(b['all']):.2f} ({_load()})")
+    parts, whole = answer_cpu_by_stage(tp)
+    print(f"  CPU of an answer before the refit, by stage (ms per call, median and minimum of 30; {_load()}):")
+    for k, (med_k, min_k) in parts.items():
+        print(f"      {med_k:7.2f} {min_k:7.2f} ms  {k}")
+    print(f"      {sum(v[0] for v in parts.values()):7.2f} {sum(v[1] for v in parts.values()):7.2f} ms  these stages")
+    print(f"      {whole[0]:7.2f} {whole[1]:7.2f} ms  the whole update (Tracker.update, the rest: the image's checks, "
+          "the tracker's bookkeeping, the report)")
     parts, full = cpu_by_stage(tp)
     total = sum(v[0] for v in parts.values())
     total_min = sum(v[1] for v in parts.values())
-    print(f"  CPU time per stage of one settled update (ms per call, median and minimum of 30; {_load()}):")
+    print(f"  CPU time per stage of one settled image, answer and refit (ms per call, median and minimum of 30; "
+          f"{_load()}):")
     for k, (med_k, min_k) in parts.items():
         print(f"      {med_k:7.2f} {min_k:7.2f} ms  ({100 * med_k / total:4.0f} %)  {k}")
-    print(f"      {total:7.2f} {total_min:7.2f} ms  in all ({total / 5.0:.1f}x / {total_min / 5.0:.1f}x the 5 ms "
-          "median target)")
+    print(f"      {total:7.2f} {total_min:7.2f} ms  in all")
     print(f"      {full[0]:7.2f} {full[1]:7.2f} ms  (not in the sum) the whole pipeline on the window, the route "
           "when the warm one is closed (localize_detections with the ranking)")
     mods, funcs = cpu_by_module(tp)
-    print(f"  CPU of the settled update by zframe module (cProfile over 28 updates; numpy / OpenCV time given to the "
-          f"zframe function that called it; share of the whole; {_load()}):")
-    cmed = float(np.median(r["cpu"]))
+    cmed = float(np.median(a["cpu"]) + np.median(a["refit_cpu"])) if len(a["refit_cpu"]) else float(np.median(a["cpu"]))
+    print(f"  CPU of a settled image (answer and refit) by zframe module (cProfile over 28 images; numpy / OpenCV "
+          f"time given to the zframe function that called it; share of the whole; {_load()}):")
     for k, v in mods.items():
         if v >= 0.01:
             print(f"      {100 * v:5.1f} %  ~{v * cmed:5.1f} ms  {k}")
-    print(f"      (ms: the share times this run's median CPU per update, {cmed:.1f} ms)")
+    print(f"      (ms: the share times this run's median CPU per image, answer + refit, {cmed:.1f} ms)")
     print("    the functions that spend most of it (own time and the numpy / OpenCV time of their calls):")
     for k, v in funcs.items():
         print(f"      {100 * v:5.1f} %  {k}")
-    g = bench_igtl(tp, args.messages)
-    lat = g["latency"]
-    p50, p95, p99 = (float(np.percentile(lat, q)) for q in (50, 95, 99))
-    print(f"  IGTL IMAGE in -> TRANSFORM out over loopback (pyigtl sender -> zframe track --igtl-listen -> pyigtl "
-          f"receiver), {lat.size} messages ({dict(g['states'])}): p50 {p50:.1f} ms, p95 {p95:.1f} ms, p99 {p99:.1f} ms "
-          f"({p95 / 20.0:.1f}x the 20 ms p95 target)")
-    upd, dlv = np.median(g["update"]), np.median(g["delivery"])
-    print(f"    where the time goes (median ms): the tracker's update {upd:.1f}; IMAGE received -> TRANSFORM written "
-          f"{dlv:.1f} (update included: {dlv - upd:.1f} in decoding, the queue and sending); pyigtl's sender, "
-          f"loopback and pyigtl's receiver {float(np.median(lat - g['delivery'])):.1f}")
-    gap = g["string_after_ms"]
-    print(f"    the state STRING arrived {np.median(gap):.2f} ms after its TRANSFORM (median; max {gap.max():.2f} ms: a "
-          "STRING held back by Nagle's algorithm until the TRANSFORM is acknowledged would show here)")
+    intervals = [float(x) for x in args.intervals.split(",") if x.strip()]
+    igtl = {}
+    for _ in range(args.igtl_runs):
+        for interval in intervals:
+            for mode, defer in MODES.items():
+                g = bench_igtl(tp, args.messages, refit_first=not defer, interval_s=interval)
+                igtl.setdefault((interval, mode), []).append(g)
+    for (interval, mode), gs in igtl.items():
+        lat = np.concatenate([g["latency"] for g in gs])
+        upd = np.concatenate([g["update"] for g in gs])
+        dlv = np.concatenate([g["delivery"] for g in gs])
+        gap = np.concatenate([g["string_after_ms"] for g in gs])
+        p50, p95, p99 = (_pct(lat, q) for q in (50, 95, 99))
+        states = sum((g["states"] for g in gs), Counter())
+        when = "back to back" if interval == 0 else f"one every {1e3 * interval:.0f} ms"
+        print(f"  IGTL IMAGE in -> TRANSFORM out, {mode}, {when} ({lat.size} messages, {dict(states)}, "
+              f"{sum(g['pending'] for g in gs)} answered before their refit): p50 {p50:.1f} ms, p95 {p95:.1f} ms, "
+              f"p99 {p99:.1f} ms ({p95 / 20.0:.2f}x the 20 ms p95 target)")
+        print(f"    median ms: the tracker's update {np.median(upd):.1f} (p95 {_pct(upd, 95):.1f}); IMAGE received -> "
+              f"TRANSFORM written {np.median(dlv):.1f} (the rest: decoding, the queue and sending "
+              f"{np.median(dlv - upd):.1f}); pyigtl's sender, loopback and pyigtl's receiver "
+              f"{float(np.median(lat - dlv)):.1f}; the state STRING {np.median(gap):.2f} after its TRANSFORM "
+              f"(max {gap.max():.2f})")
     own = igtl_cpu(tp)
-    print("    the server's own CPU per message (ms, median of 30): " + ", ".join(f"{k} {v:.2f}" for k, v in own.items())
-          + f"; in all {sum(own.values()):.2f} (the rest of the time between receipt and sending is the hand-off "
-          "between threads and waiting for a core)")
+    print("  the server's own CPU per message (ms, median of 30): " + ", ".join(f"{k} {v:.2f}" for k, v in own.items())
+          + f"; in all {sum(own.values()):.2f}")
     print(f"  ({_load()})")
     return 0
 

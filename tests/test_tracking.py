@@ -149,6 +149,56 @@ def test_after_a_move_the_pose_comes_from_the_new_images_and_tightens(step_track
     assert tre[0] > ups[s - 1].uncertainty.tre_95_mm  # fewer images: a larger, honest bound
 
 
+def _track_both(tp):
+    """The same images through a tracker that answers still images before the window's
+    refit (the default) and one that refits first (``defer_refit=False``)."""
+    from zframe.tracking import TrackParams
+
+    fast, slow = Tracker(tp.scenario.frame), Tracker(tp.scenario.frame, params=TrackParams(defer_refit=False))
+    out = []
+    for im, t in zip(tp.images, tp.times_s):
+        answer = fast.update(im.volume.voxels[0], _geo(im.volume), float(t))
+        window = fast.window_volume()  # (the window of the answer's pose, before the refit)
+        refit = fast.refit()
+        out.append((answer, window, refit, slow.update(im.volume.voxels[0], _geo(im.volume), float(t))))
+    return out
+
+
+def _same_pose(a, b):
+    if a is None or b is None:
+        return a is None and b is None
+    return bool(np.array_equal(a.matrix, b.matrix))
+
+
+def test_an_answer_before_the_refit_changes_no_decision_and_its_pose_is_the_window_before_it(step_track):
+    """Deferring the refit (the answer first) must keep every decision of the refit-first
+    tracker: after each refit the two are the same (state, pose bit for bit, window);
+    a deferred answer says settled at the window's pose before its image, only where the
+    refit-first tracker was settled before that image, and its pose is ``localize`` on
+    its ``slices``."""
+    tp, _ = step_track
+    pts, prev, deferred = None, None, 0
+    for k, (answer, (vol, idx), refit, slow) in enumerate(_track_both(tp)):
+        done = refit if refit is not None else answer
+        assert (done.state, done.slices, done.moved_at, done.pending) == (slow.state, slow.slices, slow.moved_at, ()), k
+        assert _same_pose(done.frame_to_lps, slow.frame_to_lps), k
+        if refit is None:
+            assert answer.pending == () and answer.pose_from in ("refit", None)
+        else:
+            deferred += 1
+            assert answer.state == "settled" and answer.pending == (answer.index,), k
+            assert answer.pose_from == "refit before this image" and answer.to_dict()["pending"] == [answer.index]
+            assert answer.slices == tuple(sorted(idx)) and answer.index not in answer.slices
+            assert prev.state == "settled" and _same_pose(answer.frame_to_lps, prev.frame_to_lps), k
+            if pts is None:  # (an answer against localize on its slices: a refit's pose, not a prediction)
+                model = Tracker("z001").frame_model
+                pts = np.vstack([model.starts, model.ends])
+                loc = localize(vol, frame="z001")
+                assert loc.ok and np.abs(loc.pose.apply(pts) - answer.frame_to_lps.apply(pts)).max() < 1e-6
+        prev = slow
+    assert deferred >= 8  # most still images of a settled window are answered before the refit
+
+
 def test_still_frame_is_not_called_moving():
     tp = render_trajectory("paper", {"phases": [{"kind": "still", "images": 12}], "order": "interleaved"}, seed=11,
                            **SMALL)

@@ -69,6 +69,10 @@ def add_track_parser(sub, handler=None) -> None:
     p.add_argument("--queue", type=int, default=32, metavar="N",
                    help="received images waiting at most (the oldest is dropped beyond; default 32)")
     p.add_argument("--max-images", type=int, metavar="N", help="stop after N images")
+    p.add_argument("--refit-first", action="store_true",
+                   help="refit the window with each image before its update goes out (default: a still image "
+                   "of a settled window is answered at once with the window's pose before it, and the refit "
+                   "follows; JSON 'pending' names such images)")
     p.add_argument("--force", action="store_true", help="replace existing output files")
     p.set_defaults(func=handler or run_track)
 
@@ -137,9 +141,10 @@ class _Sinks:
 
 
 def _tracker(args):
-    from .tracker import Tracker
+    from .tracker import Tracker, TrackParams
 
-    return Tracker(args.frame, centre_method=args.centre_method, z_toward=args.z_toward, x_toward=args.x_toward)
+    return Tracker(args.frame, centre_method=args.centre_method, z_toward=args.z_toward, x_toward=args.x_toward,
+                   params=TrackParams(defer_refit=not getattr(args, "refit_first", False)))
 
 
 def run_track(args, check_outputs=None, emit=print, wrote=None) -> int:
@@ -280,7 +285,7 @@ def _listen(args, tracker, sinks, server) -> int:
                 n += 1
                 log.info("image %d: %s%s (%.1f ms to track, %.1f ms from receipt to sent)", up.index, up.state,
                          "" if up.frame_to_lps is None else " pose", up.latency_ms, sinks.delivery_ms[-1])
-                if not server.waiting():  # the answer is out: the window's refit with it while the link is idle
+                if not server.waiting:  # the answer is out: the window's refit with it while the link is idle
                     tracker.refit()  # (else the next update runs it first, on its own clock)
                 if args.max_images is not None and n >= args.max_images:
                     break

@@ -317,8 +317,16 @@ def test_cli_replay_writes_one_update_per_image(written, tmp_path):
     assert r.returncode == 0, r.stderr
     lines = [json.loads(x) for x in jsonl.read_text().splitlines()]
     assert [x["index"] for x in lines] == list(range(len(tp.images)))
-    for key in ("index", "time_s", "state", "frame_to_lps", "frame_to_ras", "uncertainty", "slices", "latency_ms"):
+    for key in ("index", "time_s", "state", "frame_to_lps", "frame_to_ras", "uncertainty", "slices", "latency_ms",
+                "pose_from", "pending"):
         assert all(key in x for x in lines)
+    # Which updates were answered before the window's refit with their image, honestly:
+    for x in lines:
+        assert x["pose_from"] == (None if x["frame_to_lps"] is None else
+                                  "refit before this image" if x["pending"] else "refit"), x
+        assert x["pending"] in ([], [x["index"]]) and (not x["pending"] or (x["state"] == "settled"
+                                                                            and x["index"] not in x["slices"]))
+    assert any(x["pending"] for x in lines) and any(x["pose_from"] == "refit" for x in lines)
     ras = np.array(lines[-1]["frame_to_ras"])
     lps = np.array(lines[-1]["frame_to_lps"])
     assert np.allclose(np.diag([-1, -1, 1, 1]) @ lps, ras)

@@ -16,6 +16,15 @@ plane), at most ``TrackParams.max_window_images``. Each new image is
    (refitted from the old pose, or found from scratch when the step is too large for
    the old pose to label the tubes), with the larger uncertainty of fewer images.
 
+A still image of a settled, well-supported window is **answered before step 3's refit**
+(``TrackParams.defer_refit``): the update says ``settled`` with the window's pose as last
+refitted (without this image: ``slices`` are its images, ``pending`` names this one), and
+the refit with it runs in :meth:`Tracker.refit` (the caller's idle time, after the answer
+went out) or at the start of the next update. The tracker goes through the same states
+either way; what only the refit can show (the window's split test, an image that spoils
+its fit) is reported with the next image. Every pose an update carries is a refit's:
+``localize`` on its ``slices``.
+
 The state says what the pose is worth:
 
 ``acquiring``

@@ -2,9 +2,14 @@
 
 1. **One update** (slice in, pose out, 256 x 256, the `paper` scan's 7-slice slab
    scanned repeatedly, frame still, window full): median and 99th percentile of
-   ``Tracker.update`` wall time, and where the time goes (detection, the move test,
-   the window's refit by stage), against the targets median <= 5 ms, p99 <= 15 ms.
-2. **IGTL IMAGE in to TRANSFORM out** over loopback, as deployed: a pyigtl
+   ``Tracker.update`` wall time and CPU, and where the time goes (detection, the move
+   test, the window's refit by stage), against the targets median <= 5 ms, p99 <= 15 ms;
+   in both modes, runs alternated: the answer first (the default: a still image of a
+   settled window answered once it passed the move tests, the refit with it run after,
+   ``Tracker.refit``, timed apart) and the refit first (``TrackParams(defer_refit=False)``,
+   the tracker before that change).
+2. **IGTL IMAGE in to TRANSFORM out** over loopback, as deployed, in both modes
+   (``--refit-first``), back to back and at a scanner's pace (``--intervals``): a pyigtl
    ``OpenIGTLinkClient`` sends one IMAGE message at a time (the next one after the
    TRANSFORM of the last arrived, so nothing queues) to ``zframe track --igtl-listen``
    (a subprocess, ``--igtl-every``), a pyigtl ``OpenIGTLinkServer`` receives the
@@ -18,7 +23,8 @@ Wall-clock figures on a shared machine are noisy: each figure is printed with th
 average beside it; the update loop is repeated (``--repeat``) and the per-image minimum
 over repeats is reported too (the least disturbed run).
 
-    python benchmarks/bench_tracking.py [--images 42] [--repeat 3] [--messages 40]
+    python benchmarks/bench_tracking.py [--images 42] [--repeat 3] [--messages 40] [--igtl-runs 1]
+        [--intervals 0,0.1]
 """
 
 from __future__ import annotations

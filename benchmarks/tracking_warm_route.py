@@ -88,6 +88,7 @@ def run(scenario: str, seed: int, images: int, order: str) -> dict:
             closed.clear()
             warm_before, before = tracker.route_counts["warm"], sum(tracker.route_counts.values())
             tracker.update(im.volume.voxels[0], _geo(im.volume), float(t))
+            tracker.refit()  # (a still image answered before the window's refit with it: that refit)
             if sum(tracker.route_counts.values()) == before:
                 continue  # no still-image refit (the first image, a move, an image that cannot show the frame)
             route = "warm" if tracker.route_counts["warm"] > warm_before else "localize"

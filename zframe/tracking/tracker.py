@@ -338,6 +338,7 @@ class Tracker:
         self._spoilt: _Entry | None = None  # the image left out of the window last (if the one before)
         self._late = 0  # images refused in a row as stamped before the last accepted one
         self._pending: tuple | None = None  # a still image answered before the window's refit with it
+        self._overturned: TrackUpdate | None = None  # that refit, when it found a move the answer could not
         self.last: TrackUpdate | None = None
         #: The update the last deferred refit gave (:meth:`refit`), or None.
         self.refitted: TrackUpdate | None = None
@@ -382,6 +383,9 @@ class Tracker:
         update = _with(update, latency_ms=1e3 * (t1 - t0), images=(e.image.index,),
                        timings_ms={"refit": 1e3 * (t1 - t0), **self._fit_timings()})
         self.refitted = update
+        # The answer said settled; the refit with its image found a move (the window's
+        # split or consistency test): the next update says so, whatever it finds.
+        self._overturned = update if update.state == "moving" else None
         return update
 
     def window_volume(self):
@@ -478,6 +482,15 @@ class Tracker:
             timings["refit of the image before"] = 1e3 * (t_refit - t0)
         if not update.pending:  # (an answer before the refit: the last fit's stage times are not this update's)
             timings.update(self._fit_timings())
+        turned, self._overturned = self._overturned, None
+        if turned is not None and update.state == "settled" and self._moved_at is not None:
+            # The move found after the last answer went out is reported now: this update
+            # is "moving" (its pose, from the images after the move, agrees with them; the
+            # next one settles), so a receiver of states never misses the notice.
+            update = _with(update, state="moving", moved_at=turned.moved_at, pending=(),
+                           reason=f"image {turned.index}'s refit, after its answer: {turned.reason}; now: "
+                                  f"{update.reason}")
+            self._state = "moving"
         update = _with(update, latency_ms=1e3 * (t1 - t0), images=tuple(e.image.index for e in entries),
                        timings_ms=timings)
         self.last = update

@@ -691,8 +691,11 @@ def test_an_unexpected_failure_inside_the_tracker_costs_one_lost_update(monkeypa
 
     from zframe.tracking import stages
 
+    from zframe.tracking import TrackParams
+
     tp = render_trajectory("paper", [{"kind": "still", "images": 4}], seed=2, **SMALL)
-    tracker, ups = _run(tp)
+    # (defer_split_margin=1: every still image of a settled window is answered first)
+    tracker, ups = _run(tp, Tracker("z001", params=TrackParams(defer_split_margin=1.0)))
     assert ups[-1].state == "settled"
 
     def broken(*a, **k):

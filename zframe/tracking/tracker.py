@@ -130,6 +130,13 @@ class TrackParams:
         what the refit finds (the window split in time, the image spoiling the fit) is
         reported with the next image instead of this one. False: every update refits
         before it returns (``slices`` then include the image).
+    defer_split_margin : float
+        An image is answered before the refit only when the window's split test at the
+        last refit was far from calling a move: its p-value at least this many times the
+        test's limit (1000: a step that only the split test can see, at the noise limit,
+        builds its evidence over a few images, and the images while it builds are
+        refitted first, so that its verdict comes on time; on a still frame about 2 % of
+        images, p < 1000 x the limit of about 1.7e-5, are refitted first).
     """
 
     motion: MotionParams = MotionParams()
@@ -141,6 +148,7 @@ class TrackParams:
     localize: LocalizeParams = LocalizeParams()
     warm: bool = True
     defer_refit: bool = True
+    defer_split_margin: float = 1000.0
 
     def __post_init__(self):
         for name in ("settle_images", "max_window_images", "lost_after_images", "min_expected_tubes",
@@ -148,6 +156,9 @@ class TrackParams:
             v = getattr(self, name)
             if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1):
                 raise ValueError(f"TrackParams.{name} must be a positive integer, got {v!r}")
+        if not (isinstance(self.defer_split_margin, (int, float)) and not isinstance(self.defer_split_margin, bool)
+                and np.isfinite(self.defer_split_margin) and self.defer_split_margin >= 1):
+            raise ValueError(f"TrackParams.defer_split_margin must be a number >= 1, got {self.defer_split_margin!r}")
         for name in ("warm", "defer_refit"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"TrackParams.{name} must be True or False, got {getattr(self, name)!r}")
@@ -339,6 +350,7 @@ class Tracker:
         self._late = 0  # images refused in a row as stamped before the last accepted one
         self._pending: tuple | None = None  # a still image answered before the window's refit with it
         self._overturned: TrackUpdate | None = None  # that refit, when it found a move the answer could not
+        self._calm = None  # the fit whose split test was far from a move (defer_split_margin)
         self.last: TrackUpdate | None = None
         #: The update the last deferred refit gave (:meth:`refit`), or None.
         self.refitted: TrackUpdate | None = None
@@ -564,10 +576,11 @@ class Tracker:
     def _can_defer(self) -> bool:
         """The answer may come before the refit: the window is settled, its pose is its
         refit (the window unchanged since), it rests on enough that an image spoiling
-        its fit leaves the pose as it is (not a thin window: ``zframe.support``), and
-        no image was left out just before (the next one decides a move then)."""
+        its fit leaves the pose as it is (not a thin window: ``zframe.support``), no
+        image was left out just before (the next one decides a move then), and the
+        window's split test at that refit was far from a move (``defer_split_margin``)."""
         fit = self._fit
-        return (self._state == "settled" and fit is not None and fit.ok and self._spoilt is None
+        return (self._state == "settled" and fit is not None and fit.ok and self._spoilt is None and fit is self._calm
                 and bool(self._window) and tuple(sorted(fit.images)) == tuple(sorted(w.image.index for w in self._window))
                 and not _thin(fit.uncertainty))
 
@@ -615,6 +628,7 @@ class Tracker:
         if split.moved:
             return self._restart(e, fit, split)
         self._fit = fit
+        self._calm = fit if split.p_value >= min(1.0, self.params.defer_split_margin * split.threshold_p) else None
         return self._report(e, self._settle_state(), self._settle_reason(), test)
 
     def _restart(self, e: _Entry, fit: stages.WindowFit, split) -> TrackUpdate:

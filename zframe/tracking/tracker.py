@@ -135,8 +135,9 @@ class TrackParams:
         last refit was far from calling a move: its p-value at least this many times the
         test's limit (1000: a step that only the split test can see, at the noise limit,
         builds its evidence over a few images, and the images while it builds are
-        refitted first, so that its verdict comes on time; on a still frame about 2 % of
-        images, p < 1000 x the limit of about 1.7e-5, are refitted first).
+        refitted first, so that its verdict comes on time; on the still frame of
+        ``benchmarks/bench_tracking.py`` 9 of 105 images were refitted first by this rule).
+        1: only a refit that found a move stops the answer first.
     """
 
     motion: MotionParams = MotionParams()

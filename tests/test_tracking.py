@@ -34,11 +34,19 @@ def _geo(v, k=0):
 
 
 def _run(tp, tracker=None):
+    """Track ``tp`` image by image as ``zframe track`` does: each update (the answer),
+    then the window's refit with its image when it was deferred (``Tracker.refit``)."""
     tracker = tracker or Tracker(tp.scenario.frame)
     ups = []
     for im, t in zip(tp.images, tp.times_s):
         ups.append(tracker.update(im.volume.voxels[0], _geo(im.volume), float(t)))
+        tracker.refit()
     return tracker, ups
+
+
+def _last(tracker, ups):
+    """The last image's update after its refit (the refit's, when it was deferred)."""
+    return tracker.refitted if ups[-1].pending else ups[-1]
 
 
 def _err(tp, up):
@@ -67,8 +75,8 @@ def _steps(tp):
 def test_still_frame_settled_pose_equals_localize_on_the_same_slices():
     tp = render_trajectory("paper", [{"kind": "still", "images": 5}], seed=7, **SMALL)
     tracker, ups = _run(tp)
-    last = ups[-1]
-    assert last.state == "settled" and last.slices == (0, 1, 2, 3, 4)
+    last = _last(tracker, ups)
+    assert last.state == "settled" and last.slices == (0, 1, 2, 3, 4) and last.pending == ()
     vol, idx = tracker.window_volume()
     assert idx == [0, 1, 2, 3, 4]
     _check_equals_localize(tp, last, vol)
@@ -77,12 +85,13 @@ def test_still_frame_settled_pose_equals_localize_on_the_same_slices():
 def test_after_repeated_passes_the_window_is_the_newest_image_per_position_and_equals_localize():
     tp = render_trajectory("paper", [{"kind": "still", "images": 8}], seed=8, **SMALL)
     tracker, ups = _run(tp)
-    assert ups[-1].state == "settled" and ups[-1].slices == (3, 4, 5, 6, 7)
+    last = _last(tracker, ups)
+    assert last.state == "settled" and last.slices == (3, 4, 5, 6, 7)
     vol, idx = tracker.window_volume()
     assert sorted(idx) == [3, 4, 5, 6, 7]
     pts = np.vstack([tracker.frame_model.starts, tracker.frame_model.ends])
     loc = localize(vol, frame="z001")
-    assert loc.ok and np.abs(loc.pose.apply(pts) - ups[-1].frame_to_lps.apply(pts)).max() < 1e-6
+    assert loc.ok and np.abs(loc.pose.apply(pts) - last.frame_to_lps.apply(pts)).max() < 1e-6
 
 
 def _check_equals_localize(tp, last, vol):
@@ -138,6 +147,56 @@ def test_after_a_move_the_pose_comes_from_the_new_images_and_tightens(step_track
     tre = [u.uncertainty.tre_95_mm for u in after if u.uncertainty is not None]
     assert tre[-1] < tre[0]
     assert tre[0] > ups[s - 1].uncertainty.tre_95_mm  # fewer images: a larger, honest bound
+
+
+def _track_both(tp):
+    """The same images through a tracker that answers still images before the window's
+    refit (the default) and one that refits first (``defer_refit=False``)."""
+    from zframe.tracking import TrackParams
+
+    fast, slow = Tracker(tp.scenario.frame), Tracker(tp.scenario.frame, params=TrackParams(defer_refit=False))
+    out = []
+    for im, t in zip(tp.images, tp.times_s):
+        answer = fast.update(im.volume.voxels[0], _geo(im.volume), float(t))
+        window = fast.window_volume()  # (the window of the answer's pose, before the refit)
+        refit = fast.refit()
+        out.append((answer, window, refit, slow.update(im.volume.voxels[0], _geo(im.volume), float(t))))
+    return out
+
+
+def _same_pose(a, b):
+    if a is None or b is None:
+        return a is None and b is None
+    return bool(np.array_equal(a.matrix, b.matrix))
+
+
+def test_an_answer_before_the_refit_changes_no_decision_and_its_pose_is_the_window_before_it(step_track):
+    """Deferring the refit (the answer first) must keep every decision of the refit-first
+    tracker: after each refit the two are the same (state, pose bit for bit, window);
+    a deferred answer says settled at the window's pose before its image, only where the
+    refit-first tracker was settled before that image, and its pose is ``localize`` on
+    its ``slices``."""
+    tp, _ = step_track
+    pts, prev, deferred = None, None, 0
+    for k, (answer, (vol, idx), refit, slow) in enumerate(_track_both(tp)):
+        done = refit if refit is not None else answer
+        assert (done.state, done.slices, done.moved_at, done.pending) == (slow.state, slow.slices, slow.moved_at, ()), k
+        assert _same_pose(done.frame_to_lps, slow.frame_to_lps), k
+        if refit is None:
+            assert answer.pending == () and answer.pose_from in ("refit", None)
+        else:
+            deferred += 1
+            assert answer.state == "settled" and answer.pending == (answer.index,), k
+            assert answer.pose_from == "refit before this image" and answer.to_dict()["pending"] == [answer.index]
+            assert answer.slices == tuple(sorted(idx)) and answer.index not in answer.slices
+            assert prev.state == "settled" and _same_pose(answer.frame_to_lps, prev.frame_to_lps), k
+            if pts is None:  # (an answer against localize on its slices: a refit's pose, not a prediction)
+                model = Tracker("z001").frame_model
+                pts = np.vstack([model.starts, model.ends])
+                loc = localize(vol, frame="z001")
+                assert loc.ok and np.abs(loc.pose.apply(pts) - answer.frame_to_lps.apply(pts)).max() < 1e-6
+        prev = slow
+    assert deferred >= 8  # most still images of a settled window are answered before the refit
 
 
 def test_still_frame_is_not_called_moving():
@@ -258,8 +317,16 @@ def test_cli_replay_writes_one_update_per_image(written, tmp_path):
     assert r.returncode == 0, r.stderr
     lines = [json.loads(x) for x in jsonl.read_text().splitlines()]
     assert [x["index"] for x in lines] == list(range(len(tp.images)))
-    for key in ("index", "time_s", "state", "frame_to_lps", "frame_to_ras", "uncertainty", "slices", "latency_ms"):
+    for key in ("index", "time_s", "state", "frame_to_lps", "frame_to_ras", "uncertainty", "slices", "latency_ms",
+                "pose_from", "pending"):
         assert all(key in x for x in lines)
+    # Which updates were answered before the window's refit with their image, honestly:
+    for x in lines:
+        assert x["pose_from"] == (None if x["frame_to_lps"] is None else
+                                  "refit before this image" if x["pending"] else "refit"), x
+        assert x["pending"] in ([], [x["index"]]) and (not x["pending"] or (x["state"] == "settled"
+                                                                            and x["index"] not in x["slices"]))
+    assert any(x["pending"] for x in lines) and any(x["pose_from"] == "refit" for x in lines)
     ras = np.array(lines[-1]["frame_to_ras"])
     lps = np.array(lines[-1]["frame_to_lps"])
     assert np.allclose(np.diag([-1, -1, 1, 1]) @ lps, ras)
@@ -624,8 +691,11 @@ def test_an_unexpected_failure_inside_the_tracker_costs_one_lost_update(monkeypa
 
     from zframe.tracking import stages
 
+    from zframe.tracking import TrackParams
+
     tp = render_trajectory("paper", [{"kind": "still", "images": 4}], seed=2, **SMALL)
-    tracker, ups = _run(tp)
+    # (defer_split_margin=1: every still image of a settled window is answered first)
+    tracker, ups = _run(tp, Tracker("z001", params=TrackParams(defer_split_margin=1.0)))
     assert ups[-1].state == "settled"
 
     def broken(*a, **k):
@@ -635,7 +705,12 @@ def test_an_unexpected_failure_inside_the_tracker_costs_one_lost_update(monkeypa
     monkeypatch.setattr(stages, "warm", broken)
     caplog.set_level(logging.ERROR, logger="zframe.tracking")
     up = tracker.update(tp.images[0].volume.voxels[0], _geo(tp.images[0].volume), 10.0)
+    # A still image of a settled window is answered before the refit that fails (the
+    # answer's pose is the window's before it); the failure costs the refit's update.
+    assert up.pending == (4,) and up.state == "settled" and tracker.pending
+    up = tracker.refit()
     assert up.state == "lost" and up.frame_to_lps is None and "boom" in up.reason and "boom" in caplog.text
+    assert not tracker.pending and tracker._fit is None  # (the track starts afresh)
     monkeypatch.undo()
     again = [tracker.update(im.volume.voxels[0], _geo(im.volume), 11.0 + i) for i, im in enumerate(tp.images)]
     assert again[-1].state == "settled" and again[-1].index == 8
@@ -668,6 +743,7 @@ def test_still_frames_are_refitted_by_the_warm_route_and_equal_localize(order):
         for im, t in zip(tp.images, tp.times_s):
             warm_before, before = tracker.route_counts["warm"], sum(tracker.route_counts.values())
             up = tracker.update(im.volume.voxels[0], _geo(im.volume), float(t))
+            up = tracker.refit() or up  # (the refit of a still image answered before it)
             if sum(tracker.route_counts.values()) == before:
                 continue
             routes.append("warm" if tracker.route_counts["warm"] > warm_before else "localize")
@@ -735,6 +811,7 @@ def test_an_image_whose_candidates_the_ranking_would_cut_is_refitted_by_localize
             dots[(yy - r) ** 2 + (xx - c) ** 2 <= r_px**2] = 1.0
     img = img + gaussian_filter(dots, 1.0) * float(np.percentile(img, 99.5))
     up = tracker.update(img, _geo(v), 10.0)
+    up = tracker.refit() or up
     assert len(tracker._window[-1].detections.blobs) > tracker.settings.detection.max_candidates
     assert any(k.startswith("localize: more than") for k in tracker.route_counts), dict(tracker.route_counts)
     assert up.state == "settled"

@@ -4,12 +4,12 @@
    scanned repeatedly, frame still, window full): median and 99th percentile of
    ``Tracker.update`` wall time and CPU, and where the time goes (detection, the move
    test, the window's refit by stage), against the targets median <= 5 ms, p99 <= 15 ms;
-   in both modes, runs alternated: the answer first (the default: a still image of a
-   settled window answered once it passed the move tests, the refit with it run after,
-   ``Tracker.refit``, timed apart) and the refit first (``TrackParams(defer_refit=False)``,
-   the tracker before that change).
+   in both modes, runs alternated: the answer first (``TrackParams(defer_refit=True)``,
+   opt-in: a still image of a settled window answered once it passed the move tests, the
+   refit with it run after, ``Tracker.refit``, timed apart) and the refit first (the
+   default).
 2. **IGTL IMAGE in to TRANSFORM out** over loopback, as deployed, in both modes
-   (``--refit-first``), back to back and at a scanner's pace (``--intervals``): a pyigtl
+   (``--answer-first`` or not), back to back and at a scanner's pace (``--intervals``): a pyigtl
    ``OpenIGTLinkClient`` sends one IMAGE message at a time (the next one after the
    TRANSFORM of the last arrived, so nothing queues) to ``zframe track --igtl-listen``
    (a subprocess, ``--igtl-every``), a pyigtl ``OpenIGTLinkServer`` receives the
@@ -347,8 +347,8 @@ def bench_igtl(tp, n_messages: int, refit_first: bool = False, interval_s: float
     unpacked by the receiver. The JSONL says, per image, the tracker's update
     (``latency_ms``) and receipt of the IMAGE's last byte to the TRANSFORM written
     (``delivery_ms``); the rest is pyigtl's sender (it writes from a thread polling every
-    10 ms), loopback and pyigtl's receiver. ``refit_first``: ``zframe track --refit-first``
-    (the window refitted before each update goes out); ``interval_s``: the next IMAGE is
+    10 ms), loopback and pyigtl's receiver. ``refit_first``: ``zframe track`` as by default
+    (the window refitted before each update goes out; False: ``--answer-first``); ``interval_s``: the next IMAGE is
     sent that long after the last one was (at the earliest once its TRANSFORM arrived),
     a scanner's image rate; 0: at once (back to back: the next image then arrives while
     the last one's deferred refit runs, and waits for it)."""
@@ -366,7 +366,7 @@ def bench_igtl(tp, n_messages: int, refit_first: bool = False, interval_s: float
     jsonl = tmp / "live.jsonl"
     proc = subprocess.Popen([sys.executable, "-m", "zframe.cli", "track", "--igtl-listen", str(p_in), "--igtl",
                              f"127.0.0.1:{p_out}", "--igtl-every", "--out", str(jsonl), "--max-images",
-                             str(n_messages)] + (["--refit-first"] if refit_first else []), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                             str(n_messages)] + ([] if refit_first else ["--answer-first"]), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             cwd=tmp)  # (not the checkout: ``-m`` would import zframe from the working directory)
     sender = None
     lat, gap = {}, {}

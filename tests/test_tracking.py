@@ -151,10 +151,10 @@ def test_after_a_move_the_pose_comes_from_the_new_images_and_tightens(step_track
 
 def _track_both(tp):
     """The same images through a tracker that answers still images before the window's
-    refit (the default) and one that refits first (``defer_refit=False``)."""
+    refit (``defer_refit=True``) and one that refits first (the default)."""
     from zframe.tracking import TrackParams
 
-    fast, slow = Tracker(tp.scenario.frame), Tracker(tp.scenario.frame, params=TrackParams(defer_refit=False))
+    fast, slow = Tracker(tp.scenario.frame, params=TrackParams(defer_refit=True)), Tracker(tp.scenario.frame)
     out = []
     for im, t in zip(tp.images, tp.times_s):
         answer = fast.update(im.volume.voxels[0], _geo(im.volume), float(t))
@@ -313,7 +313,8 @@ def _cli(*args, timeout=300):
 def test_cli_replay_writes_one_update_per_image(written, tmp_path):
     tp, out = written
     jsonl = tmp_path / "track.jsonl"
-    r = _cli("track", out / "dicom", "--replay", "--out", jsonl, "--report", tmp_path / "track.html")
+    r = _cli("track", out / "dicom", "--replay", "--out", jsonl, "--report", tmp_path / "track.html",
+             "--answer-first")
     assert r.returncode == 0, r.stderr
     lines = [json.loads(x) for x in jsonl.read_text().splitlines()]
     assert [x["index"] for x in lines] == list(range(len(tp.images)))
@@ -695,7 +696,7 @@ def test_an_unexpected_failure_inside_the_tracker_costs_one_lost_update(monkeypa
 
     tp = render_trajectory("paper", [{"kind": "still", "images": 4}], seed=2, **SMALL)
     # (defer_split_margin=1: every still image of a settled window is answered first)
-    tracker, ups = _run(tp, Tracker("z001", params=TrackParams(defer_split_margin=1.0)))
+    tracker, ups = _run(tp, Tracker("z001", params=TrackParams(defer_refit=True, defer_split_margin=1.0)))
     assert ups[-1].state == "settled"
 
     def broken(*a, **k):

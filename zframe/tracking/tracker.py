@@ -16,8 +16,8 @@ plane), at most ``TrackParams.max_window_images``. Each new image is
    (refitted from the old pose, or found from scratch when the step is too large for
    the old pose to label the tubes), with the larger uncertainty of fewer images.
 
-A still image of a settled, well-supported window is **answered before step 3's refit**
-(``TrackParams.defer_refit``): the update says ``settled`` with the window's pose as last
+With ``TrackParams(defer_refit=True)`` (opt-in; ``zframe track --answer-first``) a still
+image of a settled, well-supported window is **answered before step 3's refit**: the update says ``settled`` with the window's pose as last
 refitted (without this image: ``slices`` are its images, ``pending`` names this one), and
 the refit with it runs in :meth:`Tracker.refit` (the caller's idle time, after the answer
 went out) or at the start of the next update. The tracker goes through the same states
@@ -128,8 +128,10 @@ class TrackParams:
         in :meth:`Tracker.refit` (a caller's idle time) or, at the latest, at the start
         of the next update. The states the tracker goes through are the same either way;
         what the refit finds (the window split in time, the image spoiling the fit) is
-        reported with the next image instead of this one. False: every update refits
-        before it returns (``slices`` then include the image).
+        reported with the next image instead of this one, and at the noise limit, while
+        a step builds its evidence, the answer's pose is one image further behind
+        (``benchmarks/tracking_answer_first.py``). False (the default): every update
+        refits before it returns (``slices`` then include the image).
     defer_split_margin : float
         An image is answered before the refit only when the window's split test at the
         last refit was far from calling a move: its p-value at least this many times the
@@ -148,7 +150,7 @@ class TrackParams:
     clock_jump_images: int = 3
     localize: LocalizeParams = LocalizeParams()
     warm: bool = True
-    defer_refit: bool = True
+    defer_refit: bool = False
     defer_split_margin: float = 1000.0
 
     def __post_init__(self):

@@ -299,3 +299,68 @@ def test_the_matchers_written_out_products_are_einsums_bit_for_bit():
         assert np.array_equal(aff, np.transpose(np.einsum("ij,tjk->tik", inv, image3), (0, 2, 1)))
         xy = rng.normal(0, 40, (int(rng.integers(1, 6)), 2))
         assert np.array_equal(_map_points(aff, xy), np.einsum("tij,pj->tpi", aff[:, :, :2], xy) + aff[:, None, :, 2])
+
+
+#: What ``zframe localize`` of a DICOM series (the README's demo command) has no use for:
+#: scipy.spatial (the summary's Euler angles are written out in zframe.report: its k-d
+#: trees, Delaunay and scipy.linalg cost about 0.1 s of CPU), the other image readers'
+#: libraries, scipy's statistics and optimizers, the detectors' fallbacks
+#: (scikit-image, scipy.ndimage: a clean phantom never needs them) and the plotting stack.
+NOT_ON_THE_CLI_PATH = ("scipy.spatial", "scipy.linalg", "scipy.stats", "scipy.optimize", "scipy.ndimage",
+                       "skimage", "matplotlib", "nibabel", "nrrd", "zframe.qa", "zframe.figures",
+                       "zframe.phantom", "zframe.bench", "zframe.scanner", "zframe.calibration",
+                       "zframe.tracking.tracker", "zframe.tracking.replay")
+
+
+def test_zframe_localize_of_the_demo_series_imports_only_what_it_needs(tmp_path):
+    """``zframe localize DEMO_DICOM`` (a fresh process, as the README runs it) localizes
+    and prints its summary, Euler angles included, without importing the modules above
+    (issue 21: the demo end to end in <= 0.5 s; benchmarks/bench_import.py times it)."""
+    from zframe import phantom as P
+    from zframe.io import write_dicom_series
+    from zframe.report import rotation_angles_deg
+
+    ph = P.render(P.load_scenario("paper"), 0)
+    write_dicom_series(ph.volume, tmp_path / "dicom", uid_seed=0)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT)] + [p for p in [os.environ.get("PYTHONPATH")] if p]))
+    proc = subprocess.run([sys.executable, "-c", _ANSWER, "localize", str(tmp_path / "dicom")], capture_output=True,
+                          text=True, env=env, timeout=300)
+    got = json.loads(proc.stdout.splitlines()[-1])
+    assert got["code"] == 0, proc.stderr[-3000:]
+    assert "about LPS x, y, z (DICOM)" in proc.stdout
+    lps = [float(v) for v in proc.stdout.split("about LPS x, y, z (DICOM):")[1].split("\n")[0].split()]
+    assert np.allclose(lps, rotation_angles_deg(ph.frame_to_lps.rotation), atol=0.05), lps
+    loaded = [m for m in got["modules"] if any(m == bad or m.startswith(bad + ".") for bad in NOT_ON_THE_CLI_PATH)]
+    assert loaded == [], f"zframe localize of a DICOM series imported {loaded}"
+
+
+def test_the_summarys_euler_angles_are_scipys():
+    """zframe.report.rotation_angles_deg (written out, without scipy.spatial) gives
+    ``Rotation.as_euler("xyz", degrees=True)``: on random rotations, near and at gimbal
+    lock (+-90 deg about y, where scipy sets the angle about z to 0), and at the
+    identity and half turns."""
+    import warnings
+
+    from scipy.spatial.transform import Rotation
+
+    from zframe.report import rotation_angles_deg
+
+    def scipy_deg(m):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # scipy's gimbal-lock warning
+            return Rotation.from_matrix(m).as_euler("xyz", degrees=True)
+
+    for m in Rotation.random(3000, random_state=21).as_matrix():
+        assert np.allclose(rotation_angles_deg(m), scipy_deg(m), rtol=0, atol=1e-9)
+    rng = np.random.default_rng(21)
+    cases = [[0, 0, 0], [180, 0, 0], [0, 0, 180], [0, 180, 0], [-170, 45, 170]]
+    for y in (90, -90, 89.99999, -89.99999, 89.9, -89.9):
+        cases += [[x, y, z] for x, z in rng.uniform(-180, 180, (20, 2))]
+    for angles in cases:
+        m = Rotation.from_euler("xyz", angles, degrees=True).as_matrix()
+        mine = rotation_angles_deg(m)
+        # the same rotation, and scipy's angles (the about-x and about-z angles to 1e-6 deg
+        # within 1e-5 deg of gimbal lock, where only their sum or difference is defined)
+        assert np.allclose(Rotation.from_euler("xyz", mine, degrees=True).as_matrix(), m, atol=1e-12), angles
+        d = (mine - scipy_deg(m) + 180) % 360 - 180
+        assert np.abs(d).max() < 1e-6, (angles, mine, scipy_deg(m))

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 
 import numpy as np
 
@@ -212,9 +213,23 @@ EULER_CONVENTION = ("extrinsic x-y-z (rotate about the fixed x axis, then y, the
                     "degrees")
 
 
+#: Below this ``cos(angle about y)`` the angles about x and z describe one turn (gimbal
+#: lock): the angle about z is set to 0, as scipy's ``as_euler`` does (dimensionless;
+#: 1e-7 is about 6e-6 deg from +-90 deg about y).
+GIMBAL_COS = 1e-7
+
+
 def rotation_angles_deg(rotation: np.ndarray) -> np.ndarray:
     """Angles (deg) about the fixed x, y, z axes of the space a rotation maps into, in the
     extrinsic x-y-z convention (``R = Rz @ Ry @ Rx``, scipy's ``"xyz"``).
+
+    The closed form of ``Rotation.from_matrix(R).as_euler("xyz", degrees=True)`` (the
+    same angles to about 1e-12 deg, and to 1e-7 deg within 1e-5 deg of gimbal lock,
+    where only their sum or difference is defined; the same choice at gimbal lock: the
+    angle about z is 0; tests/test_footprint.py checks it), written out so that the summary every
+    ``zframe localize`` prints does not import scipy.spatial for three angles (its
+    k-d trees, Delaunay and scipy.linalg come with it: about 0.1 s of CPU; issue 21).
+    The about-y angle is in [-90, 90], the other two in (-180, 180].
 
     Examples
     --------
@@ -222,9 +237,17 @@ def rotation_angles_deg(rotation: np.ndarray) -> np.ndarray:
     >>> rotation_angles_deg(r).round(6).tolist()
     [0.0, 0.0, 90.0]
     """
-    from scipy.spatial.transform import Rotation
-
-    return np.degrees(Rotation.from_matrix(np.asarray(rotation, float)).as_euler("xyz"))
+    m = np.asarray(rotation, float)
+    cos_y = math.hypot(m[0, 0], m[1, 0])
+    about_y = math.atan2(-m[2, 0], cos_y)
+    if cos_y > GIMBAL_COS:
+        about_x = math.atan2(m[2, 1], m[2, 2])
+        about_z = math.atan2(m[1, 0], m[0, 0])
+    elif about_y > 0:  # +90 deg about y: m[0, 1:] = sin, cos of (x - z)
+        about_x, about_z = math.atan2(m[0, 1], m[0, 2]), 0.0
+    else:  # -90 deg about y: m[0, 1:] = -sin, -cos of (x + z)
+        about_x, about_z = math.atan2(-m[0, 1], -m[0, 2]), 0.0
+    return np.degrees(np.array([about_x, about_y, about_z]))
 
 
 def euler_lines(loc: Localization) -> list[str]:

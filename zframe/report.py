@@ -247,7 +247,7 @@ def rotation_angles_deg(rotation: np.ndarray) -> np.ndarray:
         about_x, about_z = math.atan2(m[0, 1], m[0, 2]), 0.0
     else:  # -90 deg about y: m[0, 1:] = -sin, -cos of (x + z)
         about_x, about_z = math.atan2(-m[0, 1], -m[0, 2]), 0.0
-    return np.degrees(np.array([about_x, about_y, about_z]))
+    return np.degrees(np.array([about_x, about_y, about_z])) + 0.0  # + 0.0: no -0.0 in the summary
 
 
 def euler_lines(loc: Localization) -> list[str]:

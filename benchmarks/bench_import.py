@@ -50,9 +50,14 @@ ANSWER_TARGET_S = 0.2  # the CLI's answer to a missing path or a bad option
 LOCALIZE_TARGET_S = 0.5  # zframe localize of the demo, end to end
 REPORT_TARGET_S = 0.3  # the QA report drawn
 #: The packages ``zframe localize`` of a DICOM series imports besides zframe (issue 21:
-#: scipy 1.17's array-API layer, which scipy.special, scipy.ndimage and scipy.spatial all
-#: import, is the largest part).
-PATH_LIBRARIES = ("numpy", "pydicom", "cv2", "scipy.special", "scipy.ndimage", "scipy.spatial.transform")
+#: scipy 1.17's array-API layer, which scipy.special imports, and pydicom's own imports are
+#: the largest parts; scipy.spatial, which the summary's Euler angles took, and
+#: scipy.ndimage are off the path: tests/test_footprint.py guards it, and the line
+#: "its libraries" below lists what the process imported).
+PATH_LIBRARIES = ("numpy", "pydicom", "cv2", "scipy.special")
+#: Third-party packages whose import the "its libraries" line reports.
+_THIRD_PARTY = ("numpy", "scipy", "pydicom", "cv2", "skimage", "matplotlib", "nibabel", "nrrd", "PIL", "tqdm",
+                "pynetdicom", "pyigtl")
 REAL = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared", "data", "real",
                     "CoverTemplateMasked.nrrd")
 
@@ -123,6 +128,17 @@ def _cli_and_report(pre: str, n: int) -> None:
         print(_row("zframe localize DEMO (wall, end to end)", loc,
                    f"target {LOCALIZE_TARGET_S} s: min is {min(loc) / LOCALIZE_TARGET_S:.2f} x the target"))
         print(_row("  the same, CPU", cpu, f"min is {min(cpu) / LOCALIZE_TARGET_S:.2f} x the target"))
+        # Which libraries that process imported (top-level packages, and scipy's subpackages).
+        code = pre + ("import contextlib, io, sys\nfrom zframe.cli import main\n"
+                      "with contextlib.redirect_stdout(io.StringIO()):\n"
+                      f"    main(['localize', {dicom!r}])\n"
+                      "print(' '.join(sorted({m.split('.')[0] for m in sys.modules if not m.startswith('_')}"
+                      " | {'.'.join(m.split('.')[:2]) for m in sys.modules if m.startswith('scipy.')"
+                      " and not m.split('.')[1].startswith('_')})))\n")
+        seen = set(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                                  env=_ENV).stdout.split())
+        third = sorted(m for m in seen if m.split(".")[0] in _THIRD_PARTY)
+        print(f"{'  its libraries (imported)':38s} {' '.join(third)}")
         # What the libraries that path imports cost alone (numpy, pydicom, OpenCV and the
         # scipy subpackages), in a fresh process: zframe cannot answer in less.
         libs, cpu = _timed([sys.executable, "-c", "import " + ", ".join(PATH_LIBRARIES)], n)

@@ -1167,7 +1167,8 @@ def test_item2_dcmtk_storescu_and_echoscu(make_node, node_log, series, tmp_path)
     _assert_pose_is_truth(_result(s.result(tmp_path / "out")), s)
 
 
-@pytest.mark.parametrize("idle_sockets", [12, 30, 60])
+# 60 (slow: 8 s, the regime of 30, beyond the 16 allowed to wait) runs in .ci/run's slow step
+@pytest.mark.parametrize("idle_sockets", [12, 30, pytest.param(60, marks=pytest.mark.slow)])
 def test_item3_idle_sockets_never_lock_a_scanner_out(make_node, node_log, series, tmp_path, idle_sockets):
     """Idle TCP connections pile up (more than the 16 allowed to wait): a scanner still
     associates and stores at once, while they are open (the ACSE timeout is set far out,

@@ -505,7 +505,8 @@ def test_live_igtl_stream_matches_the_replay_of_the_same_images(tmp_path):
     assert all(x["delivery_ms"] > 0 for x in lines)
 
 
-@pytest.mark.parametrize("seed", [21, 24, 27])
+# seed 21 by default; 24 and 27 (replicates of the same case) in .ci/run's slow step
+@pytest.mark.parametrize("seed", [21, pytest.param(24, marks=pytest.mark.slow), pytest.param(27, marks=pytest.mark.slow)])
 def test_a_second_step_soon_after_a_first_is_never_settled_at_the_old_pose(seed):
     """Two 0.5 mm steps two images apart: after the first the window holds one or two
     images, too little to tell a second step from an artefact (its test is weak), so the

@@ -357,6 +357,7 @@ def _still_with_a_biased_end_slice(rng, n_slices=13, shift_mm=0.2, noise_mm=0.05
     return frame, truth, dc.replace(obs, centre_lps=obs.centre_lps + np.where(first[:, None], shift, 0.0))
 
 
+@pytest.mark.slow  # a Monte Carlo study (30 frames, 5 s): .ci/run's slow step runs it
 def test_an_end_slice_with_an_error_of_its_own_is_covered_and_not_called_motion():
     """Issue 23: one slice whose centres share an error (no residual shows it as such:
     the pose tilts to meet it). The bound held in about 2/3 of such frames and the motion
@@ -385,6 +386,7 @@ def test_an_end_slice_with_an_error_of_its_own_is_covered_and_not_called_motion(
     assert alarms <= 1 and alarms_old >= 0.5 * n, (alarms, alarms_old)
 
 
+@pytest.mark.slow  # a Monte Carlo study (20 frames, 5 s): .ci/run's slow step runs it
 def test_a_move_of_the_frame_is_still_found():
     """Recall of the shipped motion test on synthetic centres (13 slices, 0.05 mm noise):
     the frame moved 0.5 mm after the 7th slice."""

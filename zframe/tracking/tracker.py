@@ -305,10 +305,8 @@ class Tracker:
     >>> for k in range(v.n_slices):
     ...     geo = SliceGeometry(v.origins_lps[k], v.row_dir, v.col_dir, v.pixel_spacing_mm, v.slice_thickness_mm)
     ...     up = tracker.update(v.voxels[k], geo, time_s=float(k))
-    >>> up.state, up.slices, up.pending  # answered before the window's refit with image 4
-    ('settled', (0, 1, 2, 3), (4,))
-    >>> tracker.refit().slices  # the refit (in the caller's idle time; else the next update runs it first)
-    (0, 1, 2, 3, 4)
+    >>> up.state, up.slices, up.pending  # the window refitted with image 4 before the update returned
+    ('settled', (0, 1, 2, 3, 4), ())
     >>> bool(np.linalg.norm(up.frame_to_lps.translation - ph.frame_to_lps.translation) < 0.1)
     True
     """

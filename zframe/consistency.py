@@ -126,6 +126,8 @@ class ConsistencyParams:
     group_min_share: float = 0.7
     error_model: bool = True
     harm_confidence: float | None = 0.95
+    slice_shift: bool = True
+    shift_min_centres: int = 3
 
 
 @dataclass(frozen=True)
@@ -165,8 +167,19 @@ class MotionTest:
     effect_se_mm: float = 0.0
     pull_mm: float = 0.0
     pull_deg: float = 0.0
+    kind: str = "step"
+    slice_shift_mm: tuple = ()
 
     def describe(self) -> str:
+        if self.kind == "drift":
+            shown = [k for k, d in self.slice_shift_mm if d >= 0.5 * self.effect_mm]
+            each = ", ".join(f"{k}: {d:.2f}" for k, d in self.slice_shift_mm)
+            return (f"slices {slice_ranges(shown)} are displaced together, every tube alike, by up to "
+                    f"{self.effect_mm:.2f} mm from the pose the series as a whole gives (mm per slice, {each}; "
+                    f"F = {self.f_statistic:.1f}, p = {self.p_value:.1e}, limit {self.threshold_p:.1e}): the frame "
+                    "moved while the series was acquired (one tube's fill or section shape does not move the "
+                    "others), so no one pose fits it; rescan with the frame still, or follow the moving frame "
+                    "image by image with `zframe track`")
         if self.split_after is None:
             return "no split tested (fewer than 2 slices)"
         a, b = self.first_group, self.second_group
@@ -228,6 +241,11 @@ class _ErrorModel:
         u = np.zeros((n, ua.shape[1] + ub.shape[1]))
         u[in_a, :ua.shape[1]] = ua
         u[~in_a, ua.shape[1]:] = ub
+        return self.test(gain, u)
+
+    def test(self, gain: float, u: np.ndarray) -> tuple[float, float]:
+        """``(g / E[g], p)`` of the gain ``g = r^T P r`` of any alternative whose
+        corrections span the orthonormal columns ``u`` (the common pose's among them)."""
         b = u - self.q @ (self.q.T @ u)
         # The scales from the split fit's own residuals (what is left when each group has
         # its own pose): a move between the groups does not inflate them.
@@ -299,8 +317,12 @@ def detect_motion(frame: FrameModel, obs: Observations, pose: RigidTransform,
     rss0 = float(r @ r)
     n = r.size
     n_splits = len(slices) - 1
-    threshold = params.alpha / n_splits
     null = _ErrorModel.of(frame, obs, w, r, j) if params.error_model else None
+    coherent = (_coherent_test(obs, w, r, j, place[obs.slice_index], len(slices), null, params)
+                if params.slice_shift else None)
+    threshold = params.alpha / (n_splits + (coherent is not None))
+    if coherent is not None and coherent[1] < threshold:
+        coherent = _without_any_slice(frame, obs, w, r, j, place[obs.slice_index], len(slices), coherent, params)
     best = None
     for i in range(n_splits):
         a = rows_place <= i
@@ -319,7 +341,7 @@ def detect_motion(frame: FrameModel, obs: Observations, pose: RigidTransform,
         if best is None or p < best[1]:
             best = (i, p, f_stat, da, db)
     if best is None:
-        return none
+        return _drift_or(none, coherent, slices, threshold, params)
     i, p, f_stat, da, db = best
     effect_mm, effect_deg = _effect(frame, pose, db - da)
     a = rows_place <= i
@@ -335,8 +357,123 @@ def detect_motion(frame: FrameModel, obs: Observations, pose: RigidTransform,
         # The pull harms the reported pose only beyond what its own uncertainty says.
         harmful = _outside_confidence(frame, obs, pose, db if (~a).sum() >= a.sum() else da, params.harm_confidence)
     moved = p < threshold and (robust_move or harmful)
-    return MotionTest(bool(moved), slices[i], tuple(slices[: i + 1]), tuple(slices[i + 1:]), float(f_stat), p,
+    step = MotionTest(bool(moved), slices[i], tuple(slices[: i + 1]), tuple(slices[i + 1:]), float(f_stat), p,
                       threshold, effect_mm, effect_deg, se_mm, major_mm, major_deg)
+    return step if moved else _drift_or(step, coherent, slices, threshold, params)
+
+
+def _drift_or(step: MotionTest, coherent, slices: list, threshold: float, params: ConsistencyParams) -> MotionTest:
+    """The step test's result, or a drift when the slices' centres move together
+    (:func:`_coherent_test`) significantly at ``threshold`` and by ``min_effect_mm``
+    (the groups named are the step test's strongest split, or the slab's halves)."""
+    if coherent is None:
+        return step
+    f_stat, p, disp = coherent
+    if not (p < threshold and np.nanmax(disp) >= params.min_effect_mm):
+        return step
+    if step.split_after is None:
+        half = max(len(slices) // 2, 1)
+        step = dataclasses.replace(step, split_after=slices[half - 1], first_group=tuple(slices[:half]),
+                                   second_group=tuple(slices[half:]))
+    shifts = tuple((k, float(d)) for k, d in zip(slices, disp) if np.isfinite(d))
+    return dataclasses.replace(step, moved=True, kind="drift", f_statistic=f_stat, p_value=p, threshold_p=threshold,
+                               effect_mm=float(np.nanmax(disp)), effect_deg=0.0, slice_shift_mm=shifts)
+
+
+def _slice_shift_basis(obs: Observations, w: np.ndarray, place: np.ndarray, n_places: int,
+                       min_centres: int) -> tuple[np.ndarray, list]:
+    """Whitened columns ``(2N, 3G)`` of a rigid in-plane displacement of each slice's
+    centres **all together** (a shift along the slice's u and v axes, mm, and a turn
+    about its normal through the centres' mean, rad), for the slices (places in slice
+    order) holding at least ``min_centres`` centres, and those places. Unwhitened, a
+    column moves every centre of its slice alike: what a frame that moves between
+    slices does to them, and what an error of one tube (a fill, a section's shape) does
+    not."""
+    n = len(obs)
+    rel = obs.centre_lps - obs.plane_point_lps
+    u = np.einsum("ni,ni->n", rel, obs.u_dir)
+    v = np.einsum("ni,ni->n", rel, obs.v_dir)
+    cols, used = [], []
+    for g in range(n_places):
+        m = np.flatnonzero(place == g)
+        if len(m) < min_centres:
+            continue
+        turn = np.stack([-(v[m] - v[m].mean()), u[m] - u[m].mean()], axis=1)
+        for move in (np.array([1.0, 0.0]), np.array([0.0, 1.0]), turn):
+            col = np.zeros((n, 2))
+            col[m] = np.einsum("nij,...nj->ni", w[m], move if move.ndim == 2 else move[None, :])
+            cols.append(col.ravel())
+        used.append(g)
+    return (np.stack(cols, axis=1) if cols else np.zeros((2 * n, 0))), used
+
+
+def _without_any_slice(frame: FrameModel, obs: Observations, w: np.ndarray, r: np.ndarray, j: np.ndarray,
+                       place: np.ndarray, n_places: int, found: tuple, params: ConsistencyParams) -> tuple:
+    """``found`` (:func:`_coherent_test`'s result on all slices) with its p replaced by
+    the largest p of the same test with any one slice left out (1 when some slice is
+    indispensable): a frame that moves while the series is acquired displaces many
+    slices, while the sections of one slice can share an error of their own (a tube end
+    or an air pocket biasing them alike, which the pose's slice jackknife covers)."""
+    f_stat, p, disp = found
+    worst = p
+    for g in range(n_places):
+        keep = place != g
+        if keep.all() or np.isnan(disp[g]):
+            continue
+        rows = np.repeat(keep, 2)
+        sub = obs.select(keep)
+        null = _ErrorModel.of(frame, sub, w[keep], r[rows], j[rows]) if params.error_model else None
+        again = _coherent_test(sub, w[keep], r[rows], j[rows], place[keep], n_places, null, params)
+        worst = max(worst, 1.0 if again is None else again[1])
+    return f_stat, worst, disp
+
+
+def _coherent_test(obs: Observations, w: np.ndarray, r: np.ndarray, j: np.ndarray, place: np.ndarray,
+                   n_places: int, null, params: ConsistencyParams):
+    """Do the slices' centres move together, slice by slice, beyond the common pose?
+
+    The alternative gives every slice (with ``params.shift_min_centres`` centres or
+    more) its own in-plane shift and turn of all its centres alike
+    (:func:`_slice_shift_basis`), whatever their pattern along the slab or in time: a
+    step, a ramp, a ramp that wraps round between two passes of a slab. Its gain over
+    the common pose is tested against ``null`` (:class:`_ErrorModel`, scales from the
+    residuals left by the alternative), or the classical F test when None. Returns
+    ``(F, p, displacement)`` (``displacement``: per place in slice order, the RMS
+    displacement of that slice's centres, mm, NaN where not tested) or None when the
+    alternative adds nothing testable."""
+    s_cols, used = _slice_shift_basis(obs, w, place, n_places, params.shift_min_centres)
+    if len(used) < 2:
+        return None
+    full = np.hstack([j, s_cols])
+    uu, sv, _ = np.linalg.svd(full, full_matrices=False)
+    keep = sv > sv.max() * 1e-8
+    uu = uu[:, keep]
+    rank = int(keep.sum())
+    q = rank - 6
+    dof = r.size - rank
+    if q < 1 or dof < 1:
+        return None
+    proj = uu.T @ r
+    q0 = np.linalg.qr(j)[0]
+    gain = max(float(proj @ proj) - float(np.sum((q0.T @ r) ** 2)), 0.0)
+    if null is not None:
+        f_stat, p = null.test(gain, uu)
+    else:
+        rss_alt = max(float(r @ r) - float(proj @ proj), 1e-30)
+        f_stat = (gain / q) / (rss_alt / dof)
+        p = float(fdtrc(q, dof, f_stat))
+    # Each slice's displacement beyond the common pose: the shifts and turns that best
+    # explain what the common pose leaves.
+    coef = np.linalg.lstsq(s_cols, r - q0 @ (q0.T @ r), rcond=None)[0].reshape(-1, 3)
+    rel = obs.centre_lps - obs.plane_point_lps
+    uv = np.stack([np.einsum("ni,ni->n", rel, obs.u_dir), np.einsum("ni,ni->n", rel, obs.v_dir)], axis=1)
+    disp = np.full(n_places, np.nan)
+    for g, (du, dv, dt) in zip(used, coef):
+        m = place == g
+        c = uv[m] - uv[m].mean(0)
+        d = np.array([du, dv]) + dt * np.stack([-c[:, 1], c[:, 0]], axis=1)
+        disp[g] = float(np.sqrt(np.mean(np.sum(d**2, axis=1))))
+    return float(f_stat), float(p), disp
 
 
 def _outside_confidence(frame: FrameModel, obs: Observations, pose: RigidTransform, delta: np.ndarray,
@@ -393,7 +530,9 @@ def keep_larger_group(estimator: Estimator, obs: Observations, fit: RobustFit, m
     itself consistent), the other left out, and a note saying so; else ``fit`` and
     ``motion`` unchanged and no note. Poses frame -> LPS."""
     frac = params.keep_larger_fraction
-    if frac is None:
+    if frac is None or motion.kind == "drift":
+        # A drift (slices displaced together in no two-group pattern) has no still
+        # group to keep: the frame moved while the series was acquired.
         return fit, motion, None
     in_first = np.isin(obs.slice_index, motion.first_group) & fit.inliers
     in_second = np.isin(obs.slice_index, motion.second_group) & fit.inliers

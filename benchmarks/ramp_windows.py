@@ -98,6 +98,10 @@ def summary(name, rows):
     print(f"  {name}: moving windows {len(mov)}, ok {len(ok)} ({kept} keeping a still group); worst ok error "
           f"{worst:.3f} mm at the last image, {worst_near:.3f} mm nearest; beyond bound {over}/{len(ok)} "
           f"(beyond 2x {over2}; nearest beyond bound {over_near}); median bound {med:.3f} mm")
+    for r in ok:
+        if r[3] > r[5]:
+            print(f"    beyond its bound: image {r[0]}, error {r[3]:.3f} mm at the last image ({r[4]:.3f} nearest), "
+                  f"bound {r[5]:.3f} mm{', a still group kept' if r[6] else ''}")
     if still:
         s_ok = [r for r in still if r[2]]
         print(f"  {name}: still windows {len(still)}, ok {len(s_ok)}, worst ok error "

@@ -169,10 +169,11 @@ class MotionTest:
     pull_deg: float = 0.0
     kind: str = "step"
     slice_shift_mm: tuple = ()
+    displaced: tuple = ()
 
     def describe(self) -> str:
         if self.kind == "drift":
-            shown = [k for k, d in self.slice_shift_mm if d >= 0.5 * self.effect_mm]
+            shown = list(self.displaced) or [k for k, _ in self.slice_shift_mm]
             each = ", ".join(f"{k}: {d:.2f}" for k, d in self.slice_shift_mm)
             return (f"slices {slice_ranges(shown)} are displaced together, every tube alike, by up to "
                     f"{self.effect_mm:.2f} mm from the pose the series as a whole gives (mm per slice, {each}; "
@@ -377,7 +378,8 @@ def _drift_or(step: MotionTest, coherent, slices: list, threshold: float, params
                                    second_group=tuple(slices[half:]))
     shifts = tuple((k, float(d)) for k, d in zip(slices, disp) if np.isfinite(d))
     return dataclasses.replace(step, moved=True, kind="drift", f_statistic=f_stat, p_value=p, threshold_p=threshold,
-                               effect_mm=float(np.nanmax(disp)), effect_deg=0.0, slice_shift_mm=shifts)
+                               effect_mm=float(np.nanmax(disp)), effect_deg=0.0, slice_shift_mm=shifts,
+                               displaced=tuple(k for k, d in shifts if d >= params.min_effect_mm))
 
 
 def _slice_shift_basis(obs: Observations, w: np.ndarray, place: np.ndarray, n_places: int,

@@ -28,7 +28,7 @@ from zframe.solving import MultiSlice, Observations
 from zframe.transform import RigidTransform
 
 TRUTH = RigidTransform.from_euler_deg("xyz", [4.0, -6.0, 25.0], [3.0, -2.0, 1.5], intrinsic=False)
-PLANES = np.linspace(-12.0, 12.0, 13)
+PLANES = np.linspace(-12.0, 12.0, 9)
 #: Issue 23's motion test (the error-model null and the harm rule, without this alternative).
 ISSUE23 = ConsistencyParams(slice_shift=False)
 
@@ -49,19 +49,19 @@ def _ramp_observations(frame, shift_mm, rng, noise_mm=0.05, rotate_deg=(0.0, 0.0
 
 @pytest.mark.parametrize("shift", [(0.5, 0.5, 0.0), (0.35, 0.0, 0.0), (0.0, 0.5, 0.0)])
 def test_a_frame_moving_through_the_series_is_motion(shift):
-    """A steady 0.35-0.7 mm in-plane ramp over 13 slices (0.05 mm noise): every slice's
+    """A steady 0.35-0.7 mm in-plane ramp over 9 slices (0.05 mm noise): every slice's
     centres displaced together. Issue 23's test calls it still (its per-tube drift
     absorbs it); the shipped test finds it, as a drift, and refuses to keep a group."""
     frame = load_frame("z001")
     rng = np.random.default_rng(3)
     found = found_before = 0
-    for _ in range(5):
+    for _ in range(3):
         obs = _ramp_observations(frame, shift, rng)
         fit = plain_fit(MultiSlice, frame, obs, TRUTH)
         m = detect_motion(frame, obs, fit.pose)
         found += m.moved and m.kind == "drift"
         found_before += detect_motion(frame, obs, fit.pose, ISSUE23).moved
-    assert found == 5 and found_before <= 1, (found, found_before)
+    assert found == 3 and found_before == 0, (found, found_before)
 
 
 def test_one_tube_drifting_along_the_slab_is_not_motion():

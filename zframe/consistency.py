@@ -43,6 +43,23 @@ or ``min_effect_deg``: the test is exact enough on clean phantoms to flag a micr
 The pull counts only when the larger group's own pose lies outside the common pose's
 ``harm_confidence`` region (:func:`zframe.uncertainty.pose_uncertainty` on the same
 centres): within it, the reported pose and its bound already cover the larger group's.
+
+A frame that moves steadily while a sequential series is acquired makes no two groups:
+slice after slice, every tube's centre is displaced alike (a shear along the slab, which
+the common pose partly takes up as a tilt: for the parallel tubes a shear and a tilt are
+the same, the diagonals tell them apart). The error model's per-tube drift along the
+slab, free for each tube, absorbs such a shear as "systematic error" and the bound widens
+instead. So a second alternative is tested (``ConsistencyParams.slice_shift``): every
+slice's centres displaced together, in-plane shift and turn of the slice's centres
+alike, against the same null; what one tube's fill or section shape does moves that
+tube's centres alone and weighs on it only through that tube. It must hold with any one
+slice left out (the sections of one slice may share an error of their own, a tube end or
+an air pocket, which the pose's slice jackknife covers) and displace some slice by
+``min_effect_mm``; it is then a **drift**, refused without keeping a group. What it
+cannot see: a move along the slice normal or a tilt, which displaces the slices' centres
+differently tube by tube (the step splits test those); a still frame whose images shift
+slice by slice (a scanner's frequency drift) looks the same and is refused too, rightly:
+no one pose fits those images.
 """
 
 from __future__ import annotations
@@ -104,6 +121,20 @@ class ConsistencyParams:
         tube's centres share), not from independent noise of one scale: on still
         clinical-look frames the latter called 1e-6-level splits in about a fifth of
         them (errors a tube's centres share are no move). False: the classical F test.
+    slice_shift : bool
+        Also test the alternative that every slice's centres are displaced together, all
+        tubes alike (an in-plane shift and turn per slice, whatever their pattern along
+        the slab: a ramp, a step, a ramp that wraps round between two passes), against
+        the same null (:func:`_coherent_test`); a frame that moves steadily while the
+        series is acquired shows so, and issue 23's error model, whose per-tube drift
+        along the slab is free for each tube, absorbs it into a wider bound instead (on
+        the tracking study's ramp windows 48 of 48 were called ok, 6 beyond their own
+        bound). Found so (significant for every choice of one slice left out, and a
+        slice displaced by ``min_effect_mm``), it is a drift: refused, no group kept.
+        False: issue 23's test.
+    shift_min_centres : int
+        Fewest centres of a slice for its own shift and turn (3: two fix a shift and a
+        turn exactly, leaving the slice nothing to test).
     harm_confidence : float or None
         A significant split that is not a robust move (``min_effect_se``) counts as
         motion through its pull on the common pose only when the larger group's own

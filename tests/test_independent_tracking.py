@@ -139,12 +139,6 @@ def test_a_step_noticed_in_an_image_too_thin_for_a_pose_is_reported_moving():
     assert any(u.state == "moving" or u.moved_at is not None for u in ups[s:s + 2])  # ... and must say so
 
 
-@pytest.mark.xfail(strict=True, reason="trackfast (zframe/tracking/motion.py test_split, via Tracker._step) / trust3 "
-                   "(the noise scale it uses): on a still z003 frame cut by a slab 15 deg oblique, the window's "
-                   "split test calls image 7 (the first of the second pass, the slab's edge slice) a move: 'the "
-                   "images from 7 on want a pose 0.072 mm / 0.054 deg from the ones before (F = 7.8, p = 5.4e-07, "
-                   "limit 1.7e-05)'; a false move on a still frame restarts the window, and a still phase can end "
-                   "'moving' (seen again at image 13 of this sequence)")
 def test_a_still_z003_frame_in_an_oblique_slab_is_never_called_moving():
     from zframe.tracking import SliceGeometry, Tracker
 

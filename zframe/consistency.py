@@ -78,7 +78,7 @@ from .solving import ResidualModel, whitening
 from .transform import RigidTransform, rotation_angle_deg
 
 __all__ = ["ConsistencyParams", "MotionTest", "detect_motion", "keep_larger_group", "pose_difference",
-           "rejected_group_note"]
+           "outside_confidence", "rejected_group_note"]
 
 
 @dataclass(frozen=True)
@@ -387,7 +387,7 @@ def detect_motion(frame: FrameModel, obs: Observations, pose: RigidTransform,
     harmful = major_mm >= params.min_effect_mm or major_deg >= params.min_effect_deg
     if p < threshold and harmful and not robust_move and params.harm_confidence is not None:
         # The pull harms the reported pose only beyond what its own uncertainty says.
-        harmful = _outside_confidence(frame, obs, pose, db if (~a).sum() >= a.sum() else da, params.harm_confidence)
+        harmful = outside_confidence(frame, obs, pose, db if (~a).sum() >= a.sum() else da, params.harm_confidence)
     moved = p < threshold and (robust_move or harmful)
     step = MotionTest(bool(moved), slices[i], tuple(slices[: i + 1]), tuple(slices[i + 1:]), float(f_stat), p,
                       threshold, effect_mm, effect_deg, se_mm, major_mm, major_deg)
@@ -509,8 +509,8 @@ def _coherent_test(obs: Observations, w: np.ndarray, r: np.ndarray, j: np.ndarra
     return float(f_stat), float(p), disp
 
 
-def _outside_confidence(frame: FrameModel, obs: Observations, pose: RigidTransform, delta: np.ndarray,
-                        confidence: float) -> bool:
+def outside_confidence(frame: FrameModel, obs: Observations, pose: RigidTransform, delta: np.ndarray,
+                       confidence: float) -> bool:
     """Is the pose change ``delta`` (the larger group's own pose from the common one,
     :mod:`zframe.uncertainty`'s parameters) outside the common pose's ``confidence``
     region, as :func:`zframe.uncertainty.pose_uncertainty` measures it on these centres

@@ -88,6 +88,15 @@ class MotionParams:
         The newest 1 ... ``split_images`` images are tried as the group after a move
         (7: a slab's worth; a step too small for one or two images to show is found
         once the images after it outweigh the noise, before they are a whole window).
+    harm_confidence : float or None
+        A significant split (:func:`test_split`) is a move only when the larger group's
+        own pose lies outside the window pose's confidence region of this level
+        (:func:`zframe.consistency.outside_confidence`, the rule of
+        :class:`zframe.consistency.ConsistencyParams`): within it, the window's pose and
+        its uncertainty already cover the larger group's, and what the smaller group
+        shows may be its own sections' error (an oblique slab's edge slice: on a still
+        z003 frame in a 15 deg oblique slab the edge slice of a second pass wanted a pose
+        0.072 mm / 0.054 deg away, F = 7.8, p = 5.4e-07). None: every significant split.
     """
 
     alpha: float = 1e-4
@@ -97,6 +106,7 @@ class MotionParams:
     min_centres: int = 3
     split_alpha: float = 1e-4
     split_images: int = 7
+    harm_confidence: float | None = 0.95
 
     def __post_init__(self):
         if not 0 < self.alpha < 0.5:
@@ -111,6 +121,8 @@ class MotionParams:
             raise ValueError(f"MotionParams.split_alpha must be in (0, 0.5), got {self.split_alpha!r}")
         if int(self.split_images) < 1:
             raise ValueError(f"MotionParams.split_images must be >= 1, got {self.split_images!r}")
+        if self.harm_confidence is not None and not 0 < self.harm_confidence < 1:
+            raise ValueError(f"MotionParams.harm_confidence must be in (0, 1) or None, got {self.harm_confidence!r}")
 
 
 @dataclass(frozen=True)
@@ -302,8 +314,9 @@ def test_split(frame: FrameModel, pose: RigidTransform, obs: Observations, group
     degrees of freedom (``p_g``: the directions group g observes; the later group may
     observe fewer than 6). The smallest p over the splits is compared with
     ``split_alpha`` / (splits tried). A significant split must survive leaving out any
-    one centre, and move the tube end points by ``min_step_mm`` (or turn by
-    ``min_step_deg``).
+    one centre, move the tube end points by ``min_step_mm`` (or turn by
+    ``min_step_deg``), and put the larger group's own pose outside the window pose's
+    ``harm_confidence`` region.
 
     Parameters
     ----------
@@ -373,4 +386,13 @@ def test_split(frame: FrameModel, pose: RigidTransform, obs: Observations, group
     c = int(np.argmax(p_c))
     if p_c[c] > worst[1]:
         worst = (float(f_c[c]), float(p_c[c]))
-    return SplitTest(bool(worst[1] < threshold), s_best, worst[0], worst[1], threshold, step_mm, step_deg)
+    moved = worst[1] < threshold
+    if moved and params.harm_confidence is not None:
+        # Issue 23's harm rule (zframe.consistency): the larger group's own pose within the
+        # window pose's confidence region is covered by that pose and its bound.
+        from ..consistency import outside_confidence
+
+        larger_is_later = int((group >= s_best).sum()) > int((group < s_best).sum())
+        moved = outside_confidence(frame, obs, pose, db_all[best] if larger_is_later else da_all[best],
+                                   params.harm_confidence)
+    return SplitTest(bool(moved), s_best, worst[0], worst[1], threshold, step_mm, step_deg)

@@ -106,6 +106,11 @@ def test_a_frame_moving_during_a_rendered_series_is_refused_naming_the_slices():
     assert not loc.ok, (loc.warnings, loc.uncertainty)
     assert "displaced together" in loc.error and "zframe track" in loc.error and "slices" in loc.error, loc.error
     assert loc.motion is not None and loc.motion.kind == "drift"
+    # A drift leaves no still group to choose: the advice is a still rescan, never --slices.
+    assert "moved while the series was acquired" in loc.error and "--slices" not in loc.error, loc.error
+    from zframe.qa import motion_words
+
+    assert motion_words(loc).startswith("the frame moved while the series was acquired"), motion_words(loc)
 
 
 def test_a_still_clinical_look_scan_is_not_called_moving():

@@ -210,8 +210,7 @@ class MotionTest:
                     f"{self.effect_mm:.2f} mm from the pose the series as a whole gives (mm per slice, {each}; "
                     f"F = {self.f_statistic:.1f}, p = {self.p_value:.1e}, limit {self.threshold_p:.1e}): the frame "
                     "moved while the series was acquired (one tube's fill or section shape does not move the "
-                    "others), so no one pose fits it; rescan with the frame still, or follow the moving frame "
-                    "image by image with `zframe track`")
+                    "others), so no one pose fits it; `zframe track` follows a moving frame image by image")
         if self.split_after is None:
             return "no split tested (fewer than 2 slices)"
         a, b = self.first_group, self.second_group

@@ -726,6 +726,10 @@ def motion_words(loc: Localization) -> str:
         return "not run"
     if m.split_after is None:
         return "no split of the slices to test"
+    if m.moved and getattr(m, "kind", "step") == "drift":
+        shown = list(m.displaced) or [k for k, _ in m.slice_shift_mm]
+        return (f"the frame moved while the series was acquired: slices {slice_ranges(shown)} displaced together "
+                f"by up to {m.effect_mm:.2f} mm (p = {_p(m.p_value)})")
     groups = f"slices {slice_ranges(m.first_group)} and {slice_ranges(m.second_group)}"
     size = f"{m.effect_mm:.2f} mm / {m.effect_deg:.2f} deg"
     if m.moved:

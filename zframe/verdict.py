@@ -256,7 +256,12 @@ def quality_checks(frame: FrameModel, fit: RobustFit, obs: Observations, thickne
         Check("agreeing fraction", n_in >= params.min_inlier_fraction * n_all, n_in / max(n_all, 1),
               params.min_inlier_fraction, f"only {n_in} of {n_all} labelled centres agree with the pose"),
     ]
-    if motion is not None:
+    if motion is not None and getattr(motion, "kind", "step") == "drift":
+        # (a frame moving through the series: no group of slices holds one still pose)
+        checks.append(Check("frame still", not motion.moved, motion.effect_mm, None,
+                            motion.describe(),
+                            (Fix("rescan_still"),)))
+    elif motion is not None:
         groups = tuple(_range_spec(g) for g in (motion.first_group, motion.second_group) if g)
         checks.append(Check("frame still", not motion.moved, motion.effect_mm, None,
                             f"the frame moved between slices {motion.split_after} and "

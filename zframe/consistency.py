@@ -135,6 +135,13 @@ class ConsistencyParams:
     shift_min_centres : int
         Fewest centres of a slice for its own shift and turn (3: two fix a shift and a
         turn exactly, leaving the slice nothing to test).
+    shift_each_slice_out : bool
+        The drift must stay significant with any one slice left out (True). False skips
+        that check (a refit of the error model per slice): what
+        :func:`zframe.motion_evidence.confirm_motion` does when it retests a found drift
+        without some tubes, where the retest only decides whether the drift can be
+        cleared; without the check the drift's p is smaller, so clearing it gets harder,
+        never easier (a refused drifting window cost about 1 s of CPU with it).
     harm_confidence : float or None
         A significant split that is not a robust move (``min_effect_se``) counts as
         motion through its pull on the common pose only when the larger group's own
@@ -159,6 +166,7 @@ class ConsistencyParams:
     harm_confidence: float | None = 0.95
     slice_shift: bool = True
     shift_min_centres: int = 3
+    shift_each_slice_out: bool = True
 
 
 @dataclass(frozen=True)
@@ -352,7 +360,7 @@ def detect_motion(frame: FrameModel, obs: Observations, pose: RigidTransform,
     coherent = (_coherent_test(obs, w, r, j, place[obs.slice_index], len(slices), null, params)
                 if params.slice_shift else None)
     threshold = params.alpha / (n_splits + (coherent is not None))
-    if coherent is not None and coherent[1] < threshold:
+    if coherent is not None and coherent[1] < threshold and params.shift_each_slice_out:
         coherent = _without_any_slice(frame, obs, w, r, j, place[obs.slice_index], len(slices), coherent, params)
     best = None
     for i in range(n_splits):

@@ -75,6 +75,9 @@ def confirm_motion(frame: FrameModel, obs: Observations, pose: RigidTransform, m
     tubes = np.asarray(obs.tube)
     present = [int(t) for t in np.unique(tubes)]
     hint = ""
+    if motion.kind == "drift":
+        # (a drift's retests skip its leave-one-slice-out check: harder to clear, never easier)
+        params = dataclasses.replace(params, shift_each_slice_out=False)
     for size in range(1, MAX_LEFT_OUT + 1):
         for left_out in combinations(present, size):
             rest = obs.select(~np.isin(tubes, left_out))

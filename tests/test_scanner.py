@@ -40,6 +40,7 @@ from zframe.igtl import IgtlAckError, IgtlLink, send_transform
 from zframe.phantom import load_scenario, render, write_phantom
 from zframe.scanner import FolderWatcher, Limits, NodeConfig, StorageSCP, safe_name
 from zframe.scanner import scp as scp_module
+from zframe.scanner.dimse_routing import route_by_kind
 from zframe.scanner.pipeline import OUT_MARKER, failed_localization
 from zframe.scanner.store import OutsideOutputError, confined
 from zframe.transform import RigidTransform, rotation_error_deg
@@ -144,7 +145,10 @@ def _associate(port: int, ae_title: str = "SCANNER", called: str = "ZFRAME", tls
     ae.add_requested_context(Verification)
     if commitment:
         ae.add_requested_context(StorageCommitmentPushModel)
-    return ae.associate("127.0.0.1", port, ae_title=called, tls_args=tls, evt_handlers=evt_handlers)
+    assoc = ae.associate("127.0.0.1", port, ae_title=called, tls_args=tls, evt_handlers=evt_handlers)
+    if assoc.is_established:
+        route_by_kind(assoc)  # pynetdicom's reactor must not take a C-STORE response (test_item1_..._descheduled)
+    return assoc
 
 
 def _push(port: int, items, ae_title: str = "SCANNER") -> list[int]:
@@ -1038,6 +1042,84 @@ def test_item1_unattributed_refusal_taints_the_association_s_series(make_node, n
     result = _result_with(s.result(tmp_path / "out"), "revision", 1)
     assert result["status"] == "incomplete"
     assert any("could not be attributed to a series" in r for r in result["incomplete_reasons"])
+
+
+class _DescheduledCheckpoint(threading.Event):
+    """An association's reactor checkpoint whose reactor thread, once past it, is
+    descheduled for ``delay_s`` (a loaded CPU) before it reads the DIMSE queue."""
+
+    def __init__(self, reactor: threading.Thread, delay_s: float):
+        super().__init__()
+        self.set()
+        self._reactor, self._delay_s = reactor, delay_s
+
+    def wait(self, timeout=None):
+        passed = super().wait(timeout)
+        if threading.current_thread() is self._reactor:
+            time.sleep(self._delay_s)
+        return passed
+
+
+def _deschedule(assoc, delay_s: float) -> None:
+    """Thread timing of a loaded machine on ``assoc`` (pynetdicom, either side): its reactor
+    pauses ``delay_s`` past its checkpoint and a send_*() call reads its response
+    ``2 * delay_s`` after sending, so that the response arrives while the reactor is about
+    to read the queue."""
+    assoc._reactor_checkpoint = _DescheduledCheckpoint(assoc, delay_s)
+    get = assoc.dimse.get_msg
+
+    def late(block=False):
+        if block:
+            time.sleep(2 * delay_s)
+        return get(block)
+
+    assoc.dimse.get_msg = late
+
+
+def test_item1_every_c_store_response_reaches_a_sender_whose_threads_are_descheduled(make_node, node_log, series,
+                                                                                      tmp_path):
+    """The sender's reactor thread descheduled past its checkpoint on every loop (as under
+    xdist at load 12-15): every C-STORE is answered and its response reaches send_c_store,
+    none is taken and dropped by the reactor ("Received unexpected C-STORE service
+    message"), nothing waits for a timeout."""
+    s = series[2]
+    node = make_node()
+    assoc = _associate(node.address[1])
+    assoc.dimse_timeout = 20.0  # a lost response fails here, not at the node's 60 s network timeout
+    _deschedule(assoc, 0.05)
+    assert [int(getattr(assoc.send_c_store(f), "Status", -1)) for f in s.files] == [0] * 7
+    assoc.release()
+    _assert_pose_is_truth(_result(s.result(tmp_path / "out")), s)
+    assert "7 instance(s) stored" in node_log.wait_for("released: ")
+
+
+def test_item8_the_commitment_report_s_response_reaches_the_node_whose_reactor_is_descheduled(make_node, node_log,
+                                                                                           series):
+    """The node's association reactor descheduled past its checkpoint on every loop: the
+    N-EVENT-REPORT the node sends from its own thread gets its response (acknowledged),
+    the reactor does not take it and the node does not wait its DIMSE timeout."""
+    from pydicom.uid import generate_uid
+    from pynetdicom import evt
+    from pynetdicom.sop_class import StorageCommitmentPushModel
+
+    s = series[2]
+    node = make_node(limits=Limits(dimse_timeout_s=20.0))
+    assoc = _associate(node.address[1], commitment=True, evt_handlers=[(evt.EVT_N_EVENT_REPORT,
+                                                                        lambda event: (0x0000, None))])
+    assert int(assoc.send_c_store(s.files[0]).Status) == 0
+    (acceptor,) = [a for a in node._server.active_associations if a.is_established]
+    _deschedule(acceptor, 0.05)
+    h = pydicom.dcmread(s.files[0], stop_before_pixels=True)
+    item = Dataset()
+    item.ReferencedSOPClassUID, item.ReferencedSOPInstanceUID = h.SOPClassUID, h.SOPInstanceUID
+    req = Dataset()
+    req.TransactionUID = generate_uid()
+    req.ReferencedSOPSequence = [item]
+    status, _ = assoc.send_n_action(req, 1, StorageCommitmentPushModel, "1.2.840.10008.1.20.1.1")
+    assert int(status.Status) == 0
+    line = node_log.wait_for("1 of 1 instance(s) committed")
+    assoc.release()
+    assert line.endswith("N-EVENT-REPORT (event type 1) acknowledged")
 
 
 def test_item1_watch_half_written_and_vanished_files(series, tmp_path, node_log):

@@ -55,6 +55,7 @@ from ..errors import InputError
 from .access import parse_allow, tls_context
 from .commitment import handle_action, stored_file_finder
 from .dataset import DatasetTooLarge, Received, first_difference, pixel_shortfall
+from .dimse_routing import route_by_kind
 from .pipeline import Node, NodeConfig
 from .server import DEFAULT_LIMITS, Limits, NodeServer
 from .store import OutsideOutputError, confined, safe_name, write_new
@@ -452,6 +453,7 @@ class StorageSCP(Node):
 
     def _on_accepted(self, event) -> None:
         assoc = event.assoc
+        route_by_kind(assoc)  # the storage commitment report's response is never taken by the reactor
         rec = self._record(assoc)
         rec.peer = _peer(assoc)
         acc = len(assoc.accepted_contexts)

@@ -916,6 +916,7 @@ def test_item1_client_killed_mid_series_is_incomplete(tmp_path, series, node_log
         "from pynetdicom.sop_class import MRImageStorage\n"
         "ae = AE(ae_title='KILLED'); ae.add_requested_context(MRImageStorage)\n"
         f"a = ae.associate('127.0.0.1', {node.address[1]}, ae_title='ZFRAME')\n"
+        "from zframe.scanner.dimse_routing import route_by_kind; route_by_kind(a)\n"
         f"files = {[str(f) for f in s.files[:2]]!r}\n"
         "print([int(a.send_c_store(f).Status) for f in files], flush=True)\n"
         "time.sleep(600)\n"

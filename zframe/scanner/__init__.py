@@ -12,6 +12,8 @@ network thread and results written atomically, one revision per change
 (:class:`zframe.igtl.IgtlLink`, optional acknowledgement) and its registration object
 (:mod:`.archive`, ``--store-to``). :mod:`.dataset` decodes a
 received data set within its bound; :mod:`.commitment` answers Storage Commitment;
+:mod:`.dimse_routing` gives each DIMSE message to the thread that waits for it (requests to
+pynetdicom's reactor, responses to a ``send_*()`` call);
 :mod:`.store` makes names from UIDs safe and keeps every write inside the output
 folder; :mod:`.logtext` escapes network text in log lines; :mod:`.service` runs a node
 until SIGTERM/SIGINT.

@@ -15,9 +15,11 @@ call as if it were its response, and the request is never answered.
 :func:`route_by_kind` gives each kind of message to its own reader: the reactor
 takes only requests, a ``send_*()`` call only responses (and pynetdicom's ``(None,
 None)`` wake-up at abort or close). Neither then can take what the other waits for,
-whatever the threads' timing. For associations whose ``send_*()`` calls wait only for
-responses: every ``send_*()`` of this node (N-EVENT-REPORT) and of a storage SCU;
-not a C-GET SCU, which receives C-STORE requests while it waits.
+whatever the threads' timing. A response that nothing waits for (no request of this
+side is unanswered) is still the reactor's, which drops it as before: a peer cannot
+pile messages up in the queue. For associations whose ``send_*()`` calls wait for one
+response per request: every ``send_*()`` of this node (N-EVENT-REPORT) and of a
+storage SCU (C-STORE, C-ECHO, N-ACTION); not a C-FIND, C-GET or C-MOVE SCU.
 """
 
 from __future__ import annotations
@@ -41,6 +43,14 @@ def route_by_kind(assoc) -> None:
     if getattr(dimse, "_zframe_routed", False):
         return
     q = dimse.msg_queue
+    awaited = [0]  # requests this side sent whose response is not taken yet (under q.mutex)
+    send = dimse.send_msg
+
+    def send_msg(primitive, context_id: int) -> None:
+        if primitive.MessageIDBeingRespondedTo is None:  # a request (pynetdicom's own test)
+            with q.mutex:
+                awaited[0] += 1
+        send(primitive, context_id)
 
     def get_msg(block: bool = False):
         # block=False: the reactor, which serves requests; block=True: a send_*() call,
@@ -50,16 +60,20 @@ def route_by_kind(assoc) -> None:
         with q.not_empty:
             while True:
                 for i, item in enumerate(q.queue):
-                    if _is_request(item) != block:
+                    if _is_request(item) != block or (not block and awaited[0] == 0):
                         del q.queue[i]
                         q.not_full.notify()
-                        return item
-                if not block:
-                    return None, None
-                left = None if end is None else end - time.monotonic()
-                if left is not None and left <= 0:
-                    return None, None
-                q.not_empty.wait(left)
+                        break
+                else:
+                    item = None
+                    left = None if end is None else end - time.monotonic()
+                    if block and (left is None or left > 0):
+                        q.not_empty.wait(left)
+                        continue
+                if block:  # this send_*() call waits no more, answered or not
+                    awaited[0] = max(0, awaited[0] - 1)
+                return item if item is not None else (None, None)
 
+    dimse.send_msg = send_msg
     dimse.get_msg = get_msg
     dimse._zframe_routed = True

@@ -1123,6 +1123,44 @@ def test_item8_the_commitment_report_s_response_reaches_the_node_whose_reactor_i
     assert line.endswith("N-EVENT-REPORT (event type 1) acknowledged")
 
 
+def test_item8_a_c_store_sent_while_the_node_waits_for_its_commitment_report_is_answered(make_node, node_log,
+                                                                                       series):
+    """The scanner answers the N-EVENT-REPORT 1 s late and sends a C-STORE meanwhile on the
+    same association: the node's report thread waits for the report's response, not the
+    C-STORE request (which would then never be answered); the C-STORE is stored and
+    answered, the report acknowledged."""
+    from pydicom.uid import generate_uid
+    from pynetdicom import evt
+    from pynetdicom.sop_class import StorageCommitmentPushModel
+
+    s = series[3]
+    node = make_node(limits=Limits(dimse_timeout_s=20.0))
+    reported = threading.Event()
+
+    def slow_answer(event):
+        reported.set()
+        time.sleep(1.0)
+        return 0x0000, None
+
+    assoc = _associate(node.address[1], commitment=True, evt_handlers=[(evt.EVT_N_EVENT_REPORT, slow_answer)])
+    assoc.dimse_timeout = 20.0
+    assert int(assoc.send_c_store(s.files[0]).Status) == 0
+    h = pydicom.dcmread(s.files[0], stop_before_pixels=True)
+    item = Dataset()
+    item.ReferencedSOPClassUID, item.ReferencedSOPInstanceUID = h.SOPClassUID, h.SOPInstanceUID
+    req = Dataset()
+    req.TransactionUID = generate_uid()
+    req.ReferencedSOPSequence = [item]
+    status, _ = assoc.send_n_action(req, 1, StorageCommitmentPushModel, "1.2.840.10008.1.20.1.1")
+    assert int(status.Status) == 0
+    _wait_for(reported.is_set, "the N-EVENT-REPORT at the scanner")
+    assert int(getattr(assoc.send_c_store(s.files[1]), "Status", -1)) == 0
+    line = node_log.wait_for("1 of 1 instance(s) committed")
+    assoc.release()
+    assert line.endswith("N-EVENT-REPORT (event type 1) acknowledged")
+    assert "2 instance(s) stored" in node_log.wait_for("released: ")
+
+
 def test_item1_watch_half_written_and_vanished_files(series, tmp_path, node_log):
     """watch: a file cut short (its header readable, pixels not all there) and a file that is
     not readable at all in the folder make the series incomplete; once the files are whole,

@@ -1045,6 +1045,19 @@ def test_item1_unattributed_refusal_taints_the_association_s_series(make_node, n
     assert any("could not be attributed to a series" in r for r in result["incomplete_reasons"])
 
 
+def _commitment_request(path: Path) -> Dataset:
+    """An N-ACTION Storage Commitment request (a new Transaction UID) for the instance in ``path``."""
+    from pydicom.uid import generate_uid
+
+    h = pydicom.dcmread(path, stop_before_pixels=True)
+    item = Dataset()
+    item.ReferencedSOPClassUID, item.ReferencedSOPInstanceUID = h.SOPClassUID, h.SOPInstanceUID
+    req = Dataset()
+    req.TransactionUID = generate_uid()
+    req.ReferencedSOPSequence = [item]
+    return req
+
+
 class _DescheduledCheckpoint(threading.Event):
     """An association's reactor checkpoint whose reactor thread, once past it, is
     descheduled for ``delay_s`` (a loaded CPU) before it reads the DIMSE queue."""
@@ -1099,7 +1112,6 @@ def test_item8_the_commitment_report_s_response_reaches_the_node_whose_reactor_i
     """The node's association reactor descheduled past its checkpoint on every loop: the
     N-EVENT-REPORT the node sends from its own thread gets its response (acknowledged),
     the reactor does not take it and the node does not wait its DIMSE timeout."""
-    from pydicom.uid import generate_uid
     from pynetdicom import evt
     from pynetdicom.sop_class import StorageCommitmentPushModel
 
@@ -1110,13 +1122,8 @@ def test_item8_the_commitment_report_s_response_reaches_the_node_whose_reactor_i
     assert int(assoc.send_c_store(s.files[0]).Status) == 0
     (acceptor,) = [a for a in node._server.active_associations if a.is_established]
     _deschedule(acceptor, 0.05)
-    h = pydicom.dcmread(s.files[0], stop_before_pixels=True)
-    item = Dataset()
-    item.ReferencedSOPClassUID, item.ReferencedSOPInstanceUID = h.SOPClassUID, h.SOPInstanceUID
-    req = Dataset()
-    req.TransactionUID = generate_uid()
-    req.ReferencedSOPSequence = [item]
-    status, _ = assoc.send_n_action(req, 1, StorageCommitmentPushModel, "1.2.840.10008.1.20.1.1")
+    status, _ = assoc.send_n_action(_commitment_request(s.files[0]), 1, StorageCommitmentPushModel,
+                                    "1.2.840.10008.1.20.1.1")
     assert int(status.Status) == 0
     line = node_log.wait_for("1 of 1 instance(s) committed")
     assoc.release()
@@ -1129,7 +1136,6 @@ def test_item8_a_c_store_sent_while_the_node_waits_for_its_commitment_report_is_
     same association: the node's report thread waits for the report's response, not the
     C-STORE request (which would then never be answered); the C-STORE is stored and
     answered, the report acknowledged."""
-    from pydicom.uid import generate_uid
     from pynetdicom import evt
     from pynetdicom.sop_class import StorageCommitmentPushModel
 
@@ -1145,13 +1151,8 @@ def test_item8_a_c_store_sent_while_the_node_waits_for_its_commitment_report_is_
     assoc = _associate(node.address[1], commitment=True, evt_handlers=[(evt.EVT_N_EVENT_REPORT, slow_answer)])
     assoc.dimse_timeout = 20.0
     assert int(assoc.send_c_store(s.files[0]).Status) == 0
-    h = pydicom.dcmread(s.files[0], stop_before_pixels=True)
-    item = Dataset()
-    item.ReferencedSOPClassUID, item.ReferencedSOPInstanceUID = h.SOPClassUID, h.SOPInstanceUID
-    req = Dataset()
-    req.TransactionUID = generate_uid()
-    req.ReferencedSOPSequence = [item]
-    status, _ = assoc.send_n_action(req, 1, StorageCommitmentPushModel, "1.2.840.10008.1.20.1.1")
+    status, _ = assoc.send_n_action(_commitment_request(s.files[0]), 1, StorageCommitmentPushModel,
+                                    "1.2.840.10008.1.20.1.1")
     assert int(status.Status) == 0
     _wait_for(reported.is_set, "the N-EVENT-REPORT at the scanner")
     assert int(getattr(assoc.send_c_store(s.files[1]), "Status", -1)) == 0

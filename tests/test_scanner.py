@@ -1584,3 +1584,15 @@ def test_item1_a_series_continued_after_a_restart_is_one_series_of_seven(make_no
     result = _result_with(s.result(out), "revision", 2)
     _assert_pose_is_truth(result, s)
     assert result["instances"] == 7 and result["complete"]
+
+
+def test_dimse_routing_leaves_an_unknown_pynetdicom_alone():
+    """A DIMSE provider not built as route_by_kind expects is left as it is (False), not
+    half-patched: the node then logs that the race stays."""
+    from types import SimpleNamespace
+
+    from zframe.scanner.dimse_routing import route_by_kind
+
+    odd = SimpleNamespace(dimse=SimpleNamespace(get_msg=lambda block=False: (None, None)))
+    assert route_by_kind(odd) is False and not hasattr(odd.dimse, "_zframe_routed")
+    assert route_by_kind(SimpleNamespace()) is False

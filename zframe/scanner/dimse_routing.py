@@ -31,17 +31,33 @@ __all__ = ["route_by_kind"]
 
 def _is_request(item) -> bool:
     msg = item[1]
-    return msg is not None and bool(msg.is_valid_request)
+    if msg is None:
+        return False
+    valid = getattr(msg, "is_valid_request", None)  # (pynetdicom 2.1+; else its class names end _RQ)
+    return bool(valid) if valid is not None else type(msg).__name__.endswith("_RQ")
 
 
-def route_by_kind(assoc) -> None:
+def _routable(dimse) -> bool:
+    """Does this pynetdicom's DIMSE provider have the parts :func:`route_by_kind` uses
+    (a ``queue.Queue`` as ``msg_queue``, ``get_msg``, ``send_msg``, ``dimse_timeout``)?"""
+    q = getattr(dimse, "msg_queue", None)
+    return (q is not None and all(hasattr(q, a) for a in ("queue", "mutex", "not_empty", "not_full"))
+            and callable(getattr(dimse, "get_msg", None)) and callable(getattr(dimse, "send_msg", None))
+            and hasattr(dimse, "dimse_timeout"))
+
+
+def route_by_kind(assoc) -> bool:
     """Make ``assoc``'s DIMSE queue give requests to its reactor and responses to its
     ``send_*()`` calls (see the module doc). Call once the association is established
     (pynetdicom's ``EVT_ACCEPTED`` on the acceptor, after ``AE.associate`` on the
-    requestor); calling it again does nothing more."""
-    dimse = assoc.dimse
+    requestor); calling it again does nothing more. Returns False, changing nothing,
+    when this pynetdicom's DIMSE provider is not built as this expects (its race then
+    stays: the caller logs it)."""
+    dimse = getattr(assoc, "dimse", None)
     if getattr(dimse, "_zframe_routed", False):
-        return
+        return True
+    if not _routable(dimse):
+        return False
     q = dimse.msg_queue
     awaited = [0]  # requests this side sent whose response is not taken yet (under q.mutex)
     send = dimse.send_msg
@@ -77,3 +93,4 @@ def route_by_kind(assoc) -> None:
     dimse.send_msg = send_msg
     dimse.get_msg = get_msg
     dimse._zframe_routed = True
+    return True

@@ -453,7 +453,9 @@ class StorageSCP(Node):
 
     def _on_accepted(self, event) -> None:
         assoc = event.assoc
-        route_by_kind(assoc)  # the storage commitment report's response is never taken by the reactor
+        if not route_by_kind(assoc):  # the storage commitment report's response is never taken by the reactor
+            log.warning("this pynetdicom's DIMSE queue is not the one zframe.scanner.dimse_routing knows: "
+                        "a storage commitment report's response may be lost under load")
         rec = self._record(assoc)
         rec.peer = _peer(assoc)
         acc = len(assoc.accepted_contexts)

@@ -479,6 +479,9 @@ def test_zframe_listen_store_to_puts_the_object_in_orthanc(orthanc, scan, tmp_pa
         ae.add_requested_context(MRImageStorage)
         assoc = ae.associate("127.0.0.1", port, ae_title="ZFRAME")
         assert assoc.is_established
+        from zframe.scanner.dimse_routing import route_by_kind
+
+        route_by_kind(assoc)  # (pynetdicom's reactor could drop a response on a loaded CPU)
         assert [int(assoc.send_c_store(f).Status) for f in scan.files] == [0] * len(scan.files)
         assoc.release()
         _wait_for(lambda: any("stored in ORTHANC@" in ln for ln in list(lines)), "the C-STORE to Orthanc")

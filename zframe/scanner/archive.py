@@ -201,6 +201,9 @@ def store_registration(dataset, target: ArchiveTarget, calling_ae_title: str = "
         else:
             why = "no association (archive not reachable or not answering)"
         return StoreAttempt(False, True, why)
+    from .dimse_routing import route_by_kind
+
+    route_by_kind(assoc)  # (else, on a loaded CPU, the reactor can drop the archive's C-STORE response)
     try:
         try:
             status = assoc.send_c_store(dataset)

@@ -184,12 +184,6 @@ def test_no_numerical_warning_resets_the_track(oblique_z003_tilt):
     assert not [u.index for u in ups if "unexpected" in u.reason]
 
 
-@pytest.mark.xfail(strict=True, reason="tracker (zframe/tracking/tracker.py, motion.py test_move): after a 0.5 deg tilt "
-                   "of a z003 frame in a 15-deg oblique slab, the first image after the step passes the move test "
-                   "(one oblique slice shows the tilt too weakly at the test's false-move probability) and fits the "
-                   "window with all its centres (56, none set aside): the update is 'settled' at the window's pose, "
-                   "0.55 mm (tube end points) off the truth at that image; the move is noticed one image later. "
-                   "Measured on main after the trust3 / footprint merges (before them: 7 centres set aside, 0.61 mm)")
 def test_a_settled_pose_never_rests_on_the_old_images_alone_after_a_tilt(oblique_z003_tilt):
     import warnings
 

@@ -88,6 +88,22 @@ class MotionParams:
         The newest 1 ... ``split_images`` images are tried as the group after a move
         (7: a slab's worth; a step too small for one or two images to show is found
         once the images after it outweigh the noise, before they are a whole window).
+    doubt_alpha : float or None
+        An image that does not pass for a move (``p >= alpha``) but whose p-value is
+        below this level *and* whose wanted pose change reaches ``doubt_step_mm`` (or
+        ``doubt_step_deg``) is **in doubt** (:attr:`MoveTest.doubt`): the tracker does
+        not vouch for the window's pose at it (no pose for that image; the next image
+        and the pair test with it decide). 0.05: on a z003 frame in a 15 deg oblique
+        slab one image after a 0.5 deg tilt showed it at p = 6.3e-03 only (F = 5.9 on
+        6, 11 dof), wanting a pose 0.52 mm away; still images that want a pose that far
+        away are rare and their p-values large (in that sequence the largest wanted
+        step of a still image was 0.22 mm, at p = 0.73). None: no image is in doubt.
+    doubt_step_mm : float
+        Smallest wanted pose change (RMS displacement of the tube end points, mm) that
+        puts an image in doubt: 0.25 mm, half the smallest step the tracker must notice
+        (0.5 mm) and below the 0.3 mm a settled pose may be off at its image.
+    doubt_step_deg : float
+        The same for the rotation, degrees (0.25).
     harm_confidence : float or None
         A significant split (:func:`test_split`) is a move only when the larger group's
         own pose lies outside the window pose's confidence region of this level
@@ -107,6 +123,9 @@ class MotionParams:
     split_alpha: float = 1e-4
     split_images: int = 7
     harm_confidence: float | None = 0.95
+    doubt_alpha: float | None = 0.05
+    doubt_step_mm: float = 0.25
+    doubt_step_deg: float = 0.25
 
     def __post_init__(self):
         if not 0 < self.alpha < 0.5:
@@ -123,6 +142,12 @@ class MotionParams:
             raise ValueError(f"MotionParams.split_images must be >= 1, got {self.split_images!r}")
         if self.harm_confidence is not None and not 0 < self.harm_confidence < 1:
             raise ValueError(f"MotionParams.harm_confidence must be in (0, 1) or None, got {self.harm_confidence!r}")
+        if self.doubt_alpha is not None and not self.alpha <= self.doubt_alpha < 1:
+            raise ValueError(f"MotionParams.doubt_alpha must be in [alpha, 1) or None, got {self.doubt_alpha!r}")
+        for name in ("doubt_step_mm", "doubt_step_deg"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"MotionParams.{name} must be a finite number >= 0, got {v!r}")
 
 
 @dataclass(frozen=True)
@@ -146,6 +171,11 @@ class MoveTest:
         Pose change the images want (all centres): RMS displacement of the tube end
         points (mm), rotation (degrees).
     n_centres : int
+    doubt : bool
+        Not a move, but not evidence of a still frame either: p below
+        ``MotionParams.doubt_alpha`` and the wanted pose change at least
+        ``doubt_step_mm`` / ``doubt_step_deg`` (a step one image shows too weakly to
+        call). The window's pose is not vouched for at such an image.
     """
 
     moved: bool
@@ -157,6 +187,7 @@ class MoveTest:
     step_mm: float = 0.0
     step_deg: float = 0.0
     n_centres: int = 0
+    doubt: bool = False
 
     def describe(self) -> str:
         if not self.evidence:
@@ -270,7 +301,10 @@ def test_move(frame: FrameModel, pose: RigidTransform, uncertainty, obs: Observa
     # The pose change the images want (r + J dx = 0 to first order).
     step_mm, step_deg = _step(frame, pose, dx)
     big = step_mm >= params.min_step_mm or step_deg >= params.min_step_deg
-    return MoveTest(bool(p < params.alpha and big), True, float(stat), float(q), nu, p, step_mm, step_deg, n)
+    moved = bool(p < params.alpha and big)
+    doubt = (not moved and params.doubt_alpha is not None and p < params.doubt_alpha
+             and (step_mm >= params.doubt_step_mm or step_deg >= params.doubt_step_deg))
+    return MoveTest(moved, True, float(stat), float(q), nu, p, step_mm, step_deg, n, bool(doubt))
 
 
 @dataclass(frozen=True)

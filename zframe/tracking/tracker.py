@@ -552,6 +552,7 @@ class Tracker:
         self._blind = 0
         if test.moved:
             return self._moved(e, test, f"moved: {test.describe()}")
+        pair = None
         if self._prev is not None and self._prev[1] is not None and self._prev[1].pose is not None:
             # The image before and this one together, against the pose before the image
             # before (its centres as labelled then; this image's as labelled now: the
@@ -562,6 +563,9 @@ class Tracker:
             if pair.moved:
                 return self._moved(e, pair, f"moved (the last two images together): {pair.describe()}",
                                    also=prev_entry)
+        doubt = test if test.doubt else (pair if pair is not None and pair.doubt else None)
+        if doubt is not None:
+            return self._doubt(e, test, obs, doubt, alone=doubt is test)
         if defer and self._can_defer():
             # The question that matters is answered: this image agrees with the settled
             # window's pose. Report that pose now; the window's refit with this image
@@ -631,6 +635,21 @@ class Tracker:
         self._fit = fit
         self._calm = fit if split.p_value >= min(1.0, self.params.defer_split_margin * split.threshold_p) else None
         return self._report(e, self._settle_state(), self._settle_reason(), test)
+
+    def _doubt(self, e: _Entry, test: MoveTest, obs, doubt: MoveTest, alone: bool) -> TrackUpdate:
+        """This image passed the move tests, but only just, and wants a pose far from the
+        window's (``MoveTest.doubt``): a step it shows too weakly to call. The window's
+        pose is not vouched for at it: no pose for this image, which stays out of the
+        window; the next image decides (its own test, and the pair test with this one,
+        against the window's pose: a move then restarts the window with both)."""
+        self._prev = (e, self._fit, obs)
+        state = "moving" if self._state == "moving" else "acquiring"
+        which = "this image" if alone else "this image and the one before together"
+        return self._report(e, state, f"in doubt: {which} passed the move test but only just: {doubt.describe()} "
+                            f"(move limit p < {self.params.motion.alpha:.0e}, doubt below "
+                            f"{self.params.motion.doubt_alpha:.0e}); image {e.image.index} is left out of the "
+                            "window and its pose is not vouched for at it; the next image decides",
+                            test, pose_ok=False, keep_state=True)
 
     def _restart(self, e: _Entry, fit: stages.WindowFit, split) -> TrackUpdate:
         """The window's newest images want another pose than its older ones: a move
@@ -777,7 +796,14 @@ class Tracker:
                                 f"({fit.error if fit is not None else 'no fit'})", test, pose_ok=False)
         self._fit = fit
         self._prev = None
-        return self._report(e, self._settle_state(), reason, test)
+        state = self._settle_state()
+        if also is not None and state == "settled":
+            # The move was noticed only now, but began at the image before (the pair test,
+            # or two images spoiling the fit): this update is the notice, ``moving`` with
+            # ``moved_at`` and the pose of the two images after the move, so that a
+            # receiver of states never misses it; the next image that agrees settles it.
+            state = "moving"
+        return self._report(e, state, reason, test)
 
     def _lose(self, e: _Entry, test: MoveTest, reason: str) -> TrackUpdate:
         self._window, self._prev, self._fit, self._since_change, self._spoilt = [], None, None, 0, None

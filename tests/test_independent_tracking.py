@@ -195,3 +195,31 @@ def test_a_settled_pose_never_rests_on_the_old_images_alone_after_a_tilt(oblique
         if up.state == "settled":
             err = _endpoint_error_mm(up.frame_to_lps.matrix, images[up.index][2], tubes)
             assert err <= 0.3, (up.index, err, up.n_centres, up.reason)
+
+
+def test_after_the_tilt_the_step_is_noticed_within_two_images_and_settles_at_the_truth():
+    """The same tilt with three still images after it: the image after the step is in
+    doubt (no pose vouched for at it), the next one notices the move (``moving``, its
+    pose from the images after the move), and the track settles at the new pose."""
+    import warnings
+
+    rng = np.random.default_rng(1675291434)
+    start = ir.random_pose(rng)
+    tubes = ir.frame_tubes("z003")
+    ends = np.vstack(tubes[:2])
+    centre = start[:3, :3] @ ((ends.max(0) + ends.min(0)) / 2) + start[:3, 3]
+    slices = ir.slab(centre, (0.25, 0.1, 1.0), (1, 0, 0), 7, shape=(416, 416))
+    images, steps = ir.moving_sequence("z003", start, [("still", 14), ("step", [0, 0, 0], [0, 0.5, 0]),
+                                                       ("still", 3)], slices, rng)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        ups = _track_images("z003", images)
+    s = steps[0]
+    assert ups[s - 1].state == "settled"
+    assert "moving" in [ups[i].state for i in (s, s + 1)], [(u.index, u.state, u.reason) for u in ups[s:s + 2]]
+    for up in ups:
+        if up.state in ("settled", "moving") and up.frame_to_lps is not None and up.index >= s:
+            assert _endpoint_error_mm(up.frame_to_lps.matrix, images[up.index][2], tubes) <= 0.3, up.index
+    assert ups[-1].state == "settled"
+    dt, ang = _pose_error(ups[-1].frame_to_lps.matrix, images[-1][2])
+    assert dt <= 0.05 and ang <= 0.1, (dt, ang)

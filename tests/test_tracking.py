@@ -591,7 +591,8 @@ def test_a_second_step_soon_after_a_first_is_never_settled_at_the_old_pose(seed)
     worst = max(_err(tp, u)[0] for u in settled)
     assert worst < 0.3, [(u.index, u.state, round(_err(tp, u)[0], 3)) for u in settled]
     left = [u for u in ups if u.state == "acquiring" and u.index > 10]
-    assert all(u.frame_to_lps is None and "rests on too little" in u.reason for u in left)
+    # (left out: by the thin window's rule, or as an image in doubt: MotionParams.doubt_alpha)
+    assert all(u.frame_to_lps is None and ("rests on too little" in u.reason or "in doubt" in u.reason) for u in left)
 
 
 def test_an_image_that_cannot_show_the_frame_is_lost_and_the_track_relocks_at_once():

@@ -641,7 +641,15 @@ class Tracker:
         window's (``MoveTest.doubt``): a step it shows too weakly to call. The window's
         pose is not vouched for at it: no pose for this image, which stays out of the
         window; the next image decides (its own test, and the pair test with this one,
-        against the window's pose: a move then restarts the window with both)."""
+        against the window's pose: a move then restarts the window with both; so does the
+        next image in doubt too, or spoiling the window's fit, as two images in a row
+        that the window's pose cannot vouch for)."""
+        if self._spoilt is not None:
+            spoilt, self._spoilt = self._spoilt, None
+            return self._moved(e, test, f"two images in a row the window's pose cannot vouch for (image "
+                               f"{spoilt.image.index} left out, and now this one in doubt: {doubt.describe()})",
+                               also=spoilt)
+        self._spoilt = e
         self._prev = (e, self._fit, obs)
         state = "moving" if self._state == "moving" else "acquiring"
         which = "this image" if alone else "this image and the one before together"

@@ -33,14 +33,19 @@ The state says what the pose is worth:
     fit of a settled window whose pose rests on too little to tell an artefact from a
     move (a parameter on one slice's centres, :mod:`zframe.support`), so that pose is
     not vouched for at this image (a well-supported window leaves such an image out
-    once and stays settled; two in a row restart it).
+    once and stays settled; two in a row restart it); or, for one image, none: the
+    image passed the move test only just while wanting a pose far from the window's
+    (:attr:`zframe.tracking.motion.MoveTest.doubt`), so the window's pose is not
+    vouched for at it; the image stays out of the window and the next image decides.
 ``settled``
     The window holds ``settle_images`` or more images that agree on one pose, and it
     passed ``localize``'s quality checks. The window never holds images from before and
     after a noticed move.
 ``moving``
     A move was noticed and the frame has not been seen still since: the pose (if any)
-    comes from the images after the move alone.
+    comes from the images after the move alone. A move noticed with the image before
+    (the pair test, or two images in a row the window could not vouch for) is reported
+    ``moving`` at that update, with the pose of those two images.
 ``lost``
     This image does not show the frame: it shows no frame where the pose puts it and
     none elsewhere, or it cannot show it (the pose puts fewer than ``min_centres`` tubes
@@ -263,7 +268,8 @@ class TrackUpdate:
             "move_test": None if self.move is None else {
                 "evidence": self.move.evidence, "moved": self.move.moved, "step_mm": round(self.move.step_mm, 6),
                 "step_deg": round(self.move.step_deg, 6), "statistic": round(self.move.statistic, 4),
-                "p_value": float(f"{self.move.p_value:.3e}"), "n_centres": self.move.n_centres},
+                "p_value": float(f"{self.move.p_value:.3e}"), "n_centres": self.move.n_centres,
+                "doubt": self.move.doubt},
             "n_centres": int(self.n_centres),
             "residual_rms_mm": None if self.residual_rms_mm is None else round(float(self.residual_rms_mm), 6),
             "images": [int(i) for i in self.images],

@@ -93,11 +93,12 @@ class MotionParams:
         below this level *and* whose wanted pose change reaches ``doubt_step_mm`` (or
         ``doubt_step_deg``) is **in doubt** (:attr:`MoveTest.doubt`): the tracker does
         not vouch for the window's pose at it (no pose for that image; the next image
-        and the pair test with it decide). 0.05: on a z003 frame in a 15 deg oblique
-        slab one image after a 0.5 deg tilt showed it at p = 6.3e-03 only (F = 5.9 on
-        6, 11 dof), wanting a pose 0.52 mm away; still images that want a pose that far
-        away are rare and their p-values large (in that sequence the largest wanted
-        step of a still image was 0.22 mm, at p = 0.73). None: no image is in doubt.
+        and the pair test with it decide). 0.01 (100 ``alpha``): on a z003 frame in a
+        15 deg oblique slab one image after a 0.5 deg tilt showed it at p = 6.3e-03 only
+        (F = 5.9 on 6, 11 dof), wanting a pose 0.52 mm away; on a still frame an image
+        wanting a pose that far away is rare at SNR 20 (none in the bench study
+        ``tracking``), and at SNR 5 (``low-snr``) its p-value is mostly larger (0.047,
+        0.014; one at 4.1e-03). None: no image is in doubt.
     doubt_step_mm : float
         Smallest wanted pose change (RMS displacement of the tube end points, mm) that
         puts an image in doubt: 0.25 mm, half the smallest step the tracker must notice
@@ -123,7 +124,7 @@ class MotionParams:
     split_alpha: float = 1e-4
     split_images: int = 7
     harm_confidence: float | None = 0.95
-    doubt_alpha: float | None = 0.05
+    doubt_alpha: float | None = 0.01
     doubt_step_mm: float = 0.25
     doubt_step_deg: float = 0.25
 

@@ -570,9 +570,7 @@ class Tracker:
                 return self._moved(e, pair, f"moved (the last two images together): {pair.describe()}",
                                    also=prev_entry)
         doubt = test if test.doubt else (pair if pair is not None and pair.doubt else None)
-        if doubt is not None:
-            return self._doubt(e, test, obs, doubt, alone=doubt is test)
-        if defer and self._can_defer():
+        if defer and doubt is None and self._can_defer():
             # The question that matters is answered: this image agrees with the settled
             # window's pose. Report that pose now; the window's refit with this image
             # follows (refit(), or the next update), and goes on exactly as below.
@@ -582,7 +580,7 @@ class Tracker:
                          reason=f"still: image {e.image.index} agrees with the settled pose of images "
                                 f"{_span(window.slices)} (move tests alone and with the image before); the window's "
                                 "refit with it follows")
-        return self._complete(e, prior, test, obs, assignment)
+        return self._complete(e, prior, test, obs, assignment, doubt, doubt is test)
 
     def _can_defer(self) -> bool:
         """The answer may come before the refit: the window is settled, its pose is its
@@ -595,8 +593,10 @@ class Tracker:
                 and bool(self._window) and tuple(sorted(fit.images)) == tuple(sorted(w.image.index for w in self._window))
                 and not _thin(fit.uncertainty))
 
-    def _complete(self, e: _Entry, prior: RigidTransform, test: MoveTest, obs, assignment) -> TrackUpdate:
-        """A still image (its move tests passed) joins the window, which is refitted."""
+    def _complete(self, e: _Entry, prior: RigidTransform, test: MoveTest, obs, assignment,
+                  doubt: MoveTest | None = None, alone: bool = True) -> TrackUpdate:
+        """A still image (its move tests passed) joins the window, which is refitted; one
+        in doubt (``doubt``: :attr:`MoveTest.doubt`) whose refit passes is held out."""
         before = (list(self._window), self._since_change, self._prev)
         self._prev = (e, self._fit, obs)
         self._add(e)
@@ -633,30 +633,30 @@ class Tracker:
             self._fit = fit if (fit is not None and fit.pose is not None) else self._fit
             state = "moving" if self._moved_at is not None and self._state == "moving" else "acquiring"
             return self._report(e, state, f"the window's pose failed its checks: {why}", test, pose_ok=False)
-        self._spoilt = None
         split = test_split(self.frame_model, fit.pose, fit.observations.select(fit.inliers),
                            self._image_of[fit.observations.slice_index[fit.inliers]], self.params.motion)
         if split.moved:
+            self._spoilt = None
             return self._restart(e, fit, split)
+        if doubt is not None:  # (the window stays as it was without this image, and so does its fit)
+            self._window, self._since_change, self._prev = before
+            vol, ordered, _ = self._volume()
+            self._image_of = np.array([im.index for im in ordered], int)
+            return self._doubt(e, test, obs, doubt, alone)
+        self._spoilt = None
         self._fit = fit
         self._calm = fit if split.p_value >= min(1.0, self.params.defer_split_margin * split.threshold_p) else None
         return self._report(e, self._settle_state(), self._settle_reason(), test)
 
     def _doubt(self, e: _Entry, test: MoveTest, obs, doubt: MoveTest, alone: bool) -> TrackUpdate:
         """This image passed the move tests, but only just, and wants a pose far from the
-        window's (``MoveTest.doubt``): a step it shows too weakly to call. The window's
-        pose is not vouched for at it: no pose for this image, which stays out of the
-        window; the next image decides (its own test, and the pair test with this one,
-        against the window's pose: a move then restarts the window with both; so does the
-        next image in doubt too, or spoiling the window's fit, as two images in a row
-        that the window's pose cannot vouch for)."""
-        if self._spoilt is not None:
-            spoilt, self._spoilt = self._spoilt, None
-            return self._moved(e, test, f"two images in a row the window's pose cannot vouch for (image "
-                               f"{spoilt.image.index} left out, and now this one in doubt: {doubt.describe()})",
-                               also=spoilt)
-        self._spoilt = e
+        window's (``MoveTest.doubt``): a step it shows too weakly to call. (An image that
+        spoils the window's fit is handled by that rule first.) The window's pose is not
+        vouched for at it: no pose for this image, which stays out of the window; the
+        next image decides (its own test, and the pair test with this one against the
+        window's pose: a move then restarts the window with both)."""
         self._prev = (e, self._fit, obs)
+        self._calm = None
         state = "moving" if self._state == "moving" else "acquiring"
         which = "this image" if alone else "this image and the one before together"
         return self._report(e, state, f"in doubt: {which} passed the move test but only just: {doubt.describe()} "

@@ -36,7 +36,8 @@ The state says what the pose is worth:
     once and stays settled; two in a row restart it); or, for one image, none: the
     image passed the move test only just while wanting a pose far from the window's
     (:attr:`zframe.tracking.motion.MoveTest.doubt`), so the window's pose is not
-    vouched for at it; the image stays out of the window and the next image decides.
+    vouched for at it (the image joins the window, whose refit with it the next image's
+    tests and the window's split test build on); the next image decides.
 ``settled``
     The window holds ``settle_images`` or more images that agree on one pose, and it
     passed ``localize``'s quality checks. The window never holds images from before and
@@ -596,7 +597,8 @@ class Tracker:
     def _complete(self, e: _Entry, prior: RigidTransform, test: MoveTest, obs, assignment,
                   doubt: MoveTest | None = None, alone: bool = True) -> TrackUpdate:
         """A still image (its move tests passed) joins the window, which is refitted; one
-        in doubt (``doubt``: :attr:`MoveTest.doubt`) whose refit passes is held out."""
+        in doubt (``doubt``: :attr:`MoveTest.doubt`) joins it too, without a pose vouched
+        for at it."""
         before = (list(self._window), self._since_change, self._prev)
         self._prev = (e, self._fit, obs)
         self._add(e)
@@ -638,32 +640,27 @@ class Tracker:
         if split.moved:
             self._spoilt = None
             return self._restart(e, fit, split)
-        if doubt is not None:  # (the window stays as it was without this image, and so does its fit)
-            self._window, self._since_change, self._prev = before
-            vol, ordered, _ = self._volume()
-            self._image_of = np.array([im.index for im in ordered], int)
-            return self._doubt(e, test, obs, doubt, alone)
         self._spoilt = None
         self._fit = fit
         self._calm = fit if split.p_value >= min(1.0, self.params.defer_split_margin * split.threshold_p) else None
+        if doubt is not None:
+            return self._doubt(e, test, doubt, alone)
         return self._report(e, self._settle_state(), self._settle_reason(), test)
 
-    def _doubt(self, e: _Entry, test: MoveTest, obs, doubt: MoveTest, alone: bool) -> TrackUpdate:
+    def _doubt(self, e: _Entry, test: MoveTest, doubt: MoveTest, alone: bool) -> TrackUpdate:
         """This image passed the move tests, but only just, and wants a pose far from the
         window's (``MoveTest.doubt``): a step it shows too weakly to call. (An image that
-        spoils the window's fit is handled by that rule first.) The window's pose is not
-        vouched for at it: no pose for this image, which stays out of the window; the
-        next image decides (its own test, and the pair test with this one against the
-        window's pose: a move then restarts the window with both)."""
-        self._prev = (e, self._fit, obs)
-        self._calm = None
+        spoils the window's fit, or a split of the window, is handled by that rule
+        first.) It joins the window as any still image (its evidence counts for the
+        next image's pair test and the window's split test), but the window's pose is
+        not vouched for at it: no pose for this image; the next image decides."""
+        self._calm = None  # (the next image is not answered before its refit)
         state = "moving" if self._state == "moving" else "acquiring"
         which = "this image" if alone else "this image and the one before together"
         return self._report(e, state, f"in doubt: {which} passed the move test but only just: {doubt.describe()} "
                             f"(move limit p < {self.params.motion.alpha:.0e}, doubt below "
-                            f"{self.params.motion.doubt_alpha:.0e}); image {e.image.index} is left out of the "
-                            "window and its pose is not vouched for at it; the next image decides",
-                            test, pose_ok=False, keep_state=True)
+                            f"{self.params.motion.doubt_alpha:.0e}); no pose is vouched for at image "
+                            f"{e.image.index}; the next image decides", test, pose_ok=False, keep_state=True)
 
     def _restart(self, e: _Entry, fit: stages.WindowFit, split) -> TrackUpdate:
         """The window's newest images want another pose than its older ones: a move

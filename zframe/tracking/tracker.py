@@ -33,14 +33,20 @@ The state says what the pose is worth:
     fit of a settled window whose pose rests on too little to tell an artefact from a
     move (a parameter on one slice's centres, :mod:`zframe.support`), so that pose is
     not vouched for at this image (a well-supported window leaves such an image out
-    once and stays settled; two in a row restart it).
+    once and stays settled; two in a row restart it); or, for one image, none: the
+    image passed the move test only just while wanting a pose far from the window's
+    (:attr:`zframe.tracking.motion.MoveTest.doubt`), so the window's pose is not
+    vouched for at it (the image joins the window, whose refit with it the next image's
+    tests and the window's split test build on); the next image decides.
 ``settled``
     The window holds ``settle_images`` or more images that agree on one pose, and it
     passed ``localize``'s quality checks. The window never holds images from before and
     after a noticed move.
 ``moving``
     A move was noticed and the frame has not been seen still since: the pose (if any)
-    comes from the images after the move alone.
+    comes from the images after the move alone. A move noticed with the image before
+    (the pair test, or two images in a row the window could not vouch for) is reported
+    ``moving`` at that update, with the pose of those two images.
 ``lost``
     This image does not show the frame: it shows no frame where the pose puts it and
     none elsewhere, or it cannot show it (the pose puts fewer than ``min_centres`` tubes
@@ -263,7 +269,8 @@ class TrackUpdate:
             "move_test": None if self.move is None else {
                 "evidence": self.move.evidence, "moved": self.move.moved, "step_mm": round(self.move.step_mm, 6),
                 "step_deg": round(self.move.step_deg, 6), "statistic": round(self.move.statistic, 4),
-                "p_value": float(f"{self.move.p_value:.3e}"), "n_centres": self.move.n_centres},
+                "p_value": float(f"{self.move.p_value:.3e}"), "n_centres": self.move.n_centres,
+                "doubt": self.move.doubt},
             "n_centres": int(self.n_centres),
             "residual_rms_mm": None if self.residual_rms_mm is None else round(float(self.residual_rms_mm), 6),
             "images": [int(i) for i in self.images],
@@ -552,6 +559,7 @@ class Tracker:
         self._blind = 0
         if test.moved:
             return self._moved(e, test, f"moved: {test.describe()}")
+        pair = None
         if self._prev is not None and self._prev[1] is not None and self._prev[1].pose is not None:
             # The image before and this one together, against the pose before the image
             # before (its centres as labelled then; this image's as labelled now: the
@@ -562,7 +570,8 @@ class Tracker:
             if pair.moved:
                 return self._moved(e, pair, f"moved (the last two images together): {pair.describe()}",
                                    also=prev_entry)
-        if defer and self._can_defer():
+        doubt = test if test.doubt else (pair if pair is not None and pair.doubt else None)
+        if defer and doubt is None and self._can_defer():
             # The question that matters is answered: this image agrees with the settled
             # window's pose. Report that pose now; the window's refit with this image
             # follows (refit(), or the next update), and goes on exactly as below.
@@ -572,7 +581,7 @@ class Tracker:
                          reason=f"still: image {e.image.index} agrees with the settled pose of images "
                                 f"{_span(window.slices)} (move tests alone and with the image before); the window's "
                                 "refit with it follows")
-        return self._complete(e, prior, test, obs, assignment)
+        return self._complete(e, prior, test, obs, assignment, doubt, doubt is test)
 
     def _can_defer(self) -> bool:
         """The answer may come before the refit: the window is settled, its pose is its
@@ -585,8 +594,11 @@ class Tracker:
                 and bool(self._window) and tuple(sorted(fit.images)) == tuple(sorted(w.image.index for w in self._window))
                 and not _thin(fit.uncertainty))
 
-    def _complete(self, e: _Entry, prior: RigidTransform, test: MoveTest, obs, assignment) -> TrackUpdate:
-        """A still image (its move tests passed) joins the window, which is refitted."""
+    def _complete(self, e: _Entry, prior: RigidTransform, test: MoveTest, obs, assignment,
+                  doubt: MoveTest | None = None, alone: bool = True) -> TrackUpdate:
+        """A still image (its move tests passed) joins the window, which is refitted; one
+        in doubt (``doubt``: :attr:`MoveTest.doubt`) joins it too, without a pose vouched
+        for at it."""
         before = (list(self._window), self._since_change, self._prev)
         self._prev = (e, self._fit, obs)
         self._add(e)
@@ -623,14 +635,32 @@ class Tracker:
             self._fit = fit if (fit is not None and fit.pose is not None) else self._fit
             state = "moving" if self._moved_at is not None and self._state == "moving" else "acquiring"
             return self._report(e, state, f"the window's pose failed its checks: {why}", test, pose_ok=False)
-        self._spoilt = None
         split = test_split(self.frame_model, fit.pose, fit.observations.select(fit.inliers),
                            self._image_of[fit.observations.slice_index[fit.inliers]], self.params.motion)
         if split.moved:
+            self._spoilt = None
             return self._restart(e, fit, split)
+        self._spoilt = None
         self._fit = fit
         self._calm = fit if split.p_value >= min(1.0, self.params.defer_split_margin * split.threshold_p) else None
+        if doubt is not None:
+            return self._doubt(e, test, doubt, alone)
         return self._report(e, self._settle_state(), self._settle_reason(), test)
+
+    def _doubt(self, e: _Entry, test: MoveTest, doubt: MoveTest, alone: bool) -> TrackUpdate:
+        """This image passed the move tests, but only just, and wants a pose far from the
+        window's (``MoveTest.doubt``): a step it shows too weakly to call. (An image that
+        spoils the window's fit, or a split of the window, is handled by that rule
+        first.) It joins the window as any still image (its evidence counts for the
+        next image's pair test and the window's split test), but the window's pose is
+        not vouched for at it: no pose for this image; the next image decides."""
+        self._calm = None  # (the next image is not answered before its refit)
+        state = "moving" if self._state == "moving" else "acquiring"
+        which = "this image" if alone else "this image and the one before together"
+        return self._report(e, state, f"in doubt: {which} passed the move test but only just: {doubt.describe()} "
+                            f"(move limit p < {self.params.motion.alpha:.0e}, doubt below "
+                            f"{self.params.motion.doubt_alpha:.0e}); no pose is vouched for at image "
+                            f"{e.image.index}; the next image decides", test, pose_ok=False, keep_state=True)
 
     def _restart(self, e: _Entry, fit: stages.WindowFit, split) -> TrackUpdate:
         """The window's newest images want another pose than its older ones: a move
@@ -777,7 +807,14 @@ class Tracker:
                                 f"({fit.error if fit is not None else 'no fit'})", test, pose_ok=False)
         self._fit = fit
         self._prev = None
-        return self._report(e, self._settle_state(), reason, test)
+        state = self._settle_state()
+        if also is not None and state == "settled":
+            # The move was noticed only now, but began at the image before (the pair test,
+            # or two images spoiling the fit): this update is the notice, ``moving`` with
+            # ``moved_at`` and the pose of the two images after the move, so that a
+            # receiver of states never misses it; the next image that agrees settles it.
+            state = "moving"
+        return self._report(e, state, reason, test)
 
     def _lose(self, e: _Entry, test: MoveTest, reason: str) -> TrackUpdate:
         self._window, self._prev, self._fit, self._since_change, self._spoilt = [], None, None, 0, None

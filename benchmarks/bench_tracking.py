@@ -108,9 +108,9 @@ def answer_cpu_by_stage(tp, n: int = 30) -> dict:
     copy of the tracker each time, the refit not run)."""
     import copy
 
-    from zframe.tracking import Tracker, motion, stages
+    from zframe.tracking import Tracker, TrackParams, motion, stages
 
-    tr = Tracker("z001")
+    tr = Tracker("z001", params=TrackParams(defer_refit=True))  # (the answer first is opt-in)
     for im, t in zip(tp.images[:8], tp.times_s[:8]):
         tr.update(im.volume.voxels[0], _geo(im.volume), float(t))
         tr.refit()
@@ -427,7 +427,7 @@ def main(argv=None) -> int:
     print("  modes: 'answer first' = a still image of a settled window is answered once it passed the move tests "
           "(the pose: the window's refit without it; the refit with it runs after, Tracker.refit, as zframe track "
           "runs it once the answer is sent); 'refit first' = TrackParams(defer_refit=False), every update refitted "
-          "before it returns (the tracker before this change). Runs alternated.")
+          "before it returns (the default). Runs alternated.")
     res = bench_updates(tp, args.repeat)
     for mode, r in res.items():
         med, p99 = float(np.median(r["all"])), _pct(r["all"], 99)

@@ -39,6 +39,16 @@ from collections import Counter
 import numpy as np
 
 
+def _cpu_ms(fn, reps: int) -> tuple[float, float]:
+    """CPU time of ``fn()`` (ms, this process): median and minimum of ``reps`` calls."""
+    ts = []
+    for _ in range(reps):
+        t = time.process_time()
+        fn()
+        ts.append(time.process_time() - t)
+    return 1e3 * float(np.median(ts)), 1e3 * float(np.min(ts))
+
+
 def _load() -> str:
     try:
         return "load average %.2f %.2f %.2f" % os.getloadavg()
@@ -119,12 +129,7 @@ def answer_cpu_by_stage(tp, n: int = 30) -> dict:
     nxt = tp.images[8].volume
 
     def cpu(fn, reps=n):
-        ts = []
-        for _ in range(reps):
-            t = time.process_time()
-            fn()
-            ts.append(time.process_time() - t)
-        return 1e3 * float(np.median(ts)), 1e3 * float(np.min(ts))
+        return _cpu_ms(fn, reps)
 
     def one_answer():
         c = copy.deepcopy(tr)
@@ -170,12 +175,7 @@ def cpu_by_stage(tp, n: int = 30) -> dict:
     request = stages._request(vol, tr.settings)
 
     def cpu(fn, reps=n):
-        ts = []
-        for _ in range(reps):
-            t = time.process_time()
-            fn()
-            ts.append(time.process_time() - t)
-        return 1e3 * float(np.median(ts)), 1e3 * float(np.min(ts))
+        return _cpu_ms(fn, reps)
 
     parts = {
         "detect the new image (detection.detect_slice)": cpu(
@@ -327,13 +327,7 @@ def igtl_cpu(tp, n: int = 30) -> dict:
     stream = PoseStream("127.0.0.1", 9, every=True)  # (packing only: nothing is sent, no connection opened)
 
     def cpu(fn):
-        ts = []
-        for _ in range(n):
-            t = time.process_time()
-            fn()
-            ts.append(time.process_time() - t)
-        return 1e3 * float(np.median(ts))
-
+        return _cpu_ms(fn, n)[0]
     return {"CRC-64": cpu(lambda: pm.CRC64(body)), "decoding": cpu(lambda: decode_image({"version": 1}, body)),
             "packing": cpu(lambda: stream._payloads(up))}
 

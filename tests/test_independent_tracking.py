@@ -139,15 +139,21 @@ def test_a_step_noticed_in_an_image_too_thin_for_a_pose_is_reported_moving():
     assert any(u.state == "moving" or u.moved_at is not None for u in ups[s:s + 2])  # ... and must say so
 
 
-def test_a_still_z003_frame_in_an_oblique_slab_is_never_called_moving():
-    from zframe.tracking import SliceGeometry, Tracker
-
-    rng = np.random.default_rng(216616087)
+def _oblique_z003_slab(rng):
+    """A random z003 pose, its tubes, and a 7-slice slab 15 deg oblique through the
+    middle of its first two tubes (416 x 416 pixels)."""
     start = ir.random_pose(rng)
     tubes = ir.frame_tubes("z003")
     ends = np.vstack(tubes[:2])
     centre = start[:3, :3] @ ((ends.max(0) + ends.min(0)) / 2) + start[:3, 3]
-    slices = ir.slab(centre, (0.25, 0.1, 1.0), (1, 0, 0), 7, shape=(416, 416))
+    return start, tubes, ir.slab(centre, (0.25, 0.1, 1.0), (1, 0, 0), 7, shape=(416, 416))
+
+
+def test_a_still_z003_frame_in_an_oblique_slab_is_never_called_moving():
+    from zframe.tracking import SliceGeometry, Tracker
+
+    rng = np.random.default_rng(216616087)
+    start, tubes, slices = _oblique_z003_slab(rng)
     images, _ = ir.moving_sequence("z003", start, [("still", 8)], slices, rng)
     tracker = Tracker("z003")
     states = [tracker.update(p, SliceGeometry(sl.origin, sl.row_dir, sl.col_dir, sl.spacing, sl.thickness_mm),
@@ -160,11 +166,7 @@ def oblique_z003_tilt():
     """A z003 frame in a 15-deg oblique slab: 14 still images, a 0.5 deg tilt about P,
     one image after it."""
     rng = np.random.default_rng(1675291434)
-    start = ir.random_pose(rng)
-    tubes = ir.frame_tubes("z003")
-    ends = np.vstack(tubes[:2])
-    centre = start[:3, :3] @ ((ends.max(0) + ends.min(0)) / 2) + start[:3, 3]
-    slices = ir.slab(centre, (0.25, 0.1, 1.0), (1, 0, 0), 7, shape=(416, 416))
+    start, tubes, slices = _oblique_z003_slab(rng)
     images, _ = ir.moving_sequence("z003", start, [("still", 14), ("step", [0, 0, 0], [0, 0.5, 0]), ("still", 1)],
                                    slices, rng)
     return images, tubes
@@ -204,11 +206,7 @@ def test_after_the_tilt_the_step_is_noticed_within_two_images_and_settles_at_the
     import warnings
 
     rng = np.random.default_rng(1675291434)
-    start = ir.random_pose(rng)
-    tubes = ir.frame_tubes("z003")
-    ends = np.vstack(tubes[:2])
-    centre = start[:3, :3] @ ((ends.max(0) + ends.min(0)) / 2) + start[:3, 3]
-    slices = ir.slab(centre, (0.25, 0.1, 1.0), (1, 0, 0), 7, shape=(416, 416))
+    start, tubes, slices = _oblique_z003_slab(rng)
     images, steps = ir.moving_sequence("z003", start, [("still", 14), ("step", [0, 0, 0], [0, 0.5, 0]),
                                                        ("still", 3)], slices, rng)
     with warnings.catch_warnings():

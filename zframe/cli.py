@@ -988,6 +988,16 @@ def _node_logging(verbose: bool) -> None:
         logging.getLogger("pynetdicom").setLevel(logging.CRITICAL)  # the node logs every event itself
 
 
+def _node_logging_of(name: str) -> None:
+    """Logger ``name``'s lines go where the node's go (``listen --track``: zframe.tracking)."""
+    node_log, other = logging.getLogger("zframe.scanner"), logging.getLogger(name)
+    for h in node_log.handlers:
+        if getattr(h, "_zframe_node", False) and h not in other.handlers:
+            other.addHandler(h)
+    other.setLevel(node_log.level)
+    other.propagate = False
+
+
 def _add_listen_parser(sub) -> None:
     p = sub.add_parser(
         "listen",
@@ -1030,7 +1040,42 @@ def _add_listen_parser(sub) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help="folder for received series and results")
     _add_node_arguments(p)
     _add_node_registration_arguments(p)
+    t = p.add_argument_group("tracking (issue 22: an update per received instance; zframe.scanner.tracks)")
+    t.add_argument("--track", action="store_true",
+                   help="also track each received instance of a localized series (one tracker per series, in "
+                   "arrival order): one JSON line per update in OUT/<uid>/track.jsonl, the schema of zframe track "
+                   "--out; the C-STORE response never waits for the tracker")
+    t.add_argument("--track-queue", type=int, default=32, metavar="N",
+                   help="instances waiting for the tracker at most; beyond, the oldest is not tracked (logged; "
+                   "it is stored and localized as usual) (default 32)")
+    t.add_argument("--track-series", type=int, default=4, metavar="N",
+                   help="series tracked at once; a new one closes the least recently updated track (default 4)")
+    t.add_argument("--track-igtl", metavar="HOST:PORT",
+                   help="send the newest tracked series' updates (TRANSFORM frame_to_ras, STRING <name>State) to "
+                   "this OpenIGTLink receiver, as zframe track --igtl does")
+    t.add_argument("--track-igtl-name", default="ZFrameTrack", metavar="NAME",
+                   help="TRANSFORM device name of --track-igtl (default ZFrameTrack; --igtl-name names the "
+                   "complete series' pose)")
+    t.add_argument("--track-igtl-every", action="store_true",
+                   help="a TRANSFORM for every update with a pose (default: settled poses only)")
     p.set_defaults(func=_run_listen)
+
+
+def _track_config(args):
+    """``listen --track``'s settings (None without ``--track``)."""
+    from .scanner.tracks import TrackConfig
+
+    extra = [flag for flag, given in (("--track-igtl", args.track_igtl), ("--track-igtl-every", args.track_igtl_every),
+                                      ("--track-queue", args.track_queue != 32),
+                                      ("--track-series", args.track_series != 4),
+                                      ("--track-igtl-name", args.track_igtl_name != "ZFrameTrack")) if given]
+    if not args.track:
+        if extra:
+            raise InputError(f"{', '.join(extra)} need --track (tracking each received instance)")
+        return None
+    igtl = resolve_network_target(args.track_igtl, "--track-igtl") if args.track_igtl else None
+    return TrackConfig(queue=args.track_queue, max_series=args.track_series, igtl=igtl,
+                       igtl_name=args.track_igtl_name, igtl_every=args.track_igtl_every)
 
 
 def _run_listen(args) -> int:
@@ -1044,6 +1089,12 @@ def _run_listen(args) -> int:
              "max_dataset_bytes": None if args.max_dataset_mb is None else int(round(args.max_dataset_mb * 2**20))}
     limits = Limits(**{k: v for k, v in given.items() if v is not None})
     config = _with_registration(_node_config(args, args.out), args, args.ae_title)
+    track = _track_config(args)
+    if track is not None:
+        import dataclasses
+
+        config = dataclasses.replace(config, track=track)
+        _node_logging_of("zframe.tracking")  # (the tracker's own lines: a clock jump, an unexpected error)
     node = StorageSCP(config, host=args.host, port=args.port, ae_title=args.ae_title, allow_ae=args.allow_ae,
                       limits=limits, tls_cert=args.tls_cert, tls_key=args.tls_key, tls_ca=args.tls_ca)
     return run_until_signal(node)

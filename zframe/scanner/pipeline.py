@@ -67,6 +67,7 @@ from . import completeness
 from .archive import RegistrationConfig, RegistrationPublisher
 from .logtext import install as _install_escaping
 from .store import OutsideOutputError, confined, write_atomic
+from .tracks import TrackConfig
 
 __all__ = [
     "DEFAULT_IDLE_S",
@@ -134,6 +135,10 @@ class NodeConfig:
         ``registration.dcm`` (the pose as a DICOM Spatial Registration) for each complete
         series with an ok pose, and the archive it is C-STOREd to
         (:mod:`zframe.scanner.archive`); None: the default (written, not sent).
+    track : TrackConfig, optional
+        ``zframe listen --track``: each stored instance of a wanted series also goes to a
+        :class:`zframe.Tracker` (one per series), each update to ``OUT/<series>/track.jsonl``
+        (:mod:`zframe.scanner.tracks`); None: no tracking.
 
     Raises
     ------
@@ -156,6 +161,7 @@ class NodeConfig:
     stop_timeout_s: float = STOP_TIMEOUT_S
     report: bool = True
     registration: RegistrationConfig | None = None
+    track: TrackConfig | None = None
     _pattern: re.Pattern | None = field(default=None, init=False, repr=False, compare=False)
     _frame_model: object = field(default=None, init=False, repr=False, compare=False)
 
@@ -197,6 +203,12 @@ class NodeConfig:
     def wants(self, description: str) -> bool:
         """True when a series with this SeriesDescription is to be localized."""
         return self._pattern is None or self._pattern.search(description or "") is not None
+
+    def tracker_kwargs(self) -> dict:
+        """Keyword arguments for :class:`zframe.Tracker` (``--track``): the frame and hints
+        ``localize`` gets."""
+        kwargs = self.localize_kwargs()
+        return {k: kwargs[k] for k in ("frame", "centre_method", "z_toward", "x_toward") if k in kwargs}
 
     def localize_kwargs(self) -> dict:
         """Keyword arguments for :func:`zframe.localization.localize`."""

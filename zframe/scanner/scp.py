@@ -59,6 +59,7 @@ from .dimse_routing import route_by_kind
 from .pipeline import Node, NodeConfig
 from .server import DEFAULT_LIMITS, Limits, NodeServer
 from .store import OutsideOutputError, confined, safe_name, write_new
+from .tracks import SeriesTracks
 
 __all__ = [
     "ASSOCIATION_GRACE_S",
@@ -237,6 +238,7 @@ class StorageSCP(Node):
         self._assocs_lock = threading.Lock()
         self._stored: dict[str, object] = {}  # SOP Instance UID -> Path (this run), for storage commitment
         self._find = None
+        self.tracks: SeriesTracks | None = None  # --track (made at start, in the output folder)
 
     @property
     def address(self) -> tuple[str, int]:
@@ -268,6 +270,8 @@ class StorageSCP(Node):
             (evt.EVT_PDU_RECV, self._on_pdu),
         ]
         ae = self._ae
+        if self.config.track is not None:  # before the first association can store an instance
+            self.tracks = SeriesTracks(self.config.track, self.root, self.config.tracker_kwargs())
         try:
             server = NodeServer(ae, (self.host, self.port), ae.ae_title, ae.supported_contexts, handlers,
                                 limits=self.limits, allow=self.allow, tls=self._tls,
@@ -282,6 +286,8 @@ class StorageSCP(Node):
             raise InputError(f"cannot listen on {self.host}:{self.port} ({exc.strerror or exc}); "
                              f"check --host and --port") from None
         self._server = server
+        if self.tracks is not None:
+            self.tracks.start()
         self._server_thread = threading.Thread(target=server.serve_forever, name="zframe-dicom-server", daemon=True)
         self._server_thread.start()
         self._find = stored_file_finder(self.root, self._stored, safe_name)
@@ -293,11 +299,20 @@ class StorageSCP(Node):
         igtl = (f", poses to OpenIGTLink {c.igtl[0]}:{c.igtl[1]} as {c.igtl_name}"
                 + (f" (ACK within {c.igtl_ack_s:g} s)" if c.igtl_ack_s else "")) if c.igtl else ""
         log.info("listening on %s:%d as AE %r%s%s; storing in %s; a series is due %g s after its last "
-                 "instance once no open association is sending it; frame %s%s%s; limits: %d associations, ACSE %g s, "
+                 "instance once no open association is sending it; frame %s%s%s%s; limits: %d associations, ACSE %g s, "
                  "DIMSE %g s, network %g s, data sets up to %g MiB", host, port, self.ae_title, tls, allowed,
                  self.root, c.idle_s, c.frame, f", series matching {c.series_filter!r}" if c.series_filter else "",
-                 igtl, lim.max_associations, lim.acse_timeout_s, lim.dimse_timeout_s, lim.network_timeout_s,
-                 lim.max_dataset_bytes / 2**20)
+                 igtl, self._track_note(), lim.max_associations, lim.acse_timeout_s, lim.dimse_timeout_s,
+                 lim.network_timeout_s, lim.max_dataset_bytes / 2**20)
+
+    def _track_note(self) -> str:
+        t = self.config.track
+        if t is None:
+            return ""
+        where = (f", updates to OpenIGTLink {t.igtl[0]}:{t.igtl[1]} as {t.igtl_name}"
+                 + (" (every pose)" if t.igtl_every else " (settled poses)")) if t.igtl else ""
+        return (f"; tracking every instance into OUT/<series>/track.jsonl (up to {t.max_series} series at once, "
+                f"{t.queue} instances waiting at most{where})")
 
     def _close_input(self) -> None:
         if self._server is None:
@@ -316,6 +331,8 @@ class StorageSCP(Node):
         busy = self._inflight.wait_idle(WRITE_GRACE_S)
         if busy:
             log.error("stopping: %d instance write(s) still in progress after %g s", busy, WRITE_GRACE_S)
+        if self.tracks is not None:
+            self.tracks.close()
 
     def _recover(self) -> None:
         """Series stored by an earlier run without an up-to-date result: localize them
@@ -620,6 +637,8 @@ class StorageSCP(Node):
         state = self.tracker.touch(series_uid, key=key, source=dicom, description=desc, wanted=wanted,
                                    file=(target.name, target), via=assoc)
         self._record(assoc).stored += 1
+        if self.tracks is not None and wanted:
+            self.tracks.offer(series_uid, key, target)  # (queued: the response never waits for the tracker)
         notes = []
         if state == "reopened" and wanted:
             notes.append("the series was already localized: a new revision will be made when it is complete")

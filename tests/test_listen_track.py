@@ -259,6 +259,32 @@ def test_a_bad_instance_in_the_middle_is_a_log_line_and_the_track_goes_on(make_n
     assert result["status"] == "incomplete"  # (the localization's rule for a refused instance, unchanged)
 
 
+def test_images_that_stop_showing_the_frame_are_lost_never_an_old_pose(make_node, node_log, moving, tmp_path):
+    """Three images of the frame, then two blank ones at the next slab positions and times
+    (the frame gone from view): the track says lost with no pose, as its replay does."""
+    tp, files, uid = moving
+    blank = []
+    for i in (3, 4):
+        ds = pydicom.dcmread(files[i])
+        ds.PixelData = bytes(len(ds.PixelData))
+        ds.SOPInstanceUID = ds.file_meta.MediaStorageSOPInstanceUID = pydicom.uid.generate_uid()
+        ds.save_as(tmp_path / f"blank{i}.dcm", enforce_file_format=True)
+        blank.append(tmp_path / f"blank{i}.dcm")
+    node = make_node()
+    assoc = _associate(node.address[1])
+    try:
+        assert [int(assoc.send_c_store(pydicom.dcmread(f)).Status) for f in [*files[:3], *blank]] == [0] * 5
+    finally:
+        assoc.release()
+    track = tmp_path / "out" / safe_name(uid) / "track.jsonl"
+    wait_for(lambda: len(_lines(track)) == 5, "5 updates", WAIT_S)
+    node.stop()
+    lines = _lines(track)
+    assert [x["state"] for x in lines] == ["acquiring", "settled", "settled", "lost", "lost"]
+    assert all(x["frame_to_lps"] is None and x["frame_to_ras"] is None for x in lines[3:])
+    _assert_same_track(lines, _replay(tmp_path / "out" / safe_name(uid) / "dicom", tmp_path / "replay.jsonl"))
+
+
 def test_an_instance_acquired_before_the_last_tracked_one_is_not_tracked(make_node, node_log, moving, tmp_path):
     """Arrival order is tracking order: an instance that arrives after a later-acquired one
     is stored (and localized with its series) but not tracked, with a log line."""
@@ -360,11 +386,26 @@ def test_track_options_need_track(tmp_path, capsys):
 
 
 # ----------------------------------------------------------------------------- DCMTK storescu
+def _dcmtk(name: str) -> str | None:
+    """DCMTK's ``name`` on PATH (pynetdicom installs Python apps of the same names)."""
+    for folder in os.environ.get("PATH", "").split(os.pathsep) + ["/usr/bin"]:
+        exe = shutil.which(name, path=folder or None)
+        if exe is None:
+            continue
+        try:
+            out = subprocess.run([exe, "--version"], capture_output=True, text=True, timeout=30).stdout
+        except (OSError, subprocess.SubprocessError):
+            continue
+        if "dcmtk" in out.lower():
+            return exe
+    return None
+
+
 def test_dcmtk_storescu_to_zframe_listen_track(moving, tmp_path):
     """The command as a scanner meets it: ``zframe listen --track`` in its own process,
     DCMTK's storescu sending each instance over its own association (a real-time
     sequence pushing images one at a time); SIGTERM stops it; the track equals the replay."""
-    storescu = shutil.which("storescu")
+    storescu = _dcmtk("storescu")
     if storescu is None:
         pytest.skip("DCMTK's storescu is not installed (Debian package dcmtk)")
     tp, files, uid = moving

@@ -250,6 +250,11 @@ class SeriesTracks:
                 self._close_track(t, "the node stopped")
             if self._stream is not None:
                 self._stream.close()
+        sent = (f"; {self._stream.sent} update(s) sent to OpenIGTLink {self._stream.where} ({self._stream.failed} "
+                f"failed)") if self._stream is not None else ""
+        log.info("tracking stopped: %d instance(s) queued, %d tracked (%d update(s)), %d not tracked (unreadable, out "
+                 "of order, another frame of reference), %d dropped (the tracker behind), %d left at stop%s", self.queued,
+                 self.tracked, self.updates, self.skipped, self.dropped, left, sent)
         return left
 
     # ------------------------------------------------------------------ worker
@@ -308,6 +313,7 @@ class SeriesTracks:
         number = head.get("InstanceNumber", None)
         extra = {"sop_instance_uid": str(head.get("SOPInstanceUID", "") or ""),
                  "instance_number": None if number is None else _int_or_none(number)}
+        n_updates = 0
         for im in images:
             t = None if (t0 is None or im.time_s is None) else t0 + im.time_s  # (+ a frame's offset in its file)
             try:
@@ -317,17 +323,22 @@ class SeriesTracks:
                 log.warning("%s: NOT tracked (%s); it is stored and localized with its series", im.source, exc)
                 continue
             self._emit(track, up, dict(extra, source=im.source), item.queued_at)
-        if not self.waiting_behind():
+            n_updates += 1
+        if not self._backlog():
             track.tracker.refit()  # (a deferred refit, if the tracker was built for one: in the idle time)
-        self.tracked += 1
+        self.tracked += n_updates > 0
 
-    def waiting_behind(self) -> bool:
+    def _backlog(self) -> bool:
         with self._cond:
             return bool(self._queue)
 
     def _emit(self, track: _Track, up, extra: dict, queued_at: float) -> None:
         if self._stream is not None and track.uid == self._streaming:
-            self._stream.send(up)  # (first: the receiver is waiting; a failure is logged and counted)
+            try:
+                self._stream.send(up)  # (first: the receiver is waiting; a failure is logged and counted)
+            except Exception as exc:  # a defect of the stream must not cost the track its line
+                log.error("series %s: update %d NOT sent to OpenIGTLink %s (unexpected %s: %s)", track.uid,
+                          up.index, self._stream.where, type(exc).__name__, exc)
         extra["delivery_ms"] = round(1e3 * (time.perf_counter() - queued_at), 3)
         try:
             track.writer.write(up, extra)

@@ -29,7 +29,7 @@ pynetdicom = pytest.importorskip("pynetdicom")
 pyigtl = pytest.importorskip("pyigtl")
 
 from pynetdicom import AE
-from pynetdicom.sop_class import MRImageStorage
+from pynetdicom.sop_class import EnhancedMRImageStorage, MRImageStorage
 
 from zframe.cli import main
 from zframe.consistency import pose_difference
@@ -37,6 +37,7 @@ from zframe.phantom.trajectory import render_trajectory, write_trajectory
 from zframe.scanner import Limits, NodeConfig, StorageSCP, safe_name
 from zframe.scanner.dimse_routing import route_by_kind
 from zframe.scanner.tracks import SeriesTracks, TrackConfig
+from enhanced_mr import enhanced_mr
 from netutil import free_port, wait_for
 
 REPO = Path(__file__).resolve().parents[1]
@@ -117,6 +118,7 @@ def _associate(port: int, ae_title: str = "SCANNER"):
     ae = AE(ae_title=ae_title)
     ae.acse_timeout = ae.dimse_timeout = ae.network_timeout = WAIT_S
     ae.add_requested_context(MRImageStorage)
+    ae.add_requested_context(EnhancedMRImageStorage)
     assoc = ae.associate("127.0.0.1", port, ae_title="ZFRAME")
     if assoc.is_established:
         route_by_kind(assoc)  # (the reactor/send race of pynetdicom, fixed on both sides)
@@ -257,6 +259,30 @@ def test_a_bad_instance_in_the_middle_is_a_log_line_and_the_track_goes_on(make_n
     _assert_same_track(lines, _replay(stored, tmp_path / "replay.jsonl"))
     result = json.loads((tmp_path / "out" / safe_name(uid) / "result.json").read_text())
     assert result["status"] == "incomplete"  # (the localization's rule for a refused instance, unchanged)
+
+
+def test_enhanced_mr_instances_give_an_update_per_frame(make_node, node_log, moving, tmp_path):
+    """The moving series as two multi-frame (Enhanced MR) instances, frames timed: an update
+    per frame, in frame order, the same as the replay of the two stored files."""
+    from pydicom.uid import generate_uid
+
+    tp, files, uid = moving
+    series = generate_uid()
+    parts = [enhanced_mr(group, tmp_path / f"enhanced{k}.dcm", series, generate_uid(), instance_number=k + 1,
+                         frame_times=True) for k, group in enumerate((files[:5], files[5:]))]
+    node = make_node()
+    assoc = _associate(node.address[1])
+    try:
+        assert [int(assoc.send_c_store(pydicom.dcmread(f)).Status) for f in parts] == [0, 0]
+    finally:
+        assoc.release()
+    track = tmp_path / "out" / safe_name(series) / "track.jsonl"
+    wait_for(lambda: len(_lines(track)) == len(files), "an update per frame", WAIT_S)
+    node.stop()
+    lines = _lines(track)
+    assert [x["time_s"] for x in lines] == pytest.approx(list(tp.times_s), abs=1e-6)
+    _assert_follows_truth(tp, lines)
+    _assert_same_track(lines, _replay(tmp_path / "out" / safe_name(series) / "dicom", tmp_path / "replay.jsonl"))
 
 
 def test_images_that_stop_showing_the_frame_are_lost_never_an_old_pose(make_node, node_log, moving, tmp_path):

@@ -44,6 +44,7 @@ from zframe.scanner.dimse_routing import route_by_kind
 from zframe.scanner.pipeline import OUT_MARKER, failed_localization
 from zframe.scanner.store import OutsideOutputError, confined
 from zframe.transform import RigidTransform, rotation_error_deg
+from enhanced_mr import enhanced_mr
 from netutil import free_port, wait_for
 
 WAIT_S = 90.0  # generous: a loaded 2-core machine
@@ -459,41 +460,10 @@ def test_two_concurrent_associations(make_node, node_log, series, tmp_path):
 
 def _enhanced_mr(s: _Series, path: Path) -> Path:
     """The classic series `s` as one Enhanced MR Image Storage instance (a new series)."""
-    from pydicom.dataset import Dataset, FileMetaDataset
-    from pydicom.uid import ExplicitVRLittleEndian, generate_uid
+    from pydicom.uid import generate_uid
 
-    frames = [pydicom.dcmread(f) for f in s.files]
-    first = frames[0]
-    ds = Dataset()
-    for kw in ("PatientName", "PatientID", "StudyInstanceUID", "FrameOfReferenceUID", "Modality", "Rows", "Columns",
-               "SamplesPerPixel", "PhotometricInterpretation", "BitsAllocated", "BitsStored", "HighBit",
-               "PixelRepresentation"):
-        setattr(ds, kw, getattr(first, kw))
-    ds.SOPClassUID = EnhancedMRImageStorage
-    ds.SOPInstanceUID = generate_uid(entropy_srcs=[s.uid, "enhanced-sop"])
-    ds.SeriesInstanceUID = generate_uid(entropy_srcs=[s.uid, "enhanced-series"])
-    ds.SeriesDescription = "zframe enhanced"
-    ds.NumberOfFrames = len(frames)
-    orient, measures, rescale = Dataset(), Dataset(), Dataset()
-    orient.ImageOrientationPatient = first.ImageOrientationPatient
-    measures.PixelSpacing, measures.SliceThickness = first.PixelSpacing, first.SliceThickness
-    rescale.RescaleSlope, rescale.RescaleIntercept, rescale.RescaleType = first.RescaleSlope, first.RescaleIntercept, "US"
-    shared = Dataset()
-    shared.PlaneOrientationSequence, shared.PixelMeasuresSequence = [orient], [measures]
-    shared.PixelValueTransformationSequence = [rescale]
-    ds.SharedFunctionalGroupsSequence = [shared]
-    per = []
-    for f in frames:
-        pos, group = Dataset(), Dataset()
-        pos.ImagePositionPatient = f.ImagePositionPatient
-        group.PlanePositionSequence = [pos]
-        per.append(group)
-    ds.PerFrameFunctionalGroupsSequence = per
-    ds.PixelData = b"".join(f.PixelData for f in frames)
-    ds.file_meta = FileMetaDataset()
-    ds.file_meta.TransferSyntaxUID = ExplicitVRLittleEndian
-    pydicom.dcmwrite(path, ds, enforce_file_format=True)
-    return path
+    return enhanced_mr(s.files, path, generate_uid(entropy_srcs=[s.uid, "enhanced-series"]),
+                       generate_uid(entropy_srcs=[s.uid, "enhanced-sop"]))
 
 
 def test_enhanced_mr_instance_is_localized(make_node, series, tmp_path):

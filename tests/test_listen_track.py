@@ -12,7 +12,6 @@ timeout (a loaded machine); nothing asserts on a fixed sleep.
 from __future__ import annotations
 
 import json
-import logging
 import os
 import shutil
 import signal
@@ -34,11 +33,12 @@ from pynetdicom.sop_class import EnhancedMRImageStorage, MRImageStorage
 from zframe.cli import main
 from zframe.consistency import pose_difference
 from zframe.phantom.trajectory import render_trajectory, write_trajectory
-from zframe.scanner import Limits, NodeConfig, StorageSCP, safe_name
+from zframe.scanner import safe_name
 from zframe.scanner.dimse_routing import route_by_kind
 from zframe.scanner.tracks import SeriesTracks, TrackConfig
 from enhanced_mr import enhanced_mr
 from netutil import free_port, wait_for
+from nodelog import make_node, node_log  # noqa: F401 (fixtures)
 
 REPO = Path(__file__).resolve().parents[1]
 WAIT_S = 90.0  # generous: a loaded 2-core machine
@@ -49,58 +49,6 @@ TRAJ = [{"kind": "still", "images": 6}, {"kind": "step", "shift_mm": [1.0, 0.0, 
 SMALL = {"rows": 192, "cols": 192, "n_slices": 5}
 # What must agree between the node's track and the replay (timings and delivery differ).
 SAME_KEYS = ("index", "time_s", "state", "slices", "moved_at", "n_centres", "images", "pending", "pose_from")
-
-
-class _Log(logging.Handler):
-    """The node's log lines (zframe.scanner), whatever propagate says."""
-
-    def __init__(self):
-        super().__init__(logging.DEBUG)
-        self.lines: list[str] = []
-        self._lock = threading.Lock()
-
-    def emit(self, record):
-        with self._lock:
-            self.lines.append(f"{record.levelname} {record.getMessage()}")
-
-    def text(self) -> str:
-        with self._lock:
-            return "\n".join(self.lines)
-
-    def wait_for(self, fragment: str, timeout: float = WAIT_S) -> str:
-        return wait_for(lambda: next((ln for ln in list(self.lines) if fragment in ln), None),
-                        f"log line containing {fragment!r}", timeout)
-
-
-@pytest.fixture
-def node_log():
-    logger = logging.getLogger("zframe.scanner")
-    handler = _Log()
-    old = logger.level
-    logger.addHandler(handler)
-    logger.setLevel(logging.DEBUG)
-    yield handler
-    logger.removeHandler(handler)
-    logger.setLevel(old)
-
-
-@pytest.fixture
-def make_node(tmp_path, node_log):
-    """Factory: a started StorageSCP with --track on a free loopback port; stopped at teardown."""
-    nodes = []
-
-    def make(out=None, allow_ae=(), track=None, **config):
-        config.setdefault("idle_s", IDLE_S)
-        config.setdefault("report", False)
-        scp = StorageSCP(NodeConfig(out_dir=out or tmp_path / "out", track=track or TrackConfig(), **config),
-                         host="127.0.0.1", port=0, allow_ae=allow_ae, limits=Limits())
-        scp.start()
-        nodes.append(scp)
-        return scp
-
-    yield make
-    for n in nodes:
-        n.stop()
 
 
 @pytest.fixture(scope="module")
@@ -236,7 +184,7 @@ def test_a_bad_instance_in_the_middle_is_a_log_line_and_the_track_goes_on(make_n
     tp, files, uid = moving
     refused = _broken(files[3], tmp_path / "nopixels.dcm", PixelData=None)
     untrackable = _broken(files[3], tmp_path / "badiop.dcm", ImageOrientationPatient=[0, 0, 0, 0, 0, 0])
-    node = make_node()
+    node = make_node(track=TrackConfig())
     assoc = _associate(node.address[1])
     assert assoc.is_established
     try:
@@ -270,7 +218,7 @@ def test_enhanced_mr_instances_give_an_update_per_frame(make_node, node_log, mov
     series = generate_uid()
     parts = [enhanced_mr(group, tmp_path / f"enhanced{k}.dcm", series, generate_uid(), instance_number=k + 1,
                          frame_times=True) for k, group in enumerate((files[:5], files[5:]))]
-    node = make_node()
+    node = make_node(track=TrackConfig())
     assoc = _associate(node.address[1])
     try:
         assert [int(assoc.send_c_store(pydicom.dcmread(f)).Status) for f in parts] == [0, 0]
@@ -296,7 +244,7 @@ def test_images_that_stop_showing_the_frame_are_lost_never_an_old_pose(make_node
         ds.SOPInstanceUID = ds.file_meta.MediaStorageSOPInstanceUID = pydicom.uid.generate_uid()
         ds.save_as(tmp_path / f"blank{i}.dcm", enforce_file_format=True)
         blank.append(tmp_path / f"blank{i}.dcm")
-    node = make_node()
+    node = make_node(track=TrackConfig())
     assoc = _associate(node.address[1])
     try:
         assert [int(assoc.send_c_store(pydicom.dcmread(f)).Status) for f in [*files[:3], *blank]] == [0] * 5
@@ -315,7 +263,7 @@ def test_an_instance_acquired_before_the_last_tracked_one_is_not_tracked(make_no
     """Arrival order is tracking order: an instance that arrives after a later-acquired one
     is stored (and localized with its series) but not tracked, with a log line."""
     tp, files, uid = moving
-    node = make_node()
+    node = make_node(track=TrackConfig())
     assoc = _associate(node.address[1])
     order = [0, 1, 3, 2, 4]
     try:
@@ -331,6 +279,29 @@ def test_an_instance_acquired_before_the_last_tracked_one_is_not_tracked(make_no
     lines = _lines(track)
     assert [x["time_s"] for x in lines] == [0.0, 1.0, 3.0, 4.0]
     assert len(list((tmp_path / "out" / safe_name(uid) / "dicom").glob("*.dcm"))) == 5
+
+
+def test_an_instance_in_another_frame_of_reference_is_not_tracked(make_node, node_log, moving, tmp_path):
+    """Positions in one frame of reference mean nothing in another: an instance of the
+    series in another FrameOfReferenceUID is stored, not tracked (a log line), and the
+    track goes on with the next."""
+    tp, files, uid = moving
+    other = _broken(files[3], tmp_path / "otherfor.dcm", FrameOfReferenceUID=pydicom.uid.generate_uid())
+    node = make_node(track=TrackConfig())
+    assoc = _associate(node.address[1])
+    try:
+        sent = [*files[:3], other, files[3]]
+        assert [int(assoc.send_c_store(pydicom.dcmread(f)).Status) for f in sent] == [0] * 5
+    finally:
+        assoc.release()
+    track = tmp_path / "out" / safe_name(uid) / "track.jsonl"
+    line = node_log.wait_for("is not the track's")
+    assert "NOT tracked: its FrameOfReferenceUID (0020,0052)" in line and "the track goes on" in line
+    wait_for(lambda: len(_lines(track)) == 4, "4 updates", WAIT_S)
+    node.stop()
+    lines = _lines(track)
+    assert [x["index"] for x in lines] == [0, 1, 2, 3] and lines[-1]["state"] == "settled"
+    assert lines[-1]["sop_instance_uid"] == str(pydicom.dcmread(files[3], stop_before_pixels=True).SOPInstanceUID)
 
 
 def test_a_flood_never_holds_back_a_c_store_and_drops_the_oldest(make_node, node_log, moving, tmp_path,

@@ -38,7 +38,7 @@ from zframe.cli import main
 from zframe.errors import InputError
 from zframe.igtl import IgtlAckError, IgtlLink, send_transform
 from zframe.phantom import load_scenario, render, write_phantom
-from zframe.scanner import FolderWatcher, Limits, NodeConfig, StorageSCP, safe_name
+from zframe.scanner import FolderWatcher, Limits, NodeConfig, safe_name
 from zframe.scanner import scp as scp_module
 from zframe.scanner.dimse_routing import route_by_kind
 from zframe.scanner.pipeline import OUT_MARKER, failed_localization
@@ -46,6 +46,7 @@ from zframe.scanner.store import OutsideOutputError, confined
 from zframe.transform import RigidTransform, rotation_error_deg
 from enhanced_mr import enhanced_mr
 from netutil import free_port, wait_for
+from nodelog import make_node, node_log  # noqa: F401 (fixtures)
 
 WAIT_S = 90.0  # generous: a loaded 2-core machine
 IDLE_S = 0.3
@@ -79,58 +80,6 @@ def series(tmp_path_factory):
         write_phantom(ph, root / f"seed{seed}")
         out[seed] = _Series(root / f"seed{seed}" / "dicom", ph)
     return out
-
-
-class _Log(logging.Handler):
-    """Records the node's log lines (logger zframe.scanner), whatever propagate says."""
-
-    def __init__(self):
-        super().__init__(logging.DEBUG)
-        self.lines: list[str] = []
-        self._lock = threading.Lock()
-
-    def emit(self, record):
-        with self._lock:
-            self.lines.append(f"{record.levelname} {record.getMessage()}")
-
-    def text(self) -> str:
-        with self._lock:
-            return "\n".join(self.lines)
-
-    def wait_for(self, fragment: str, timeout: float = WAIT_S) -> str:
-        return _wait_for(lambda: next((ln for ln in list(self.lines) if fragment in ln), None),
-                         f"log line containing {fragment!r}", timeout)
-
-
-@pytest.fixture
-def node_log():
-    logger = logging.getLogger("zframe.scanner")
-    handler = _Log()
-    old_level = logger.level
-    logger.addHandler(handler)
-    logger.setLevel(logging.DEBUG)
-    yield handler
-    logger.removeHandler(handler)
-    logger.setLevel(old_level)
-
-
-@pytest.fixture
-def make_node(tmp_path, node_log):
-    """Factory: a started StorageSCP on a free loopback port; stopped at teardown."""
-    nodes = []
-
-    def make(out=None, allow_ae=(), limits=None, tls=None, ae_title="ZFRAME", **config):
-        config.setdefault("idle_s", IDLE_S)
-        config.setdefault("report", False)  # QA reports are checked where they matter (1-2 s CPU each)
-        scp = StorageSCP(NodeConfig(out_dir=out or tmp_path / "out", **config), host="127.0.0.1", port=0,
-                         allow_ae=allow_ae, limits=limits or Limits(), ae_title=ae_title, **(tls or {}))
-        scp.start()
-        nodes.append(scp)
-        return scp
-
-    yield make
-    for n in nodes:
-        n.stop()
 
 
 def _associate(port: int, ae_title: str = "SCANNER", called: str = "ZFRAME", tls=None, evt_handlers=None,

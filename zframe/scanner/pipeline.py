@@ -136,7 +136,7 @@ class NodeConfig:
         series with an ok pose, and the archive it is C-STOREd to
         (:mod:`zframe.scanner.archive`); None: the default (written, not sent).
     track : TrackConfig, optional
-        ``zframe listen --track``: each stored instance of a wanted series also goes to a
+        ``zframe listen --track`` (the DICOM node only): each stored instance of a wanted series also goes to a
         :class:`zframe.Tracker` (one per series), each update to ``OUT/<series>/track.jsonl``
         (:mod:`zframe.scanner.tracks`); None: no tracking.
 

@@ -284,21 +284,17 @@ class SeriesTracks:
         name = f"series {item.uid} instance {item.path.name}"
         try:
             head = pydicom.dcmread(item.path, stop_before_pixels=True, specific_tags=_TIME_TAGS)
-            images = list(replay_images(item.path))
-        except InputError as exc:
-            self.skipped += 1
-            log.warning("%s: NOT tracked (%s); the track goes on", name, exc)
-            return
         except Exception as exc:  # a file the node stored but that cannot be read back
             self.skipped += 1
-            log.warning("%s: NOT tracked (cannot be read: %s: %s); the track goes on", name, type(exc).__name__, exc)
+            log.warning("%s: NOT tracked (its header cannot be read: %s: %s); the track goes on", name,
+                        type(exc).__name__, exc)
             return
         track = self._track_of(item)
         if track is None:
             self.skipped += 1
             return
         for_uid = str(head.get("FrameOfReferenceUID", "") or "").strip()
-        if track.first is None:
+        if track.first is None:  # the time origin, as the replay's: the first instance whose header reads
             track.first, track.frame_of_reference = head, for_uid
         elif for_uid and track.frame_of_reference and for_uid != track.frame_of_reference:
             self.skipped += 1
@@ -306,6 +302,19 @@ class SeriesTracks:
                         "in one mean nothing in another); the track goes on", name, for_uid,
                         track.frame_of_reference)
             return
+        warnings: list = []
+        try:
+            images = list(replay_images(item.path, warnings=warnings))  # (zframe.io's reader and checks)
+        except InputError as exc:
+            self.skipped += 1
+            log.warning("%s: NOT tracked (%s); the track goes on", name, exc)
+            return
+        except Exception as exc:  # a defect of the reader, not the data: still one line, and the track goes on
+            self.skipped += 1
+            log.warning("%s: NOT tracked (unexpected %s: %s); the track goes on", name, type(exc).__name__, exc)
+            return
+        for w in warnings:  # (what the reader assumed: e.g. no slice thickness in a multi-frame file)
+            log.warning("%s: %s", name, w)
         order, times, _rule = acquisition_order([track.first, head])
         t0 = None
         if times[0] is not None:  # seconds from the track's first instance (negative: acquired before it)

@@ -164,6 +164,40 @@ def test_each_instance_pushed_is_one_update_equal_to_the_replay(make_node, node_
             np.testing.assert_allclose(np.asarray(tf.matrix, float), np.array(x["frame_to_ras"]), atol=1e-4)
 
 
+def test_the_stream_follows_the_newest_series(make_node, node_log, moving, tmp_path):
+    """Two series tracked at once: --track-igtl carries the updates of the series that
+    started last; the older one's later updates go to its track.jsonl only."""
+    tp, files, uid = moving
+    second = tmp_path / "second"
+    second.mkdir()
+    uid2 = pydicom.uid.generate_uid()
+    copies = [_broken(f, second / f.name, SeriesInstanceUID=uid2) for f in files[:2]]
+    receiver = pyigtl.OpenIGTLinkServer(port=free_port(), local_server=True)
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}  # (pyigtl replaces them)
+    try:
+        node = make_node(track=TrackConfig(igtl=("127.0.0.1", receiver.port)))
+        states = []
+        for f, series, n in [(files[0], uid, 1), (files[1], uid, 2), (copies[0], uid2, 1), (copies[1], uid2, 2),
+                             (files[2], uid, 3)]:
+            assoc = _associate(node.address[1])
+            try:
+                assert int(assoc.send_c_store(pydicom.dcmread(f)).Status) == 0
+            finally:
+                assoc.release()
+            track = tmp_path / "out" / safe_name(series) / "track.jsonl"
+            wait_for(lambda: len(_lines(track)) == n, f"update {n} of series {series}", WAIT_S)
+            msg = receiver.wait_for_message("ZFrameTrackState", timeout=2.0 if series == uid and n == 3 else WAIT_S)
+            states.append(None if msg is None else msg.string)
+        node.stop()
+    finally:
+        receiver.stop()
+        for s, h in saved.items():
+            signal.signal(s, h)
+    assert [x and x.split()[1] for x in states] == ["index=0", "index=1", "index=0", "index=1", None]
+    assert len(_lines(tmp_path / "out" / safe_name(uid) / "track.jsonl")) == 3
+    assert f"series {uid}: its track updates no longer go to OpenIGTLink" in node_log.text()
+
+
 def _broken(src: Path, dst: Path, **attrs) -> Path:
     ds = pydicom.dcmread(src)
     for k, v in attrs.items():

@@ -25,13 +25,14 @@ Design:
 - **Arrival order.** Instances are tracked in the order they were stored. ``time_s`` is
   the instance's acquisition time (the replay's rule: AcquisitionDateTime, else
   AcquisitionDate/Time, else ContentDate/Time; :func:`zframe.tracking.replay.acquisition_order`)
-  minus that of the series' first tracked instance. An instance acquired *before* the
+  minus that of the series' first instance (the first whose header reads, as in the
+  replay). An instance acquired *before* the
   last one tracked (it arrived out of order) is not tracked: the tracker refuses it (a
   log line naming it; it is stored and localized with its series as usual), and three
   such in a row are taken as a clock jump and restart the track (the tracker's
   ``clock_jump_images``). Its replay, which sorts by acquisition time, then differs.
 - **The C-STORE never waits for the tracker.** The network thread only appends
-  ``(series, file, times)`` to a bounded queue (``--track-queue``, default 32 instances;
+  ``(series, file name, time of acknowledgement)`` to a bounded queue (``--track-queue``, default 32 instances;
   the pixels stay on disk, so each entry is a few hundred bytes) and returns its
   status; one worker thread reads each file and runs the tracker. A flood faster than
   the tracker drops the **oldest** waiting instance (a log line and a count each: it is
@@ -147,7 +148,7 @@ class _Track:
         self.tracker = tracker
         self.writer = writer
         self.path = path
-        self.first = None  # the header of the first tracked instance (time origin, frame of reference)
+        self.first = None  # the header of the track's first instance (time origin, frame of reference)
         self.frame_of_reference = ""
         self.last_used = 0
         self.updates = 0

@@ -6,6 +6,11 @@ response received, pynetdicom's client over loopback) is the same with the track
 running, also when instances come faster than it tracks them (back to back: the
 tracker falls behind and drops the oldest waiting ones, counted).
 
+Three modes: no ``--track``; ``--track``; and ``--track`` with the tracker held (its
+worker blocked before its first instance, so it uses no CPU and every instance beyond
+the queue is dropped): the handler's own cost (store, queue, answer) apart from the
+tracker's CPU, which shares the node's process (and its GIL) with the network threads.
+
 Each run pushes a moving-phantom series (``zframe.phantom.trajectory``, 11 images,
 192 x 192) ``--copies`` times back to back over one association, each copy a new series
 (new UIDs), to a fresh node; the two modes alternate, ``--runs`` times each. Printed:
@@ -53,7 +58,9 @@ def _series(root: Path, copies: int) -> list[list]:
     return out
 
 
-def _run(datasets: list[list], track: bool, out: Path) -> tuple[list[float], dict]:
+def _run(datasets: list[list], mode: str, out: Path) -> tuple[list[float], dict]:
+    import threading
+
     from pynetdicom import AE
     from pynetdicom.sop_class import MRImageStorage
 
@@ -61,9 +68,16 @@ def _run(datasets: list[list], track: bool, out: Path) -> tuple[list[float], dic
     from zframe.scanner.dimse_routing import route_by_kind
     from zframe.scanner.tracks import TrackConfig
 
+    track = mode != "no track"
     node = StorageSCP(NodeConfig(out_dir=out, idle_s=30.0, report=False, track=TrackConfig() if track else None),
                       host="127.0.0.1", port=0)
     node.start()
+    gate = threading.Event()
+    if mode == "--track, tracker held":
+        one = node.tracks._track
+        node.tracks._track = lambda item: (gate.wait(), one(item))  # (this node's worker only)
+    else:
+        gate.set()
     times = []
     try:
         ae = AE(ae_title="SCANNER")
@@ -80,6 +94,7 @@ def _run(datasets: list[list], track: bool, out: Path) -> tuple[list[float], dic
                     assert int(status.Status) == 0
         finally:
             assoc.release()
+        gate.set()
         counts = {}
         if node.tracks is not None:
             end = time.monotonic() + 120
@@ -102,25 +117,25 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         data = _series(root, args.copies)
-        rt = {False: [], True: []}
+        modes = ("no track", "--track", "--track, tracker held")
+        rt = {m: [] for m in modes}
         counts = []
         for r in range(args.runs):
-            for track in (False, True):
-                times, c = _run(data, track, root / f"out-{r}-{int(track)}")
-                rt[track] += times
-                if track:
-                    counts.append(c)
+            for k, mode in enumerate(modes):
+                times, c = _run(data, mode, root / f"out-{r}-{k}")
+                rt[mode] += times
+                if c:
+                    counts.append((mode, c))
     print(f"load: {os.getloadavg()[0]:.1f} {os.getloadavg()[1]:.1f} {os.getloadavg()[2]:.1f}; "
           f"{args.runs} run(s) x {args.copies} series x 11 instances back to back, per mode")
-    for track in (False, True):
-        a = np.array(rt[track])
-        print(f"  {'--track' if track else 'no track':>8}: C-STORE round trip median {np.median(a):.1f} ms, "
-              f"p95 {np.percentile(a, 95):.1f} ms, max {a.max():.1f} ms (n = {a.size})")
-    a, b = np.array(rt[False]), np.array(rt[True])
-    print(f"  ratio --track / no track: median {np.median(b) / np.median(a):.2f}, p95 "
-          f"{np.percentile(b, 95) / np.percentile(a, 95):.2f}")
-    for c in counts:
-        print(f"  tracker: {c}")
+    a = np.array(rt["no track"])
+    for mode in modes:
+        b = np.array(rt[mode])
+        print(f"  {mode:>21}: C-STORE round trip median {np.median(b):.1f} ms, p95 {np.percentile(b, 95):.1f} ms, "
+              f"max {b.max():.1f} ms (n = {b.size}); / no track: median {np.median(b) / np.median(a):.2f}, "
+              f"p95 {np.percentile(b, 95) / np.percentile(a, 95):.2f}")
+    for mode, c in counts:
+        print(f"  tracker ({mode}): {c}")
     return 0
 
 

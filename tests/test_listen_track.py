@@ -338,6 +338,20 @@ def test_an_instance_in_another_frame_of_reference_is_not_tracked(make_node, nod
     assert lines[-1]["sop_instance_uid"] == str(pydicom.dcmread(files[3], stop_before_pixels=True).SOPInstanceUID)
 
 
+def test_a_series_the_filter_leaves_out_is_stored_not_tracked(make_node, node_log, moving, tmp_path):
+    tp, files, uid = moving
+    node = make_node(track=TrackConfig(), series_filter="^localizer$")
+    assoc = _associate(node.address[1])
+    try:
+        assert [int(assoc.send_c_store(pydicom.dcmread(f)).Status) for f in files[:2]] == [0, 0]
+    finally:
+        assoc.release()
+    assert node.tracks.queued == 0  # (queued, if at all, before the C-STORE is answered)
+    node.stop()
+    assert len(list((tmp_path / "out" / safe_name(uid) / "dicom").glob("*.dcm"))) == 2
+    assert not (tmp_path / "out" / safe_name(uid) / "track.jsonl").exists()
+
+
 def test_a_flood_never_holds_back_a_c_store_and_drops_the_oldest(make_node, node_log, moving, tmp_path,
                                                                  monkeypatch):
     """The tracker held up (its worker blocked on its first instance): every C-STORE is

@@ -74,7 +74,12 @@ def _associate(port: int, ae_title: str = "SCANNER"):
 
 
 def _lines(path: Path) -> list[dict]:
-    return [json.loads(x) for x in path.read_text().splitlines()] if path.is_file() else []
+    """The complete lines of a track file being written (a line still being written, not
+    yet ended by its newline, is left for the next poll)."""
+    if not path.is_file():
+        return []
+    text = path.read_text()
+    return [json.loads(x) for x in text[: text.rfind("\n") + 1].splitlines()]
 
 
 def _replay(dicom: Path, out: Path) -> list[dict]:

@@ -268,40 +268,57 @@ class _ErrorModel:
 
     @classmethod
     def of(cls, frame: FrameModel, obs: Observations, w: np.ndarray, r: np.ndarray, j: np.ndarray) -> _ErrorModel:
-        from .uncertainty import error_components
+        from .uncertainty import ComponentSet, error_components
 
-        components = error_components(frame, obs, w)
+        components = ComponentSet(error_components(frame, obs, w))
         return cls(np.linalg.qr(j)[0], components, r)
 
-    def split_test(self, gain: float, in_a: np.ndarray, ua: np.ndarray, ub: np.ndarray) -> tuple[float, float]:
-        """``(g / E[g], p)`` of one split (rows ``in_a`` in the first group; ``ua``,
-        ``ub`` orthonormal bases of the groups' Jacobian columns, in their own rows)."""
+    def split_basis(self, in_a: np.ndarray, ua: np.ndarray, ub: np.ndarray) -> np.ndarray:
+        """The orthonormal columns of one split's alternative (rows ``in_a`` in the first
+        group; ``ua``, ``ub`` orthonormal bases of the groups' Jacobian columns, in their
+        own rows), for :meth:`test`."""
         n = len(in_a)
         u = np.zeros((n, ua.shape[1] + ub.shape[1]))
         u[in_a, :ua.shape[1]] = ua
         u[~in_a, ua.shape[1]:] = ub
-        return self.test(gain, u)
+        return u
+
+    def split_test(self, gain: float, in_a: np.ndarray, ua: np.ndarray, ub: np.ndarray) -> tuple[float, float]:
+        """``(g / E[g], p)`` of one split (:meth:`split_basis`)."""
+        return self.test(gain, self.split_basis(in_a, ua, ub))
 
     def test(self, gain: float, u: np.ndarray) -> tuple[float, float]:
         """``(g / E[g], p)`` of the gain ``g = r^T P r`` of any alternative whose
         corrections span the orthonormal columns ``u`` (the common pose's among them)."""
+        return self.test_many([gain], u[None])[0]
+
+    def test_many(self, gains, u: np.ndarray) -> list[tuple[float, float]]:
+        """:meth:`test` of ``S`` alternatives of as many columns each at once (``u``
+        ``(S, 2N, m)``), each result the same, bit for bit, as alone."""
+        from .uncertainty import variance_components
+
+        ut = np.swapaxes(u, -1, -2)
         b = u - self.q @ (self.q.T @ u)
         # The scales from the split fit's own residuals (what is left when each group has
         # its own pose): a move between the groups does not inflate them.
-        from .uncertainty import variance_components
-
-        scales, scale_cov = variance_components(self.r - u @ (u.T @ self.r), u, self.components)
-        terms = [b.T @ c.times(b) for c in self.components]
-        t = np.array([float(np.trace(x)) for x in terms])
-        mean = float(scales @ t)
-        if mean <= 0:
-            return float("inf"), 0.0
-        beb = sum(sc * x for sc, x in zip(scales, terms))
-        nu1 = 2.0 * mean**2 / max(2.0 * float(np.sum(beb * beb)), 1e-300)  # var g = 2 tr((B^T E B)^2)
-        var_mean = float(t @ scale_cov @ t)
-        nu2 = 2.0 * mean**2 / var_mean if var_mean > 0 else 1e6
-        f_stat = gain / mean
-        return f_stat, float(fdtrc(nu1, min(nu2, 1e6), f_stat))
+        left = self.r - (u @ (ut @ self.r)[..., None])[..., 0]
+        scales, scale_cov = variance_components(left, u, self.components)
+        bt = np.swapaxes(b, -1, -2)
+        terms = np.stack([bt @ c.times(b) for c in self.components], axis=1)  # (S, K, m, m)
+        out = []
+        for gain, sc, cov, tk in zip(gains, scales, scale_cov, terms):
+            t = np.array([float(np.trace(x)) for x in tk])
+            mean = float(sc @ t)
+            if mean <= 0:
+                out.append((float("inf"), 0.0))
+                continue
+            beb = sum(s * x for s, x in zip(sc, tk))
+            nu1 = 2.0 * mean**2 / max(2.0 * float(np.sum(beb * beb)), 1e-300)  # var g = 2 tr((B^T E B)^2)
+            var_mean = float(t @ cov @ t)
+            nu2 = 2.0 * mean**2 / var_mean if var_mean > 0 else 1e6
+            f_stat = gain / mean
+            out.append((f_stat, float(fdtrc(nu1, min(nu2, 1e6), f_stat))))
+        return out
 
 
 def _effect(frame: FrameModel, pose: RigidTransform, delta: np.ndarray) -> tuple[float, float]:
@@ -362,7 +379,8 @@ def detect_motion(frame: FrameModel, obs: Observations, pose: RigidTransform,
     threshold = params.alpha / (n_splits + (coherent is not None))
     if coherent is not None and coherent[1] < threshold and params.shift_each_slice_out:
         coherent = _without_any_slice(frame, obs, w, r, j, place[obs.slice_index], len(slices), coherent, params)
-    best = None
+    tested = []  # (split, gain, da, db, f_stat, p) of the splits whose groups determine a pose each
+    bases = []
     for i in range(n_splits):
         a = rows_place <= i
         gain_a, pa, da, ua = _projection_gain(j[a], r[a], basis=True)
@@ -372,11 +390,18 @@ def detect_motion(frame: FrameModel, obs: Observations, pose: RigidTransform,
         if pa < 6 or pb < 6 or dof <= 0:
             continue  # a group that does not determine a pose of its own cannot show a move
         if null is not None:
-            f_stat, p = null.split_test(gain_a + gain_b, a, ua, ub)
+            tested.append([i, gain_a + gain_b, da, db])
+            bases.append(null.split_basis(a, ua, ub))
         else:
             rss_split = max(rss0 - gain_a - gain_b, 1e-30)
             f_stat = ((gain_a + gain_b) / q) / (rss_split / dof)
-            p = float(fdtrc(q, dof, f_stat))
+            tested.append([i, gain_a + gain_b, da, db, f_stat, float(fdtrc(q, dof, f_stat))])
+    if null is not None and tested:
+        # Every split's null at once (each group's basis has 6 columns: same shapes).
+        for row, (f_stat, p) in zip(tested, null.test_many([t[1] for t in tested], np.stack(bases))):
+            row += [f_stat, p]
+    best = None
+    for i, _gain, da, db, f_stat, p in tested:
         if best is None or p < best[1]:
             best = (i, p, f_stat, da, db)
     if best is None:

@@ -475,17 +475,58 @@ def error_components(frame: FrameModel, obs: Observations, w: np.ndarray, group_
     return _error_components(frame, obs, w, kind, group_by_kind, tube_effect)
 
 
-def variance_components(res: np.ndarray, jac: np.ndarray, components: list) -> tuple[np.ndarray, np.ndarray]:
+def variance_components(res: np.ndarray, jac: np.ndarray, components) -> tuple[np.ndarray, np.ndarray]:
     """The scales of ``components`` measured from whitened residuals ``res`` of a fit
     with whitened Jacobian ``jac`` (``2N x 6``), and their covariance (unbiased moment
-    estimates; see :func:`pose_uncertainty`)."""
-    return _variance_components(res, jac, components)
+    estimates; see :func:`pose_uncertainty`). ``components``: a list, or a
+    :class:`ComponentSet` of them (which keeps what does not depend on the fit, for many
+    fits of the same centres); ``res`` ``(S, 2N)`` and ``jac`` ``(S, 2N, p)``: ``S``
+    fits at once, ``(S, K)`` scales and ``(S, K, K)`` covariances (each the same, bit for
+    bit, as alone)."""
+    cs = components if isinstance(components, ComponentSet) else ComponentSet(components)
+    if np.ndim(res) == 1:
+        scales, cov = _variance_components(np.asarray(res)[None], np.asarray(jac)[None], cs)
+        return scales[0], cov[0]
+    return _variance_components(np.asarray(res), np.asarray(jac), cs)
 
 
-def _variance_components(res: np.ndarray, jac: np.ndarray, components: list[_Component]
-                         ) -> tuple[np.ndarray, np.ndarray]:
+class ComponentSet:
+    """Error components (:func:`error_components`) with what their variance-component
+    estimates need whatever the fit: ``tr(C_j C_k)`` and each dense ``C_k``, computed
+    once (a motion test estimates the scales of one set for every split)."""
+
+    def __init__(self, components):
+        self.components = list(components)
+        self._pair = None
+        self._dense = {}
+
+    def __len__(self) -> int:
+        return len(self.components)
+
+    def __iter__(self):
+        return iter(self.components)
+
+    def __getitem__(self, k):
+        return self.components[k]
+
+    @property
+    def pair_traces(self) -> np.ndarray:
+        """``tr(C_j C_k)`` (K x K)."""
+        if self._pair is None:
+            self._pair = _pair_traces(self.components, None)
+        return self._pair
+
+    def dense(self, k: int) -> np.ndarray:
+        """``C_k`` as a ``2N x 2N`` matrix."""
+        if k not in self._dense:
+            self._dense[k] = self.components[k].dense()
+        return self._dense[k]
+
+
+def _variance_components(res: np.ndarray, jac: np.ndarray, cs: ComponentSet) -> tuple[np.ndarray, np.ndarray]:
     """Unbiased moment (MINQUE-like) estimates of the scales of the error components,
-    and their covariance.
+    and their covariance, for ``S`` fits at once (``res`` ``(S, 2N)``, ``jac`` ``(S, 2N,
+    p)``; every product a stacked one, fit by fit the same as alone).
 
     For residuals ``r = M e`` (``M = I - J (J^T J)^-1 J^T``) and an error covariance
     ``E = sum_k s_k C_k``, ``E[r^T C_j r] = sum_k s_k tr(C_j M C_k M)``: one linear
@@ -497,28 +538,40 @@ def _variance_components(res: np.ndarray, jac: np.ndarray, components: list[_Com
     orthonormal basis of ``J``'s columns), ``tr(C_j M C_k M) = tr(C_j C_k) - 2 tr(Q^T C_j
     C_k Q) + tr(Q^T C_j Q Q^T C_k Q)``: products with the few columns of ``Q``.
     """
-    q, _ = np.linalg.qr(jac)
-    k_n = len(components)
-    cq = np.stack([c.times(q) for c in components])  # (K, 2N, p): C_k Q
-    qcq = q.T @ cq  # (K, p, p): Q^T C_k Q
-    flat_cq, flat_qcq = cq.reshape(k_n, -1), qcq.reshape(k_n, -1)
-    a = _pair_traces(components, None) - 2.0 * (flat_cq @ flat_cq.T) + flat_qcq @ flat_qcq.T
-    b = np.array([c.quad(res) for c in components])
-    scales, active, a_inv = _nonnegative_scales(a, b)
-    scale_cov = np.zeros((k_n, k_n))
-    if active:
+    components = cs.components
+    q, _ = np.linalg.qr(jac)  # (S, 2N, p)
+    qt = np.swapaxes(q, -1, -2)
+    k_n, n_s = len(components), len(res)
+    cq = np.stack([c.times(q) for c in components], axis=1)  # (S, K, 2N, p): C_k Q
+    qcq = qt[:, None] @ cq  # (S, K, p, p): Q^T C_k Q
+    flat_cq, flat_qcq = cq.reshape(n_s, k_n, -1), qcq.reshape(n_s, k_n, -1)
+    a = (cs.pair_traces - 2.0 * (flat_cq @ np.swapaxes(flat_cq, -1, -2))
+         + flat_qcq @ np.swapaxes(flat_qcq, -1, -2))
+    scales = np.zeros((n_s, k_n))
+    scale_cov = np.zeros((n_s, k_n, k_n))
+    groups: dict = {}  # fits by their active components
+    a_invs = []
+    for s in range(n_s):
+        b = np.array([c.quad(res[s]) for c in components])
+        scales[s], active, a_inv = _nonnegative_scales(a[s], b)
+        a_invs.append(a_inv)
+        if active:
+            groups.setdefault(tuple(active), []).append(s)
+    for active, fits in groups.items():
         # M E M (E = sum_k s_k C_k, M = I - Q Q^T), symmetric.
-        e = sum(scales[k] * components[k].dense() for k in active)
-        eq = e @ q
-        h = (eq - 0.5 * (q @ (q.T @ eq))) @ q.T  # M E M = E - h - h^T (Q^T E Q symmetric)
-        mem = e - h - h.T
-        mem = 0.5 * (mem + mem.T)
+        e = np.stack([sum(scales[s, k] * cs.dense(k) for k in active) for s in fits])
+        qf, qtf = q[fits], qt[fits]
+        eq = e @ qf
+        h = (eq - 0.5 * (qf @ (qtf @ eq))) @ qtf  # M E M = E - h - h^T (Q^T E Q symmetric)
+        mem = e - h - np.swapaxes(h, -1, -2)
+        mem = 0.5 * (mem + np.swapaxes(mem, -1, -2))
         sub = [components[k] for k in active]
         q_cov = 2.0 * _pair_traces(sub, mem)  # 2 tr(C_j MEM C_k MEM)
-        if len(active) == k_n:
-            scale_cov = a_inv @ q_cov @ a_inv.T
-        else:
-            scale_cov[np.ix_(active, active)] = a_inv @ q_cov @ a_inv.T
+        for i, s in enumerate(fits):
+            if len(active) == k_n:
+                scale_cov[s] = a_invs[s] @ q_cov[i] @ a_invs[s].T
+            else:
+                scale_cov[s][np.ix_(active, active)] = a_invs[s] @ q_cov[i] @ a_invs[s].T
     return scales, scale_cov
 
 
@@ -548,32 +601,32 @@ def _nonnegative_scales(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, list,
 
 
 def _pair_traces(components: list, x: np.ndarray | None) -> np.ndarray:
-    """``tr(C_j X C_k X)`` for every pair of ``components`` (``X`` symmetric ``2N x 2N``;
-    ``None``: the identity, ``tr(C_j C_k)``), from their diagonal and low-rank forms:
-    ``d_j^T (X o X) d_k``, ``d^T rowsq(X V)``, ``|V_j^T X V_k|_F^2``; nothing larger
-    than ``X`` is formed."""
+    """``tr(C_j X C_k X)`` for every pair of ``components`` (``X`` symmetric ``2N x 2N``,
+    or a stack of them ``(S, 2N, 2N)``; ``None``: the identity, ``tr(C_j C_k)``), from
+    their diagonal and low-rank forms: ``d_j^T (X o X) d_k``, ``d^T rowsq(X V)``,
+    ``|V_j^T X V_k|_F^2``; nothing larger than ``X`` is formed."""
     k_n = len(components)
     di = [i for i, c in enumerate(components) if c.diag is not None]
     bi = [i for i, c in enumerate(components) if c.diag is None]
     n_d = len(di)
-    out = np.empty((k_n, k_n))
+    out = np.empty((() if x is None else x.shape[:-2]) + (k_n, k_n))
     if di:
         d = np.array([components[i].diag for i in di])
-        out[:n_d, :n_d] = (d if x is None else d @ (x * x)) @ d.T
+        out[..., :n_d, :n_d] = (d if x is None else d @ (x * x)) @ d.T
     if bi:
         allv = np.hstack([components[i].basis for i in bi])
         xv = allv if x is None else x @ allv  # X V, every basis' columns side by side
         starts = np.cumsum([0] + [components[i].basis.shape[1] for i in bi[:-1]])
         if di:
-            rowsq = np.add.reduceat(xv * xv, starts, axis=1)  # (2N, B): |row of X V_b|^2
-            out[:n_d, n_d:] = d @ rowsq
-            out[n_d:, :n_d] = out[:n_d, n_d:].T
+            rowsq = np.add.reduceat(xv * xv, starts, axis=-1)  # (2N, B): |row of X V_b|^2
+            out[..., :n_d, n_d:] = d @ rowsq
+            out[..., n_d:, :n_d] = np.swapaxes(out[..., :n_d, n_d:], -1, -2)
         gram = allv.T @ xv  # blocks V_j^T X V_k
-        out[n_d:, n_d:] = np.add.reduceat(np.add.reduceat(gram * gram, starts, axis=0), starts, axis=1)
+        out[..., n_d:, n_d:] = np.add.reduceat(np.add.reduceat(gram * gram, starts, axis=-2), starts, axis=-1)
     order = di + bi
     if order != list(range(k_n)):  # back to the components' own order
         back = np.argsort(order)
-        out = out[back][:, back]
+        out = out[..., back, :][..., :, back]
     return out
 
 # ---------------------------------------------------------------------- main entry
@@ -652,7 +705,7 @@ def pose_uncertainty(
     jtj_inv = np.linalg.inv(jtj)
     kind = np.array([_kind(t) for t in frame.tubes])[obs.tube]
     components = _error_components(frame, obs, w, kind, group_by_kind, tube_effect)
-    scales, scale_cov = _variance_components(res, jac, components)
+    scales, scale_cov = variance_components(res, jac, components)
     # Pose covariance per unit scale of each component: (J^T J)^-1 J^T C_k J (J^T J)^-1.
     parts = np.array([jtj_inv @ (jac.T @ c.times(jac)) @ jtj_inv for c in components])
     parts = 0.5 * (parts + np.transpose(parts, (0, 2, 1)))

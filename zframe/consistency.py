@@ -66,6 +66,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 from scipy.special import fdtrc  # the F distribution's upper tail (scipy.stats.f.sf)
@@ -432,8 +433,11 @@ def _drift_or(step: MotionTest, coherent, slices: list, threshold: float, params
     (the groups named are the step test's strongest split, or the slab's halves)."""
     if coherent is None:
         return step
-    f_stat, p, disp = coherent
-    if not (p < threshold and np.nanmax(disp) >= params.min_effect_mm):
+    f_stat, p, displacements = coherent
+    if not p < threshold:
+        return step
+    disp = displacements()
+    if not np.nanmax(disp) >= params.min_effect_mm:
         return step
     if step.split_after is None:
         half = max(len(slices) // 2, 1)
@@ -479,7 +483,8 @@ def _without_any_slice(frame: FrameModel, obs: Observations, w: np.ndarray, r: n
     indispensable): a frame that moves while the series is acquired displaces many
     slices, while the sections of one slice can share an error of their own (a tube end
     or an air pocket biasing them alike, which the pose's slice jackknife covers)."""
-    f_stat, p, disp = found
+    f_stat, p, displacements = found
+    disp = displacements()
     worst = p
     for g in range(n_places):
         keep = place != g
@@ -490,7 +495,7 @@ def _without_any_slice(frame: FrameModel, obs: Observations, w: np.ndarray, r: n
         null = _ErrorModel.of(frame, sub, w[keep], r[rows], j[rows]) if params.error_model else None
         again = _coherent_test(sub, w[keep], r[rows], j[rows], place[keep], n_places, null, params)
         worst = max(worst, 1.0 if again is None else again[1])
-    return f_stat, worst, disp
+    return f_stat, worst, lambda: disp
 
 
 def _coherent_test(obs: Observations, w: np.ndarray, r: np.ndarray, j: np.ndarray, place: np.ndarray,
@@ -503,7 +508,7 @@ def _coherent_test(obs: Observations, w: np.ndarray, r: np.ndarray, j: np.ndarra
     step, a ramp, a ramp that wraps round between two passes of a slab. Its gain over
     the common pose is tested against ``null`` (:class:`_ErrorModel`, scales from the
     residuals left by the alternative), or the classical F test when None. Returns
-    ``(F, p, displacement)`` (``displacement``: per place in slice order, the RMS
+    ``(F, p, displacement)`` (``displacement()``: per place in slice order, the RMS
     displacement of that slice's centres, mm, NaN where not tested) or None when the
     alternative adds nothing testable."""
     s_cols, used = _slice_shift_basis(obs, w, place, n_places, params.shift_min_centres)
@@ -519,7 +524,7 @@ def _coherent_test(obs: Observations, w: np.ndarray, r: np.ndarray, j: np.ndarra
     if q < 1 or dof < 1:
         return None
     proj = uu.T @ r
-    q0 = np.linalg.qr(j)[0]
+    q0 = null.q if null is not None else np.linalg.qr(j)[0]  # (the same QR of j)
     gain = max(float(proj @ proj) - float(np.sum((q0.T @ r) ** 2)), 0.0)
     if null is not None:
         f_stat, p = null.test(gain, uu)
@@ -527,9 +532,18 @@ def _coherent_test(obs: Observations, w: np.ndarray, r: np.ndarray, j: np.ndarra
         rss_alt = max(float(r @ r) - float(proj @ proj), 1e-30)
         f_stat = (gain / q) / (rss_alt / dof)
         p = float(fdtrc(q, dof, f_stat))
-    # Each slice's displacement beyond the common pose: the shifts and turns that best
-    # explain what the common pose leaves.
-    coef = np.linalg.lstsq(s_cols, r - q0 @ (q0.T @ r), rcond=None)[0].reshape(-1, 3)
+    # Each slice's displacement: worked out when asked for (only a significant drift is).
+    return float(f_stat), float(p), partial(_slice_displacements, obs, s_cols, used, r - q0 @ (q0.T @ r), place,
+                                            n_places)
+
+
+def _slice_displacements(obs: Observations, s_cols: np.ndarray, used: list, left: np.ndarray, place: np.ndarray,
+                         n_places: int) -> np.ndarray:
+    """Each slice's displacement beyond the common pose (:func:`_coherent_test`): the
+    shifts and turns (columns ``s_cols`` of places ``used``) that best explain what the
+    common pose leaves (``left``), as per place in slice order the RMS displacement of
+    that slice's centres, mm, NaN where not tested."""
+    coef = np.linalg.lstsq(s_cols, left, rcond=None)[0].reshape(-1, 3)
     rel = obs.centre_lps - obs.plane_point_lps
     uv = np.stack([np.einsum("ni,ni->n", rel, obs.u_dir), np.einsum("ni,ni->n", rel, obs.v_dir)], axis=1)
     disp = np.full(n_places, np.nan)
@@ -538,7 +552,7 @@ def _coherent_test(obs: Observations, w: np.ndarray, r: np.ndarray, j: np.ndarra
         c = uv[m] - uv[m].mean(0)
         d = np.array([du, dv]) + dt * np.stack([-c[:, 1], c[:, 0]], axis=1)
         disp[g] = float(np.sqrt(np.mean(np.sum(d**2, axis=1))))
-    return float(f_stat), float(p), disp
+    return disp
 
 
 def outside_confidence(frame: FrameModel, obs: Observations, pose: RigidTransform, delta: np.ndarray,

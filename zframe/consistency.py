@@ -462,18 +462,28 @@ def _slice_shift_basis(obs: Observations, w: np.ndarray, place: np.ndarray, n_pl
     rel = obs.centre_lps - obs.plane_point_lps
     u = np.einsum("ni,ni->n", rel, obs.u_dir)
     v = np.einsum("ni,ni->n", rel, obs.v_dir)
-    cols, used = [], []
-    for g in range(n_places):
+    counts = np.bincount(place, minlength=n_places)
+    used = [g for g in range(n_places) if counts[g] >= min_centres]
+    if not used:
+        return np.zeros((2 * n, 0)), used
+    # The turn about each slice's centres' mean: the means slice by slice, the rest row by
+    # row for every slice at once (the same operations on each row).
+    mean_u, mean_v = np.zeros(n_places), np.zeros(n_places)
+    for g in used:
         m = np.flatnonzero(place == g)
-        if len(m) < min_centres:
-            continue
-        turn = np.stack([-(v[m] - v[m].mean()), u[m] - u[m].mean()], axis=1)
-        for move in (np.array([1.0, 0.0]), np.array([0.0, 1.0]), turn):
-            col = np.zeros((n, 2))
-            col[m] = np.einsum("nij,...nj->ni", w[m], move if move.ndim == 2 else move[None, :])
-            cols.append(col.ravel())
-        used.append(g)
-    return (np.stack(cols, axis=1) if cols else np.zeros((2 * n, 0))), used
+        mean_u[g], mean_v[g] = u[m].mean(), v[m].mean()
+    col_of = np.full(n_places, -1)
+    col_of[used] = np.arange(len(used))
+    rows = np.flatnonzero(col_of[place] >= 0)
+    at = place[rows]
+    turn = np.stack([-(v[rows] - mean_v[at]), u[rows] - mean_u[at]], axis=1)
+    cols = np.zeros((n, 2, len(used), 3))  # row (centre, axis), column (slice, move)
+    gi = col_of[at]
+    wr = w[rows]
+    cols[rows, :, gi, 0] = np.einsum("nij,...nj->ni", wr, np.array([1.0, 0.0])[None, :])
+    cols[rows, :, gi, 1] = np.einsum("nij,...nj->ni", wr, np.array([0.0, 1.0])[None, :])
+    cols[rows, :, gi, 2] = np.einsum("nij,...nj->ni", wr, turn)
+    return cols.reshape(2 * n, 3 * len(used)), used
 
 
 def _without_any_slice(frame: FrameModel, obs: Observations, w: np.ndarray, r: np.ndarray, j: np.ndarray,

@@ -457,10 +457,12 @@ def _error_components(frame, obs: Observations, w: np.ndarray, kind: np.ndarray,
             # leaves no residual).
             pos = np.einsum("ni,ni->n", obs.plane_point_lps, obs.normal)
             slope = np.zeros((n, 2, len(tubes), 2))
-            for ti, t in enumerate(tubes):
-                m = obs.tube == t
-                if counts[t] >= _TUBE_MIN_SLICES:
-                    slope[np.flatnonzero(m), :, ti, :] = w[m] * (pos[m] - pos[m].mean())[:, None, None]
+            mean_pos = np.zeros(len(frame.tubes))
+            for t in tubes[counts[tubes] >= _TUBE_MIN_SLICES]:  # each tube's mean position, tube by tube
+                mean_pos[t] = pos[obs.tube == t].mean()
+            rows = np.flatnonzero(counts[obs.tube] >= _TUBE_MIN_SLICES)
+            slope[rows, :, np.searchsorted(tubes, obs.tube[rows]), :] = (
+                w[rows] * (pos[rows] - mean_pos[obs.tube[rows]])[:, None, None])
             comps.append(_Component("tube slope", basis=slope.reshape(2 * n, 2 * len(tubes))))
     return comps
 
@@ -707,7 +709,7 @@ def pose_uncertainty(
     components = _error_components(frame, obs, w, kind, group_by_kind, tube_effect)
     scales, scale_cov = variance_components(res, jac, components)
     # Pose covariance per unit scale of each component: (J^T J)^-1 J^T C_k J (J^T J)^-1.
-    parts = np.array([jtj_inv @ (jac.T @ c.times(jac)) @ jtj_inv for c in components])
+    parts = jtj_inv @ (jac.T @ np.stack([c.times(jac) for c in components])) @ jtj_inv
     parts = 0.5 * (parts + np.transpose(parts, (0, 2, 1)))
     noise_sd, tube_sd = {}, 0.0
     for sc, name in zip(scales, (c.name for c in components)):

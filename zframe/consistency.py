@@ -75,7 +75,7 @@ from .geometry import FrameModel
 from .observations import Observations
 from .robust import Estimator, RobustFit
 from .slices import slice_ranges
-from .solving import ResidualModel, whitening
+from .solving import ResidualModel, _cross, whitening
 from .transform import RigidTransform, rotation_angle_deg
 
 __all__ = ["ConsistencyParams", "MotionTest", "detect_motion", "keep_larger_group", "pose_difference",
@@ -306,16 +306,17 @@ class _ErrorModel:
         scales, scale_cov = variance_components(left, u, self.components)
         bt = np.swapaxes(b, -1, -2)
         terms = np.stack([bt @ c.times(b) for c in self.components], axis=1)  # (S, K, m, m)
+        t = np.trace(terms, axis1=-2, axis2=-1)  # (S, K)
+        beb = sum(scales[:, k, None, None] * terms[:, k] for k in range(len(self.components)))
+        beb2 = np.sum(beb * beb, axis=(-2, -1))
         out = []
-        for gain, sc, cov, tk in zip(gains, scales, scale_cov, terms):
-            t = np.array([float(np.trace(x)) for x in tk])
-            mean = float(sc @ t)
+        for gain, sc, cov, ts, b2 in zip(gains, scales, scale_cov, t, beb2.tolist()):
+            mean = float(sc @ ts)
             if mean <= 0:
                 out.append((float("inf"), 0.0))
                 continue
-            beb = sum(s * x for s, x in zip(sc, tk))
-            nu1 = 2.0 * mean**2 / max(2.0 * float(np.sum(beb * beb)), 1e-300)  # var g = 2 tr((B^T E B)^2)
-            var_mean = float(t @ cov @ t)
+            nu1 = 2.0 * mean**2 / max(2.0 * b2, 1e-300)  # var g = 2 tr((B^T E B)^2)
+            var_mean = float(ts @ cov @ ts)
             nu2 = 2.0 * mean**2 / var_mean if var_mean > 0 else 1e6
             f_stat = gain / mean
             out.append((f_stat, float(fdtrc(nu1, min(nu2, 1e6), f_stat))))
@@ -327,7 +328,7 @@ def _effect(frame: FrameModel, pose: RigidTransform, delta: np.ndarray) -> tuple
     pose change ``delta`` (rotation vector about the LPS axes through the LPS origin, rad,
     then a shift, mm: the parameters of :mod:`zframe.uncertainty`)."""
     pts = pose.apply(np.vstack([frame.starts, frame.ends]))
-    disp = np.cross(delta[:3], pts) + delta[3:]
+    disp = _cross(delta[:3], pts) + delta[3:]
     return float(np.sqrt(np.mean(np.sum(disp**2, axis=1)))), float(np.degrees(np.linalg.norm(delta[:3])))
 
 
@@ -607,7 +608,7 @@ def _jackknife_se(frame, pose, j, r, in_a, obs) -> float:
     mean = reps.mean(0)
     # Displacements of the tube ends under each replicate's deviation from the mean.
     pts = pose.apply(np.vstack([frame.starts, frame.ends]))
-    dev = [np.cross(d[:3], pts) + d[3:] for d in reps - mean]
+    dev = [_cross(d[:3], pts) + d[3:] for d in reps - mean]
     var = (n - 1) / n * np.sum([np.mean(np.sum(v**2, axis=1)) for v in dev])
     return float(np.sqrt(var))
 

@@ -58,7 +58,7 @@ from .observations import Observations
 from .plane import SliceStack
 from .refine import LabelledFit, label_observations
 from .robust import Estimator, RobustFit
-from .solving import ResidualModel, in_plane_residuals_mm, whitening
+from .solving import ResidualModel, _cross, in_plane_residuals_mm, whitening
 from .symmetry import Symmetry, frame_symmetries
 from .transform import RigidTransform, rotation_angle_deg
 
@@ -598,7 +598,7 @@ def _explained_counts(hyps: list, frame: FrameModel) -> list[int]:
 
 def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
     """Angle between two unit vectors, degrees (atan2: exact near 0 and 180 as well)."""
-    return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b)), float(a @ b))))
+    return float(np.degrees(np.arctan2(np.linalg.norm(_cross(a, b)), float(a @ b))))
 
 
 def _apply_hints(cands: list, frame: FrameModel, hints: PoseHints, params: HypothesisParams):

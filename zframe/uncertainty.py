@@ -553,9 +553,10 @@ def _variance_components(res: np.ndarray, jac: np.ndarray, cs: ComponentSet) -> 
     scale_cov = np.zeros((n_s, k_n, k_n))
     groups: dict = {}  # fits by their active components
     a_invs = []
+    first = np.linalg.svd(a)  # every fit's first SVD (all components active) at once
     for s in range(n_s):
         b = np.array([c.quad(res[s]) for c in components])
-        scales[s], active, a_inv = _nonnegative_scales(a[s], b)
+        scales[s], active, a_inv = _nonnegative_scales(a[s], b, tuple(x[s] for x in first))
         a_invs.append(a_inv)
         if active:
             groups.setdefault(tuple(active), []).append(s)
@@ -577,17 +578,18 @@ def _variance_components(res: np.ndarray, jac: np.ndarray, cs: ComponentSet) -> 
     return scales, scale_cov
 
 
-def _nonnegative_scales(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, list, np.ndarray]:
+def _nonnegative_scales(a: np.ndarray, b: np.ndarray, svd_a=None) -> tuple[np.ndarray, list, np.ndarray]:
     """Solve ``a s = b`` for the scales (least squares, minimum norm), dropping the most
     negative component and re-solving until none is negative: ``(scales, active,
     pinv(a[active, active]))``. One SVD per active set (``numpy.linalg.lstsq``'s and
-    ``pinv``'s cutoffs: ``eps max(shape)`` and ``1e-15`` of the largest singular value)."""
+    ``pinv``'s cutoffs: ``eps max(shape)`` and ``1e-15`` of the largest singular value);
+    ``svd_a``: ``numpy.linalg.svd(a)`` when the caller has it."""
     k_n = len(b)
     active = list(range(k_n))
     scales = np.zeros(k_n)
     while active:
         sub_a = a if len(active) == k_n else a[active][:, active]
-        u, sv, vt = np.linalg.svd(sub_a)
+        u, sv, vt = svd_a if svd_a is not None and len(active) == k_n else np.linalg.svd(sub_a)
         values = sv.tolist()
         top = values[0] if values else 0.0
         cut_ls, cut_pi = np.finfo(float).eps * len(active) * top, 1e-15 * top

@@ -54,6 +54,7 @@ import numpy as np
 
 from .geometry import FrameModel
 from .plane import SlicePlane
+from .robust import _median  # numpy.median's value of a 1-D array, without its overhead
 from .transform import RigidTransform
 
 __all__ = ["MIN_AGREEING_SHARE", "MIN_SECTIONS", "PERPENDICULAR_TAN2", "PRIOR_BAND", "PRIOR_WEIGHT", "Section", "StackShape", "measure_sections", "measure_stack_sections", "nominal_shape",
@@ -246,7 +247,7 @@ def _nominal_blur(sections: list[Section]) -> float:
     moment over the model disc's ``r^2 / 4`` (bounded below so the disc stays positive)."""
     excess = np.array([s.across - s.radius_mm**2 / 4.0 for s in sections])
     floor = -0.5 * min(s.radius_mm**2 / 4.0 for s in sections)
-    return max(float(np.median(excess)), floor)
+    return max(_median(excess), floor)
 
 
 def _consensus_q(tilted: list[Section], c: np.ndarray, q_votes: list, q_prior: float, shift, tol: float) -> float:
@@ -267,8 +268,8 @@ def _consensus_q(tilted: list[Section], c: np.ndarray, q_votes: list, q_prior: f
     t2 = np.array([s.tan2 for s in tilted])
     along = np.array([s.along for s in tilted])
 
-    tan2 = float(np.median([s.tan2 for s in tilted]))
-    base = float(np.median(dcd))
+    tan2 = _median(np.array([s.tan2 for s in tilted], float))
+    base = _median(dcd)
     cands = np.array([q for q in sorted(set(q_votes) | {q_prior}) if not q <= 0], float)
     if not len(cands):
         return q_prior
@@ -290,7 +291,7 @@ def _consensus_q(tilted: list[Section], c: np.ndarray, q_votes: list, q_prior: f
             best = (key, cand, on[i])
     _, cand, members = best
     votes = [v for v, m in zip(q_votes, members) if m] + ([q_prior] * PRIOR_WEIGHT if prior_agrees(cand) else [])
-    return float(np.median(votes)) if votes else float(cand)
+    return _median(np.array(votes, float)) if votes else float(cand)
 
 
 def _agreeing_share(tilted: list[Section], c: np.ndarray, q: float, shift, tol: float) -> float:
@@ -320,7 +321,7 @@ def stack_shape(sections: list[Section], thickness_mm: float, tol: float = 1.33)
     -------
     StackShape
     """
-    r_ref = float(np.median([s.radius_mm for s in sections]))
+    r_ref = _median(np.array([s.radius_mm for s in sections], float))
     blur = _nominal_blur(sections)
     c_prior = (r_ref**2 / 4.0 + blur) * np.eye(2)
     q_prior = r_ref**2 / 4.0 + thickness_mm**2 / 12.0

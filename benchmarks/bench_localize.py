@@ -14,7 +14,10 @@ What it measures, every figure in the run that prints it:
   ``zframe`` package (``git archive``) (default c3bf5da, the ``integ`` commit the issue-21 detection
   work started from; 57bb2bd is the last commit before issue 20/21's pipeline work), extracted once into
   the cache folder. The two versions alternate ``--rounds`` times so that
-  a change of the machine's load hits both alike.
+  a change of the machine's load hits both alike. The stages after detection are also
+  timed as CPU (``time.process_time`` of ``localize_detections`` on each case's own
+  detections), which the other processes of a shared machine disturb less than the
+  wall times.
 - **import**: seconds to import ``zframe.localization`` in a fresh process, each version.
 - **3D Slicer**: the ZFrameRegistration module's scripted core, ``Registration.py``'s
   ``ZFrameRegistration.Register()``, timed on CoverTemplateMasked slices 5-11 (7 slices)
@@ -88,6 +91,23 @@ def _worker(data: Path, runs: int) -> dict:
         out["cases"][name]["n_slices"] = vol.n_slices
         t = _timings(first)
         out["cases"][name]["first_post_s"] = [t["total"] - t["detect"]]
+        out["cases"][name]["post_cpu_s"] = _post_cpu(vol, first, runs)
+    return out
+
+
+def _post_cpu(vol, loc, runs: int) -> list:
+    """CPU seconds (this process, ``time.process_time``) of the stages after detection,
+    ``localize_detections`` on ``loc``'s own detections, per run: less disturbed by the
+    machine's load than the wall times (the other processes' time is not counted)."""
+    try:
+        from zframe.localization import localize_detections
+    except ImportError:  # a version before it
+        return []
+    out = []
+    for _ in range(max(runs, 1)):
+        t0 = time.process_time()
+        localize_detections(vol, loc.stages.detections, "z001", loc.request)
+        out.append(time.process_time() - t0)
     return out
 
 
@@ -261,6 +281,11 @@ def _table(before: dict, after: dict, case: str) -> list[str]:
                  f"{_stat(post)[0]:.2f} ms median (min {_stat(post)[1]:.2f}), before "
                  f"{_stat([t - d for t, d in zip(b['total'], b['detect'])])[0]:.2f} ms "
                  f"(min {_stat([t - d for t, d in zip(b['total'], b['detect'])])[1]:.2f})")
+    if a.get("post_cpu_s") and b.get("post_cpu_s"):
+        (cb, cbn), (ca, can) = _stat(b["post_cpu_s"]), _stat(a["post_cpu_s"])
+        lines.append(f"  the stages after detection, CPU (localize_detections on the same detections, process time): "
+                     f"before {cb:.2f} ms median (min {cbn:.2f}), after {ca:.2f} ms (min {can:.2f}); "
+                     f"after/before {ca / cb:.2f} median, {can / cbn:.2f} min")
     if "first_post_s" in a and "first_post_s" in b:
         lines.append(f"  a fresh process's first call, the stages after detection (one per round): before "
                      f"{_stat(b['first_post_s'])[0]:.1f} ms median, after {_stat(a['first_post_s'])[0]:.1f} ms")

@@ -277,16 +277,12 @@ class _ErrorModel:
     def split_basis(self, in_a: np.ndarray, ua: np.ndarray, ub: np.ndarray) -> np.ndarray:
         """The orthonormal columns of one split's alternative (rows ``in_a`` in the first
         group; ``ua``, ``ub`` orthonormal bases of the groups' Jacobian columns, in their
-        own rows), for :meth:`test`."""
+        own rows), for :meth:`test_many`."""
         n = len(in_a)
         u = np.zeros((n, ua.shape[1] + ub.shape[1]))
         u[in_a, :ua.shape[1]] = ua
         u[~in_a, ua.shape[1]:] = ub
         return u
-
-    def split_test(self, gain: float, in_a: np.ndarray, ua: np.ndarray, ub: np.ndarray) -> tuple[float, float]:
-        """``(g / E[g], p)`` of one split (:meth:`split_basis`)."""
-        return self.test(gain, self.split_basis(in_a, ua, ub))
 
     def test(self, gain: float, u: np.ndarray) -> tuple[float, float]:
         """``(g / E[g], p)`` of the gain ``g = r^T P r`` of any alternative whose

@@ -244,6 +244,14 @@ def _projection_gain(j: np.ndarray, r: np.ndarray, basis: bool = False):
     return out + (u,) if basis else out
 
 
+#: The motion test estimates its splits' nulls together (stacked products), in stacks of
+#: at most this many bytes per ``2N x 2N`` matrix (each split's ``M E M``, a few of them
+#: alive at a time): all of a short slab's splits at once, one by one on a long slab with
+#: many centres, so that the test's memory stays that of one split (issue 21: a
+#: localization allocates less than a float64 copy of its volume).
+_STACK_BYTES = 1 << 19
+
+
 @dataclass(frozen=True, eq=False)
 class _ErrorModel:
     """The residuals' error covariance as :mod:`zframe.uncertainty` measures it (its
@@ -291,7 +299,12 @@ class _ErrorModel:
 
     def test_many(self, gains, u: np.ndarray) -> list[tuple[float, float]]:
         """:meth:`test` of ``S`` alternatives of as many columns each at once (``u``
-        ``(S, 2N, m)``), each result the same, bit for bit, as alone."""
+        ``(S, 2N, m)``), each result the same, bit for bit, as alone; in stacks of at
+        most :data:`_STACK_BYTES` per ``2N x 2N`` matrix."""
+        n_rows = u.shape[-2]
+        step = max(1, _STACK_BYTES // (8 * n_rows * n_rows))
+        if len(u) > step:
+            return [t for i in range(0, len(u), step) for t in self.test_many(gains[i:i + step], u[i:i + step])]
         from .uncertainty import variance_components
 
         ut = np.swapaxes(u, -1, -2)

@@ -492,6 +492,12 @@ def variance_components(res: np.ndarray, jac: np.ndarray, components) -> tuple[n
     return _variance_components(np.asarray(res), np.asarray(jac), cs)
 
 
+#: A :class:`ComponentSet` keeps its dense ``2N x 2N`` matrices up to this size (bytes
+#: each): every split of a short slab's motion test reuses them, while a long slab's
+#: (hundreds of centres) are made again per split rather than held (memory, issue 21).
+_DENSE_KEPT_BYTES = 1 << 17
+
+
 class ComponentSet:
     """Error components (:func:`error_components`) with what their variance-component
     estimates need whatever the fit: ``tr(C_j C_k)`` and each dense ``C_k``, computed
@@ -519,10 +525,13 @@ class ComponentSet:
         return self._pair
 
     def dense(self, k: int) -> np.ndarray:
-        """``C_k`` as a ``2N x 2N`` matrix."""
-        if k not in self._dense:
-            self._dense[k] = self.components[k].dense()
-        return self._dense[k]
+        """``C_k`` as a ``2N x 2N`` matrix (kept when at most :data:`_DENSE_KEPT_BYTES`)."""
+        if k in self._dense:
+            return self._dense[k]
+        out = self.components[k].dense()
+        if out.nbytes <= _DENSE_KEPT_BYTES:
+            self._dense[k] = out
+        return out
 
 
 def _variance_components(res: np.ndarray, jac: np.ndarray, cs: ComponentSet) -> tuple[np.ndarray, np.ndarray]:

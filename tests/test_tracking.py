@@ -151,15 +151,16 @@ def test_after_a_move_the_pose_comes_from_the_new_images_and_tightens(step_track
 
 def _track_both(tp):
     """The same images through a tracker that answers still images before the window's
-    refit (``defer_refit=True``) and one that refits first (the default)."""
+    trust stages (``defer_refit=True``) and one that refits first (``defer_refit=False``)."""
     from zframe.tracking import TrackParams
 
-    fast, slow = Tracker(tp.scenario.frame, params=TrackParams(defer_refit=True)), Tracker(tp.scenario.frame)
+    fast = Tracker(tp.scenario.frame, params=TrackParams(defer_refit=True))
+    slow = Tracker(tp.scenario.frame, params=TrackParams(defer_refit=False))
     out = []
     for im, t in zip(tp.images, tp.times_s):
         answer = fast.update(im.volume.voxels[0], _geo(im.volume), float(t))
-        window = fast.window_volume()  # (the window of the answer's pose, before the refit)
         refit = fast.refit()
+        window = fast.window_volume()  # (the window after the refit: the answer's, when the checks passed)
         out.append((answer, window, refit, slow.update(im.volume.voxels[0], _geo(im.volume), float(t))))
     return out
 
@@ -170,12 +171,13 @@ def _same_pose(a, b):
     return bool(np.array_equal(a.matrix, b.matrix))
 
 
-def test_an_answer_before_the_refit_changes_no_decision_and_its_pose_is_the_window_before_it(step_track):
-    """Deferring the refit (the answer first) must keep every decision of the refit-first
+def test_an_answer_before_the_trust_stages_is_the_refit_first_update(step_track):
+    """Answering before the trust stages must keep every decision of the refit-first
     tracker: after each refit the two are the same (state, pose bit for bit, window);
-    a deferred answer says settled at the window's pose before its image, only where the
-    refit-first tracker was settled before that image, and its pose is ``localize`` on
-    its ``slices``."""
+    an early answer says settled with the pose of the window *with* its image (not one
+    image behind), which is the refit-first tracker's pose at that image, bit for bit,
+    and ``localize`` on its ``slices`` (1e-6 mm); its uncertainty is labelled as the
+    last full refit's."""
     tp, _ = step_track
     pts, prev, deferred = None, None, 0
     for k, (answer, (vol, idx), refit, slow) in enumerate(_track_both(tp)):
@@ -184,19 +186,25 @@ def test_an_answer_before_the_refit_changes_no_decision_and_its_pose_is_the_wind
         assert _same_pose(done.frame_to_lps, slow.frame_to_lps), k
         if refit is None:
             assert answer.pending == () and answer.pose_from in ("refit", None)
+            assert answer.uncertainty_from == () and answer.to_dict()["uncertainty_from"] in ("pose", None)
         else:
             deferred += 1
             assert answer.state == "settled" and answer.pending == (answer.index,), k
-            assert answer.pose_from == "refit before this image" and answer.to_dict()["pending"] == [answer.index]
-            assert answer.slices == tuple(sorted(idx)) and answer.index not in answer.slices
-            assert prev.state == "settled" and _same_pose(answer.frame_to_lps, prev.frame_to_lps), k
+            assert answer.pose_from == "warm refit, checks pending" and answer.to_dict()["pending"] == [answer.index]
+            # Current: the answer is the refit-first tracker's update at this image.
+            assert (answer.state, answer.slices) == (slow.state, slow.slices) and answer.index in answer.slices, k
+            assert _same_pose(answer.frame_to_lps, slow.frame_to_lps), k
+            assert answer.slices == tuple(sorted(idx)) and answer.n_centres == slow.n_centres, k
+            # Its uncertainty: the last full refit's, and said so.
+            assert prev.state == "settled" and answer.uncertainty.to_dict() == prev.uncertainty.to_dict(), k
+            assert answer.uncertainty_from == prev.slices and answer.to_dict()["uncertainty_from"] == list(prev.slices)
             if pts is None:  # (an answer against localize on its slices: a refit's pose, not a prediction)
                 model = Tracker("z001").frame_model
                 pts = np.vstack([model.starts, model.ends])
                 loc = localize(vol, frame="z001")
                 assert loc.ok and np.abs(loc.pose.apply(pts) - answer.frame_to_lps.apply(pts)).max() < 1e-6
         prev = slow
-    assert deferred >= 8  # most still images of a settled window are answered before the refit
+    assert deferred >= 8  # most still images of a settled window are answered before the trust stages
 
 
 def test_still_frame_is_not_called_moving():
@@ -324,9 +332,12 @@ def test_cli_replay_writes_one_update_per_image(written, tmp_path):
     # Which updates were answered before the window's refit with their image, honestly:
     for x in lines:
         assert x["pose_from"] == (None if x["frame_to_lps"] is None else
-                                  "refit before this image" if x["pending"] else "refit"), x
+                                  "warm refit, checks pending" if x["pending"] else "refit"), x
         assert x["pending"] in ([], [x["index"]]) and (not x["pending"] or (x["state"] == "settled"
-                                                                            and x["index"] not in x["slices"]))
+                                                                            and x["index"] in x["slices"]))
+        assert x["uncertainty_from"] == (None if x["uncertainty"] is None else "pose" if not x["pending"] else
+                                         x["uncertainty_from"]) and (not x["pending"] or
+                                                                     x["index"] not in x["uncertainty_from"]), x
     assert any(x["pending"] for x in lines) and any(x["pose_from"] == "refit" for x in lines)
     ras = np.array(lines[-1]["frame_to_ras"])
     lps = np.array(lines[-1]["frame_to_lps"])
@@ -708,8 +719,8 @@ def test_an_unexpected_failure_inside_the_tracker_costs_one_lost_update(monkeypa
     monkeypatch.setattr(stages, "warm", broken)
     caplog.set_level(logging.ERROR, logger="zframe.tracking")
     up = tracker.update(tp.images[0].volume.voxels[0], _geo(tp.images[0].volume), 10.0)
-    # A still image of a settled window is answered before the refit that fails (the
-    # answer's pose is the window's before it); the failure costs the refit's update.
+    # A still image of a settled window is answered before the trust stages, which fail
+    # (the answer's pose is the window's warm refit with it); the failure costs the refit's update.
     assert up.pending == (4,) and up.state == "settled" and tracker.pending
     up = tracker.refit()
     assert up.state == "lost" and up.frame_to_lps is None and "boom" in up.reason and "boom" in caplog.text

@@ -222,8 +222,8 @@ def refine(volume: Volume, detections: dict, prior: RigidTransform, settings: Se
     return _window_fit(loc, "refine", t0)
 
 
-def warm(volume: Volume, detections: dict, labels: dict, prior: RigidTransform, settings: Settings
-         ) -> tuple[WindowFit | None, str]:
+def warm(volume: Volume, detections: dict, labels: dict, prior: RigidTransform, settings: Settings,
+         start: LabelledFit | None = None) -> tuple[WindowFit | None, str]:
     """The window's pose by the warm route (module docstring), or why it cannot be taken.
 
     Parameters
@@ -239,6 +239,10 @@ def warm(volume: Volume, detections: dict, labels: dict, prior: RigidTransform, 
     prior : RigidTransform
         That pose, frame -> LPS (mm).
     settings : Settings
+    start : LabelledFit, optional
+        :func:`warm_start`'s fit of these same arguments, when the caller already made
+        it (the tracker's early answer, :meth:`~zframe.tracking.Tracker.update` with
+        ``TrackParams(defer_refit=True)``): not made again.
 
     Returns
     -------
@@ -251,9 +255,10 @@ def warm(volume: Volume, detections: dict, labels: dict, prior: RigidTransform, 
     """
     t0 = time.perf_counter()
     stack = SliceStack.from_volume(volume)
-    start, why = warm_start(stack, detections, labels, prior, settings)
     if start is None:
-        return None, why
+        start, why = warm_start(stack, detections, labels, prior, settings)
+        if start is None:
+            return None, why
     t_start = time.perf_counter()
     loc = localize_detections(stack, detections, settings.frame, _request(volume, settings), settings.params,
                               start=start)

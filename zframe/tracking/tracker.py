@@ -74,6 +74,8 @@ from ..geometry import FrameModel, load_frame
 from ..localization import LocalizeParams
 from ..matching import CrossingStatus, label_by_pose
 from ..observations import from_labels
+from ..plane import SliceStack
+from ..solving import in_plane_residuals_mm
 from ..transform import RigidTransform
 from . import stages
 from .images import SAME_POSITION_MM, SliceGeometry, TrackedImage, same_grid, window_volume
@@ -205,12 +207,19 @@ class TrackUpdate:
     images : tuple of int
         Indices of the images of this update (a multi-slice message gives several).
     pending : tuple of int
-        Images tested against the pose (the move tests let them pass) but not yet in
-        its fit: the update was answered before the window's refit with them
-        (``TrackParams.defer_refit``). Empty: the pose is the window's refit with every
-        image of the update (or there is no pose).
+        Images whose trust stages have not run yet (``TrackParams.defer_refit``): the
+        pose is the window's fit *with* them (the window's centres refitted from the
+        last pose, the fit ``localize``'s refine stage reaches; its split test in time
+        passed), and ``localize``'s later stages on it (hypotheses, consistency,
+        uncertainty, judge) run after the answer (:meth:`Tracker.refit`); when they
+        pass, the settled pose is this one, bit for bit. Empty: the pose is the
+        window's full refit with every image of the update (or there is no pose).
     timings_ms : dict
         Milliseconds per stage of this update.
+    uncertainty_from : tuple of int
+        With ``pending``: the images of the full refit whose uncertainty this is (the
+        last one, without the pending image: its covariance, slightly wider than the
+        window's with it); empty: the uncertainty is the pose's own.
     """
 
     index: int
@@ -228,16 +237,18 @@ class TrackUpdate:
     images: tuple = ()
     timings_ms: dict = field(default_factory=dict)
     pending: tuple = ()
+    uncertainty_from: tuple = ()
 
     @property
     def pose_from(self) -> str | None:
-        """Where the pose comes from: ``"refit"`` (the window's refit with this update's
-        image(s): ``localize`` on ``slices``), ``"refit before this image"`` (the
-        window's refit without the ``pending`` image(s), which passed the move tests
-        against it: still ``localize`` on ``slices``), or None (no pose)."""
+        """Where the pose comes from: ``"refit"`` (the window's full refit with this
+        update's image(s): ``localize`` on ``slices``), ``"warm refit, checks pending"``
+        (the window's centres with the ``pending`` image refitted from the last pose,
+        split test passed, ``localize``'s later stages still to run: ``localize`` on
+        ``slices`` when they pass), or None (no pose)."""
         if self.frame_to_lps is None:
             return None
-        return "refit before this image" if self.pending else "refit"
+        return "warm refit, checks pending" if self.pending else "refit"
 
     @property
     def frame_to_ras(self) -> RigidTransform | None:
@@ -276,6 +287,8 @@ class TrackUpdate:
             "images": [int(i) for i in self.images],
             "pose_from": self.pose_from,
             "pending": [int(i) for i in self.pending],
+            "uncertainty_from": None if u is None else (
+                "pose" if not self.uncertainty_from else [int(i) for i in self.uncertainty_from]),
             "timings_ms": {k: round(float(v), 3) for k, v in self.timings_ms.items()},
         }
 
@@ -358,7 +371,6 @@ class Tracker:
         self._late = 0  # images refused in a row as stamped before the last accepted one
         self._pending: tuple | None = None  # a still image answered before the window's refit with it
         self._overturned: TrackUpdate | None = None  # that refit, when it found a move the answer could not
-        self._calm = None  # the fit whose split test was far from a move (defer_split_margin)
         self.last: TrackUpdate | None = None
         #: The update the last deferred refit gave (:meth:`refit`), or None.
         self.refitted: TrackUpdate | None = None
@@ -393,10 +405,10 @@ class Tracker:
         if self._pending is None:
             return None
         t0 = time.perf_counter()
-        e, args = self._pending
+        e, args, warm = self._pending
         self._pending = None
         try:
-            update = self._complete(e, *args)
+            update = self._complete(e, *args, warm=warm)
         except Exception as exc:  # noqa: BLE001 - as in update(): the stream goes on, without a doubtful pose
             update = self._failed(e, exc)
         t1 = time.perf_counter()
@@ -502,6 +514,7 @@ class Tracker:
             timings["refit of the image before"] = 1e3 * (t_refit - t0)
         if not update.pending:  # (an answer before the refit: the last fit's stage times are not this update's)
             timings.update(self._fit_timings())
+        timings.update(update.timings_ms)
         turned, self._overturned = self._overturned, None
         if turned is not None and update.state == "settled" and self._moved_at is not None:
             # The move found after the last answer went out is reported now: this update
@@ -571,17 +584,54 @@ class Tracker:
                 return self._moved(e, pair, f"moved (the last two images together): {pair.describe()}",
                                    also=prev_entry)
         doubt = test if test.doubt else (pair if pair is not None and pair.doubt else None)
+        warm = None
         if defer and doubt is None and self._can_defer():
-            # The question that matters is answered: this image agrees with the settled
-            # window's pose. Report that pose now; the window's refit with this image
-            # follows (refit(), or the next update), and goes on exactly as below.
-            self._pending = (e, (prior, test, obs, assignment))
-            window = self._report(e, "settled", "", test)
-            return _with(window, pending=(e.image.index,),
-                         reason=f"still: image {e.image.index} agrees with the settled pose of images "
-                                f"{_span(window.slices)} (move tests alone and with the image before); the window's "
-                                "refit with it follows")
-        return self._complete(e, prior, test, obs, assignment, doubt, doubt is test)
+            answer, warm = self._answer_early(e, prior, test, obs, assignment)
+            if answer is not None:
+                return answer
+        return self._complete(e, prior, test, obs, assignment, doubt, doubt is test, warm=warm)
+
+    def _answer_early(self, e: _Entry, prior: RigidTransform, test: MoveTest, obs, assignment):
+        """The answer before the trust stages (``TrackParams.defer_refit``): the window
+        with this image refitted from the pose (:func:`stages.warm_start`, the fit
+        ``localize``'s refine stage reaches) and its split test in time; when both
+        pass, the update says settled at that pose, and ``localize``'s later stages on
+        it (hypotheses, consistency, uncertainty, judge) run in :meth:`refit`.
+
+        Returns (update or None, the warm start for the refit: ``(fit or None, why)``,
+        or None when it was not tried)."""
+        t0 = time.perf_counter()
+        window = _joined(self._window, e, self.params.max_window_images)
+        vol, ordered, raw = self._volume(window)
+        labels, why = self._warm_labels(window, ordered, e, assignment)
+        if labels is None:
+            return None, (None, why)
+        stack = SliceStack.from_volume(vol)
+        start, why = stages.warm_start(stack, raw, labels, prior, self.settings)
+        if start is None:
+            return None, (None, why)
+        t_start = time.perf_counter()
+        inliers = start.fit.inliers
+        kept = start.observations.select(inliers)
+        image_of = np.array([im.index for im in ordered], int)
+        split = test_split(self.frame_model, start.pose, kept, image_of[start.observations.slice_index[inliers]],
+                           self.params.motion)
+        t_split = time.perf_counter()
+        if split.moved or split.p_value < min(1.0, self.params.defer_split_margin * split.threshold_p):
+            return None, (start, "")  # (the refit now: its split test is near a move, or finds one)
+        self._pending = (e, (prior, test, obs, assignment), (start, ""))
+        r = np.linalg.norm(in_plane_residuals_mm(start.pose, self.frame_model, kept), axis=1)
+        slices = tuple(sorted(int(i) for i in image_of))
+        last = self._fit
+        return TrackUpdate(
+            e.image.index, e.image.time_s, "settled", start.pose, last.uncertainty, slices, 0.0,
+            f"still: image {e.image.index} agrees with the settled pose (move tests alone and with the image "
+            f"before); the window with it refitted from that pose (the fit localize's refine stage reaches) and "
+            f"not split in time (p = {split.p_value:.1e}, limit {split.threshold_p:.1e}); localize's checks on it "
+            f"follow (the uncertainty is the last full refit's, of images {_span(sorted(last.images))})",
+            test, None, int(np.count_nonzero(inliers)), float(np.sqrt(np.mean(np.square(r)))) if len(r) else None,
+            pending=(e.image.index,), uncertainty_from=tuple(sorted(int(i) for i in last.images)),
+            timings_ms={"warm start": 1e3 * (t_start - t0), "split test": 1e3 * (t_split - t_start)}), None
 
     def _can_defer(self) -> bool:
         """The answer may come before the refit: the window is settled, its pose is its
@@ -590,12 +640,12 @@ class Tracker:
         image was left out just before (the next one decides a move then), and the
         window's split test at that refit was far from a move (``defer_split_margin``)."""
         fit = self._fit
-        return (self._state == "settled" and fit is not None and fit.ok and self._spoilt is None and fit is self._calm
+        return (self._state == "settled" and fit is not None and fit.ok and self._spoilt is None
                 and bool(self._window) and tuple(sorted(fit.images)) == tuple(sorted(w.image.index for w in self._window))
                 and not _thin(fit.uncertainty))
 
     def _complete(self, e: _Entry, prior: RigidTransform, test: MoveTest, obs, assignment,
-                  doubt: MoveTest | None = None, alone: bool = True) -> TrackUpdate:
+                  doubt: MoveTest | None = None, alone: bool = True, warm=None) -> TrackUpdate:
         """A still image (its move tests passed) joins the window, which is refitted; one
         in doubt (``doubt``: :attr:`MoveTest.doubt`) joins it too, without a pose vouched
         for at it."""
@@ -603,7 +653,7 @@ class Tracker:
         self._prev = (e, self._fit, obs)
         self._add(e)
         self._since_change += 1
-        fit = self._fit_window(prior, (e, assignment))
+        fit = self._fit_window(prior, (e, assignment), warm)
         if fit is None or not fit.ok:
             if fit is not None and fit.moved:  # the window itself shows two poses: restart from this image
                 return self._moved(e, test, f"the window's slices disagree: {fit.error}")
@@ -642,7 +692,6 @@ class Tracker:
             return self._restart(e, fit, split)
         self._spoilt = None
         self._fit = fit
-        self._calm = fit if split.p_value >= min(1.0, self.params.defer_split_margin * split.threshold_p) else None
         if doubt is not None:
             return self._doubt(e, test, doubt, alone)
         return self._report(e, self._settle_state(), self._settle_reason(), test)
@@ -654,7 +703,6 @@ class Tracker:
         first.) It joins the window as any still image (its evidence counts for the
         next image's pair test and the window's split test), but the window's pose is
         not vouched for at it: no pose for this image; the next image decides."""
-        self._calm = None  # (the next image is not answered before its refit)
         state = "moving" if self._state == "moving" else "acquiring"
         which = "this image" if alone else "this image and the one before together"
         return self._report(e, state, f"in doubt: {which} passed the move test but only just: {doubt.describe()} "
@@ -706,29 +754,33 @@ class Tracker:
 
     def _add(self, e: _Entry) -> None:
         """Into the window: replacing an image at the same position, oldest out beyond the cap."""
-        pos = e.image.geometry.position_mm
-        self._window = [w for w in self._window if abs(w.image.geometry.position_mm - pos) > SAME_POSITION_MM]
-        self._window.append(e)
-        if len(self._window) > self.params.max_window_images:
-            self._window = self._window[-self.params.max_window_images:]
+        self._window = _joined(self._window, e, self.params.max_window_images)
 
-    def _volume(self):
-        vol, ordered = window_volume([w.image for w in self._window])
-        by_index = {w.image.index: w for w in self._window}
+    def _volume(self, window: list | None = None):
+        """The window's (or ``window``'s) volume, its images in volume order, and their
+        detections by volume slice."""
+        window = self._window if window is None else window
+        vol, ordered = window_volume([w.image for w in window])
+        by_index = {w.image.index: w for w in window}
         raw = {k: by_index[im.index].detections for k, im in enumerate(ordered)}
         return vol, ordered, raw
 
-    def _fit_window(self, prior: RigidTransform | None, new: tuple | None = None) -> stages.WindowFit | None:
+    def _fit_window(self, prior: RigidTransform | None, new: tuple | None = None, warm=None
+                    ) -> stages.WindowFit | None:
         """The window's pose: by the warm route when ``new`` (the image just added and its
         labels by ``prior``) and the last fit's labels of the other images open it
         (:func:`stages.warm`), else ``localize`` on the window (with ``prior`` as the
-        ``near`` hint when that fails without it)."""
+        ``near`` hint when that fails without it). ``warm``: the warm start of this
+        window already made (``(LabelledFit, "")``) or found closed (``(None, why)``)."""
         vol, ordered, raw = self._volume()
         self._image_of = np.array([im.index for im in ordered], int)  # window slice -> image index
         images = tuple(int(i) for i in self._image_of)
         fit = None
         if prior is not None and new is not None and self.params.warm and self._fit is not None:
-            fit, why = self._warm(vol, ordered, raw, prior, new)
+            if warm is not None and warm[0] is None:
+                why = warm[1]
+            else:
+                fit, why = self._warm(vol, ordered, raw, prior, new, None if warm is None else warm[0])
             self.route_counts["warm" if fit is not None else f"localize: {why}"] += 1
         if prior is not None and fit is None:
             fit = stages.refine(vol, raw, prior, self.settings)
@@ -736,10 +788,17 @@ class Tracker:
             return replace(fit, images=images)
         return replace(stages.acquire(vol, raw, self.settings, near=prior), images=images)
 
-    def _warm(self, vol, ordered, raw, prior, new):
+    def _warm(self, vol, ordered, raw, prior, new, start=None):
         entry, assignment = new
-        own = {w.image.index: w.detections for w in self._window}
-        known = self._fit.labels_by_image(own)
+        labels, why = self._warm_labels(self._window, ordered, entry, assignment)
+        if labels is None:
+            return None, why
+        return stages.warm(vol, raw, labels, prior, self.settings, start=start)
+
+    def _warm_labels(self, window: list, ordered, entry: _Entry, assignment):
+        """The warm route's labels of ``window`` (volume slice -> blob per tube): the last
+        fit's of its images, ``assignment`` for ``entry``; or None and why not."""
+        known = self._fit.labels_by_image({w.image.index: w.detections for w in window})
         labels = {}
         for k, im in enumerate(ordered):
             if im.index == entry.image.index:
@@ -748,7 +807,7 @@ class Tracker:
                 labels[k] = known[im.index]
             else:
                 return None, f"image {im.index} has no labels from the last fit"
-        return stages.warm(vol, raw, labels, prior, self.settings)
+        return labels, ""
 
     def _find(self, e: _Entry) -> TrackUpdate:
         """No pose: look for the frame in the images gathered since it was lost (this one
@@ -852,6 +911,13 @@ def _thin(uncertainty) -> str:
     centres: :attr:`zframe.support.PoseSupport.thin`), named, or "" when none does."""
     support = getattr(uncertainty, "support", None)
     return ", ".join(str(getattr(p, "name", p)) for p in (getattr(support, "thin", None) or ()))
+
+
+def _joined(window: list, e: _Entry, cap: int) -> list:
+    """``window`` with ``e``: an image at the same position replaced, the oldest out beyond ``cap``."""
+    pos = e.image.geometry.position_mm
+    out = [w for w in window if abs(w.image.geometry.position_mm - pos) > SAME_POSITION_MM] + [e]
+    return out[-cap:] if len(out) > cap else out
 
 
 def _span(images) -> str:

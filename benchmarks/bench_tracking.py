@@ -4,12 +4,13 @@
    scanned repeatedly, frame still, window full): median and 99th percentile of
    ``Tracker.update`` wall time and CPU, and where the time goes (detection, the move
    test, the window's refit by stage), against the targets median <= 5 ms, p99 <= 15 ms;
-   in both modes, runs alternated: the answer first (``TrackParams(defer_refit=True)``,
-   opt-in: a still image of a settled window answered once it passed the move tests, the
-   refit with it run after, ``Tracker.refit``, timed apart) and the refit first (the
-   default).
+   in both modes, runs alternated: the answer first (the default,
+   ``TrackParams(defer_refit=True)``: a still image of a settled window answered once it
+   passed the move tests and the window with it was refitted from the pose and
+   split-tested; localize's later stages on it run after, ``Tracker.refit``, timed apart)
+   and the refit first (``TrackParams(defer_refit=False)``, ``zframe track --refit-first``).
 2. **IGTL IMAGE in to TRANSFORM out** over loopback, as deployed, in both modes
-   (``--answer-first`` or not), back to back and at a scanner's pace (``--intervals``): a pyigtl
+   (the default or ``--refit-first``), back to back and at a scanner's pace (``--intervals``): a pyigtl
    ``OpenIGTLinkClient`` sends one IMAGE message at a time (the next one after the
    TRANSFORM of the last arrived, so nothing queues) to ``zframe track --igtl-listen``
    (a subprocess, ``--igtl-every``), a pyigtl ``OpenIGTLinkServer`` receives the
@@ -71,7 +72,7 @@ def _geo(v):
 MODES = {"answer first": True, "refit first": False}  # TrackParams.defer_refit
 
 
-def bench_updates(tp, repeat: int) -> dict:
+def bench_updates(tp, repeat: int, margin: float | None = None) -> dict:
     """Per mode (``MODES``: a still image of a settled window answered before the
     window's refit with it, then :meth:`Tracker.refit` as ``zframe track`` runs it after
     sending; or the refit before the answer, as before), runs alternated so that both
@@ -84,7 +85,9 @@ def bench_updates(tp, repeat: int) -> dict:
     for _ in range(repeat):
         for mode, defer in MODES.items():
             r = out[mode]
-            tr = Tracker("z001", params=TrackParams(defer_refit=defer))
+            tp_ = TrackParams(defer_refit=defer)
+            tr = Tracker("z001", params=tp_ if margin is None or not defer else
+                         TrackParams(defer_refit=True, defer_split_margin=margin))
             times = []
             for i, (im, t) in enumerate(zip(tp.images, tp.times_s)):
                 c0 = time.process_time()
@@ -111,25 +114,19 @@ def bench_updates(tp, repeat: int) -> dict:
     return out
 
 
-def answer_cpu_by_stage(tp, n: int = 30) -> dict:
-    """CPU (ms per call, median and minimum of ``n``) of what an answer before the
-    refit runs, on a full settled window: detection of the new image, its labelling by
-    the pose, the two move tests, and the update as a whole (``Tracker.update`` on a
-    copy of the tracker each time, the refit not run)."""
+def answer_cpu(tp, n: int = 30) -> tuple[float, float]:
+    """CPU (ms, median and minimum of ``n``) of an answer before the trust stages, on a
+    full settled window: ``Tracker.update`` on a copy of the tracker each time, the
+    refit after it not run."""
     import copy
 
-    from zframe.tracking import Tracker, TrackParams, motion, stages
+    from zframe.tracking import Tracker, TrackParams
 
-    tr = Tracker("z001", params=TrackParams(defer_refit=True))  # (the answer first is opt-in)
+    tr = Tracker("z001", params=TrackParams(defer_refit=True))
     for im, t in zip(tp.images[:8], tp.times_s[:8]):
         tr.update(im.volume.voxels[0], _geo(im.volume), float(t))
         tr.refit()
-    fit, e = tr._fit, tr._window[-1]
-    obs, _, _ = tr._label(e, fit.pose)
     nxt = tp.images[8].volume
-
-    def cpu(fn, reps=n):
-        return _cpu_ms(fn, reps)
 
     def one_answer():
         c = copy.deepcopy(tr)
@@ -140,13 +137,11 @@ def answer_cpu_by_stage(tp, n: int = 30) -> dict:
         return dt
 
     answers = [one_answer() for _ in range(n)]
-    return {
-        "detect the new image (detection.detect_slice)": cpu(
-            lambda: stages.detect(e.image.pixels, e.image.geometry.pixel_spacing_mm, tr.settings)),
-        "label it by the pose (matching.label_by_pose)": cpu(lambda: tr._label(e, fit.pose)),
-        "move tests, alone and with the image before (tracking.motion)": tuple(2 * v for v in cpu(
-            lambda: motion.test_move(tr.frame_model, fit.pose, fit.uncertainty, obs))),
-    }, (1e3 * float(np.median(answers)), 1e3 * float(np.min(answers)))
+    return 1e3 * float(np.median(answers)), 1e3 * float(np.min(answers))
+
+
+#: The stages of ``cpu_by_stage`` an answer before the trust stages runs (the others run after it).
+ANSWER_STAGES = ("detect", "label", "move tests", "the window", "warm start", "window split")
 
 
 def cpu_by_stage(tp, n: int = 30) -> dict:
@@ -183,12 +178,12 @@ def cpu_by_stage(tp, n: int = 30) -> dict:
         "label it by the pose (matching.label_by_pose)": cpu(lambda: tr._label(e, fit.pose)),
         "move tests, alone and with the image before (tracking.motion)": tuple(2 * v for v in cpu(
             lambda: motion.test_move(tr.frame_model, fit.pose, fit.uncertainty, obs))),
-        "the window as a volume (tracking.images.window_volume)": cpu(tr._volume),
+        "the window with it as a volume (tracking.images.window_volume)": cpu(tr._volume),
         "warm start: refit from the pose, relabel, checks (stages.warm_start)": cpu(
             lambda: stages.warm_start(stack, raw, labels, fit.pose, tr.settings)),
         "localize's stages after refine (hypotheses, consistency, uncertainty, judge)": cpu(
             lambda: localize_detections(stack, raw, tr.frame_model, request, tr.settings.params, start=start)),
-        "window split test (tracking.motion.test_split)": cpu(
+        "window split test in time (tracking.motion.test_split)": cpu(
             lambda: motion.test_split(tr.frame_model, fit.pose, kept, group)),
     }
     full = cpu(lambda: stages.refine(vol, raw, fit.pose, tr.settings), max(n // 3, 3))
@@ -341,8 +336,8 @@ def bench_igtl(tp, n_messages: int, refit_first: bool = False, interval_s: float
     unpacked by the receiver. The JSONL says, per image, the tracker's update
     (``latency_ms``) and receipt of the IMAGE's last byte to the TRANSFORM written
     (``delivery_ms``); the rest is pyigtl's sender (it writes from a thread polling every
-    10 ms), loopback and pyigtl's receiver. ``refit_first``: ``zframe track`` as by default
-    (the window refitted before each update goes out; False: ``--answer-first``); ``interval_s``: the next IMAGE is
+    10 ms), loopback and pyigtl's receiver. ``refit_first``: ``zframe track --refit-first``
+    (every stage before each update goes out; False: the default, the answer first); ``interval_s``: the next IMAGE is
     sent that long after the last one was (at the earliest once its TRANSFORM arrived),
     a scanner's image rate; 0: at once (back to back: the next image then arrives while
     the last one's deferred refit runs, and waits for it)."""
@@ -360,7 +355,8 @@ def bench_igtl(tp, n_messages: int, refit_first: bool = False, interval_s: float
     jsonl = tmp / "live.jsonl"
     proc = subprocess.Popen([sys.executable, "-m", "zframe.cli", "track", "--igtl-listen", str(p_in), "--igtl",
                              f"127.0.0.1:{p_out}", "--igtl-every", "--out", str(jsonl), "--max-images",
-                             str(n_messages)] + ([] if refit_first else ["--answer-first"]), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                             str(n_messages)] + (["--refit-first"] if refit_first else []),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             cwd=tmp)  # (not the checkout: ``-m`` would import zframe from the working directory)
     sender = None
     lat, gap = {}, {}
@@ -403,6 +399,44 @@ def bench_igtl(tp, n_messages: int, refit_first: bool = False, interval_s: float
             "string_after_ms": np.array([gap[x["index"]] for x in keep])}
 
 
+def stream_cpu(seeds: int) -> dict:
+    """CPU of every update of moving streams (the bench study ``tracking``'s 0.5 mm and
+    0.5 deg steps on ``paper``, seeds ``1..seeds``), the default tracker, bucketed by
+    what the update had to run: an answer before the trust stages; a settled update that
+    ran every stage first (the window young after a move, the warm start closed, the
+    split test near a move); a ``moving`` update (a move noticed: the window restarts
+    and its pose is found from the images after the move); the others (the first
+    images, acquiring). Says where the tail of the update times comes from."""
+    from zframe.bench.studies.tracking import TRAJECTORIES
+    from zframe.phantom.trajectory import render_trajectory
+    from zframe.tracking import Tracker
+
+    out: dict = {"answered early": [], "settled, every stage first": [], "moving": [], "acquiring / lost": []}
+    refits, why = [], Counter()
+    for name in ("step 0.5 mm along L", "step 0.5 deg about L"):
+        for seed in range(1, seeds + 1):
+            tp = render_trajectory("paper", TRAJECTORIES[name], seed=seed)
+            tr = Tracker("z001")
+            for im, t in zip(tp.images, tp.times_s):
+                before = Counter(tr.route_counts)
+                c0 = time.process_time()
+                up = tr.update(im.volume.voxels[0], _geo(im.volume), float(t))
+                c1 = time.process_time()
+                tr.refit()
+                c2 = time.process_time()
+                kind = ("answered early" if up.pending else "settled, every stage first" if up.state == "settled"
+                        else "moving" if up.state == "moving" else "acquiring / lost")
+                out[kind].append(1e3 * (c1 - c0))
+                if up.pending:
+                    refits.append(1e3 * (c2 - c1))
+                elif up.state == "settled":
+                    routes = tr.route_counts - before
+                    why[next(iter(routes)) if routes else "whole pipeline (after a move or a find)"] += 1
+    out = {k: np.array(v) for k, v in out.items()}
+    return {"kinds": out, "refits": np.array(refits), "why": why,
+            "all": np.concatenate([v for v in out.values() if v.size])}
+
+
 def _pct(a, q):
     return float(np.percentile(a, q)) if len(a) else float("nan")
 
@@ -413,16 +447,20 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=3, help="runs of the update loop per mode (alternated)")
     ap.add_argument("--messages", type=int, default=40, help="IMAGE messages over loopback per IGTL run")
     ap.add_argument("--igtl-runs", type=int, default=1, help="IGTL runs per mode and interval (alternated)")
+    ap.add_argument("--split-margin", type=float, default=None,
+                    help="TrackParams.defer_split_margin of the answer first's update loop (default: the default's)")
+    ap.add_argument("--stream-seeds", type=int, default=4, help="seeds of the moving streams (stream_cpu)")
     ap.add_argument("--intervals", default="0,0.1",
                     help="seconds between IMAGE messages, comma-separated (0: back to back; default 0,0.1)")
     args = ap.parse_args(argv)
     tp = _images(args.images)
     print(f"zframe tracking speed: 256x256 paper slices, 7-slice slab scanned repeatedly, frame still ({_load()})")
-    print("  modes: 'answer first' = a still image of a settled window is answered once it passed the move tests "
-          "(the pose: the window's refit without it; the refit with it runs after, Tracker.refit, as zframe track "
-          "runs it once the answer is sent); 'refit first' = TrackParams(defer_refit=False), every update refitted "
-          "before it returns (the default). Runs alternated.")
-    res = bench_updates(tp, args.repeat)
+    print("  modes: 'answer first' (the default) = a still image of a settled window is answered once it passed "
+          "the move tests and the window with it was refitted from the pose and split-tested (the pose: that fit, "
+          "with this image); localize's later stages on it (hypotheses, consistency, uncertainty, judge) run after, "
+          "Tracker.refit, as zframe track runs them once the answer is sent; 'refit first' = "
+          "TrackParams(defer_refit=False), every stage before the update returns. Runs alternated.")
+    res = bench_updates(tp, args.repeat, args.split_margin)
     for mode, r in res.items():
         med, p99 = float(np.median(r["all"])), _pct(r["all"], 99)
         cmed, cp99 = float(np.median(r["cpu"])), _pct(r["cpu"], 99)
@@ -441,21 +479,35 @@ def main(argv=None) -> int:
     print(f"  answer first / refit first, CPU per update: median {np.median(a['cpu']) / np.median(b['cpu']):.2f}, "
           f"p99 {_pct(a['cpu'], 99) / _pct(b['cpu'], 99):.2f}; wall median "
           f"{np.median(a['all']) / np.median(b['all']):.2f} ({_load()})")
-    parts, whole = answer_cpu_by_stage(tp)
-    print(f"  CPU of an answer before the refit, by stage (ms per call, median and minimum of 30; {_load()}):")
-    for k, (med_k, min_k) in parts.items():
-        print(f"      {med_k:7.2f} {min_k:7.2f} ms  {k}")
-    print(f"      {sum(v[0] for v in parts.values()):7.2f} {sum(v[1] for v in parts.values()):7.2f} ms  these stages")
-    print(f"      {whole[0]:7.2f} {whole[1]:7.2f} ms  the whole update (Tracker.update, the rest: the image's checks, "
-          "the tracker's bookkeeping, the report)")
+    st = stream_cpu(args.stream_seeds)
+    n_all = st["all"].size
+    print(f"  moving streams (steps of 0.5 mm and 0.5 deg, seeds 1-{args.stream_seeds}, the default tracker), CPU per "
+          f"update: median {np.median(st['all']):.1f} ms, p95 {_pct(st['all'], 95):.1f}, p99 {_pct(st['all'], 99):.1f} "
+          f"over {n_all} updates; by what the update ran ({_load()}):")
+    for k, v in st["kinds"].items():
+        if v.size:
+            print(f"      {k}: {v.size} ({100 * v.size / n_all:.0f} %), median {np.median(v):.1f} ms, p99 "
+                  f"{_pct(v, 99):.1f} ms")
+    if st["refits"].size:
+        print(f"      (the trust stages after an early answer: median {np.median(st['refits']):.1f} ms, p99 "
+              f"{_pct(st['refits'], 99):.1f} ms)")
+    print(f"      the settled updates that ran every stage first, by route: {dict(st['why'])}")
+    whole = answer_cpu(tp)
     parts, full = cpu_by_stage(tp)
     total = sum(v[0] for v in parts.values())
     total_min = sum(v[1] for v in parts.values())
-    print(f"  CPU time per stage of one settled image, answer and refit (ms per call, median and minimum of 30; "
-          f"{_load()}):")
-    for k, (med_k, min_k) in parts.items():
-        print(f"      {med_k:7.2f} {min_k:7.2f} ms  ({100 * med_k / total:4.0f} %)  {k}")
+    print(f"  CPU time per stage of one settled image, the answer's and after it (ms per call, median and minimum "
+          f"of 30; {_load()}):")
+    for before in (True, False):
+        keys = [k for k in parts if k.startswith(ANSWER_STAGES) == before]
+        for k in keys:
+            med_k, min_k = parts[k]
+            print(f"      {med_k:7.2f} {min_k:7.2f} ms  ({100 * med_k / total:4.0f} %)  {k}")
+        print(f"      {sum(parts[k][0] for k in keys):7.2f} {sum(parts[k][1] for k in keys):7.2f} ms  "
+              + ("the answer's stages" if before else "after the answer (Tracker.refit)"))
     print(f"      {total:7.2f} {total_min:7.2f} ms  in all")
+    print(f"      {whole[0]:7.2f} {whole[1]:7.2f} ms  an answer as a whole (Tracker.update on a settled window; the "
+          "rest: the image's checks, the tracker's bookkeeping, the report)")
     print(f"      {full[0]:7.2f} {full[1]:7.2f} ms  (not in the sum) the whole pipeline on the window, the route "
           "when the warm one is closed (localize_detections with the ranking)")
     mods, funcs = cpu_by_module(tp)

@@ -27,14 +27,15 @@ import os
 import numpy as np
 
 
-def run(scenario: str, traj, seed: int, step: int | None, margin: float | None = None) -> dict:
+def run(scenario: str, traj, seed: int, step: int | None, margin: float | None = None,
+        order: str = "sequential") -> dict:
     """One trial in both modes on the same images (the answer first: ``"fast"``; the
     refit first: ``"slow"``)."""
     from zframe.consistency import pose_difference
     from zframe.phantom.trajectory import render_trajectory
     from zframe.tracking import SliceGeometry, Tracker, TrackParams
 
-    tp = render_trajectory(scenario, traj, seed=seed)
+    tp = render_trajectory(scenario, {"phases": traj, "order": order}, seed=seed)
     fast = TrackParams(defer_refit=True) if margin is None else TrackParams(defer_refit=True, defer_split_margin=margin)
     trackers = {"fast": Tracker("z001", params=fast),
                 "slow": Tracker("z001", params=TrackParams(defer_refit=False))}
@@ -89,19 +90,21 @@ def main(argv=None) -> int:
                     help="trajectories of the bench study tracking (default: all)")
     ap.add_argument("--split-margin", type=float, default=None,
                     help="TrackParams.defer_split_margin of the answer first (default: the default's)")
+    ap.add_argument("--order", choices=["sequential", "interleaved"], default="sequential",
+                    help="the slab's slice order in each pass (default sequential)")
     args = ap.parse_args(argv)
     from zframe.tracking import TrackParams
 
     margin = TrackParams().defer_split_margin if args.split_margin is None else args.split_margin
-    print(f"zframe tracker, the answer first (defer_split_margin {margin:g}) vs the refit first (load average "
-          f"{os.getloadavg()[0]:.2f})")
+    print(f"zframe tracker, the answer first (defer_split_margin {margin:g}) vs the refit first, {args.order} "
+          f"slices (load average {os.getloadavg()[0]:.2f})")
     all_early = all_differ = all_images = 0
     for name in args.conditions:
         traj, scenario = TRAJECTORIES[name], SCENARIOS.get(name, "paper")
         # (the first image after a step or the start of a ramp; None: no onset, every
         # "moving" update counted: false moves on a still frame, the drift's on a drift)
         step = int(traj[0]["images"]) if len(traj) > 1 and traj[1].get("kind") in ("step", "ramp") else None
-        rows = [run(scenario, traj, seed, step, args.split_margin) for seed in range(1, args.seeds + 1)]
+        rows = [run(scenario, traj, seed, step, args.split_margin, args.order) for seed in range(1, args.seeds + 1)]
         for m, label in (("fast", "answer first"), ("slow", "refit first")):
             r = [x[m] for x in rows]
             delays = [x["notice"] for x in r if x["notice"] is not None]

@@ -321,8 +321,7 @@ def _cli(*args, timeout=300):
 def test_cli_replay_writes_one_update_per_image(written, tmp_path):
     tp, out = written
     jsonl = tmp_path / "track.jsonl"
-    r = _cli("track", out / "dicom", "--replay", "--out", jsonl, "--report", tmp_path / "track.html",
-             "--answer-first")
+    r = _cli("track", out / "dicom", "--replay", "--out", jsonl, "--report", tmp_path / "track.html")
     assert r.returncode == 0, r.stderr
     lines = [json.loads(x) for x in jsonl.read_text().splitlines()]
     assert [x["index"] for x in lines] == list(range(len(tp.images)))
@@ -339,6 +338,13 @@ def test_cli_replay_writes_one_update_per_image(written, tmp_path):
                                          x["uncertainty_from"]) and (not x["pending"] or
                                                                      x["index"] not in x["uncertainty_from"]), x
     assert any(x["pending"] for x in lines) and any(x["pose_from"] == "refit" for x in lines)
+    # --refit-first: every stage before each update; the same states and poses, none pending.
+    slow = _cli("track", out / "dicom", "--replay", "--out", tmp_path / "slow.jsonl", "--refit-first")
+    assert slow.returncode == 0, slow.stderr
+    slow = [json.loads(x) for x in (tmp_path / "slow.jsonl").read_text().splitlines()]
+    assert all(x["pending"] == [] and x["pose_from"] in ("refit", None) for x in slow)
+    assert [(x["state"], x["frame_to_lps"], x["slices"]) for x in slow] == \
+        [(x["state"], x["frame_to_lps"], x["slices"]) for x in lines]
     ras = np.array(lines[-1]["frame_to_ras"])
     lps = np.array(lines[-1]["frame_to_lps"])
     assert np.allclose(np.diag([-1, -1, 1, 1]) @ lps, ras)
@@ -355,6 +361,8 @@ def test_cli_refuses_bad_arguments(tmp_path):
     assert r.returncode == 2 and "needs the SERIES" in r.stderr
     r = _cli("track", tmp_path / "missing", "--replay")
     assert r.returncode == 2 and "no such file" in r.stderr
+    r = _cli("track", tmp_path / "missing", "--replay", "--refit-first", "--answer-first")
+    assert r.returncode == 2 and "not allowed with argument" in r.stderr
     (tmp_path / "empty").mkdir()
     r = _cli("track", tmp_path / "empty", "--replay")
     assert r.returncode == 2 and "no DICOM images" in r.stderr
@@ -728,6 +736,36 @@ def test_an_unexpected_failure_inside_the_tracker_costs_one_lost_update(monkeypa
     monkeypatch.undo()
     again = [tracker.update(im.volume.voxels[0], _geo(im.volume), 11.0 + i) for i, im in enumerate(tp.images)]
     assert again[-1].state == "settled" and again[-1].index == 8
+
+
+def test_trust_stages_that_overturn_an_early_answer_are_reported_with_the_next_image(monkeypatch):
+    """An early answer (the warm refit with the image, split-tested) whose later stages
+    find what it could not (here: localize's consistency test, made to see a move) is
+    overturned by its refit, and the next update says ``moving`` with the refit's
+    ``moved_at``: the notice is never lost from the state stream."""
+    from zframe.tracking import stages
+
+    tp = render_trajectory("paper", [{"kind": "still", "images": 8}], seed=2, **SMALL)
+    tracker, ups = _run(tp)
+    assert ups[-1].state == "settled"
+    real = stages.warm
+
+    def disagree(volume, detections, labels, prior, settings, start=None):
+        fit, why = real(volume, detections, labels, prior, settings, start=start)
+        return replace(fit, ok=False, moved=True, error="slices 0-1 and 2-4 want poses 0.6 mm apart"), why
+
+    from dataclasses import replace
+
+    monkeypatch.setattr(stages, "warm", disagree)
+    v = tp.images[3].volume
+    answer = tracker.update(v.voxels[0], _geo(v), 20.0)
+    assert answer.state == "settled" and answer.pending == (8,) and answer.pose_from == "warm refit, checks pending"
+    done = tracker.refit()
+    assert done.state == "moving" and done.pending == () and "disagree" in done.reason
+    monkeypatch.undo()
+    v = tp.images[4].volume
+    nxt = tracker.update(v.voxels[0], _geo(v), 21.0)
+    assert nxt.state == "moving" and nxt.moved_at == done.moved_at and "after its answer" in nxt.reason, nxt.reason
 
 
 # ---------------------------------------------------------------------- the warm route

@@ -69,10 +69,15 @@ def add_track_parser(sub, handler=None) -> None:
     p.add_argument("--queue", type=int, default=32, metavar="N",
                    help="received images waiting at most (the oldest is dropped beyond; default 32)")
     p.add_argument("--max-images", type=int, metavar="N", help="stop after N images")
-    p.add_argument("--answer-first", action="store_true",
-                   help="answer a still image of a settled window at once with the window's pose before it, "
-                   "and refit after the update went out (JSON 'pending' names such images; faster, but at the "
-                   "noise limit a step is seen one image later; default: every update waits for its refit)")
+    when = p.add_mutually_exclusive_group()
+    when.add_argument("--refit-first", dest="answer_first", action="store_false",
+                      help="every update waits for all of localize's stages on the window with its image "
+                      "(default: a still image of a settled window is answered once the window with it is "
+                      "refitted from the pose and split-tested, and localize's later checks run after the "
+                      "update went out; JSON 'pose_from' and 'pending' say so)")
+    when.add_argument("--answer-first", dest="answer_first", action="store_true",
+                      help="the default (see --refit-first)")
+    p.set_defaults(answer_first=True)
     p.add_argument("--force", action="store_true", help="replace existing output files")
     p.set_defaults(func=handler or run_track)
 
@@ -144,7 +149,7 @@ def _tracker(args):
     from .tracker import Tracker, TrackParams
 
     return Tracker(args.frame, centre_method=args.centre_method, z_toward=args.z_toward, x_toward=args.x_toward,
-                   params=TrackParams(defer_refit=bool(getattr(args, "answer_first", False))))
+                   params=TrackParams(defer_refit=bool(getattr(args, "answer_first", True))))
 
 
 def run_track(args, check_outputs=None, emit=print, wrote=None) -> int:

@@ -16,14 +16,23 @@ plane), at most ``TrackParams.max_window_images``. Each new image is
    (refitted from the old pose, or found from scratch when the step is too large for
    the old pose to label the tubes), with the larger uncertainty of fewer images.
 
-With ``TrackParams(defer_refit=True)`` (opt-in; ``zframe track --answer-first``) a still
-image of a settled, well-supported window is **answered before step 3's refit**: the update says ``settled`` with the window's pose as last
-refitted (without this image: ``slices`` are its images, ``pending`` names this one), and
-the refit with it runs in :meth:`Tracker.refit` (the caller's idle time, after the answer
-went out) or at the start of the next update. The tracker goes through the same states
-either way; what only the refit can show (the window's split test, an image that spoils
-its fit) is reported with the next image. Every pose an update carries is a refit's:
-``localize`` on its ``slices``.
+A still image of a settled, well-supported window is **answered before** ``localize``'s
+**trust stages** (by default; ``TrackParams(defer_refit=False)``, ``zframe track
+--refit-first``, waits for them): once it passed the move tests, the window with it is
+refitted from the pose (:func:`zframe.tracking.stages.warm_start`: the fit
+``localize``'s refine stage reaches, labels a fixed point, no residual near the outlier
+threshold) and tested for a split in time (:func:`zframe.tracking.motion.test_split`),
+and the update says ``settled`` with *that* pose: current, with this image (``slices``
+include it; ``pose_from`` is ``"warm refit, checks pending"``, ``pending`` names the
+image), its uncertainty the last full refit's (``uncertainty_from`` names its images:
+one image fewer, so slightly wider). ``localize``'s later stages on that fit
+(hypotheses, consistency, uncertainty, judge) run in :meth:`Tracker.refit` (the
+caller's idle time, after the answer went out) or at the start of the next update; when
+they pass (they do for every image of ``benchmarks/tracking_answer_first.py``) the
+settled pose is the answer's, bit for bit, and equals ``localize`` on its ``slices``.
+What only they can show (an image that spoils the window's checks, a move along the
+slab) is reported with the next image. The tracker's decisions are the refit-first
+tracker's either way: the next image is tested against the full refit.
 
 The state says what the pose is worth:
 
@@ -129,25 +138,30 @@ class TrackParams:
         (:func:`zframe.tracking.stages.warm`: the same pose as ``localize`` on the
         window, without its ranking, seeding and refining); False: always ``localize``.
     defer_refit : bool
-        Answer a still image of a settled, well-supported window before refitting the
-        window with it (:meth:`Tracker.update` returns once the image passed the move
-        tests against the window's pose: that pose, the window's refit without this
-        image, with its images as ``slices`` and this one as ``pending``); the refit runs
-        in :meth:`Tracker.refit` (a caller's idle time) or, at the latest, at the start
-        of the next update. The states the tracker goes through are the same either way;
-        what the refit finds (the window split in time, the image spoiling the fit) is
-        reported with the next image instead of this one, and at the noise limit, while
-        a step builds its evidence, the answer's pose is one image further behind
-        (``benchmarks/tracking_answer_first.py``). False (the default): every update
-        refits before it returns (``slices`` then include the image).
+        Answer a still image of a settled, well-supported window before ``localize``'s
+        trust stages (True, the default): :meth:`Tracker.update` returns once the image
+        passed the move tests, the window with it was refitted from the pose (the warm
+        start, :func:`zframe.tracking.stages.warm_start`) and not split in time: that
+        pose, with the image in ``slices`` and ``pending``, the last full refit's
+        uncertainty (``uncertainty_from``). The hypotheses, consistency, uncertainty and
+        judge stages on that fit run in :meth:`Tracker.refit` (a caller's idle time) or,
+        at the latest, at the start of the next update; what they find (the image
+        spoiling the window's checks, a move along the slab) is reported with the next
+        image instead of this one. On ``benchmarks/tracking_answer_first.py`` (every
+        trajectory of the bench study ``tracking``, seeds 1-8) no update differs from the
+        refit first's. An image whose warm start is closed, or whose split test is near
+        a move (``defer_split_margin``), is refitted first. False: every update runs
+        every stage before it returns (``zframe track --refit-first``).
     defer_split_margin : float
-        An image is answered before the refit only when the window's split test at the
-        last refit was far from calling a move: its p-value at least this many times the
-        test's limit (1000: a step that only the split test can see, at the noise limit,
-        builds its evidence over a few images, and the images while it builds are
-        refitted first, so that its verdict comes on time; on the still frame of
-        ``benchmarks/bench_tracking.py`` 9 of 105 images were refitted first by this rule).
-        1: only a refit that found a move stops the answer first.
+        An image is answered before the trust stages only when the window's split test
+        with it (run before the answer) is at least this many times the test's limit
+        from calling a move; otherwise every stage runs first (localize's own
+        consistency test then speaks on the same image too). 1 (the default): only a
+        split that calls a move stops the answer first; on the trajectories of
+        ``benchmarks/tracking_answer_first.py`` (sequential and interleaved slices, seeds
+        1-8) no update differs from the refit first's with 1 nor with 1000; a larger
+        margin only refits more images first (sequential slices: 1057 of 1568 images
+        answered early with 1, 895 with 1000).
     """
 
     motion: MotionParams = MotionParams()
@@ -158,8 +172,8 @@ class TrackParams:
     clock_jump_images: int = 3
     localize: LocalizeParams = LocalizeParams()
     warm: bool = True
-    defer_refit: bool = False
-    defer_split_margin: float = 1000.0
+    defer_refit: bool = True
+    defer_split_margin: float = 1.0
 
     def __post_init__(self):
         for name in ("settle_images", "max_window_images", "lost_after_images", "min_expected_tubes",
@@ -325,8 +339,11 @@ class Tracker:
     >>> for k in range(v.n_slices):
     ...     geo = SliceGeometry(v.origins_lps[k], v.row_dir, v.col_dir, v.pixel_spacing_mm, v.slice_thickness_mm)
     ...     up = tracker.update(v.voxels[k], geo, time_s=float(k))
-    >>> up.state, up.slices, up.pending  # the window refitted with image 4 before the update returned
-    ('settled', (0, 1, 2, 3, 4), ())
+    >>> up.state, up.slices, up.pose_from  # the window with image 4, refitted from the pose
+    ('settled', (0, 1, 2, 3, 4), 'warm refit, checks pending')
+    >>> done = tracker.refit()  # localize's checks on it (the caller's idle time)
+    >>> done.pose_from, bool(np.array_equal(done.frame_to_lps.matrix, up.frame_to_lps.matrix))
+    ('refit', True)
     >>> bool(np.linalg.norm(up.frame_to_lps.translation - ph.frame_to_lps.translation) < 0.1)
     True
     """
@@ -618,8 +635,8 @@ class Tracker:
                            self.params.motion)
         t_split = time.perf_counter()
         if split.moved or split.p_value < min(1.0, self.params.defer_split_margin * split.threshold_p):
-            return None, (start, "")  # (the refit now: its split test is near a move, or finds one)
-        self._pending = (e, (prior, test, obs, assignment), (start, ""))
+            return None, (start, "", split)  # (the refit now: its split test is near a move, or finds one)
+        self._pending = (e, (prior, test, obs, assignment), (start, "", split))
         r = np.linalg.norm(in_plane_residuals_mm(start.pose, self.frame_model, kept), axis=1)
         slices = tuple(sorted(int(i) for i in image_of))
         last = self._fit
@@ -685,8 +702,10 @@ class Tracker:
             self._fit = fit if (fit is not None and fit.pose is not None) else self._fit
             state = "moving" if self._moved_at is not None and self._state == "moving" else "acquiring"
             return self._report(e, state, f"the window's pose failed its checks: {why}", test, pose_ok=False)
-        split = test_split(self.frame_model, fit.pose, fit.observations.select(fit.inliers),
-                           self._image_of[fit.observations.slice_index[fit.inliers]], self.params.motion)
+        split = warm[2] if warm is not None and len(warm) > 2 and _same_fit(fit, warm[0]) else None
+        if split is None:  # (the early answer's split test holds when the fit is its warm start's)
+            split = test_split(self.frame_model, fit.pose, fit.observations.select(fit.inliers),
+                               self._image_of[fit.observations.slice_index[fit.inliers]], self.params.motion)
         if split.moved:
             self._spoilt = None
             return self._restart(e, fit, split)
@@ -911,6 +930,16 @@ def _thin(uncertainty) -> str:
     centres: :attr:`zframe.support.PoseSupport.thin`), named, or "" when none does."""
     support = getattr(uncertainty, "support", None)
     return ", ".join(str(getattr(p, "name", p)) for p in (getattr(support, "thin", None) or ()))
+
+
+def _same_fit(fit: stages.WindowFit, start) -> bool:
+    """The window fit is the warm start's: the same pose, centres and inliers (then the
+    split test of one is the other's)."""
+    if start is None or fit.pose is None or fit.observations is None or fit.inliers is None:
+        return False
+    return (np.array_equal(fit.pose.matrix, start.pose.matrix) and np.array_equal(fit.inliers, start.fit.inliers)
+            and np.array_equal(fit.observations.centre_lps, start.observations.centre_lps)
+            and np.array_equal(fit.observations.slice_index, start.observations.slice_index))
 
 
 def _joined(window: list, e: _Entry, cap: int) -> list:

@@ -167,7 +167,7 @@ def cpu_by_stage(tp, n: int = 30) -> dict:
     stack = SliceStack.from_volume(vol)
     start, why = stages.warm_start(stack, raw, labels, fit.pose, tr.settings)
     assert start is not None, why
-    request = stages._request(vol, tr.settings)
+    request = stages._request(vol.n_slices, tr.settings)
 
     def cpu(fn, reps=n):
         return _cpu_ms(fn, reps)

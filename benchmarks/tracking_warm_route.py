@@ -12,7 +12,10 @@ error bound, and whether both vouch for it (settled / ok).
 
 Where the warm route was closed by one of its checks, it also computes what the route
 would have given without that check, and compares that with ``localize`` too: how often
-the checks caught a real disagreement, and how often they were only cautious.
+the checks caught a real disagreement, and how often they were only cautious. And how
+many updates were answered before the trust stages (the default,
+``TrackParams.defer_refit``), and how many of those answers the refit after them changed
+(another state, or a pose not bit for bit the answer's).
 
     python benchmarks/tracking_warm_route.py [--seeds 4] [--images 21]
         [--scenarios paper,low-snr,clinical,oblique,bubbles,partial,as-built]
@@ -36,17 +39,15 @@ def _geo(v):
     return SliceGeometry(v.origins_lps[0], v.row_dir, v.col_dir, v.pixel_spacing_mm, v.slice_thickness_mm)
 
 
-def _unchecked(volume, detections, labels, prior, settings):
+def _unchecked(stack, detections, labels, prior, settings):
     """The warm route without its checks (for comparison only): the labels' centres
     refitted from ``prior``, settled by relabelling, then localize's stages after refine."""
     from zframe.localization import localize_detections
     from zframe.observations import from_labels
-    from zframe.plane import SliceStack
     from zframe.refine import LabelledFit, settle
     from zframe.robust import Estimator
     from zframe.tracking.stages import _request
 
-    stack = SliceStack.from_volume(volume)
     frame = settings.frame
     est = Estimator.named("multi-slice", frame, settings.params.robust)
     none = (None,) * len(frame.tubes)
@@ -57,7 +58,8 @@ def _unchecked(volume, detections, labels, prior, settings):
     if not fit:
         return None
     start = settle(stack, detections, est, LabelledFit({}, obs, fit), settings.params.match)
-    return localize_detections(stack, detections, frame, _request(volume, settings), settings.params, start=start)
+    return localize_detections(stack, detections, frame, _request(len(stack.indices), settings), settings.params,
+                               start=start)
 
 
 def run(scenario: str, seed: int, images: int, order: str) -> dict:
@@ -70,25 +72,31 @@ def run(scenario: str, seed: int, images: int, order: str) -> dict:
     pts = np.vstack([tracker.frame_model.starts, tracker.frame_model.ends])
     closed = []  # (reason, unchecked Localization) of this update, when the route was closed
 
-    real_warm = stages.warm
+    real_start = stages.warm_start
 
-    def spy(volume, detections, labels, prior, settings):
-        fit, why = real_warm(volume, detections, labels, prior, settings)
-        if fit is None:
-            closed.append((why, _unchecked(volume, detections, labels, prior, settings)))
-        return fit, why
+    def spy(stack, detections, labels, prior, settings):
+        # (the route is decided here once per still image: in the early answer, or in the refit)
+        start, why = real_start(stack, detections, labels, prior, settings)
+        if start is None:
+            closed.append((why, _unchecked(stack, detections, labels, prior, settings)))
+        return start, why
 
     out = Counter()
     worst = {"warm": 0.0, "localize": 0.0}
     worst_tre = 0.0
     caught, cautious = Counter(), Counter()
-    stages.warm = spy
+    stages.warm_start = spy
     try:
         for im, t in zip(tp.images, tp.times_s):
             closed.clear()
             warm_before, before = tracker.route_counts["warm"], sum(tracker.route_counts.values())
-            tracker.update(im.volume.voxels[0], _geo(im.volume), float(t))
-            tracker.refit()  # (a still image answered before the window's refit with it: that refit)
+            up = tracker.update(im.volume.voxels[0], _geo(im.volume), float(t))
+            done = tracker.refit()  # (a still image answered before the trust stages: they run now)
+            if up.pending:
+                out["early answers"] += 1
+                if done is None or done.state != up.state or done.frame_to_lps is None or \
+                        not np.array_equal(done.frame_to_lps.matrix, up.frame_to_lps.matrix):
+                    out["answers their refit changed"] += 1
             if sum(tracker.route_counts.values()) == before:
                 continue  # no still-image refit (the first image, a move, an image that cannot show the frame)
             route = "warm" if tracker.route_counts["warm"] > warm_before else "localize"
@@ -118,7 +126,7 @@ def run(scenario: str, seed: int, images: int, order: str) -> dict:
                         alt.ok == loc.ok
                 (cautious if same else caught)[key] += 1
     finally:
-        stages.warm = real_warm
+        stages.warm_start = real_start
     return {"counts": out, "routes": dict(tracker.route_counts), "worst": worst, "worst_tre": worst_tre,
             "caught": caught, "cautious": cautious}
 
@@ -133,7 +141,8 @@ def main(argv=None) -> int:
     print(f"zframe tracker warm route on still frames: {args.seeds} seeds x (sequential, interleaved) x "
           f"{args.images} images per scenario (load average {os.getloadavg()[0]:.2f})")
     print("  scenario     refits  warm  localize  warm share  worst |warm - localize| mm  worst |localize route - "
-          "localize| mm  worst TRE95 diff mm  disagreements  closed by (caught / cautious)")
+          "localize| mm  worst TRE95 diff mm  disagreements  early answers (changed by their refit)  closed by "
+          "(caught / cautious)")
     total = Counter()
     for scenario in args.scenarios.split(","):
         agg, caught, cautious = Counter(), Counter(), Counter()
@@ -151,10 +160,13 @@ def main(argv=None) -> int:
         dis = agg["warm differs from localize"] + agg["localize differs from localize"] + agg["vouching differs"]
         why = "; ".join(f"{k} {caught[k]}/{cautious[k]}" for k in sorted(set(caught) | set(cautious))) or "-"
         print(f"  {scenario:12s} {n:6d} {agg['warm']:5d} {agg['localize']:9d} {agg['warm'] / max(n, 1):10.1%}  "
-              f"{worst['warm']:25.1e}  {worst['localize']:35.1e}  {worst_tre:17.1e}  {dis:13d}  {why}")
-        total.update({"refits": n, "warm": agg["warm"], "disagreements": dis})
+              f"{worst['warm']:25.1e}  {worst['localize']:35.1e}  {worst_tre:17.1e}  {dis:13d}  "
+              f"{agg['early answers']:13d} ({agg['answers their refit changed']})  {why}")
+        total.update({"refits": n, "warm": agg["warm"], "disagreements": dis, "early": agg["early answers"],
+                      "changed": agg["answers their refit changed"]})
     print(f"  all: {total['warm']} of {total['refits']} still-image refits by the warm route "
-          f"({total['warm'] / max(total['refits'], 1):.1%}); {total['disagreements']} disagreement(s) with localize "
+          f"({total['warm'] / max(total['refits'], 1):.1%}); {total['disagreements']} disagreement(s) with localize; "
+          f"{total['early']} answered before the trust stages, {total['changed']} of them changed by their refit "
           f"({time.time() - t0:.0f} s, load average {os.getloadavg()[0]:.2f})")
     return 0
 

@@ -193,8 +193,8 @@ def _window_fit(loc: Localization, how: str, t0: float, extra: dict | None = Non
                       **{k: float(v) for k, v in st.timings_s.items()}}, labels)
 
 
-def _request(volume, settings: Settings, near=None):
-    return make_request(volume.n_slices, settings.frame, "multi-slice", settings.centre_method,
+def _request(n_slices: int, settings: Settings, near=None):
+    return make_request(n_slices, settings.frame, "multi-slice", settings.centre_method,
                         z_toward=settings.z_toward, x_toward=settings.x_toward, near=near,
                         target_frame_mm=settings.target_frame_mm)
 
@@ -206,7 +206,7 @@ def acquire(volume: Volume, detections: dict, settings: Settings, near: RigidTra
     of that name (only when the images cannot decide a symmetry)."""
     t0 = time.perf_counter()
     loc = localize_detections(volume, rank(volume, detections, settings), settings.frame,
-                              _request(volume, settings, near), settings.params)
+                              _request(volume.n_slices, settings, near), settings.params)
     return _window_fit(loc, "acquire", t0)
 
 
@@ -218,7 +218,7 @@ def refine(volume: Volume, detections: dict, prior: RigidTransform, settings: Se
     still image when the warm one (:func:`warm`) is closed."""
     t0 = time.perf_counter()
     loc = localize_detections(volume, rank(volume, detections, settings), settings.frame,
-                              _request(volume, settings), settings.params)
+                              _request(volume.n_slices, settings), settings.params)
     return _window_fit(loc, "refine", t0)
 
 
@@ -260,7 +260,7 @@ def warm(volume: Volume, detections: dict, labels: dict, prior: RigidTransform, 
         if start is None:
             return None, why
     t_start = time.perf_counter()
-    loc = localize_detections(stack, detections, settings.frame, _request(volume, settings), settings.params,
+    loc = localize_detections(stack, detections, settings.frame, _request(volume.n_slices, settings), settings.params,
                               start=start)
     return _window_fit(loc, "warm", t0, {"warm start": t_start - t0}), ""
 

@@ -39,9 +39,10 @@ def _geo(v):
     return SliceGeometry(v.origins_lps[0], v.row_dir, v.col_dir, v.pixel_spacing_mm, v.slice_thickness_mm)
 
 
-def _unchecked(stack, detections, labels, prior, settings):
+def _unchecked(stack, detections, labels, prior, settings, fit=None):
     """The warm route without its checks (for comparison only): the labels' centres
-    refitted from ``prior``, settled by relabelling, then localize's stages after refine."""
+    refitted from ``prior`` (or ``fit``, that refit already made), settled by
+    relabelling, then localize's stages after refine."""
     from zframe.localization import localize_detections
     from zframe.observations import from_labels
     from zframe.refine import LabelledFit, settle
@@ -50,14 +51,16 @@ def _unchecked(stack, detections, labels, prior, settings):
 
     frame = settings.frame
     est = Estimator.named("multi-slice", frame, settings.params.robust)
-    none = (None,) * len(frame.tubes)
-    obs = from_labels(stack.planes, detections, {k: labels.get(k, none) for k in stack.indices})
-    if len(obs) == 0:
-        return None
-    fit = est(obs, prior)
-    if not fit:
-        return None
-    start = settle(stack, detections, est, LabelledFit({}, obs, fit), settings.params.match)
+    if fit is None:
+        none = (None,) * len(frame.tubes)
+        obs = from_labels(stack.planes, detections, {k: labels.get(k, none) for k in stack.indices})
+        if len(obs) == 0:
+            return None
+        f = est(obs, prior)
+        if not f:
+            return None
+        fit = LabelledFit({}, obs, f)
+    start = settle(stack, detections, est, fit, settings.params.match)
     return localize_detections(stack, detections, frame, _request(len(stack.indices), settings), settings.params,
                                start=start)
 
@@ -72,20 +75,27 @@ def run(scenario: str, seed: int, images: int, order: str) -> dict:
     pts = np.vstack([tracker.frame_model.starts, tracker.frame_model.ends])
     closed = []  # (reason, unchecked Localization) of this update, when the route was closed
 
-    real_start = stages.warm_start
+    real_fit, real_settled = stages.warm_fit, stages.warm_settled
 
-    def spy(stack, detections, labels, prior, settings):
-        # (the route is decided here once per still image: in the early answer, or in the refit)
-        start, why = real_start(stack, detections, labels, prior, settings)
-        if start is None:
+    def spy_fit(stack, detections, labels, prior, settings):
+        # (the route is decided by these two, once per still image: in the early answer,
+        # the refit, or both: warm_start calls them in turn)
+        fit, why = real_fit(stack, detections, labels, prior, settings)
+        if fit is None:
             closed.append((why, _unchecked(stack, detections, labels, prior, settings)))
+        return fit, why
+
+    def spy_settled(stack, detections, fit, settings):
+        start, why = real_settled(stack, detections, fit, settings)
+        if start is None:
+            closed.append((why, _unchecked(stack, detections, None, None, settings, fit)))
         return start, why
 
     out = Counter()
-    worst = {"warm": 0.0, "localize": 0.0}
+    worst = {"warm": 0.0, "localize": 0.0, "answer": 0.0}
     worst_tre = 0.0
     caught, cautious = Counter(), Counter()
-    stages.warm_start = spy
+    stages.warm_fit, stages.warm_settled = spy_fit, spy_settled
     try:
         for im, t in zip(tp.images, tp.times_s):
             closed.clear()
@@ -97,6 +107,9 @@ def run(scenario: str, seed: int, images: int, order: str) -> dict:
                 if done is None or done.state != up.state or done.frame_to_lps is None or \
                         not np.array_equal(done.frame_to_lps.matrix, up.frame_to_lps.matrix):
                     out["answers their refit changed"] += 1
+                    if done is not None and done.frame_to_lps is not None:
+                        gap = float(np.abs(done.frame_to_lps.apply(pts) - up.frame_to_lps.apply(pts)).max())
+                        worst["answer"] = max(worst["answer"], gap)
             if sum(tracker.route_counts.values()) == before:
                 continue  # no still-image refit (the first image, a move, an image that cannot show the frame)
             route = "warm" if tracker.route_counts["warm"] > warm_before else "localize"
@@ -126,7 +139,7 @@ def run(scenario: str, seed: int, images: int, order: str) -> dict:
                         alt.ok == loc.ok
                 (cautious if same else caught)[key] += 1
     finally:
-        stages.warm_start = real_start
+        stages.warm_fit, stages.warm_settled = real_fit, real_settled
     return {"counts": out, "routes": dict(tracker.route_counts), "worst": worst, "worst_tre": worst_tre,
             "caught": caught, "cautious": cautious}
 
@@ -146,7 +159,7 @@ def main(argv=None) -> int:
     total = Counter()
     for scenario in args.scenarios.split(","):
         agg, caught, cautious = Counter(), Counter(), Counter()
-        worst = {"warm": 0.0, "localize": 0.0}
+        worst = {"warm": 0.0, "localize": 0.0, "answer": 0.0}
         worst_tre = 0.0
         for seed in range(1, args.seeds + 1):
             for order in ("sequential", "interleaved"):
@@ -161,7 +174,8 @@ def main(argv=None) -> int:
         why = "; ".join(f"{k} {caught[k]}/{cautious[k]}" for k in sorted(set(caught) | set(cautious))) or "-"
         print(f"  {scenario:12s} {n:6d} {agg['warm']:5d} {agg['localize']:9d} {agg['warm'] / max(n, 1):10.1%}  "
               f"{worst['warm']:25.1e}  {worst['localize']:35.1e}  {worst_tre:17.1e}  {dis:13d}  "
-              f"{agg['early answers']:13d} ({agg['answers their refit changed']})  {why}")
+              f"{agg['early answers']:13d} ({agg['answers their refit changed']}, worst gap {worst['answer']:.1e} mm)  "
+              f"{why}")
         total.update({"refits": n, "warm": agg["warm"], "disagreements": dis, "early": agg["early answers"],
                       "changed": agg["answers their refit changed"]})
     print(f"  all: {total['warm']} of {total['refits']} still-image refits by the warm route "

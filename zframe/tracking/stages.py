@@ -49,7 +49,8 @@ from ..solving import in_plane_residuals_mm
 from ..transform import RigidTransform
 from ..volume import Volume
 
-__all__ = ["INLIER_MARGIN", "Settings", "WindowFit", "acquire", "detect", "rank", "refine", "warm", "warm_start"]
+__all__ = ["INLIER_MARGIN", "Settings", "WindowFit", "acquire", "detect", "rank", "refine", "warm", "warm_fit",
+           "warm_settled", "warm_start"]
 
 #: The warm route is taken only when every centre's residual is at least this fraction
 #: of the outlier threshold away from it (the threshold of :func:`zframe.robust.robust_fit`
@@ -287,6 +288,20 @@ def warm_start(stack: SliceStack, detections: dict, labels: dict, prior: RigidTr
 
     Parameters and spaces as :func:`warm` (``stack``: the window's slices).
     """
+    fit, why = warm_fit(stack, detections, labels, prior, settings)
+    if fit is None:
+        return None, why
+    return warm_settled(stack, detections, fit, settings)
+
+
+def warm_fit(stack: SliceStack, detections: dict, labels: dict, prior: RigidTransform, settings: Settings
+             ) -> tuple[LabelledFit | None, str]:
+    """:func:`warm_start` without its last check (the labels a fixed point at the
+    refitted pose, :func:`warm_settled`): the labels' centres refitted from ``prior``,
+    no image more crowded than the ranking keeps, no residual near the outlier
+    threshold. Its pose is :func:`warm_start`'s whenever that check passes (the fit of
+    the same centres; relabelling that changes nothing refits nothing). Returns the fit
+    (``labels`` of the result empty) or None and why not. Spaces as :func:`warm`."""
     params = settings.params
     cap = int(settings.detection.max_candidates)
     crowded = [k for k, d in detections.items() if len(d.blobs) > cap]
@@ -301,11 +316,20 @@ def warm_start(stack: SliceStack, detections: dict, labels: dict, prior: RigidTr
     fit = estimator(obs, prior)
     if not fit:
         return None, f"no warm fit ({fit.message})"
-    start = settle(stack, detections, estimator, LabelledFit({}, obs, fit), params.match)
-    if start.observations is not obs:
-        return None, "the labels changed at the refitted pose"
     r = np.linalg.norm(in_plane_residuals_mm(fit.pose, frame, obs), axis=1)
     thr = float(fit.threshold_mm)
     if np.any(np.abs(r - thr) < INLIER_MARGIN * thr):
         return None, f"a residual within {INLIER_MARGIN:.0%} of the outlier threshold ({thr:.3f} mm)"
+    return LabelledFit({}, obs, fit), ""
+
+
+def warm_settled(stack: SliceStack, detections: dict, fit: LabelledFit, settings: Settings
+                 ) -> tuple[LabelledFit | None, str]:
+    """:func:`warm_fit`'s fit relabelled at its pose (:func:`zframe.refine.settle`): the
+    start of ``localize``'s later stages when the labels are the ones it was fitted to
+    (then its pose and centres are ``fit``'s), else None and why not."""
+    estimator = Estimator.named("multi-slice", settings.frame, settings.params.robust)
+    start = settle(stack, detections, estimator, fit, settings.params.match)
+    if start.observations is not fit.observations:
+        return None, "the labels changed at the refitted pose"
     return start, ""

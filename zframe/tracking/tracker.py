@@ -19,9 +19,11 @@ plane), at most ``TrackParams.max_window_images``. Each new image is
 A still image of a settled, well-supported window is **answered before** ``localize``'s
 **trust stages** (by default; ``TrackParams(defer_refit=False)``, ``zframe track
 --refit-first``, waits for them): once it passed the move tests, the window with it is
-refitted from the pose (:func:`zframe.tracking.stages.warm_start`: the fit
-``localize``'s refine stage reaches, labels a fixed point, no residual near the outlier
-threshold) and tested for a split in time (:func:`zframe.tracking.motion.test_split`),
+refitted from the pose (:func:`zframe.tracking.stages.warm_start`: its centres,
+labelled where the pose puts the tubes, refitted by ``localize``'s estimator, the labels
+a fixed point at the refitted pose, no residual near the outlier threshold: the fit
+``localize``'s refine stage reaches) and tested for a split in time
+(:func:`zframe.tracking.motion.test_split`),
 and the update says ``settled`` with *that* pose: current, with this image (``slices``
 include it; ``pose_from`` is ``"warm refit, checks pending"``, ``pending`` names the
 image), its uncertainty the last full refit's (``uncertainty_from`` names its images:
@@ -615,18 +617,17 @@ class Tracker:
         pass, the update says settled at that pose, and ``localize``'s later stages on
         it (hypotheses, consistency, uncertainty, judge) run in :meth:`refit`.
 
-        Returns (update or None, the warm start for the refit: ``(fit or None, why)``,
-        or None when it was not tried)."""
+        Returns (update or None, what the refit starts from: :class:`_Warm`)."""
         t0 = time.perf_counter()
         window = _joined(self._window, e, self.params.max_window_images)
         vol, ordered, raw = self._volume(window)
         labels, why = self._warm_labels(window, ordered, e, assignment)
         if labels is None:
-            return None, (None, why)
+            return None, _Warm(None, why)
         stack = SliceStack.from_volume(vol)
         start, why = stages.warm_start(stack, raw, labels, prior, self.settings)
         if start is None:
-            return None, (None, why)
+            return None, _Warm(None, why)
         t_start = time.perf_counter()
         inliers = start.fit.inliers
         kept = start.observations.select(inliers)
@@ -635,8 +636,8 @@ class Tracker:
                            self.params.motion)
         t_split = time.perf_counter()
         if split.moved or split.p_value < min(1.0, self.params.defer_split_margin * split.threshold_p):
-            return None, (start, "", split)  # (the refit now: its split test is near a move, or finds one)
-        self._pending = (e, (prior, test, obs, assignment), (start, "", split))
+            return None, _Warm(start, "", split)  # (the refit now: its split test is near a move, or finds one)
+        self._pending = (e, (prior, test, obs, assignment), _Warm(start, "", split))
         r = np.linalg.norm(in_plane_residuals_mm(start.pose, self.frame_model, kept), axis=1)
         slices = tuple(sorted(int(i) for i in image_of))
         last = self._fit
@@ -657,7 +658,7 @@ class Tracker:
         image was left out just before (the next one decides a move then), and the
         window's split test at that refit was far from a move (``defer_split_margin``)."""
         fit = self._fit
-        return (self._state == "settled" and fit is not None and fit.ok and self._spoilt is None
+        return (self.params.warm and self._state == "settled" and fit is not None and fit.ok and self._spoilt is None
                 and bool(self._window) and tuple(sorted(fit.images)) == tuple(sorted(w.image.index for w in self._window))
                 and not _thin(fit.uncertainty))
 
@@ -702,7 +703,7 @@ class Tracker:
             self._fit = fit if (fit is not None and fit.pose is not None) else self._fit
             state = "moving" if self._moved_at is not None and self._state == "moving" else "acquiring"
             return self._report(e, state, f"the window's pose failed its checks: {why}", test, pose_ok=False)
-        split = warm[2] if warm is not None and len(warm) > 2 and _same_fit(fit, warm[0]) else None
+        split = warm.split if warm is not None and _same_fit(fit, warm.fit) else None
         if split is None:  # (the early answer's split test holds when the fit is its warm start's)
             split = test_split(self.frame_model, fit.pose, fit.observations.select(fit.inliers),
                                self._image_of[fit.observations.slice_index[fit.inliers]], self.params.motion)
@@ -789,17 +790,17 @@ class Tracker:
         """The window's pose: by the warm route when ``new`` (the image just added and its
         labels by ``prior``) and the last fit's labels of the other images open it
         (:func:`stages.warm`), else ``localize`` on the window (with ``prior`` as the
-        ``near`` hint when that fails without it). ``warm``: the warm start of this
-        window already made (``(LabelledFit, "")``) or found closed (``(None, why)``)."""
+        ``near`` hint when that fails without it). ``warm``: the warm fit of this window
+        already made, or the route found closed (:class:`_Warm`)."""
         vol, ordered, raw = self._volume()
         self._image_of = np.array([im.index for im in ordered], int)  # window slice -> image index
         images = tuple(int(i) for i in self._image_of)
         fit = None
         if prior is not None and new is not None and self.params.warm and self._fit is not None:
-            if warm is not None and warm[0] is None:
-                why = warm[1]
-            else:
-                fit, why = self._warm(vol, ordered, raw, prior, new, None if warm is None else warm[0])
+            if warm is not None and warm.fit is None:
+                why = warm.why
+            else:  # (the early answer's warm start, when it made one)
+                fit, why = self._warm(vol, ordered, raw, prior, new, None if warm is None else warm.fit)
             self.route_counts["warm" if fit is not None else f"localize: {why}"] += 1
         if prior is not None and fit is None:
             fit = stages.refine(vol, raw, prior, self.settings)
@@ -930,6 +931,17 @@ def _thin(uncertainty) -> str:
     centres: :attr:`zframe.support.PoseSupport.thin`), named, or "" when none does."""
     support = getattr(uncertainty, "support", None)
     return ", ".join(str(getattr(p, "name", p)) for p in (getattr(support, "thin", None) or ()))
+
+
+@dataclass(frozen=True, eq=False)
+class _Warm:
+    """What the early answer made of the window with its image, for the refit: the warm
+    start (:func:`stages.warm_start`) or None and why the route is closed, and the split
+    test of that start."""
+
+    fit: object
+    why: str = ""
+    split: object = None
 
 
 def _same_fit(fit: stages.WindowFit, start) -> bool:

@@ -450,6 +450,8 @@ def main(argv=None) -> int:
     ap.add_argument("--split-margin", type=float, default=None,
                     help="TrackParams.defer_split_margin of the answer first's update loop (default: the default's)")
     ap.add_argument("--stream-seeds", type=int, default=4, help="seeds of the moving streams (stream_cpu)")
+    ap.add_argument("--igtl-only", action="store_true",
+                    help="only the IGTL end-to-end part (a short run while the machine is quiet)")
     ap.add_argument("--intervals", default="0,0.1",
                     help="seconds between IMAGE messages, comma-separated (0: back to back; default 0,0.1)")
     args = ap.parse_args(argv)
@@ -460,7 +462,7 @@ def main(argv=None) -> int:
           "with this image); localize's later stages on it (hypotheses, consistency, uncertainty, judge) run after, "
           "Tracker.refit, as zframe track runs them once the answer is sent; 'refit first' = "
           "TrackParams(defer_refit=False), every stage before the update returns. Runs alternated.")
-    res = bench_updates(tp, args.repeat, args.split_margin)
+    res = {} if args.igtl_only else bench_updates(tp, args.repeat, args.split_margin)
     for mode, r in res.items():
         med, p99 = float(np.median(r["all"])), _pct(r["all"], 99)
         cmed, cp99 = float(np.median(r["cpu"])), _pct(r["cpu"], 99)
@@ -475,6 +477,13 @@ def main(argv=None) -> int:
         parts = r["parts"]
         print("    median ms per update (wall, the update's own timings): " + ", ".join(
             f"{k} {v:.2f}" for k, v in parts.items() if k != "total"))
+    if not args.igtl_only:
+        _updates_by_stage(tp, res, args)
+    _igtl(tp, args)
+    return 0
+
+
+def _updates_by_stage(tp, res, args) -> None:
     a, b = res["answer first"], res["refit first"]
     print(f"  answer first / refit first, CPU per update: median {np.median(a['cpu']) / np.median(b['cpu']):.2f}, "
           f"p99 {_pct(a['cpu'], 99) / _pct(b['cpu'], 99):.2f}; wall median "
@@ -521,6 +530,9 @@ def main(argv=None) -> int:
     print("    the functions that spend most of it (own time and the numpy / OpenCV time of their calls):")
     for k, v in funcs.items():
         print(f"      {100 * v:5.1f} %  {k}")
+
+
+def _igtl(tp, args) -> None:
     intervals = [float(x) for x in args.intervals.split(",") if x.strip()]
     igtl = {}
     for _ in range(args.igtl_runs):
@@ -548,7 +560,6 @@ def main(argv=None) -> int:
     print("  the server's own CPU per message (ms, median of 30): " + ", ".join(f"{k} {v:.2f}" for k, v in own.items())
           + f"; in all {sum(own.values()):.2f}")
     print(f"  ({_load()})")
-    return 0
 
 
 if __name__ == "__main__":

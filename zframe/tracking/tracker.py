@@ -652,11 +652,12 @@ class Tracker:
             timings_ms={"warm start": 1e3 * (t_start - t0), "split test": 1e3 * (t_split - t_start)}), None
 
     def _can_defer(self) -> bool:
-        """The answer may come before the refit: the window is settled, its pose is its
-        refit (the window unchanged since), it rests on enough that an image spoiling
-        its fit leaves the pose as it is (not a thin window: ``zframe.support``), no
-        image was left out just before (the next one decides a move then), and the
-        window's split test at that refit was far from a move (``defer_split_margin``)."""
+        """The answer may be tried before the trust stages: the warm route is on, the
+        window is settled, its pose is its full refit (the window unchanged since), it
+        rests on enough that an image spoiling its fit leaves the pose as it is (not a
+        thin window: ``zframe.support``), and no image was left out just before (the
+        next one decides a move then). (The warm start and the split test with the
+        image decide next: :meth:`_answer_early`.)"""
         fit = self._fit
         return (self.params.warm and self._state == "settled" and fit is not None and fit.ok and self._spoilt is None
                 and bool(self._window) and tuple(sorted(fit.images)) == tuple(sorted(w.image.index for w in self._window))

@@ -586,6 +586,7 @@ def test_live_igtl_stream_matches_the_replay_of_the_same_images(tmp_path):
             continue
         assert tf is not None and tf.metadata.get("ZFrameIndex") == str(exp.index)
         assert tf.metadata.get("TransformStatus") == ("OK" if exp.state == "settled" else "INVALID")
+        assert tf.metadata.get("ZFramePoseFrom") == exp.pose_from  # (an early answer says so)
         assert np.abs(np.asarray(tf.matrix) - exp.frame_to_ras.matrix).max() < 1e-4  # float32 on the wire
     lines = [json.loads(x) for x in jsonl.read_text().splitlines()]
     assert [x["state"] for x in lines] == [e.state for e in expected]

@@ -12,8 +12,9 @@ OpenIGTLinkIF, a robot controller) over one lasting connection
   (Slicer's convention), for settled poses (with ``every=True``, for every update that
   has a pose). It is an OpenIGTLink v3 message (header version 2) whose metadata say
   what the pose is worth: ``TransformStatus`` ``OK`` for a settled pose, ``INVALID``
-  otherwise (the PLUS toolkit's key), ``ZFrameState``, ``ZFrameIndex``, ``ZFrameTimeS``
-  and ``ZFrameTRE95mm``;
+  otherwise (the PLUS toolkit's key), ``ZFrameState``, ``ZFrameIndex``, ``ZFrameTimeS``,
+  ``ZFrameTRE95mm`` and ``ZFramePoseFrom`` (``refit``, or ``warm refit, checks pending``:
+  :attr:`zframe.tracking.TrackUpdate.pose_from`);
 - a **STRING** ``<name>State`` (at most 20 characters: the name is shortened to fit)
   after every update, also when there is no pose to send (``moving`` without a pose,
   ``lost``): ``"<state> index=<i> time_s=<t> pose=<sent|none>"``, so a receiver that
@@ -132,7 +133,8 @@ class PoseStream:
             msg.metadata = {"TransformStatus": "OK" if update.state == "settled" else "INVALID",
                             "ZFrameState": update.state, "ZFrameIndex": str(update.index),
                             "ZFrameTimeS": "" if update.time_s is None else f"{update.time_s:.6f}",
-                            "ZFrameTRE95mm": "" if u is None else f"{float(u.tre_95_mm):.4f}"}
+                            "ZFrameTRE95mm": "" if u is None else f"{float(u.tre_95_mm):.4f}",
+                            "ZFramePoseFrom": update.pose_from or ""}
             out.append(msg.pack())
         t = "none" if update.time_s is None else f"{update.time_s:.6f}"
         text = f"{update.state} index={update.index} time_s={t} pose={'sent' if send else 'none'}"

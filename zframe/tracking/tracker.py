@@ -390,6 +390,7 @@ class Tracker:
         self._late = 0  # images refused in a row as stamped before the last accepted one
         self._pending: tuple | None = None  # a still image answered before the window's refit with it
         self._overturned: TrackUpdate | None = None  # that refit, when it found a move the answer could not
+        self._decides = False  # the last image was in doubt: the next one decides with every stage first
         self.last: TrackUpdate | None = None
         #: The update the last deferred refit gave (:meth:`refit`), or None.
         self.refitted: TrackUpdate | None = None
@@ -604,7 +605,8 @@ class Tracker:
                                    also=prev_entry)
         doubt = test if test.doubt else (pair if pair is not None and pair.doubt else None)
         warm = None
-        if defer and doubt is None and self._can_defer():
+        decides, self._decides = self._decides, False
+        if defer and doubt is None and not decides and self._can_defer():
             answer, warm = self._answer_early(e, prior, test, obs, assignment)
             if answer is not None:
                 return answer
@@ -724,6 +726,7 @@ class Tracker:
         first.) It joins the window as any still image (its evidence counts for the
         next image's pair test and the window's split test), but the window's pose is
         not vouched for at it: no pose for this image; the next image decides."""
+        self._decides = True  # (the next image is not answered before its trust stages)
         state = "moving" if self._state == "moving" else "acquiring"
         which = "this image" if alone else "this image and the one before together"
         return self._report(e, state, f"in doubt: {which} passed the move test but only just: {doubt.describe()} "

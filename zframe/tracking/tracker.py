@@ -162,7 +162,7 @@ class TrackParams:
         split that calls a move stops the answer first; on the trajectories of
         ``benchmarks/tracking_answer_first.py`` (sequential and interleaved slices, seeds
         1-8) no update differs from the refit first's with 1 nor with 1000; a larger
-        margin only refits more images first (sequential slices, at 9fe7cf6: 1057 of
+        margin only refits more images first (sequential slices, at 79a256a: 1057 of
         1568 images answered early with 1, 895 with 1000).
     """
 

@@ -49,7 +49,8 @@ from ..solving import in_plane_residuals_mm
 from ..transform import RigidTransform
 from ..volume import Volume
 
-__all__ = ["INLIER_MARGIN", "Settings", "WindowFit", "acquire", "detect", "rank", "refine", "warm", "warm_start"]
+__all__ = ["INLIER_MARGIN", "Settings", "WindowFit", "acquire", "detect", "rank", "refine", "warm", "warm_fit",
+           "warm_settled", "warm_start"]
 
 #: The warm route is taken only when every centre's residual is at least this fraction
 #: of the outlier threshold away from it (the threshold of :func:`zframe.robust.robust_fit`
@@ -193,8 +194,8 @@ def _window_fit(loc: Localization, how: str, t0: float, extra: dict | None = Non
                       **{k: float(v) for k, v in st.timings_s.items()}}, labels)
 
 
-def _request(volume, settings: Settings, near=None):
-    return make_request(volume.n_slices, settings.frame, "multi-slice", settings.centre_method,
+def _request(n_slices: int, settings: Settings, near=None):
+    return make_request(n_slices, settings.frame, "multi-slice", settings.centre_method,
                         z_toward=settings.z_toward, x_toward=settings.x_toward, near=near,
                         target_frame_mm=settings.target_frame_mm)
 
@@ -206,7 +207,7 @@ def acquire(volume: Volume, detections: dict, settings: Settings, near: RigidTra
     of that name (only when the images cannot decide a symmetry)."""
     t0 = time.perf_counter()
     loc = localize_detections(volume, rank(volume, detections, settings), settings.frame,
-                              _request(volume, settings, near), settings.params)
+                              _request(volume.n_slices, settings, near), settings.params)
     return _window_fit(loc, "acquire", t0)
 
 
@@ -218,12 +219,12 @@ def refine(volume: Volume, detections: dict, prior: RigidTransform, settings: Se
     still image when the warm one (:func:`warm`) is closed."""
     t0 = time.perf_counter()
     loc = localize_detections(volume, rank(volume, detections, settings), settings.frame,
-                              _request(volume, settings), settings.params)
+                              _request(volume.n_slices, settings), settings.params)
     return _window_fit(loc, "refine", t0)
 
 
-def warm(volume: Volume, detections: dict, labels: dict, prior: RigidTransform, settings: Settings
-         ) -> tuple[WindowFit | None, str]:
+def warm(volume: Volume, detections: dict, labels: dict, prior: RigidTransform, settings: Settings,
+         start: LabelledFit | None = None) -> tuple[WindowFit | None, str]:
     """The window's pose by the warm route (module docstring), or why it cannot be taken.
 
     Parameters
@@ -239,6 +240,10 @@ def warm(volume: Volume, detections: dict, labels: dict, prior: RigidTransform, 
     prior : RigidTransform
         That pose, frame -> LPS (mm).
     settings : Settings
+    start : LabelledFit, optional
+        :func:`warm_start`'s fit of these same arguments, when the caller already made
+        it (the tracker's early answer, :meth:`~zframe.tracking.Tracker.update` with
+        ``TrackParams(defer_refit=True)``): not made again.
 
     Returns
     -------
@@ -251,11 +256,12 @@ def warm(volume: Volume, detections: dict, labels: dict, prior: RigidTransform, 
     """
     t0 = time.perf_counter()
     stack = SliceStack.from_volume(volume)
-    start, why = warm_start(stack, detections, labels, prior, settings)
     if start is None:
-        return None, why
+        start, why = warm_start(stack, detections, labels, prior, settings)
+        if start is None:
+            return None, why
     t_start = time.perf_counter()
-    loc = localize_detections(stack, detections, settings.frame, _request(volume, settings), settings.params,
+    loc = localize_detections(stack, detections, settings.frame, _request(volume.n_slices, settings), settings.params,
                               start=start)
     return _window_fit(loc, "warm", t0, {"warm start": t_start - t0}), ""
 
@@ -282,6 +288,20 @@ def warm_start(stack: SliceStack, detections: dict, labels: dict, prior: RigidTr
 
     Parameters and spaces as :func:`warm` (``stack``: the window's slices).
     """
+    fit, why = warm_fit(stack, detections, labels, prior, settings)
+    if fit is None:
+        return None, why
+    return warm_settled(stack, detections, fit, settings)
+
+
+def warm_fit(stack: SliceStack, detections: dict, labels: dict, prior: RigidTransform, settings: Settings
+             ) -> tuple[LabelledFit | None, str]:
+    """:func:`warm_start` without its last check (the labels a fixed point at the
+    refitted pose, :func:`warm_settled`): the labels' centres refitted from ``prior``,
+    no image more crowded than the ranking keeps, no residual near the outlier
+    threshold. Its pose is :func:`warm_start`'s whenever that check passes (the fit of
+    the same centres; relabelling that changes nothing refits nothing). Returns the fit
+    (``labels`` of the result empty) or None and why not. Spaces as :func:`warm`."""
     params = settings.params
     cap = int(settings.detection.max_candidates)
     crowded = [k for k, d in detections.items() if len(d.blobs) > cap]
@@ -296,11 +316,20 @@ def warm_start(stack: SliceStack, detections: dict, labels: dict, prior: RigidTr
     fit = estimator(obs, prior)
     if not fit:
         return None, f"no warm fit ({fit.message})"
-    start = settle(stack, detections, estimator, LabelledFit({}, obs, fit), params.match)
-    if start.observations is not obs:
-        return None, "the labels changed at the refitted pose"
     r = np.linalg.norm(in_plane_residuals_mm(fit.pose, frame, obs), axis=1)
     thr = float(fit.threshold_mm)
     if np.any(np.abs(r - thr) < INLIER_MARGIN * thr):
         return None, f"a residual within {INLIER_MARGIN:.0%} of the outlier threshold ({thr:.3f} mm)"
+    return LabelledFit({}, obs, fit), ""
+
+
+def warm_settled(stack: SliceStack, detections: dict, fit: LabelledFit, settings: Settings
+                 ) -> tuple[LabelledFit | None, str]:
+    """:func:`warm_fit`'s fit relabelled at its pose (:func:`zframe.refine.settle`): the
+    start of ``localize``'s later stages when the labels are the ones it was fitted to
+    (then its pose and centres are ``fit``'s), else None and why not."""
+    estimator = Estimator.named("multi-slice", settings.frame, settings.params.robust)
+    start = settle(stack, detections, estimator, fit, settings.params.match)
+    if start.observations is not fit.observations:
+        return None, "the labels changed at the refitted pose"
     return start, ""

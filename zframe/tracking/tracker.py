@@ -16,14 +16,25 @@ plane), at most ``TrackParams.max_window_images``. Each new image is
    (refitted from the old pose, or found from scratch when the step is too large for
    the old pose to label the tubes), with the larger uncertainty of fewer images.
 
-With ``TrackParams(defer_refit=True)`` (opt-in; ``zframe track --answer-first``) a still
-image of a settled, well-supported window is **answered before step 3's refit**: the update says ``settled`` with the window's pose as last
-refitted (without this image: ``slices`` are its images, ``pending`` names this one), and
-the refit with it runs in :meth:`Tracker.refit` (the caller's idle time, after the answer
-went out) or at the start of the next update. The tracker goes through the same states
-either way; what only the refit can show (the window's split test, an image that spoils
-its fit) is reported with the next image. Every pose an update carries is a refit's:
-``localize`` on its ``slices``.
+A still image of a settled, well-supported window is **answered before** ``localize``'s
+**trust stages** (by default; ``TrackParams(defer_refit=False)``, ``zframe track
+--refit-first``, waits for them): once it passed the move tests, the window with it is
+refitted from the pose (:func:`zframe.tracking.stages.warm_start`: its centres,
+labelled where the pose puts the tubes, refitted by ``localize``'s estimator, the labels
+a fixed point at the refitted pose, no residual near the outlier threshold: the fit
+``localize``'s refine stage reaches) and tested for a split in time
+(:func:`zframe.tracking.motion.test_split`),
+and the update says ``settled`` with *that* pose: current, with this image (``slices``
+include it; ``pose_from`` is ``"warm refit, checks pending"``, ``pending`` names the
+image), its uncertainty the last full refit's (``uncertainty_from`` names its images:
+one image fewer, so slightly wider). ``localize``'s later stages on that fit
+(hypotheses, consistency, uncertainty, judge) run in :meth:`Tracker.refit` (the
+caller's idle time, after the answer went out) or at the start of the next update; when
+they pass (they do for every image of ``benchmarks/tracking_answer_first.py``) the
+settled pose is the answer's, bit for bit, and equals ``localize`` on its ``slices``.
+What only they can show (an image that spoils the window's checks, a move along the
+slab) is reported with the next image. The tracker's decisions are the refit-first
+tracker's either way: the next image is tested against the full refit.
 
 The state says what the pose is worth:
 
@@ -74,6 +85,8 @@ from ..geometry import FrameModel, load_frame
 from ..localization import LocalizeParams
 from ..matching import CrossingStatus, label_by_pose
 from ..observations import from_labels
+from ..plane import SliceStack
+from ..solving import in_plane_residuals_mm
 from ..transform import RigidTransform
 from . import stages
 from .images import SAME_POSITION_MM, SliceGeometry, TrackedImage, same_grid, window_volume
@@ -127,25 +140,30 @@ class TrackParams:
         (:func:`zframe.tracking.stages.warm`: the same pose as ``localize`` on the
         window, without its ranking, seeding and refining); False: always ``localize``.
     defer_refit : bool
-        Answer a still image of a settled, well-supported window before refitting the
-        window with it (:meth:`Tracker.update` returns once the image passed the move
-        tests against the window's pose: that pose, the window's refit without this
-        image, with its images as ``slices`` and this one as ``pending``); the refit runs
-        in :meth:`Tracker.refit` (a caller's idle time) or, at the latest, at the start
-        of the next update. The states the tracker goes through are the same either way;
-        what the refit finds (the window split in time, the image spoiling the fit) is
-        reported with the next image instead of this one, and at the noise limit, while
-        a step builds its evidence, the answer's pose is one image further behind
-        (``benchmarks/tracking_answer_first.py``). False (the default): every update
-        refits before it returns (``slices`` then include the image).
+        Answer a still image of a settled, well-supported window before ``localize``'s
+        trust stages (True, the default): :meth:`Tracker.update` returns once the image
+        passed the move tests, the window with it was refitted from the pose (the warm
+        start, :func:`zframe.tracking.stages.warm_start`) and not split in time: that
+        pose, with the image in ``slices`` and ``pending``, the last full refit's
+        uncertainty (``uncertainty_from``). The hypotheses, consistency, uncertainty and
+        judge stages on that fit run in :meth:`Tracker.refit` (a caller's idle time) or,
+        at the latest, at the start of the next update; what they find (the image
+        spoiling the window's checks, a move along the slab) is reported with the next
+        image instead of this one. On ``benchmarks/tracking_answer_first.py`` (every
+        trajectory of the bench study ``tracking``, seeds 1-8) no update differs from the
+        refit first's. An image whose warm start is closed, or whose split test is near
+        a move (``defer_split_margin``), is refitted first. False: every update runs
+        every stage before it returns (``zframe track --refit-first``).
     defer_split_margin : float
-        An image is answered before the refit only when the window's split test at the
-        last refit was far from calling a move: its p-value at least this many times the
-        test's limit (1000: a step that only the split test can see, at the noise limit,
-        builds its evidence over a few images, and the images while it builds are
-        refitted first, so that its verdict comes on time; on the still frame of
-        ``benchmarks/bench_tracking.py`` 9 of 105 images were refitted first by this rule).
-        1: only a refit that found a move stops the answer first.
+        An image is answered before the trust stages only when the window's split test
+        with it (run before the answer) is at least this many times the test's limit
+        from calling a move; otherwise every stage runs first (localize's own
+        consistency test then speaks on the same image too). 1 (the default): only a
+        split that calls a move stops the answer first; on the trajectories of
+        ``benchmarks/tracking_answer_first.py`` (sequential and interleaved slices, seeds
+        1-8) no update differs from the refit first's with 1 nor with 1000; a larger
+        margin only refits more images first (sequential slices, at 79a256a: 1057 of
+        1568 images answered early with 1, 895 with 1000).
     """
 
     motion: MotionParams = MotionParams()
@@ -156,8 +174,8 @@ class TrackParams:
     clock_jump_images: int = 3
     localize: LocalizeParams = LocalizeParams()
     warm: bool = True
-    defer_refit: bool = False
-    defer_split_margin: float = 1000.0
+    defer_refit: bool = True
+    defer_split_margin: float = 1.0
 
     def __post_init__(self):
         for name in ("settle_images", "max_window_images", "lost_after_images", "min_expected_tubes",
@@ -205,12 +223,19 @@ class TrackUpdate:
     images : tuple of int
         Indices of the images of this update (a multi-slice message gives several).
     pending : tuple of int
-        Images tested against the pose (the move tests let them pass) but not yet in
-        its fit: the update was answered before the window's refit with them
-        (``TrackParams.defer_refit``). Empty: the pose is the window's refit with every
-        image of the update (or there is no pose).
+        Images whose trust stages have not run yet (``TrackParams.defer_refit``): the
+        pose is the window's fit *with* them (the window's centres refitted from the
+        last pose, the fit ``localize``'s refine stage reaches; its split test in time
+        passed), and ``localize``'s later stages on it (hypotheses, consistency,
+        uncertainty, judge) run after the answer (:meth:`Tracker.refit`); when they
+        pass, the settled pose is this one, bit for bit. Empty: the pose is the
+        window's full refit with every image of the update (or there is no pose).
     timings_ms : dict
         Milliseconds per stage of this update.
+    uncertainty_from : tuple of int
+        With ``pending``: the images of the full refit whose uncertainty this is (the
+        last one, without the pending image: its covariance, slightly wider than the
+        window's with it); empty: the uncertainty is the pose's own.
     """
 
     index: int
@@ -228,16 +253,18 @@ class TrackUpdate:
     images: tuple = ()
     timings_ms: dict = field(default_factory=dict)
     pending: tuple = ()
+    uncertainty_from: tuple = ()
 
     @property
     def pose_from(self) -> str | None:
-        """Where the pose comes from: ``"refit"`` (the window's refit with this update's
-        image(s): ``localize`` on ``slices``), ``"refit before this image"`` (the
-        window's refit without the ``pending`` image(s), which passed the move tests
-        against it: still ``localize`` on ``slices``), or None (no pose)."""
+        """Where the pose comes from: ``"refit"`` (the window's full refit with this
+        update's image(s): ``localize`` on ``slices``), ``"warm refit, checks pending"``
+        (the window's centres with the ``pending`` image refitted from the last pose,
+        split test passed, ``localize``'s later stages still to run: ``localize`` on
+        ``slices`` when they pass), or None (no pose)."""
         if self.frame_to_lps is None:
             return None
-        return "refit before this image" if self.pending else "refit"
+        return "warm refit, checks pending" if self.pending else "refit"
 
     @property
     def frame_to_ras(self) -> RigidTransform | None:
@@ -276,6 +303,8 @@ class TrackUpdate:
             "images": [int(i) for i in self.images],
             "pose_from": self.pose_from,
             "pending": [int(i) for i in self.pending],
+            "uncertainty_from": None if u is None else (
+                "pose" if not self.uncertainty_from else [int(i) for i in self.uncertainty_from]),
             "timings_ms": {k: round(float(v), 3) for k, v in self.timings_ms.items()},
         }
 
@@ -312,8 +341,11 @@ class Tracker:
     >>> for k in range(v.n_slices):
     ...     geo = SliceGeometry(v.origins_lps[k], v.row_dir, v.col_dir, v.pixel_spacing_mm, v.slice_thickness_mm)
     ...     up = tracker.update(v.voxels[k], geo, time_s=float(k))
-    >>> up.state, up.slices, up.pending  # the window refitted with image 4 before the update returned
-    ('settled', (0, 1, 2, 3, 4), ())
+    >>> up.state, up.slices, up.pose_from  # the window with image 4, refitted from the pose
+    ('settled', (0, 1, 2, 3, 4), 'warm refit, checks pending')
+    >>> done = tracker.refit()  # localize's checks on it (the caller's idle time)
+    >>> done.pose_from, bool(np.array_equal(done.frame_to_lps.matrix, up.frame_to_lps.matrix))
+    ('refit', True)
     >>> bool(np.linalg.norm(up.frame_to_lps.translation - ph.frame_to_lps.translation) < 0.1)
     True
     """
@@ -358,7 +390,7 @@ class Tracker:
         self._late = 0  # images refused in a row as stamped before the last accepted one
         self._pending: tuple | None = None  # a still image answered before the window's refit with it
         self._overturned: TrackUpdate | None = None  # that refit, when it found a move the answer could not
-        self._calm = None  # the fit whose split test was far from a move (defer_split_margin)
+        self._decides = False  # the last image was in doubt: the next one decides with every stage first
         self.last: TrackUpdate | None = None
         #: The update the last deferred refit gave (:meth:`refit`), or None.
         self.refitted: TrackUpdate | None = None
@@ -393,10 +425,10 @@ class Tracker:
         if self._pending is None:
             return None
         t0 = time.perf_counter()
-        e, args = self._pending
+        e, args, warm = self._pending
         self._pending = None
         try:
-            update = self._complete(e, *args)
+            update = self._complete(e, *args, warm=warm)
         except Exception as exc:  # noqa: BLE001 - as in update(): the stream goes on, without a doubtful pose
             update = self._failed(e, exc)
         t1 = time.perf_counter()
@@ -502,6 +534,7 @@ class Tracker:
             timings["refit of the image before"] = 1e3 * (t_refit - t0)
         if not update.pending:  # (an answer before the refit: the last fit's stage times are not this update's)
             timings.update(self._fit_timings())
+        timings.update(update.timings_ms)
         turned, self._overturned = self._overturned, None
         if turned is not None and update.state == "settled" and self._moved_at is not None:
             # The move found after the last answer went out is reported now: this update
@@ -571,31 +604,69 @@ class Tracker:
                 return self._moved(e, pair, f"moved (the last two images together): {pair.describe()}",
                                    also=prev_entry)
         doubt = test if test.doubt else (pair if pair is not None and pair.doubt else None)
-        if defer and doubt is None and self._can_defer():
-            # The question that matters is answered: this image agrees with the settled
-            # window's pose. Report that pose now; the window's refit with this image
-            # follows (refit(), or the next update), and goes on exactly as below.
-            self._pending = (e, (prior, test, obs, assignment))
-            window = self._report(e, "settled", "", test)
-            return _with(window, pending=(e.image.index,),
-                         reason=f"still: image {e.image.index} agrees with the settled pose of images "
-                                f"{_span(window.slices)} (move tests alone and with the image before); the window's "
-                                "refit with it follows")
-        return self._complete(e, prior, test, obs, assignment, doubt, doubt is test)
+        warm = None
+        decides, self._decides = self._decides, False
+        if defer and doubt is None and not decides and self._can_defer():
+            answer, warm = self._answer_early(e, prior, test, obs, assignment)
+            if answer is not None:
+                return answer
+        return self._complete(e, prior, test, obs, assignment, doubt, doubt is test, warm=warm)
+
+    def _answer_early(self, e: _Entry, prior: RigidTransform, test: MoveTest, obs, assignment):
+        """The answer before the trust stages (``TrackParams.defer_refit``): the window
+        with this image refitted from the pose (:func:`stages.warm_start`, the fit
+        ``localize``'s refine stage reaches) and its split test in time; when both
+        pass, the update says settled at that pose, and ``localize``'s later stages on
+        it (hypotheses, consistency, uncertainty, judge) run in :meth:`refit`.
+
+        Returns (update or None, what the refit starts from: :class:`_Warm`)."""
+        t0 = time.perf_counter()
+        window = _joined(self._window, e, self.params.max_window_images)
+        vol, ordered, raw = self._volume(window)
+        labels, why = self._warm_labels(window, ordered, e, assignment)
+        if labels is None:
+            return None, _Warm(None, why)
+        stack = SliceStack.from_volume(vol)
+        start, why = stages.warm_start(stack, raw, labels, prior, self.settings)
+        if start is None:
+            return None, _Warm(None, why)
+        t_start = time.perf_counter()
+        inliers = start.fit.inliers
+        kept = start.observations.select(inliers)
+        image_of = np.array([im.index for im in ordered], int)
+        split = test_split(self.frame_model, start.pose, kept, image_of[start.observations.slice_index[inliers]],
+                           self.params.motion)
+        t_split = time.perf_counter()
+        if split.moved or split.p_value < min(1.0, self.params.defer_split_margin * split.threshold_p):
+            return None, _Warm(start, "", split)  # (the refit now: its split test is near a move, or finds one)
+        self._pending = (e, (prior, test, obs, assignment), _Warm(start, "", split))
+        r = np.linalg.norm(in_plane_residuals_mm(start.pose, self.frame_model, kept), axis=1)
+        slices = tuple(sorted(int(i) for i in image_of))
+        last = self._fit
+        return TrackUpdate(
+            e.image.index, e.image.time_s, "settled", start.pose, last.uncertainty, slices, 0.0,
+            f"still: image {e.image.index} agrees with the settled pose (move tests alone and with the image "
+            f"before); the window with it refitted from that pose (the fit localize's refine stage reaches) and "
+            f"not split in time (p = {split.p_value:.1e}, limit {split.threshold_p:.1e}); localize's checks on it "
+            f"follow (the uncertainty is the last full refit's, of images {_span(sorted(last.images))})",
+            test, None, int(np.count_nonzero(inliers)), float(np.sqrt(np.mean(np.square(r)))) if len(r) else None,
+            pending=(e.image.index,), uncertainty_from=tuple(sorted(int(i) for i in last.images)),
+            timings_ms={"warm start": 1e3 * (t_start - t0), "split test": 1e3 * (t_split - t_start)}), None
 
     def _can_defer(self) -> bool:
-        """The answer may come before the refit: the window is settled, its pose is its
-        refit (the window unchanged since), it rests on enough that an image spoiling
-        its fit leaves the pose as it is (not a thin window: ``zframe.support``), no
-        image was left out just before (the next one decides a move then), and the
-        window's split test at that refit was far from a move (``defer_split_margin``)."""
+        """The answer may be tried before the trust stages: the warm route is on, the
+        window is settled, its pose is its full refit (the window unchanged since), it
+        rests on enough that an image spoiling its fit leaves the pose as it is (not a
+        thin window: ``zframe.support``), and no image was left out just before (the
+        next one decides a move then). (The warm start and the split test with the
+        image decide next: :meth:`_answer_early`.)"""
         fit = self._fit
-        return (self._state == "settled" and fit is not None and fit.ok and self._spoilt is None and fit is self._calm
+        return (self.params.warm and self._state == "settled" and fit is not None and fit.ok and self._spoilt is None
                 and bool(self._window) and tuple(sorted(fit.images)) == tuple(sorted(w.image.index for w in self._window))
                 and not _thin(fit.uncertainty))
 
     def _complete(self, e: _Entry, prior: RigidTransform, test: MoveTest, obs, assignment,
-                  doubt: MoveTest | None = None, alone: bool = True) -> TrackUpdate:
+                  doubt: MoveTest | None = None, alone: bool = True, warm=None) -> TrackUpdate:
         """A still image (its move tests passed) joins the window, which is refitted; one
         in doubt (``doubt``: :attr:`MoveTest.doubt`) joins it too, without a pose vouched
         for at it."""
@@ -603,7 +674,7 @@ class Tracker:
         self._prev = (e, self._fit, obs)
         self._add(e)
         self._since_change += 1
-        fit = self._fit_window(prior, (e, assignment))
+        fit = self._fit_window(prior, (e, assignment), warm)
         if fit is None or not fit.ok:
             if fit is not None and fit.moved:  # the window itself shows two poses: restart from this image
                 return self._moved(e, test, f"the window's slices disagree: {fit.error}")
@@ -635,14 +706,15 @@ class Tracker:
             self._fit = fit if (fit is not None and fit.pose is not None) else self._fit
             state = "moving" if self._moved_at is not None and self._state == "moving" else "acquiring"
             return self._report(e, state, f"the window's pose failed its checks: {why}", test, pose_ok=False)
-        split = test_split(self.frame_model, fit.pose, fit.observations.select(fit.inliers),
-                           self._image_of[fit.observations.slice_index[fit.inliers]], self.params.motion)
+        split = warm.split if warm is not None and _same_fit(fit, warm.fit) else None
+        if split is None:  # (the early answer's split test holds when the fit is its warm start's)
+            split = test_split(self.frame_model, fit.pose, fit.observations.select(fit.inliers),
+                               self._image_of[fit.observations.slice_index[fit.inliers]], self.params.motion)
         if split.moved:
             self._spoilt = None
             return self._restart(e, fit, split)
         self._spoilt = None
         self._fit = fit
-        self._calm = fit if split.p_value >= min(1.0, self.params.defer_split_margin * split.threshold_p) else None
         if doubt is not None:
             return self._doubt(e, test, doubt, alone)
         return self._report(e, self._settle_state(), self._settle_reason(), test)
@@ -654,7 +726,7 @@ class Tracker:
         first.) It joins the window as any still image (its evidence counts for the
         next image's pair test and the window's split test), but the window's pose is
         not vouched for at it: no pose for this image; the next image decides."""
-        self._calm = None  # (the next image is not answered before its refit)
+        self._decides = True  # (the next image is not answered before its trust stages)
         state = "moving" if self._state == "moving" else "acquiring"
         which = "this image" if alone else "this image and the one before together"
         return self._report(e, state, f"in doubt: {which} passed the move test but only just: {doubt.describe()} "
@@ -706,29 +778,33 @@ class Tracker:
 
     def _add(self, e: _Entry) -> None:
         """Into the window: replacing an image at the same position, oldest out beyond the cap."""
-        pos = e.image.geometry.position_mm
-        self._window = [w for w in self._window if abs(w.image.geometry.position_mm - pos) > SAME_POSITION_MM]
-        self._window.append(e)
-        if len(self._window) > self.params.max_window_images:
-            self._window = self._window[-self.params.max_window_images:]
+        self._window = _joined(self._window, e, self.params.max_window_images)
 
-    def _volume(self):
-        vol, ordered = window_volume([w.image for w in self._window])
-        by_index = {w.image.index: w for w in self._window}
+    def _volume(self, window: list | None = None):
+        """The window's (or ``window``'s) volume, its images in volume order, and their
+        detections by volume slice."""
+        window = self._window if window is None else window
+        vol, ordered = window_volume([w.image for w in window])
+        by_index = {w.image.index: w for w in window}
         raw = {k: by_index[im.index].detections for k, im in enumerate(ordered)}
         return vol, ordered, raw
 
-    def _fit_window(self, prior: RigidTransform | None, new: tuple | None = None) -> stages.WindowFit | None:
+    def _fit_window(self, prior: RigidTransform | None, new: tuple | None = None, warm=None
+                    ) -> stages.WindowFit | None:
         """The window's pose: by the warm route when ``new`` (the image just added and its
         labels by ``prior``) and the last fit's labels of the other images open it
         (:func:`stages.warm`), else ``localize`` on the window (with ``prior`` as the
-        ``near`` hint when that fails without it)."""
+        ``near`` hint when that fails without it). ``warm``: the warm fit of this window
+        already made, or the route found closed (:class:`_Warm`)."""
         vol, ordered, raw = self._volume()
         self._image_of = np.array([im.index for im in ordered], int)  # window slice -> image index
         images = tuple(int(i) for i in self._image_of)
         fit = None
         if prior is not None and new is not None and self.params.warm and self._fit is not None:
-            fit, why = self._warm(vol, ordered, raw, prior, new)
+            if warm is not None and warm.fit is None:
+                why = warm.why
+            else:  # (the early answer's warm start, when it made one)
+                fit, why = self._warm(vol, ordered, raw, prior, new, None if warm is None else warm.fit)
             self.route_counts["warm" if fit is not None else f"localize: {why}"] += 1
         if prior is not None and fit is None:
             fit = stages.refine(vol, raw, prior, self.settings)
@@ -736,10 +812,17 @@ class Tracker:
             return replace(fit, images=images)
         return replace(stages.acquire(vol, raw, self.settings, near=prior), images=images)
 
-    def _warm(self, vol, ordered, raw, prior, new):
+    def _warm(self, vol, ordered, raw, prior, new, start=None):
         entry, assignment = new
-        own = {w.image.index: w.detections for w in self._window}
-        known = self._fit.labels_by_image(own)
+        labels, why = self._warm_labels(self._window, ordered, entry, assignment)
+        if labels is None:
+            return None, why
+        return stages.warm(vol, raw, labels, prior, self.settings, start=start)
+
+    def _warm_labels(self, window: list, ordered, entry: _Entry, assignment):
+        """The warm route's labels of ``window`` (volume slice -> blob per tube): the last
+        fit's of its images, ``assignment`` for ``entry``; or None and why not."""
+        known = self._fit.labels_by_image({w.image.index: w.detections for w in window})
         labels = {}
         for k, im in enumerate(ordered):
             if im.index == entry.image.index:
@@ -748,7 +831,7 @@ class Tracker:
                 labels[k] = known[im.index]
             else:
                 return None, f"image {im.index} has no labels from the last fit"
-        return stages.warm(vol, raw, labels, prior, self.settings)
+        return labels, ""
 
     def _find(self, e: _Entry) -> TrackUpdate:
         """No pose: look for the frame in the images gathered since it was lost (this one
@@ -852,6 +935,34 @@ def _thin(uncertainty) -> str:
     centres: :attr:`zframe.support.PoseSupport.thin`), named, or "" when none does."""
     support = getattr(uncertainty, "support", None)
     return ", ".join(str(getattr(p, "name", p)) for p in (getattr(support, "thin", None) or ()))
+
+
+@dataclass(frozen=True, eq=False)
+class _Warm:
+    """What the early answer made of the window with its image, for the refit: the warm
+    start (:func:`stages.warm_start`) or None and why the route is closed, and the split
+    test of that start."""
+
+    fit: object
+    why: str = ""
+    split: object = None
+
+
+def _same_fit(fit: stages.WindowFit, start) -> bool:
+    """The window fit is the warm start's: the same pose, centres and inliers (then the
+    split test of one is the other's)."""
+    if start is None or fit.pose is None or fit.observations is None or fit.inliers is None:
+        return False
+    return (np.array_equal(fit.pose.matrix, start.pose.matrix) and np.array_equal(fit.inliers, start.fit.inliers)
+            and np.array_equal(fit.observations.centre_lps, start.observations.centre_lps)
+            and np.array_equal(fit.observations.slice_index, start.observations.slice_index))
+
+
+def _joined(window: list, e: _Entry, cap: int) -> list:
+    """``window`` with ``e``: an image at the same position replaced, the oldest out beyond ``cap``."""
+    pos = e.image.geometry.position_mm
+    out = [w for w in window if abs(w.image.geometry.position_mm - pos) > SAME_POSITION_MM] + [e]
+    return out[-cap:] if len(out) > cap else out
 
 
 def _span(images) -> str:

@@ -125,6 +125,7 @@ def _run_tracker(tp, window: int | None):
         geo = SliceGeometry(v.origins_lps[0], v.row_dir, v.col_dir, v.pixel_spacing_mm, v.slice_thickness_mm)
         up = tr.update(v.voxels[0], geo, float(t))
         out.append((up.frame_to_lps if up.state == "settled" else None, up.state, up.latency_ms, up.moved_at))
+        tr.refit()  # the trust stages of an early answer, in the time before the next image (as deployed)
     return out
 
 

@@ -153,9 +153,7 @@ def stage_times(img, spacing, centre_method, d=new_detection):
     lap()
     contrast, matched = d._contrast_and_matched(smooth, g)
     lap()
-    sub = d._subsample(contrast).ravel()
-    k = int(p.scale_quantile * (sub.size - 1))
-    scale = float(np.partition(sub, k)[k])
+    scale = d._scale(contrast, p.scale_quantile)
     floor = p.relative_floor * scale
     floors = (max(p.noise_floor_fraction * sigma * g.gain_smooth, floor),
               max(p.noise_floor_fraction * sigma * g.gain_matched, floor * g.gain_matched / g.gain_smooth))

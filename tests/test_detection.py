@@ -680,3 +680,54 @@ def test_norm_and_unit_equal_numpy():
         assert np.array_equal(D._norm(v), np.linalg.norm(v, axis=-1))
     x = np.concatenate([rng.normal(size=50), [np.nan, np.inf, -np.inf, 0.0, 1.0]])
     assert np.array_equal(D._unit(x), np.clip(x, 0.0, 1.0), equal_nan=True)
+
+
+# ----------------------------------------------------------------- issue 21 (detfast): more fast paths held to what they replace
+def test_scale_equals_the_partition_at_the_quantile():
+    """The slice's intensity scale, taken from the negated samples, is the value
+    ``np.partition`` puts at index ``int(q (n - 1))`` of the subsampled contrast, bit for
+    bit: on masked slices (thousands of exact zeros), signed, tied and tiny arrays."""
+    rng = np.random.default_rng(21)
+    arrays = [rng.normal(size=(256, 256)).astype(np.float32), np.zeros((64, 64), np.float32),
+              np.where(rng.random((256, 256)) < 0.7, 0.0, rng.random((256, 256))).astype(np.float32),
+              rng.integers(-3, 4, (100, 120)).astype(np.float32), rng.normal(size=(3, 3))]
+    for a in arrays:
+        for q in (0.999, 0.5, 0.1587, 0.9):
+            sub = D._subsample(a).ravel()
+            k = int(q * (sub.size - 1))
+            ref = float(np.partition(sub, k)[k])
+            got = D._scale(a, q)
+            assert got == ref and np.signbit(got) == np.signbit(ref)
+
+
+def test_label_image_equals_drawing_every_candidate_in_order(several_slices):
+    """The label image drawn from the batch for whole components and one by one for the
+    other candidates (parts, joins) is the image of drawing every candidate one by one in
+    order (later over earlier), also when a candidate overlaps one drawn before it."""
+    p = DetectionParams()
+    n_mixed = 0
+    cases = []
+    mixed = []  # slices whose candidates are whole components and parts (sections run together)
+    for name, ks in (("clinical", (3, 4)), ("partial", (2, 3))):
+        vol = phantom.render(phantom.load_scenario(name), seed=1).volume
+        mixed += [(vol.voxels[k], vol.pixel_spacing_mm) for k in ks]
+    for img, spacing in list(several_slices) + mixed:
+        img, spacing, r = D._check_inputs(img, spacing, 3.0, "flip")
+        g = D._geometry(img.shape, spacing, r, p)
+        maps = D._slice_maps(img, g, p)
+        comps = D._components(maps, p, [])
+        regions, batch = D._regions(comps, maps, g, p, [])
+        regions = D._merge_fragments(regions, g, p)
+        cases.append((regions, comps, batch, maps))
+        if regions and any(reg.comp < 0 for reg in regions):
+            # The same candidates with a whole one copied in front as a part: it overlaps.
+            whole = next((reg for reg in regions if reg.comp >= 0), None)
+            if whole is not None:
+                cases.append(([replace(whole, comp=-1)] + regions, comps, batch, maps))
+    for regions, comps, batch, maps in cases:
+        ref = np.zeros(maps.contrast.shape, np.int32)
+        assert D._label_loop(ref, regions, range(1, len(regions) + 1), maps, p)
+        got = D._label_image(regions, comps, batch, maps, p)
+        assert got.dtype == ref.dtype and np.array_equal(got, ref)
+        n_mixed += bool(regions) and any(reg.comp < 0 for reg in regions) and any(reg.comp >= 0 for reg in regions)
+    assert n_mixed >= 2  # the mixed path (and its overlap fallback) ran

@@ -1592,28 +1592,54 @@ def _label_image(regions: list[_Region], comps: _Components, batch: _Batch | Non
     """Label image for the measurement (int32, the slice's shape): candidate ``j`` (1-based,
     in ``regions`` order) marks its measuring pixels (its support at least ``measure_snr``
     local sigmas up, or all of it when none are) ``j`` and the rest of its support ``-j``
-    (left out of its mask and of every ring). When every candidate is its component's
-    whole re-cut support (the common case) the labels come from ``batch`` in one step."""
+    (left out of its mask and of every ring).
+
+    The candidates that are their component's whole re-cut support (the common case) are
+    drawn from ``batch`` in one step, the others (parts, joins) one by one after them.
+    Drawn in order, one by one, a later candidate overwrites an earlier one where their
+    masks overlap; when none overlap the order does not matter, and where one does every
+    candidate is drawn again one by one, in order: the same image either way."""
     final = np.zeros(maps.contrast.shape, np.int32)
     if not regions:
         return final
-    if batch is not None and all(r.comp >= 0 for r in regions):
-        label = np.zeros(len(comps.ids), np.int32)
-        label[[r.comp for r in regions]] = np.arange(1, len(regions) + 1)
-        _, _, _, at = batch.mosaic.pixels(batch.support, final.shape[1])
-        lab = label[batch.mosaic.row_box][:, None]
-        final.ravel()[at] = np.where(batch.measure, lab, -lab)[batch.support]
+    if batch is None:
+        _label_loop(final, regions, range(1, len(regions) + 1), maps, p)
         return final
+    label = np.zeros(len(comps.ids), np.int32)
+    rest = []
+    for j, reg in enumerate(regions, start=1):
+        if reg.comp >= 0:
+            label[reg.comp] = j
+        else:
+            rest.append(j)
+    _, _, _, at = batch.mosaic.pixels(batch.support, final.shape[1])
+    lab = label[batch.mosaic.row_box][:, None]
+    final.ravel()[at] = np.where(batch.measure, lab, -lab)[batch.support]
+    if rest:
+        todo = [regions[j - 1] for j in rest]
+        if not _label_loop(final, todo, rest, maps, p, free_only=True):
+            final.fill(0)
+            _label_loop(final, regions, range(1, len(regions) + 1), maps, p)
+    return final
+
+
+def _label_loop(final: np.ndarray, regions: list[_Region], labels, maps: _SliceMaps, p: DetectionParams,
+                free_only: bool = False) -> bool:
+    """Draw ``regions`` (labels ``labels``) on ``final`` one by one, in order (see
+    :func:`_label_image`). With ``free_only``, stop and return False at the first region
+    whose mask covers a pixel already drawn; True when all are drawn."""
     boxes = np.array([(r.sl[0].start, r.sl[0].stop, r.sl[1].start, r.sl[1].stop) for r in regions], np.intp)
     at_c, at_sc = _grid_at(maps.grids[:_MED_M], maps.contrast.shape, *_box_centres(boxes))
-    for j, (reg, b_c, s_c) in enumerate(zip(regions, at_c, at_sc), start=1):
+    for j, reg, b_c, s_c in zip(labels, regions, at_c, at_sc):
+        view = final[reg.sl]
+        if free_only and view[reg.mask].any():
+            return False
         meas = reg.mask & (maps.contrast[reg.sl] - np.float32(b_c) >= np.float32(p.measure_snr * s_c))
         if not meas.any():
             meas = reg.mask
-        view = final[reg.sl]
         view[reg.mask] = -j
         view[meas] = j
-    return final
+    return True
 
 
 def _select(regions: list[_Region], shape, g: _Geometry, p: DetectionParams, rejected: list) -> list:

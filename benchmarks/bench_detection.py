@@ -4,9 +4,10 @@ Usage::
 
     python benchmarks/bench_detection.py [--baseline REV] [--runs 15] [--seeds 3]
 
-"Before" is ``zframe/detection.py`` at git revision ``--baseline`` (default ``c3bf5da``,
-the ``integ`` commit the issue-21 detection work of this branch started from; ``57bb2bd``
-is the per-candidate detector of main when issue 21 was filed), loaded from ``git show``
+"Before" is ``zframe/detection.py`` at git revision ``--baseline`` (default ``4de03c4``,
+main's detector when the issue-21 ``detfast`` work started; ``c3bf5da`` is where the
+issue-21 detection work began, ``57bb2bd`` the per-candidate detector of main when issue
+21 was filed), loaded from ``git show``
 into a private module; "after" is the imported ``zframe.detection``. Both run in this
 process on the same slices, alternating slice by slice (which goes first alternates too),
 so load on the machine hits both alike.
@@ -57,7 +58,7 @@ from zframe import io as zio
 from zframe import phantom as P
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_BASELINE = "c3bf5da"
+DEFAULT_BASELINE = "4de03c4"
 REAL = REPO.parent / "shared" / "data" / "real" / "CoverTemplateMasked.nrrd"
 #: The real scan's slices that hold the frame (0-based; the others are masked to zeros).
 REAL_FRAME_SLICES = range(5, 12)

@@ -932,13 +932,13 @@ def _scale(contrast: np.ndarray, quantile: float) -> float:
     """The slice's robust intensity scale: the ``quantile`` order statistic (index
     ``int(quantile (n - 1))``, no interpolation) of the subsampled contrast.
 
-    Taken as the ``n - 1 - k``-th smallest of the negated samples (the same value,
-    exactly): the quantile sits near the top, and a masked slice's contrast holds
-    thousands of exact zeros below it, on which ``np.partition`` at ``k`` is ten times
-    slower (230 against 18 us on CoverTemplateMasked's frame slices)."""
-    sub = _subsample(contrast).ravel()
-    j = sub.size - 1 - int(quantile * (sub.size - 1))
-    return float(-np.partition(np.negative(sub), j)[j])
+    Read from the sorted samples (the value ``np.partition`` puts there, exactly): a
+    masked slice's contrast holds thousands of exact zeros below the quantile, on which
+    ``np.partition`` takes ten times as long (230 against 20-45 us for 4096 samples), as
+    it does on the negated samples when many values tie at the top (a saturated slice);
+    sorting has no such case."""
+    sub = np.sort(_subsample(contrast), axis=None)
+    return float(sub[int(quantile * (sub.size - 1))])
 
 
 def _all_zero(img: np.ndarray, bg: float, sigma: float) -> bool:

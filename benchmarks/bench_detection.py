@@ -180,9 +180,9 @@ def stage_times(img, spacing, centre_method, d=new_detection):
         lap()
         flip = d._flip_suspects(pt, kept, p) if centre_method == "flip" else [False] * len(kept)
         lap()
-        flipped = d._flip_centres(pt, kept, flip, maps, g, p)
+        flipped = d._flip_centres(pt, kept, flip, [maps] * len(kept), g, p)
         lap()
-        blobs = d._blobs(kept, pt, flipped, maps, g)
+        blobs = [b for b in d._blobs(kept, pt, flipped, [maps] * len(kept), g) if b is not None]
         blobs.sort(key=lambda b: (-b.likelihood, -b.signal))
         lap()
     dt = np.diff(t)

@@ -733,3 +733,48 @@ def test_label_image_equals_drawing_every_candidate_in_order(several_slices):
         assert got.dtype == ref.dtype and np.array_equal(got, ref)
         n_mixed += bool(regions) and any(reg.comp < 0 for reg in regions) and any(reg.comp >= 0 for reg in regions)
     assert n_mixed >= 2  # the mixed path (and its overlap fallback) ran
+
+
+def _same_detections(a: SliceDetections, b: SliceDetections) -> bool:
+    """Every field of two SliceDetections equal (arrays bit for bit, NaN equal to NaN)."""
+    def same(x, y):
+        if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
+            return (isinstance(x, np.ndarray) and isinstance(y, np.ndarray) and x.dtype == y.dtype
+                    and x.shape == y.shape and np.array_equal(x, y, equal_nan=True))
+        if dataclasses.is_dataclass(x) and not isinstance(x, DetectionParams):
+            return type(x) is type(y) and all(same(getattr(x, f.name), getattr(y, f.name)) for f in dataclasses.fields(x))
+        if isinstance(x, (list, tuple)):
+            return type(x) is type(y) and len(x) == len(y) and all(same(u, v) for u, v in zip(x, y))
+        if isinstance(x, float) and isinstance(y, float) and x != x:
+            return y != y
+        return type(x) is type(y) and x == y
+    return same(a, b)
+
+
+def test_slices_measured_together_equal_each_alone():
+    """The candidate stages of several slices run on one mosaic (what detect_volume does)
+    give each slice exactly what detect_slice gives it alone: blobs, rejections (and their
+    order), levels; over more slices than one batch holds, with blank slices, slices
+    without candidates and slices of another dtype and shape in the same call."""
+    clin = phantom.render(phantom.load_scenario("clinical"), seed=1).volume
+    bub = phantom.render(phantom.load_scenario("bubbles"), seed=0).volume
+    images = [clin.voxels[k] for k in range(0, 20, 2)]
+    images[3] = np.zeros_like(images[3])  # a masked-out slice
+    images.insert(5, np.full(images[0].shape, 7.0, np.float32))  # no scale: no candidates
+    images.insert(7, bub.voxels[2].astype(np.float64))  # another dtype ...
+    images.insert(8, np.ascontiguousarray(clin.voxels[5][:200, 20:]))  # ... and shape
+    assert len(images) > D._BATCH_SLICES
+    for cm in ("flip", "centroid"):
+        together = D._detect_many(images, clin.pixel_spacing_mm, 3.0, cm, D._DEFAULT_PARAMS)
+        alone = [detect_slice(img, clin.pixel_spacing_mm, 3.0, cm) for img in images]
+        assert len(together) == len(alone)
+        for a, b in zip(together, alone):
+            assert _same_detections(a, b)
+        assert sum(len(d.blobs) for d in together) > 50 and sum(len(d.rejected) for d in together) > 20
+    # detect_volume's blobs before ranking are these (the same continuity, the same order).
+    dets = detect_volume(clin, 3.0, "flip")
+    wide = replace(DetectionParams(), max_candidates=2 * DetectionParams().max_candidates)
+    ref = {k: replace(detect_slice(clin.voxels[k], clin.pixel_spacing_mm, 3.0, "flip", params=wide), params=DetectionParams())
+           for k in range(clin.n_slices)}
+    ranked = rank_detections(ref, continuity_scores(ref, clin, 3.0), DetectionParams().max_candidates)
+    assert dets.keys() == ranked.keys() and all(_same_detections(dets[k], ranked[k]) for k in dets)

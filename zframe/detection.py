@@ -1016,28 +1016,30 @@ _RECT3 = np.ones((3, 3), np.uint8)
 
 @dataclass(frozen=True, eq=False)
 class _Mosaic:
-    """Boxes of one slice stacked one under the other in a small array (box ``i`` at rows
-    ``top[i] .. top[i] + h[i]``, columns ``0 .. w[i]``), ``gap`` rows apart, so that one
-    array operation treats every candidate at once. Neighbourhood operations reach no
-    further than ``gap`` rows, so boxes do not see each other; per-box reductions are
-    ``ufunc.reduceat`` over the rows of each box."""
+    """Boxes of one or more slices stacked one under the other in a small array (box ``i``
+    at rows ``top[i] .. top[i] + h[i]``, columns ``0 .. w[i]``), ``gap`` rows apart, so
+    that one array operation treats every candidate at once. Neighbourhood operations
+    reach no further than ``gap`` rows, so boxes do not see each other; per-box reductions
+    are ``ufunc.reduceat`` over the rows of each box. Box ``i`` lies in slice ``src[i]``
+    (an index into the list of slices :meth:`gather` reads; 0 for a single slice)."""
 
-    boxes: np.ndarray  # (n, 4) r0, r1, c0, c1 in the slice (end exclusive)
+    boxes: np.ndarray  # (n, 4) r0, r1, c0, c1 in its slice (end exclusive)
     spans: list  # (top, bottom, width) of each box in the mosaic, Python ints
     owner: np.ndarray  # (rows,) box index of each mosaic row, -1 in the gaps
     bounds: np.ndarray  # (2n,) row bounds of the boxes and gaps, for ufunc.reduceat
     local_rows: np.ndarray  # (rows,) row within its box (float64; meaningless in the gaps)
     row_box: np.ndarray  # (rows,) box index of each row, 0 in the gaps (to spread per-box values)
     shape: tuple[int, int]
-    copies: list  # (mosaic rows, mosaic cols, slice rows, slice cols) slices of each box
+    copies: list  # (mosaic rows, mosaic cols, slice rows, slice cols, slice) of each box
 
     @classmethod
-    def of(cls, boxes: np.ndarray, gap: int) -> _Mosaic:
+    def of(cls, boxes: np.ndarray, gap: int, src=None) -> _Mosaic:
         boxes = np.asarray(boxes, np.intp).reshape(-1, 4)
+        src = [0] * len(boxes) if src is None else src
         spans, copies, who, reps, t = [], [], [], [], 0
-        for i, (r0, r1, c0, c1) in enumerate(boxes.tolist()):
+        for i, ((r0, r1, c0, c1), k) in enumerate(zip(boxes.tolist(), src)):
             spans.append((t, t + r1 - r0, c1 - c0))
-            copies.append((slice(t, t + r1 - r0), slice(0, c1 - c0), slice(r0, r1), slice(c0, c1)))
+            copies.append((slice(t, t + r1 - r0), slice(0, c1 - c0), slice(r0, r1), slice(c0, c1), k))
             who += (i, -1)
             reps += (r1 - r0, gap)  # a gap after the last box too: reduceat needs a row past it
             t += r1 - r0 + gap
@@ -1047,12 +1049,14 @@ class _Mosaic:
         local = (np.arange(t) - bounds[0::2][box]).astype(np.float64)  # (meaningless in the gaps)
         return cls(boxes, spans, owner, bounds, local, box, (t, max(sp[2] for sp in spans)), copies)
 
-    def gather(self, image: np.ndarray, fill, dtype=None) -> np.ndarray:
-        """The boxes of ``image`` (a slice), ``fill`` around them."""
-        out = np.empty(self.shape, image.dtype if dtype is None else dtype)
+    def gather(self, images, fill, dtype=None) -> np.ndarray:
+        """The boxes of ``images`` (the slices, a sequence indexed by ``src``, of one dtype;
+        or one slice), ``fill`` around them."""
+        images = (images,) if isinstance(images, np.ndarray) else images
+        out = np.empty(self.shape, images[0].dtype if dtype is None else dtype)
         out.fill(fill)
-        for mr, mc, ir, ic in self.copies:
-            out[mr, mc] = image[ir, ic]
+        for mr, mc, ir, ic, k in self.copies:
+            out[mr, mc] = images[k][ir, ic]
         return out
 
     def view(self, a: np.ndarray, i: int) -> np.ndarray:
@@ -1066,8 +1070,8 @@ class _Mosaic:
 
     def pixels(self, mask: np.ndarray, slice_cols: int):
         """The pixels of a mosaic mask, box after box (raster order within each): their
-        box, row and column within the box, and flat index in the slice (``slice_cols``
-        columns): four ``(k,)`` arrays."""
+        box, row and column within the box, and flat index in the box's slice
+        (``slice_cols`` columns): four ``(k,)`` arrays."""
         rows, cols = np.divmod(mask.ravel().nonzero()[0], mask.shape[1])
         box = self.row_box[rows]
         y = rows - self.bounds[0::2][box]
@@ -1142,25 +1146,68 @@ def detect_slice(
     >>> len(det.blobs), np.round(det.blobs[0].centre_rc, 2).tolist()
     (1, [40.3, 52.7])
     """
-    img, spacing, r = _check_inputs(image, pixel_spacing_mm, tube_radius_mm, centre_method)
     p = params if params is not None else _DEFAULT_PARAMS
-    g = _geometry(img.shape, spacing, r, p)
-    maps = _slice_maps(img, g, p)
-    if maps.support is None:
-        return SliceDetections([], maps.background, maps.noise_sigma, np.inf, np.inf, [], 0.0, maps.n_impulses, p)
-    rejected: list[tuple[np.ndarray, str]] = []
-    comps = _components(maps, p, rejected)
-    regions, batch = _regions(comps, maps, g, p, rejected)
-    regions = _merge_fragments(regions, g, p)
-    labels = _label_image(regions, comps, batch, maps, p)
-    kept = _select(regions, img.shape, g, p, rejected)
-    blobs = _measure(kept, labels, maps, g, p, centre_method)
-    blobs.sort(key=lambda b: (-b.likelihood, -b.signal))
-    for b in blobs[int(p.max_candidates):]:
-        if len(rejected) < p.max_rejected:
-            rejected.append((b.centre_rc, f"ranked below the {p.max_candidates} most tube-like candidates"))
-    return SliceDetections(blobs[: int(p.max_candidates)], maps.background, maps.noise_sigma, maps.level_support,
-                           maps.level_seed, rejected, maps.scale, maps.n_impulses, p)
+    return _detect_many([image], pixel_spacing_mm, tube_radius_mm, centre_method, p)[0]
+
+
+#: At most this many slices have their candidates measured together (:func:`_detect_many`):
+#: the per-call cost of the candidate stages is shared by 8 slices, and the maps held at
+#: once stay a few slices' worth (5 float32 maps per slice: 10 MB at 512 x 512).
+_BATCH_SLICES = 8
+
+
+def _detect_many(images, pixel_spacing_mm, tube_radius_mm, centre_method: str,
+                 p: DetectionParams) -> list[SliceDetections]:
+    """:func:`detect_slice` of each image (one pixel spacing, radius, centre method and
+    parameters), in order. Each slice's maps, seeds and components are its own (steps
+    1-4); the candidate stages (regions, measuring patches, flip screens, blobs) run on
+    one mosaic of the boxes of up to ``_BATCH_SLICES`` slices of one shape and dtype, so
+    their fixed cost per call is shared; every per-slice quantity (thresholds, rejections
+    and their order, the faint level, the ranking) stays the slice's own: each slice's
+    detections are those it gets alone, bit for bit."""
+    out: list = []
+    for start in range(0, len(images), _BATCH_SLICES):  # inputs checked (and converted) batch by batch
+        checked = [_check_inputs(img, pixel_spacing_mm, tube_radius_mm, centre_method)
+                   for img in images[start : start + _BATCH_SLICES]]
+        done: list = [None] * len(checked)
+        groups: dict = {}
+        for i, (img, _, _) in enumerate(checked):
+            groups.setdefault((img.shape, img.dtype.str), []).append(i)
+        for (shape, _), idx in groups.items():
+            _detect_batch(checked, idx, shape, centre_method, p, done)
+        out += done
+    return out
+
+
+def _detect_batch(checked: list, idx: list, shape, centre_method: str, p: DetectionParams, out: list) -> None:
+    """The slices ``checked[i]`` for ``i`` in ``idx`` (one shape and dtype), their
+    detections written to ``out[i]`` (see :func:`_detect_many`)."""
+    _, spacing, r = checked[idx[0]]
+    g = _geometry(shape, spacing, r, p)
+    live = []  # (i, maps, components, rejected) of the slices with a positive scale
+    for i in idx:
+        maps = _slice_maps(checked[i][0], g, p)
+        if maps.support is None:
+            out[i] = SliceDetections([], maps.background, maps.noise_sigma, np.inf, np.inf, [], 0.0, maps.n_impulses, p)
+            continue
+        rejected: list[tuple[np.ndarray, str]] = []
+        live.append((i, maps, _components(maps, p, rejected), rejected))
+    if not live:
+        return
+    regions_of, batch = _regions_many([(comps, maps, rejected) for _, maps, comps, rejected in live], g, p)
+    items = []
+    for k, ((_, maps, comps, rejected), regions) in enumerate(zip(live, regions_of)):
+        regions = _merge_fragments(regions, g, p)
+        labels = _label_image(regions, comps, batch, maps, p, k)
+        items.append((_select(regions, shape, g, p, rejected), labels, maps))
+    measured = _measure_many(items, g, p, centre_method)
+    for (i, maps, _, rejected), blobs in zip(live, measured):
+        blobs.sort(key=lambda b: (-b.likelihood, -b.signal))
+        for b in blobs[int(p.max_candidates):]:
+            if len(rejected) < p.max_rejected:
+                rejected.append((b.centre_rc, f"ranked below the {p.max_candidates} most tube-like candidates"))
+        out[i] = SliceDetections(blobs[: int(p.max_candidates)], maps.background, maps.noise_sigma,
+                                 maps.level_support, maps.level_seed, rejected, maps.scale, maps.n_impulses, p)
 
 
 # ============================================================================ one slice: regions
@@ -1188,27 +1235,47 @@ class _Region:
 
 def _regions(comps: _Components, maps: _SliceMaps, g: _Geometry, p: DetectionParams,
              rejected: list) -> tuple[list[_Region], _Batch | None]:
-    """Candidates of every support component, in component order (step 5; see
-    :func:`_regions_of`), and the components measured at once (:class:`_Batch`). The common
-    case, a component that stays one piece when re-cut at the fraction of its own peak,
-    is measured for all components at once on a mosaic of their boxes
-    (:class:`_Mosaic`); the others go through :func:`_regions_of` one by one. Both give
-    the same regions, bit for bit."""
+    """Candidates of every support component of one slice, in component order (step 5),
+    and the components measured at once (:class:`_Batch`): :func:`_regions_many` of the
+    one slice."""
+    regions, batch = _regions_many([(comps, maps, rejected)], g, p)
+    return regions[0], batch
+
+
+def _regions_many(items: list, g: _Geometry, p: DetectionParams) -> tuple[list[list[_Region]], _Batch | None]:
+    """Candidates of every support component of each slice (``items``: ``(components,
+    maps, rejected)`` of each), in component order (step 5; see :func:`_regions_of`), and
+    the components measured at once (:class:`_Batch`). The common case, a component that
+    stays one piece when re-cut at the fraction of its own peak, is measured for all
+    components of all the slices at once on a mosaic of their boxes (:class:`_Mosaic`);
+    the others go through :func:`_regions_of` one by one. Both give the same regions, bit
+    for bit; a region's ``comp`` is its box in the batch. Rejections go to each slice's
+    own list, in component order."""
     import cv2
 
-    n = len(comps.ids)
+    counts = [len(comps.ids) for comps, _, _ in items]
+    n = sum(counts)
+    out: list[list[_Region]] = [[] for _ in items]
     if n == 0:
-        return [], None
-    b_c, s_c, b_m, s_m = comps.local.astype(np.float32)  # as ``np.float32(value)`` of each
-    mos = _Mosaic.of(comps.boxes, 1)  # one empty row: 8-connected pieces do not cross it
+        return out, None
+    if len(items) == 1:
+        comps = items[0][0]
+        boxes, ids, local = comps.boxes, comps.ids, comps.local
+    else:
+        boxes = np.concatenate([comps.boxes for comps, _, _ in items])
+        ids = np.concatenate([comps.ids for comps, _, _ in items])
+        local = np.concatenate([comps.local for comps, _, _ in items], axis=1)
+    src = [k for k, c in enumerate(counts) for _ in range(c)]
+    b_c, s_c, b_m, s_m = local.astype(np.float32)  # as ``np.float32(value)`` of each
+    mos = _Mosaic.of(boxes, 1, src)  # one empty row: 8-connected pieces do not cross it
     row = mos.row_box
-    cvals = mos.gather(maps.contrast, 0.0) - b_c[row][:, None]
-    comp = mos.gather(comps.canvas, 0.0) == (-comps.ids[row]).astype(np.float32)[:, None]  # never in the gaps (0)
+    cvals = mos.gather([maps.contrast for _, maps, _ in items], 0.0) - b_c[row][:, None]
+    comp = mos.gather([comps.canvas for comps, _, _ in items], 0.0) == (-ids[row]).astype(np.float32)[:, None]  # never in the gaps (0)
     peak = mos.reduce(np.maximum, np.where(comp, cvals, -np.inf).max(axis=1))
     peak64 = peak.astype(np.float64)
     sub = comp & (cvals >= (p.support_fraction * peak64).astype(np.float32)[row][:, None])
     core = sub & (cvals >= (p.core_fraction * peak64).astype(np.float32)[row][:, None])
-    meas = sub & (cvals >= (p.measure_snr * comps.local[_SIG_C]).astype(np.float32)[row][:, None])
+    meas = sub & (cvals >= (p.measure_snr * local[_SIG_C]).astype(np.float32)[row][:, None])
     none = mos.reduce(np.add, np.count_nonzero(meas, axis=1)) == 0  # then all of the support measures
     meas |= sub & none[row][:, None]
     _, _, stats, _ = cv2.connectedComponentsWithStats(sub.view(np.uint8), connectivity=8, ltype=cv2.CV_32S)
@@ -1218,29 +1285,33 @@ def _regions(comps: _Components, maps: _SliceMaps, g: _Geometry, p: DetectionPar
     stats_row[piece_of] = np.arange(1, len(piece_of) + 1)  # of the one piece, where there is one
     whole = ((pieces == 1) & (peak > 0)).tolist()
     shapes = _core_shapes(core, mos, whole, g)
-    m_peak = mos.reduce(np.maximum, np.where(sub, mos.gather(maps.matched, 0.0), -np.inf).max(axis=1))
+    m_peak = mos.reduce(np.maximum, np.where(sub, mos.gather([maps.matched for _, maps, _ in items], 0.0),
+                                             -np.inf).max(axis=1))
     snr = ((m_peak - b_m) / s_m).tolist()  # the peak of the matched z ``(matched - b_m) / s_m``: a monotonic map
     count = mos.reduce(np.add, np.count_nonzero(sub, axis=1)).tolist()
     area_px = stats[stats_row, cv2.CC_STAT_AREA].tolist()
     peaks = peak64.tolist()
-    out = []
-    for i in range(n):
-        sl = comps.slices(i)
+    for i, (r0, r1, c0, c1) in enumerate(boxes.tolist()):
+        k = src[i]
+        comps, maps, rejected = items[k]
+        sl = (slice(r0, r1), slice(c0, c1))
         if not whole[i]:
-            out += _regions_of(comps.canvas[sl] == -comps.ids[i], sl, maps.contrast[sl] - b_c[i],
-                               (maps.matched[sl] - b_m[i]) / s_m[i], g, p, rejected)
+            out[k] += _regions_of(comps.canvas[sl] == -ids[i], sl, maps.contrast[sl] - b_c[i],
+                                  (maps.matched[sl] - b_m[i]) / s_m[i], g, p, rejected)
             continue
         if area_px[i] > g.max_support_px:
-            _reject_too_large(stats[stats_row[i]], sl[0].start - mos.spans[i][0], sl[1].start, g, p, rejected)
+            _reject_too_large(stats[stats_row[i]], r0 - mos.spans[i][0], c0, g, p, rejected)
             continue
         axes, solidity, area = shapes[i]
         reg = _Region(sl, mos.view(sub, i), mos.view(core, i), peaks[i], snr[i], axes, solidity, area,
                       count[i] * g.sr * g.sc, comp=i)
         if _may_be_sections(reg, g, p):
-            out += _split_sections(reg, mos.view(cvals, i), (maps.matched[sl] - b_m[i]) / s_m[i], g, p)
+            out[k] += _split_sections(reg, mos.view(cvals, i), (maps.matched[sl] - b_m[i]) / s_m[i], g, p)
         else:
-            out.append(reg)
-    return out, _Batch(mos, sub, meas)
+            out[k].append(reg)
+    pix_box, _, _, pix_at = mos.pixels(sub, items[0][1].contrast.shape[1])
+    first = np.cumsum([0] + counts)
+    return out, _Batch(mos, sub, meas, pix_box, pix_at, meas[sub], np.searchsorted(pix_box, first).tolist())
 
 
 #: ``DBL_EPSILON``, as OpenCV's moments test the mass against it.
@@ -1251,13 +1322,19 @@ _OUTSIDE = np.iinfo(np.int32).max
 
 @dataclass(frozen=True, eq=False)
 class _Batch:
-    """The components measured at once (:func:`_regions`): their mosaic, each one's
+    """The components measured at once (:func:`_regions_many`): their mosaic, each one's
     re-cut support and its measuring pixels (``measure_snr`` local sigmas up, or all of
-    the support where none are), for drawing the label image without a loop."""
+    the support where none are), for drawing the label images without a loop: the
+    support's pixels box after box (their box, flat index in the box's slice, whether
+    they measure) and where each slice's pixels start in that list."""
 
     mosaic: _Mosaic
     support: np.ndarray
     measure: np.ndarray
+    pixel_box: np.ndarray
+    pixel_at: np.ndarray
+    pixel_measures: np.ndarray
+    slice_starts: list  # len(slices) + 1 offsets into the pixel lists
 
 
 def _core_shapes(core: np.ndarray, mos: _Mosaic, which: list, g: _Geometry) -> list:
@@ -1588,7 +1665,7 @@ def _score(reg: _Region, g: _Geometry, p: DetectionParams) -> float:
 
 # ============================================================================ one slice: selection
 def _label_image(regions: list[_Region], comps: _Components, batch: _Batch | None, maps: _SliceMaps,
-                 p: DetectionParams) -> np.ndarray:
+                 p: DetectionParams, k: int = 0) -> np.ndarray:
     """Label image for the measurement (int32, the slice's shape): candidate ``j`` (1-based,
     in ``regions`` order) marks its measuring pixels (its support at least ``measure_snr``
     local sigmas up, or all of it when none are) ``j`` and the rest of its support ``-j``
@@ -1598,23 +1675,24 @@ def _label_image(regions: list[_Region], comps: _Components, batch: _Batch | Non
     drawn from ``batch`` in one step, the others (parts, joins) one by one after them.
     Drawn in order, one by one, a later candidate overwrites an earlier one where their
     masks overlap; when none overlap the order does not matter, and where one does every
-    candidate is drawn again one by one, in order: the same image either way."""
+    candidate is drawn again one by one, in order: the same image either way. ``k``: the
+    slice's place in the batch (:func:`_regions_many`)."""
     final = np.zeros(maps.contrast.shape, np.int32)
     if not regions:
         return final
     if batch is None:
         _label_loop(final, regions, range(1, len(regions) + 1), maps, p)
         return final
-    label = np.zeros(len(comps.ids), np.int32)
+    label = np.zeros(len(batch.mosaic.boxes), np.int32)
     rest = []
     for j, reg in enumerate(regions, start=1):
         if reg.comp >= 0:
             label[reg.comp] = j
         else:
             rest.append(j)
-    _, _, _, at = batch.mosaic.pixels(batch.support, final.shape[1])
-    lab = label[batch.mosaic.row_box][:, None]
-    final.ravel()[at] = np.where(batch.measure, lab, -lab)[batch.support]
+    lo, hi = batch.slice_starts[k], batch.slice_starts[k + 1]  # this slice's support pixels
+    lab = label[batch.pixel_box[lo:hi]]
+    final.ravel()[batch.pixel_at[lo:hi]] = np.where(batch.pixel_measures[lo:hi], lab, -lab)
     if rest:
         todo = [regions[j - 1] for j in rest]
         if not _label_loop(final, todo, rest, maps, p, free_only=True):
@@ -1692,39 +1770,52 @@ class _Patches:
 
 
 def _patches(kept: list, labels: np.ndarray, maps: _SliceMaps, g: _Geometry, p: DetectionParams) -> _Patches:
-    """Masks, local backgrounds and raw moments of every kept candidate in one pass.
+    """:func:`_patches_many` of one slice."""
+    return _patches_many([(kept, labels, maps)], g, p)
+
+
+def _patches_many(items: list, g: _Geometry, p: DetectionParams) -> _Patches:
+    """Masks, local backgrounds and raw moments of every kept candidate of each slice
+    (``items``: ``(kept, labels, maps)`` of each) in one pass, candidates in slice order.
 
     In each patch the candidate's measuring pixels (its label) are dilated by the rim
     onto unclaimed pixels and its own support (``inner``); the ring around that, on
-    unclaimed pixels only, gives the local background (its median). ``sums`` holds, per
-    patch, the raw moments (m00, m10, m01) of the background-subtracted intensity ``w``
-    inside ``inner``, those up to second order of ``max(w, 0)`` and of ``inner`` itself
-    (x: column, y: row within the patch), and the count of measuring pixels. The masks
-    are drawn on the mosaic; the intensities are read at their pixels only."""
+    unclaimed pixels only, gives the local background (its median; the slice's median
+    where the ring is too small). ``sums`` holds, per patch, the raw moments (m00, m10,
+    m01) of the background-subtracted intensity ``w`` inside ``inner``, those up to second
+    order of ``max(w, 0)`` and of ``inner`` itself (x: column, y: row within the patch),
+    and the count of measuring pixels. The masks, the slice and its denoised copy are
+    gathered on the mosaic; the intensities are read at the masks' pixels only."""
     pr, pc = g.ring_px
-    cols = labels.shape[1]
-    mos = _Mosaic.of(_patch_boxes(kept, g.reach_px, labels.shape), pr + 1)  # the ring (pr rows) cannot reach the next patch
-    lab = mos.gather(labels, _OUTSIDE)
-    own = np.array([j for j, _, _ in kept], np.int32)[mos.row_box][:, None]
+    src = [k for k, (kept, _, _) in enumerate(items) for _ in kept]
+    shape = items[0][1].shape
+    boxes = [_patch_boxes(kept, g.reach_px, shape) for kept, _, _ in items if kept]
+    mos = _Mosaic.of(boxes[0] if len(boxes) == 1 else np.concatenate(boxes), pr + 1, src)  # the ring (pr rows) cannot reach the next patch
+    lab = mos.gather([labels for _, labels, _ in items], _OUTSIDE)
+    own = np.array([j for kept, _, _ in items for j, _, _ in kept], np.int32)[mos.row_box][:, None]
     mask = lab == own
     unclaimed = lab == 0
     inner = _dilate(mask, *g.rim_px) & (unclaimed | mask | (lab == -own))
     ring = _dilate(inner, pr, pc) & ~inner & unclaimed
-    n = len(kept)
-    image = maps.image.ravel()
-    ring_box, _, _, ring_at = mos.pixels(ring, cols)
+    n = len(src)
+    image = mos.gather([maps.image for _, _, maps in items], 0).ravel()
+    width = mos.shape[1]
+    ring_at = ring.ravel().nonzero()[0]
+    ring_box = mos.row_box[ring_at // width]
     local_bg = _ring_medians(image.take(ring_at).astype(np.float64), np.bincount(ring_box, minlength=n),
-                             maps.background, p.ring_min_samples)
-    box, y, x, at = mos.pixels(inner, cols)
-    counts = np.bincount(box, minlength=n)
+                             [items[k][2].background for k in src], p.ring_min_samples)
     inner_at = inner.ravel().nonzero()[0]
+    rows, x = np.divmod(inner_at, width)
+    box = mos.row_box[rows]
+    y = rows - mos.bounds[0::2][box]
+    counts = np.bincount(box, minlength=n)
     meas = mask.ravel().take(inner_at)
-    smooth = maps.smooth.ravel().take(at)
+    smooth = mos.gather([maps.smooth for _, _, maps in items], 0).ravel().take(inner_at)
     # Per inner pixel: w, w x, w y; w+ = max(w, 0) and its moments to second order; the
     # pixel's own (1, x, y, x^2, x y, y^2); whether it measures.
-    t = np.empty((16, len(at)))
+    t = np.empty((16, len(inner_at)))
     w, wx, wy, pos, px, py, pxx, pxy, pyy, one, xx, yy, x2, xy, y2, m = t
-    np.subtract(image.take(at), np.array(local_bg)[box], out=w)
+    np.subtract(image.take(inner_at), np.array(local_bg)[box], out=w)
     xx[:], yy[:] = x, y
     np.multiply(w, xx, out=wx), np.multiply(w, yy, out=wy), np.maximum(w, 0.0, out=pos)
     np.multiply(pos, xx, out=px), np.multiply(pos, yy, out=py)
@@ -1758,12 +1849,12 @@ def _per_box(ufunc: np.ufunc, values: np.ndarray, counts: np.ndarray, empty: flo
     return np.where(counts > 0, ufunc.reduceat(values, start, axis=-1), empty)
 
 
-def _ring_medians(vals: np.ndarray, counts: np.ndarray, fallback: float, min_count: int) -> list:
+def _ring_medians(vals: np.ndarray, counts: np.ndarray, fallback: list, min_count: int) -> list:
     """Median of each consecutive group of ``vals`` (group ``i`` holds ``counts[i]``
-    values), as :func:`_median`; ``fallback`` for groups of fewer than ``min_count``."""
+    values), as :func:`_median`; ``fallback[i]`` for groups of fewer than ``min_count``."""
     out, end = [], 0
-    for k in counts.tolist():
-        out.append(_median(vals[end : end + k]) if k >= min_count else fallback)
+    for k, f in zip(counts.tolist(), fallback):
+        out.append(_median(vals[end : end + k]) if k >= min_count else f)
         end += k
     return out
 
@@ -1773,18 +1864,32 @@ def _measure(kept: list, labels: np.ndarray, maps: _SliceMaps, g: _Geometry, p: 
     """A :class:`Blob` for each kept candidate (``(label, region, score)``), measured on
     its patch (:func:`_patches`), by ``centre_method`` (intact cores, at least
     ``flip_skip_solidity`` solid, by their centroid); candidates without positive mass
-    are dropped."""
-    if not kept:
-        return []
-    pt = _patches(kept, labels, maps, g, p)
+    are dropped. :func:`_measure_many` of one slice."""
+    return _measure_many([(kept, labels, maps)], g, p, centre_method)[0]
+
+
+def _measure_many(items: list, g: _Geometry, p: DetectionParams, centre_method: str) -> list[list[Blob]]:
+    """:func:`_measure` of each slice (``items``: ``(kept, labels, maps)`` of each), every
+    candidate of every slice on one mosaic of patches (:func:`_patches_many`): one list
+    of blobs per slice."""
+    out: list[list[Blob]] = [[] for _ in items]
+    src = [k for k, (kept, _, _) in enumerate(items) for _ in kept]
+    if not src:
+        return out
+    kept = [c for cands, _, _ in items for c in cands]
+    maps_of = [items[k][2] for k in src]
+    pt = _patches_many(items, g, p)
     flip = _flip_suspects(pt, kept, p) if centre_method == "flip" else [False] * len(kept)
-    return _blobs(kept, pt, _flip_centres(pt, kept, flip, maps, g, p), maps, g)
+    for k, b in zip(src, _blobs(kept, pt, _flip_centres(pt, kept, flip, maps_of, g, p), maps_of, g)):
+        if b is not None:
+            out[k].append(b)
+    return out
 
 
-def _flip_centres(pt: _Patches, kept: list, flip: list, maps: _SliceMaps, g: _Geometry, p: DetectionParams) -> list:
+def _flip_centres(pt: _Patches, kept: list, flip: list, maps_of: list, g: _Geometry, p: DetectionParams) -> list:
     """The flip method's ``(centre_rc, damage_fraction)`` for each suspect with positive
     mass (:func:`_flip_centre`), ``None`` for the others and where it finds the blob
-    intact."""
+    intact. ``maps_of[i]``: the maps of candidate ``i``'s slice."""
     mass = pt.sums[0].tolist()
     out = []
     for i, (_, reg, _) in enumerate(kept):
@@ -1792,24 +1897,25 @@ def _flip_centres(pt: _Patches, kept: list, flip: list, maps: _SliceMaps, g: _Ge
             out.append(None)
             continue
         bg, peak = pt.local_bg[i], pt.peak[i]
-        out.append(_flip_centre(*_flip_patch(pt, i, reg, maps, g), bg + p.flip_level * (peak - bg), bg, p))
+        out.append(_flip_centre(*_flip_patch(pt, i, reg, maps_of[i], g), bg + p.flip_level * (peak - bg), bg, p))
     return out
 
 
-def _blobs(kept: list, pt: _Patches, flipped: list, maps: _SliceMaps, g: _Geometry) -> list[Blob]:
-    """The :class:`Blob` of each kept candidate with positive mass, from its patch's sums
-    and its flipped centre (``flipped[i]``, or ``None``: the centroid)."""
+def _blobs(kept: list, pt: _Patches, flipped: list, maps_of: list, g: _Geometry) -> list[Blob | None]:
+    """The :class:`Blob` of each kept candidate, from its patch's sums and its flipped
+    centre (``flipped[i]``, or ``None``: the centroid); ``None`` for a candidate without
+    positive mass. ``maps_of[i]``: the maps of candidate ``i``'s slice."""
     origins = pt.mosaic.boxes[:, [0, 2]].tolist()
     bboxes = pt.bbox.tolist()
-    sig2 = maps.noise_sigma ** 2
     sr, sc = g.sr, g.sc
-    blobs = []
+    blobs: list[Blob | None] = []
     for i, ((_, reg, score), sums) in enumerate(zip(kept, pt.sums.T.tolist())):
         mass, m10, m01 = sums[:3]
         if not math.isfinite(mass) or mass <= 0:
+            blobs.append(None)
             continue
         cy, cx = m01 / mass, m10 / mass  # patch (row, col)
-        cov, (vyy, vxx, vxy) = _centroid_spread(cy, cx, sums[3:], sig2, mass)
+        cov, (vyy, vxx, vxy) = _centroid_spread(cy, cx, sums[3:], maps_of[i].noise_sigma ** 2, mass)
         r0, c0 = origins[i]
         centroid = np.array([cy + r0, cx + c0])
         centre, damage = (centroid, None) if flipped[i] is None else flipped[i]
@@ -2375,7 +2481,8 @@ def detect_volume(
     p = params if params is not None else _DEFAULT_PARAMS
     wide = replace(p, max_candidates=2 * int(p.max_candidates))
     ks = range(volume.n_slices) if slices is None else [int(k) for k in slices]
-    dets = {k: detect_slice(volume.voxels[k], volume.pixel_spacing_mm, tube_radius_mm, centre_method, params=wide)
-            for k in ks}
+    # Each slice's detections are detect_slice's; the slices' candidate stages run together.
+    dets = dict(zip(ks, _detect_many([volume.voxels[k] for k in ks], volume.pixel_spacing_mm, tube_radius_mm,
+                                     centre_method, wide)))
     dets = {k: replace(d, params=p) for k, d in dets.items()}
     return rank_detections(dets, continuity_scores(dets, volume, tube_radius_mm, p), int(p.max_candidates))

@@ -778,3 +778,17 @@ def test_slices_measured_together_equal_each_alone():
            for k in range(clin.n_slices)}
     ranked = rank_detections(ref, continuity_scores(ref, clin, 3.0), DetectionParams().max_candidates)
     assert dets.keys() == ranked.keys() and all(_same_detections(dets[k], ranked[k]) for k in dets)
+
+
+def test_new_blob_equals_the_dataclass_constructor():
+    """_new_blob (the blob's __dict__ filled in field order) is the Blob its dataclass
+    constructor makes from the same values: every field, its order, still frozen."""
+    values = (np.array([1.0, 2.0]), np.array([1.5, 2.5]), 28.0, 3.0, 4.0, np.array([3.2, 3.0]), 10.0, True, 0.2,
+              (1, 2, 3, 4), np.eye(2), 0.7, float("nan"), 9.0, np.array([3.1, 2.9]), 0.95, True, False, 0.7)
+    ref, got = Blob(*values), D._new_blob(*values)
+    assert type(got) is Blob and list(vars(got)) == list(vars(ref)) == [f.name for f in dataclasses.fields(Blob)]
+    for f in dataclasses.fields(Blob):
+        x, y = getattr(ref, f.name), getattr(got, f.name)
+        assert x is y or x == y or (x != x and y != y), f.name
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        got.score = 0.0

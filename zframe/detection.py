@@ -1789,8 +1789,8 @@ def _patches_many(items: list, g: _Geometry, p: DetectionParams) -> _Patches:
     pr, pc = g.ring_px
     src = [k for k, (kept, _, _) in enumerate(items) for _ in kept]
     shape = items[0][1].shape
-    boxes = [_patch_boxes(kept, g.reach_px, shape) for kept, _, _ in items if kept]
-    mos = _Mosaic.of(boxes[0] if len(boxes) == 1 else np.concatenate(boxes), pr + 1, src)  # the ring (pr rows) cannot reach the next patch
+    boxes = [b for kept, _, _ in items for b in _patch_boxes(kept, g.reach_px, shape)]
+    mos = _Mosaic.of(boxes, pr + 1, src)  # the ring (pr rows) cannot reach the next patch
     lab = mos.gather([labels for _, labels, _ in items], _OUTSIDE)
     own = np.array([j for kept, _, _ in items for j, _, _ in kept], np.int32)[mos.row_box][:, None]
     mask = lab == own
@@ -1831,13 +1831,12 @@ def _patches_many(items: list, g: _Geometry, p: DetectionParams) -> _Patches:
     return _Patches(mos, inner, inner_at, box, smooth, local_bg, sums, peak, bbox)
 
 
-def _patch_boxes(kept: list, margin: tuple[int, int], shape: tuple[int, int]) -> np.ndarray:
-    """``(n, 4)`` boxes ``(r0, r1, c0, c1)`` of the kept regions grown by ``margin``
+def _patch_boxes(kept: list, margin: tuple[int, int], shape: tuple[int, int]) -> list:
+    """Boxes ``(r0, r1, c0, c1)`` (Python ints) of the kept regions grown by ``margin``
     pixels (row, col) and clipped to the slice."""
-    b = np.array([(reg.sl[0].start, reg.sl[0].stop, reg.sl[1].start, reg.sl[1].stop) for _, reg, _ in kept], np.intp)
-    mr, mc = margin
-    return np.stack([np.maximum(b[:, 0] - mr, 0), np.minimum(b[:, 1] + mr, shape[0]),
-                     np.maximum(b[:, 2] - mc, 0), np.minimum(b[:, 3] + mc, shape[1])], 1)
+    (mr, mc), (rows, cols) = margin, shape
+    return [(max(reg.sl[0].start - mr, 0), min(reg.sl[0].stop + mr, rows), max(reg.sl[1].start - mc, 0),
+             min(reg.sl[1].stop + mc, cols)) for _, reg, _ in kept]
 
 
 def _per_box(ufunc: np.ufunc, values: np.ndarray, counts: np.ndarray, empty: float) -> np.ndarray:
@@ -1923,14 +1922,25 @@ def _blobs(kept: list, pt: _Patches, flipped: list, maps_of: list, g: _Geometry)
         # Semi-axes of a uniform ellipse with these second moments (mm): a = 2 sqrt(lambda).
         axes, angle = _ellipse_axes(vyy * sr * sr, vxx * sc * sc, vxy * sr * sc)
         by, bx, by1, bx1 = bboxes[i]
-        blobs.append(Blob(
-            centre_rc=centre, centroid_rc=centroid, area_mm2=sums[-1] * sr * sc, signal=mass * sr * sc,
-            peak=peak - bg, axes_mm=axes, angle_deg=angle, damaged=damage is not None,
-            damage_fraction=float(damage or 0.0), bbox=(r0 + by, c0 + bx, r0 + by1, c0 + bx1), centre_cov_rc=cov,
-            score=score, likelihood=score, snr=reg.snr, core_axes_mm=reg.axes, solidity=reg.solidity,
-            split=reg.split, merged=reg.merged,
+        blobs.append(_new_blob(
+            centre, centroid, sums[-1] * sr * sc, mass * sr * sc, peak - bg, axes, angle, damage is not None,
+            float(damage or 0.0), (r0 + by, c0 + bx, r0 + by1, c0 + bx1), cov, score, math.nan, reg.snr, reg.axes,
+            reg.solidity, reg.split, reg.merged, score,
         ))
     return blobs
+
+
+#: Blob's fields, in order (:func:`_new_blob`).
+_BLOB_FIELDS = tuple(Blob.__dataclass_fields__)
+
+
+def _new_blob(*values) -> Blob:
+    """``Blob(*values)`` (every field, in order), by filling its ``__dict__``: Blob has no
+    ``__post_init__``, and a frozen dataclass' ``__init__`` sets each of its 19 fields
+    through ``object.__setattr__`` (a third of the cost this way; it runs once per blob)."""
+    new = object.__new__(Blob)
+    new.__dict__.update(zip(_BLOB_FIELDS, values))
+    return new
 
 
 def _flip_suspects(pt: _Patches, kept: list, p: DetectionParams) -> list:

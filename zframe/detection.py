@@ -65,15 +65,20 @@ How one slice is computed: steps 1-3 and the seeds work on whole-slice maps
 (:class:`_SliceMaps`); from there every candidate is treated at once, not one by one.
 The boxes of the support components are stacked into one small array (a
 :class:`_Mosaic`), so that re-cutting, core moments (exact: sums of integers), the
-measuring masks and background rings are a fixed number of array operations whatever
-the number of candidates; intensity moments are sums over the masks' pixel lists.
-Only what is rare goes through a per-candidate path: a component that falls apart when
-re-cut, sections run together, fragments joined, the flip method's repair. The results
-are those of the per-candidate computation (``tests/test_detection.py`` holds the two
-to each other). A slice of exact zeros (the masked-out slices of a masked scan) returns
-at once; scipy.ndimage is imported by the rare paths only. ``benchmarks/bench_detection.py``
-prints the time per slice against git revision c3bf5da (and 57bb2bd on request), stage by
-stage.
+measuring masks, the label image and background rings are a fixed number of array
+operations whatever the number of candidates; intensity moments are sums over the
+masks' pixel lists. Only what is rare goes through a per-candidate path: a component
+that falls apart when re-cut, sections run together, fragments joined, the flip method's
+repair. :func:`detect_volume` stacks the boxes of up to eight slices in one mosaic (each
+slice's maps, seeds, components, thresholds and rejections stay its own), which shares
+the fixed cost of those calls; the whole-slice maps are not stacked, as their cost is
+per pixel (measured: seven 256 x 256 Gaussian blurs 494 us one by one, 451 us as one
+seven-channel call). The results are those of the per-candidate computation, and each
+slice's are those it gets alone (``tests/test_detection.py`` holds them to each other).
+A slice of exact zeros (the masked-out slices of a masked scan) returns at once;
+scipy.ndimage is imported by the rare paths only. ``benchmarks/bench_detection.py``
+prints the time per slice against git revision 4de03c4 (c3bf5da and 57bb2bd on request),
+stage by stage.
 """
 
 from __future__ import annotations
@@ -2465,6 +2470,8 @@ def detect_volume(
 ) -> dict[int, SliceDetections]:
     """Detect every slice (:func:`detect_slice`, each on its own), then rank the blobs by
     score and cross-slice continuity (:func:`continuity_scores`, :func:`rank_detections`).
+    The candidate stages of up to eight slices run on one mosaic (faster; each slice's
+    detections are still exactly what :func:`detect_slice` gives it).
 
     Each slice keeps up to twice ``max_candidates`` until continuity is known, then the
     ``max_candidates`` most likely (``Blob.likelihood``).

@@ -763,7 +763,7 @@ def test_slices_measured_together_equal_each_alone():
     images.insert(5, np.full(images[0].shape, 7.0, np.float32))  # no scale: no candidates
     images.insert(7, bub.voxels[2].astype(np.float64))  # another dtype ...
     images.insert(8, np.ascontiguousarray(clin.voxels[5][:200, 20:]))  # ... and shape
-    assert len(images) > D._BATCH_SLICES
+    assert sum(img.size for img in images) > 2 * D._BATCH_PIXELS  # three batches or more
     for cm in ("flip", "centroid"):
         together = D._detect_many(images, clin.pixel_spacing_mm, 3.0, cm, D._DEFAULT_PARAMS)
         alone = [detect_slice(img, clin.pixel_spacing_mm, 3.0, cm) for img in images]

@@ -69,7 +69,7 @@ measuring masks, the label image and background rings are a fixed number of arra
 operations whatever the number of candidates; intensity moments are sums over the
 masks' pixel lists. Only what is rare goes through a per-candidate path: a component
 that falls apart when re-cut, sections run together, fragments joined, the flip method's
-repair. :func:`detect_volume` stacks the boxes of up to eight slices in one mosaic (each
+repair. :func:`detect_volume` stacks the boxes of up to four slices in one mosaic (each
 slice's maps, seeds, components, thresholds and rejections stay its own), which shares
 the fixed cost of those calls; the whole-slice maps are not stacked, as their cost is
 per pixel (measured: seven 256 x 256 Gaussian blurs 494 us one by one, 451 us as one
@@ -1155,10 +1155,13 @@ def detect_slice(
     return _detect_many([image], pixel_spacing_mm, tube_radius_mm, centre_method, p)[0]
 
 
-#: At most this many slices have their candidates measured together (:func:`_detect_many`):
-#: the per-call cost of the candidate stages is shared by 8 slices, and the maps held at
-#: once stay a few slices' worth (5 float32 maps per slice: 10 MB at 512 x 512).
-_BATCH_SLICES = 8
+#: Slices of at most this many pixels in all have their candidates measured together
+#: (:func:`_detect_many`; a larger slice goes alone): four 256 x 256 slices share the
+#: per-call cost of the candidate stages, and the maps held at once stay four such slices'
+#: worth (about 1.6 MB each: five float32 maps and the label image), whatever the size of
+#: the volume. Measured (tracemalloc) on a 20-slice 256 x 256 localization: peak 3.9 MiB
+#: one slice at a time, 7.3 MiB four at a time, 14.4 MiB eight at a time.
+_BATCH_PIXELS = 4 * 256 * 256
 
 
 def _detect_many(images, pixel_spacing_mm, tube_radius_mm, centre_method: str,
@@ -1166,14 +1169,20 @@ def _detect_many(images, pixel_spacing_mm, tube_radius_mm, centre_method: str,
     """:func:`detect_slice` of each image (one pixel spacing, radius, centre method and
     parameters), in order. Each slice's maps, seeds and components are its own (steps
     1-4); the candidate stages (regions, measuring patches, flip screens, blobs) run on
-    one mosaic of the boxes of up to ``_BATCH_SLICES`` slices of one shape and dtype, so
-    their fixed cost per call is shared; every per-slice quantity (thresholds, rejections
-    and their order, the faint level, the ranking) stays the slice's own: each slice's
-    detections are those it gets alone, bit for bit."""
+    one mosaic of the boxes of consecutive slices of one shape and dtype, up to
+    ``_BATCH_PIXELS`` pixels, so their fixed cost per call is shared; every per-slice
+    quantity (thresholds, rejections and their order, the faint level, the ranking) stays
+    the slice's own: each slice's detections are those it gets alone, bit for bit."""
     out: list = []
-    for start in range(0, len(images), _BATCH_SLICES):  # inputs checked (and converted) batch by batch
-        checked = [_check_inputs(img, pixel_spacing_mm, tube_radius_mm, centre_method)
-                   for img in images[start : start + _BATCH_SLICES]]
+    chunks: list = []  # consecutive images of at most _BATCH_PIXELS pixels (at least one image)
+    for img in images:
+        size = int(np.prod(np.shape(img)))
+        if not chunks or chunks[-1][0] + size > _BATCH_PIXELS:
+            chunks.append([0, []])
+        chunks[-1][0] += size
+        chunks[-1][1].append(img)
+    for _, chunk in chunks:  # inputs checked (and converted) chunk by chunk
+        checked = [_check_inputs(img, pixel_spacing_mm, tube_radius_mm, centre_method) for img in chunk]
         done: list = [None] * len(checked)
         groups: dict = {}
         for i, (img, _, _) in enumerate(checked):
@@ -2470,7 +2479,7 @@ def detect_volume(
 ) -> dict[int, SliceDetections]:
     """Detect every slice (:func:`detect_slice`, each on its own), then rank the blobs by
     score and cross-slice continuity (:func:`continuity_scores`, :func:`rank_detections`).
-    The candidate stages of up to eight slices run on one mosaic (faster; each slice's
+    The candidate stages of up to four slices run on one mosaic (faster; each slice's
     detections are still exactly what :func:`detect_slice` gives it).
 
     Each slice keeps up to twice ``max_candidates`` until continuity is known, then the

@@ -1798,8 +1798,8 @@ def _patches_many(items: list, g: _Geometry, p: DetectionParams) -> _Patches:
     where the ring is too small). ``sums`` holds, per patch, the raw moments (m00, m10,
     m01) of the background-subtracted intensity ``w`` inside ``inner``, those up to second
     order of ``max(w, 0)`` and of ``inner`` itself (x: column, y: row within the patch),
-    and the count of measuring pixels. The masks, the slice and its denoised copy are
-    gathered on the mosaic; the intensities are read at the masks' pixels only."""
+    and the count of measuring pixels. The masks are drawn on the mosaic; the
+    intensities are read at their pixels only, in their own slices."""
     pr, pc = g.ring_px
     src = [k for k, (kept, _, _) in enumerate(items) for _ in kept]
     shape = items[0][1].shape
@@ -1812,24 +1812,23 @@ def _patches_many(items: list, g: _Geometry, p: DetectionParams) -> _Patches:
     inner = _dilate(mask, *g.rim_px) & (unclaimed | mask | (lab == -own))
     ring = _dilate(inner, pr, pc) & ~inner & unclaimed
     n = len(src)
-    image = mos.gather([maps.image for _, _, maps in items], 0).ravel()
-    width = mos.shape[1]
-    ring_at = ring.ravel().nonzero()[0]
-    ring_box = mos.row_box[ring_at // width]
-    local_bg = _ring_medians(image.take(ring_at).astype(np.float64), np.bincount(ring_box, minlength=n),
-                             [items[k][2].background for k in src], p.ring_min_samples)
-    inner_at = inner.ravel().nonzero()[0]
-    rows, x = np.divmod(inner_at, width)
-    box = mos.row_box[rows]
-    y = rows - mos.bounds[0::2][box]
+    cols = shape[1]
+    images = [maps.image for _, _, maps in items]
+    firsts = np.searchsorted(src, np.arange(1, len(items)))  # first candidate of each slice after the first
+    ring_box, _, _, ring_at = mos.pixels(ring, cols)
+    local_bg = _ring_medians(_take(images, ring_at, ring_box, firsts).astype(np.float64),
+                             np.bincount(ring_box, minlength=n), [items[k][2].background for k in src],
+                             p.ring_min_samples)
+    box, y, x, at = mos.pixels(inner, cols)
     counts = np.bincount(box, minlength=n)
+    inner_at = inner.ravel().nonzero()[0]
     meas = mask.ravel().take(inner_at)
-    smooth = mos.gather([maps.smooth for _, _, maps in items], 0).ravel().take(inner_at)
+    smooth = _take([maps.smooth for _, _, maps in items], at, box, firsts)
     # Per inner pixel: w, w x, w y; w+ = max(w, 0) and its moments to second order; the
     # pixel's own (1, x, y, x^2, x y, y^2); whether it measures.
     t = np.empty((16, len(inner_at)))
     w, wx, wy, pos, px, py, pxx, pxy, pyy, one, xx, yy, x2, xy, y2, m = t
-    np.subtract(image.take(inner_at), np.array(local_bg)[box], out=w)
+    np.subtract(_take(images, at, box, firsts), np.array(local_bg)[box], out=w)
     xx[:], yy[:] = x, y
     np.multiply(w, xx, out=wx), np.multiply(w, yy, out=wy), np.maximum(w, 0.0, out=pos)
     np.multiply(pos, xx, out=px), np.multiply(pos, yy, out=py)
@@ -1843,6 +1842,16 @@ def _patches_many(items: list, g: _Geometry, p: DetectionParams) -> _Patches:
     hi = _per_box(np.maximum, np.where(meas, yx[::-1], -np.inf), counts, -1.0) + 1
     bbox = np.where(np.isfinite(lo[0]), np.concatenate([lo, hi]), 0).T.astype(np.intp)
     return _Patches(mos, inner, inner_at, box, smooth, local_bg, sums, peak, bbox)
+
+
+def _take(images: list, at: np.ndarray, box: np.ndarray, firsts: np.ndarray) -> np.ndarray:
+    """The values of ``images`` (slices of one dtype) at the flat indices ``at`` of pixels
+    listed box after box (``box``, ascending), the boxes of slice ``k`` from
+    ``firsts[k - 1]`` on (the first slice's from 0): one ``take`` per slice."""
+    if len(images) == 1:
+        return images[0].ravel().take(at)
+    parts = np.split(at, np.searchsorted(box, firsts))
+    return np.concatenate([img.ravel().take(part) for img, part in zip(images, parts)])
 
 
 def _patch_boxes(kept: list, margin: tuple[int, int], shape: tuple[int, int]) -> list:

@@ -937,13 +937,18 @@ def _scale(contrast: np.ndarray, quantile: float) -> float:
     """The slice's robust intensity scale: the ``quantile`` order statistic (index
     ``int(quantile (n - 1))``, no interpolation) of the subsampled contrast.
 
-    Read from the sorted samples (the value ``np.partition`` puts there, exactly): a
-    masked slice's contrast holds thousands of exact zeros below the quantile, on which
-    ``np.partition`` takes ten times as long (230 against 20-45 us for 4096 samples), as
-    it does on the negated samples when many values tie at the top (a saturated slice);
-    sorting has no such case."""
-    sub = np.sort(_subsample(contrast), axis=None)
-    return float(sub[int(quantile * (sub.size - 1))])
+    ``np.partition`` at that index (near the top) takes ten times as long when a block of
+    the samples ties at the bottom: a masked slice's thousands of exact zeros (230 against
+    18 us for 4096 float32 samples on CoverTemplateMasked's frame slices). Then the same
+    order statistic is taken from the negated samples (where the partition is quick; it is
+    the slow one when values tie at the top, a saturated slice, which the direct partition
+    handles): the same value either way, exactly."""
+    sub = _subsample(contrast).ravel()
+    k = int(quantile * (sub.size - 1))
+    if 4 * np.count_nonzero(sub == sub.min()) <= sub.size:
+        return float(np.partition(sub, k)[k])
+    j = sub.size - 1 - k
+    return float(-np.partition(np.negative(sub), j)[j])
 
 
 def _all_zero(img: np.ndarray, bg: float, sigma: float) -> bool:
@@ -1152,7 +1157,9 @@ def detect_slice(
     (1, [40.3, 52.7])
     """
     p = params if params is not None else _DEFAULT_PARAMS
-    return _detect_many([image], pixel_spacing_mm, tube_radius_mm, centre_method, p)[0]
+    checked, out = [_check_inputs(image, pixel_spacing_mm, tube_radius_mm, centre_method)], [None]
+    _detect_batch(checked, [0], checked[0][0].shape, centre_method, p, out)  # a batch of one
+    return out[0]
 
 
 #: Slices of at most this many pixels in all have their candidates measured together

@@ -684,13 +684,14 @@ def test_norm_and_unit_equal_numpy():
 
 # ----------------------------------------------------------------- issue 21 (detfast): more fast paths held to what they replace
 def test_scale_equals_the_partition_at_the_quantile():
-    """The slice's intensity scale (from the negated samples when a block of them ties at
-    the bottom) is the value ``np.partition`` puts at index ``int(q (n - 1))`` of the
+    """The slice's intensity scale (from the negated samples when a quarter of them are
+    zeros) is the value ``np.partition`` puts at index ``int(q (n - 1))`` of the
     subsampled contrast, bit for bit: on masked slices (thousands of exact zeros), values
     tied at the top, signed, integer-valued and tiny arrays."""
     rng = np.random.default_rng(21)
     arrays = [rng.normal(size=(256, 256)).astype(np.float32), np.zeros((64, 64), np.float32),
               np.where(rng.random((256, 256)) < 0.7, 0.0, rng.random((256, 256))).astype(np.float32),
+              np.where(rng.random((256, 256)) < 0.7, 0.0, rng.normal(size=(256, 256))).astype(np.float32),
               np.where(rng.random((256, 256)) < 0.9, 1.0, rng.random((256, 256))).astype(np.float32),
               rng.integers(-3, 4, (100, 120)).astype(np.float32), rng.normal(size=(3, 3))]
     for a in arrays:

@@ -938,14 +938,15 @@ def _scale(contrast: np.ndarray, quantile: float) -> float:
     ``int(quantile (n - 1))``, no interpolation) of the subsampled contrast.
 
     ``np.partition`` at that index (near the top) takes ten times as long when a block of
-    the samples ties at the bottom: a masked slice's thousands of exact zeros (230 against
-    18 us for 4096 float32 samples on CoverTemplateMasked's frame slices). Then the same
-    order statistic is taken from the negated samples (where the partition is quick; it is
-    the slow one when values tie at the top, a saturated slice, which the direct partition
-    handles): the same value either way, exactly."""
+    the samples ties below it: a masked slice's thousands of exact zeros (230 against 18
+    us for 4096 float32 samples on CoverTemplateMasked's frame slices; the half-resolution
+    background leaves small negative contrasts beside them). When a quarter or more of the
+    samples are zeros the same order statistic is taken from the negated samples (where
+    the partition is quick; it is the slow one when values tie at the top, a saturated
+    slice, which the direct partition handles): the same value either way, exactly."""
     sub = _subsample(contrast).ravel()
     k = int(quantile * (sub.size - 1))
-    if 4 * np.count_nonzero(sub == sub.min()) <= sub.size:
+    if 4 * np.count_nonzero(sub == 0) <= sub.size:
         return float(np.partition(sub, k)[k])
     j = sub.size - 1 - k
     return float(-np.partition(np.negative(sub), j)[j])

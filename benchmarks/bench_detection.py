@@ -4,9 +4,10 @@ Usage::
 
     python benchmarks/bench_detection.py [--baseline REV] [--runs 15] [--seeds 3]
 
-"Before" is ``zframe/detection.py`` at git revision ``--baseline`` (default ``c3bf5da``,
-the ``integ`` commit the issue-21 detection work of this branch started from; ``57bb2bd``
-is the per-candidate detector of main when issue 21 was filed), loaded from ``git show``
+"Before" is ``zframe/detection.py`` at git revision ``--baseline`` (default ``4de03c4``,
+main's detector when the issue-21 ``detfast`` work started; ``c3bf5da`` is where the
+issue-21 detection work began, ``57bb2bd`` the per-candidate detector of main when issue
+21 was filed), loaded from ``git show``
 into a private module; "after" is the imported ``zframe.detection``. Both run in this
 process on the same slices, alternating slice by slice (which goes first alternates too),
 so load on the machine hits both alike.
@@ -57,7 +58,7 @@ from zframe import io as zio
 from zframe import phantom as P
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_BASELINE = "c3bf5da"
+DEFAULT_BASELINE = "4de03c4"
 REAL = REPO.parent / "shared" / "data" / "real" / "CoverTemplateMasked.nrrd"
 #: The real scan's slices that hold the frame (0-based; the others are masked to zeros).
 REAL_FRAME_SLICES = range(5, 12)
@@ -153,9 +154,7 @@ def stage_times(img, spacing, centre_method, d=new_detection):
     lap()
     contrast, matched = d._contrast_and_matched(smooth, g)
     lap()
-    sub = d._subsample(contrast).ravel()
-    k = int(p.scale_quantile * (sub.size - 1))
-    scale = float(np.partition(sub, k)[k])
+    scale = d._scale(contrast, p.scale_quantile)
     floor = p.relative_floor * scale
     floors = (max(p.noise_floor_fraction * sigma * g.gain_smooth, floor),
               max(p.noise_floor_fraction * sigma * g.gain_matched, floor * g.gain_matched / g.gain_smooth))
@@ -181,9 +180,9 @@ def stage_times(img, spacing, centre_method, d=new_detection):
         lap()
         flip = d._flip_suspects(pt, kept, p) if centre_method == "flip" else [False] * len(kept)
         lap()
-        flipped = d._flip_centres(pt, kept, flip, maps, g, p)
+        flipped = d._flip_centres(pt, kept, flip, [maps] * len(kept), g, p)
         lap()
-        blobs = d._blobs(kept, pt, flipped, maps, g)
+        blobs = [b for b in d._blobs(kept, pt, flipped, [maps] * len(kept), g) if b is not None]
         blobs.sort(key=lambda b: (-b.likelihood, -b.signal))
         lap()
     dt = np.diff(t)

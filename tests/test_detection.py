@@ -680,3 +680,116 @@ def test_norm_and_unit_equal_numpy():
         assert np.array_equal(D._norm(v), np.linalg.norm(v, axis=-1))
     x = np.concatenate([rng.normal(size=50), [np.nan, np.inf, -np.inf, 0.0, 1.0]])
     assert np.array_equal(D._unit(x), np.clip(x, 0.0, 1.0), equal_nan=True)
+
+
+# ----------------------------------------------------------------- issue 21 (detfast): more fast paths held to what they replace
+def test_scale_equals_the_partition_at_the_quantile():
+    """The slice's intensity scale (from the negated samples when a quarter of them are
+    zeros) is the value ``np.partition`` puts at index ``int(q (n - 1))`` of the
+    subsampled contrast, bit for bit: on masked slices (thousands of exact zeros), values
+    tied at the top, signed, integer-valued and tiny arrays."""
+    rng = np.random.default_rng(21)
+    arrays = [rng.normal(size=(256, 256)).astype(np.float32), np.zeros((64, 64), np.float32),
+              np.where(rng.random((256, 256)) < 0.7, 0.0, rng.random((256, 256))).astype(np.float32),
+              np.where(rng.random((256, 256)) < 0.7, 0.0, rng.normal(size=(256, 256))).astype(np.float32),
+              np.where(rng.random((256, 256)) < 0.9, 1.0, rng.random((256, 256))).astype(np.float32),
+              rng.integers(-3, 4, (100, 120)).astype(np.float32), rng.normal(size=(3, 3))]
+    for a in arrays:
+        for q in (0.999, 0.5, 0.1587, 0.9):
+            sub = D._subsample(a).ravel()
+            k = int(q * (sub.size - 1))
+            ref = float(np.partition(sub, k)[k])
+            got = D._scale(a, q)
+            assert got == ref and np.signbit(got) == np.signbit(ref)
+
+
+def test_label_image_equals_drawing_every_candidate_in_order(several_slices):
+    """The label image drawn from the batch for whole components and one by one for the
+    other candidates (parts, joins) is the image of drawing every candidate one by one in
+    order (later over earlier), also when a candidate overlaps one drawn before it."""
+    p = DetectionParams()
+    n_mixed = 0
+    cases = []
+    mixed = []  # slices whose candidates are whole components and parts (sections run together)
+    for name, ks in (("clinical", (3, 4)), ("partial", (2, 3))):
+        vol = phantom.render(phantom.load_scenario(name), seed=1).volume
+        mixed += [(vol.voxels[k], vol.pixel_spacing_mm) for k in ks]
+    for img, spacing in list(several_slices) + mixed:
+        img, spacing, r = D._check_inputs(img, spacing, 3.0, "flip")
+        g = D._geometry(img.shape, spacing, r, p)
+        maps = D._slice_maps(img, g, p)
+        comps = D._components(maps, p, [])
+        regions, batch = D._regions(comps, maps, g, p, [])
+        regions = D._merge_fragments(regions, g, p)
+        cases.append((regions, comps, batch, maps))
+        if regions and any(reg.comp < 0 for reg in regions):
+            # The same candidates with a whole one copied in front as a part: it overlaps.
+            whole = next((reg for reg in regions if reg.comp >= 0), None)
+            if whole is not None:
+                cases.append(([replace(whole, comp=-1)] + regions, comps, batch, maps))
+    for regions, comps, batch, maps in cases:
+        ref = np.zeros(maps.contrast.shape, np.int32)
+        assert D._label_loop(ref, regions, range(1, len(regions) + 1), maps, p)
+        got = D._label_image(regions, comps, batch, maps, p)
+        assert got.dtype == ref.dtype and np.array_equal(got, ref)
+        n_mixed += bool(regions) and any(reg.comp < 0 for reg in regions) and any(reg.comp >= 0 for reg in regions)
+    assert n_mixed >= 2  # the mixed path (and its overlap fallback) ran
+
+
+def _same_detections(a: SliceDetections, b: SliceDetections) -> bool:
+    """Every field of two SliceDetections equal (arrays bit for bit, NaN equal to NaN)."""
+    def same(x, y):
+        if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
+            return (isinstance(x, np.ndarray) and isinstance(y, np.ndarray) and x.dtype == y.dtype
+                    and x.shape == y.shape and np.array_equal(x, y, equal_nan=True))
+        if dataclasses.is_dataclass(x) and not isinstance(x, DetectionParams):
+            return type(x) is type(y) and all(same(getattr(x, f.name), getattr(y, f.name)) for f in dataclasses.fields(x))
+        if isinstance(x, (list, tuple)):
+            return type(x) is type(y) and len(x) == len(y) and all(same(u, v) for u, v in zip(x, y))
+        if isinstance(x, float) and isinstance(y, float) and x != x:
+            return y != y
+        return type(x) is type(y) and x == y
+    return same(a, b)
+
+
+def test_slices_measured_together_equal_each_alone():
+    """The candidate stages of several slices run on one mosaic (what detect_volume does)
+    give each slice exactly what detect_slice gives it alone: blobs, rejections (and their
+    order), levels; over more slices than one batch holds, with blank slices, slices
+    without candidates and slices of another dtype and shape in the same call."""
+    clin = phantom.render(phantom.load_scenario("clinical"), seed=1).volume
+    bub = phantom.render(phantom.load_scenario("bubbles"), seed=0).volume
+    images = [clin.voxels[k] for k in range(0, 20, 2)]
+    images[3] = np.zeros_like(images[3])  # a masked-out slice
+    images.insert(5, np.full(images[0].shape, 7.0, np.float32))  # no scale: no candidates
+    images.insert(7, bub.voxels[2].astype(np.float64))  # another dtype ...
+    images.insert(8, np.ascontiguousarray(clin.voxels[5][:200, 20:]))  # ... and shape
+    assert sum(img.size for img in images) > 2 * D._BATCH_PIXELS  # three batches or more
+    for cm in ("flip", "centroid"):
+        together = D._detect_many(images, clin.pixel_spacing_mm, 3.0, cm, D._DEFAULT_PARAMS)
+        alone = [detect_slice(img, clin.pixel_spacing_mm, 3.0, cm) for img in images]
+        assert len(together) == len(alone)
+        for a, b in zip(together, alone):
+            assert _same_detections(a, b)
+        assert sum(len(d.blobs) for d in together) > 50 and sum(len(d.rejected) for d in together) > 20
+    # detect_volume's blobs before ranking are these (the same continuity, the same order).
+    dets = detect_volume(clin, 3.0, "flip")
+    wide = replace(DetectionParams(), max_candidates=2 * DetectionParams().max_candidates)
+    ref = {k: replace(detect_slice(clin.voxels[k], clin.pixel_spacing_mm, 3.0, "flip", params=wide), params=DetectionParams())
+           for k in range(clin.n_slices)}
+    ranked = rank_detections(ref, continuity_scores(ref, clin, 3.0), DetectionParams().max_candidates)
+    assert dets.keys() == ranked.keys() and all(_same_detections(dets[k], ranked[k]) for k in dets)
+
+
+def test_new_blob_equals_the_dataclass_constructor():
+    """_new_blob (the blob's __dict__ filled in field order) is the Blob its dataclass
+    constructor makes from the same values: every field, its order, still frozen."""
+    values = (np.array([1.0, 2.0]), np.array([1.5, 2.5]), 28.0, 3.0, 4.0, np.array([3.2, 3.0]), 10.0, True, 0.2,
+              (1, 2, 3, 4), np.eye(2), 0.7, float("nan"), 9.0, np.array([3.1, 2.9]), 0.95, True, False, 0.7)
+    ref, got = Blob(*values), D._new_blob(*values)
+    assert type(got) is Blob and list(vars(got)) == list(vars(ref)) == [f.name for f in dataclasses.fields(Blob)]
+    for f in dataclasses.fields(Blob):
+        x, y = getattr(ref, f.name), getattr(got, f.name)
+        assert x is y or x == y or (x != x and y != y), f.name
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        got.score = 0.0

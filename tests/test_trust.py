@@ -169,6 +169,44 @@ def test_support_counts_one_centre_as_one():
     assert z.thin
 
 
+#: Trials 16 and 22 of the bench's "few diagonal crossings" condition (``python
+#: benchmarks/uncertainty_before_after.py after OUT --only "few diagonal crossings"
+#: --seed 1``): the clinical anatomy at the issue's protocol, the diagonals filled over
+#: 38-47 mm of their length only, so that each shows in 2-3 slices, their sections cut
+#: at the fill's ends or by its air pocket.
+FEW_CROSSINGS_CLINICAL = dict(tube_limits_mm={t: [38.0, 47.0] for t in ("P2", "P4", "P6")}, **ISSUE_PROTOCOL)
+
+
+@pytest.mark.parametrize("seed, was", [(58044538, (2.634, 1.508)), (56962057, (0.722, 0.671))])
+def test_a_parameter_on_a_few_centres_more_than_two_is_still_widened(seed, was):
+    """Before: the rotation about frame y (seed 58044538: P2's three sections all about
+    1.2-1.7 mm off along the tube, P6's two 0.6-0.9 mm, the pose 1.5 deg off) or the
+    frame z position (56962057: 0.59 mm off) rested on 3.3-3.6 centres in 2.7-3.1
+    slices, more than the 3 that made it "thin", so nothing was widened: true TRE
+    ``was[0]`` mm against a 95 % bound of ``was[1]`` mm (1.75x and 1.08x). Now such a
+    parameter gets a share of the systematic widening, the error taken shared by a
+    tube's sections where that moves the target more, and the bound covers it."""
+    ph = phantom.render(phantom.load_scenario("clinical", **FEW_CROSSINGS_CLINICAL), seed)
+    loc = localize(ph.volume, ph.frame, method="multi-slice", robust=True, centre_method="flip")
+    assert loc.ok, loc.error  # the bound must not become the reason to refuse these
+    tre, bound = _tre_at_centre_target(loc, ph)
+    assert tre == pytest.approx(was[0], abs=0.01)  # the same pose as before: only its bound changed
+    assert tre <= bound, (tre, bound)
+    assert bound < 5.0  # within the verdict's limit (QualityParams.max_tre_95_mm)
+    sup = loc.uncertainty.support
+    assert not sup.thin and 0 < sup.weight < 1 and sup.systematic_sd_mm > 0
+    said = [w for w in loc.warnings if "rests on only" in w]
+    assert said and "independent centres in" in said[0], loc.warnings
+
+
+def _tre_at_centre_target(loc, ph, distance_mm: float = 100.0) -> tuple[float, float]:
+    """True TRE and the 95 % bound at ``distance_mm`` along frame +z from the frame centre
+    (the bench's target), mm."""
+    target = np.asarray(ph.frame.centre, float) + [0.0, 0.0, distance_mm]
+    tre = float(np.linalg.norm(loc.pose.apply(target) - ph.frame_to_lps.apply(target)))
+    return tre, float(loc.uncertainty.at_target(target).tre_95_mm)
+
+
 def test_shape_bias_fraction():
     assert shape_bias_fraction(1.0) == 0.0
     assert 0.13 < shape_bias_fraction(1.33) < 0.14

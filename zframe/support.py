@@ -17,6 +17,20 @@ what the other centres show the model and the images are off by (see
 :func:`systematic_sd_mm`). The widened bound then goes to the verdict's target-error
 check (``QualityParams.max_tre_95_mm``), which refuses a pose whose bound exceeds it.
 
+The residuals do not start checking those centres all at once at :data:`MIN_CENTRES`:
+with ``N`` of them the spread about their own fit has about ``N - 1`` degrees of
+freedom, and an error the ``N`` centres **share** (air along the top of a short fill,
+a tube off its model: every section of the tube moved alike) leaves none. So a
+parameter resting on fewer than :data:`FULL_CENTRES` centres or :data:`FULL_SLICES`
+slices gets a share of the same widening (:attr:`ParameterSupport.weight`: 1 below the
+minimum, falling linearly to 0 at twice it), and the systematic error is taken either
+independent from centre to centre or shared by each tube's centres, whichever moves
+the target more (the residuals cannot tell which: see :func:`assess_support`).
+Measured on the bench ``uncertainty`` study's "few diagonal crossings" condition
+(diagonals filled over 9 mm of their length, seen in 2-3 slices each): two poses whose
+frame z or tilt rested on 3.3-3.5 centres in 2.7-2.9 slices, 0.6 mm and 1.5 deg off,
+with bounds their true TRE exceeded 1.08x and 1.75x, and no widening at all.
+
 Counting
 --------
 The pose parameters here are the frame's own: rotations about frame x, y, z and
@@ -41,11 +55,11 @@ from .geometry import FrameModel
 from .observations import Observations
 from .solving import in_plane_residuals_mm, residual_jacobian
 from .transform import RigidTransform
-from .uncertainty import PoseUncertainty, _Parts, _summary, _whitening
+from .uncertainty import PoseUncertainty, _Parts, _summary, _target_jacobian, _whitening
 
-__all__ = ["MIN_CENTRES", "MIN_SLICES", "PARAMETER_NAMES", "ParameterSupport", "PoseSupport",
-           "SupportedUncertainty", "assess_support", "pose_support", "shape_bias_fraction", "systematic_covariances",
-           "systematic_sd_mm"]
+__all__ = ["FULL_CENTRES", "FULL_SLICES", "MIN_CENTRES", "MIN_SLICES", "PARAMETER_NAMES", "ParameterSupport",
+           "PoseSupport", "SupportedUncertainty", "assess_support", "pose_support", "shape_bias_fraction",
+           "systematic_covariances", "systematic_pose_covariance", "systematic_sd_mm"]
 
 #: A pose parameter resting on fewer independent centres than this is thinly supported:
 #: two centres can each be biased without a residual to show it (the pose fits both
@@ -54,6 +68,15 @@ MIN_CENTRES = 3.0
 #: A parameter resting on fewer effective slices than this rests on one slice: an error
 #: shared by that slice (its position, a local distortion) is then not averaged at all.
 MIN_SLICES = 1.5
+#: From this many independent centres (slices) on, a parameter's centres are checked by
+#: their residuals well enough that no systematic widening is added: twice the fewest
+#: that leave a residual at all (5 degrees of freedom about their own fit, where the 95 %
+#: prediction factor of an estimated scale, ``sqrt(3 F(3, 5) / chi2(3))``, is 1.44 and
+#: falling slowly). Between the minimum and this, the widening's weight falls linearly
+#: (:attr:`ParameterSupport.weight`). The issue-protocol phantoms' parameters rest on 6
+#: or more centres and 4.6 or more slices (50 of 50 trials): they are not widened.
+FULL_CENTRES = 2.0 * MIN_CENTRES
+FULL_SLICES = 2.0 * MIN_SLICES
 #: Names of the frame-axis pose parameters, in order.
 PARAMETER_NAMES = ("rotation about frame x", "rotation about frame y", "rotation about frame z",
                    "position along frame x", "position along frame y", "position along frame z")
@@ -84,14 +107,24 @@ class ParameterSupport:
     def thin(self) -> bool:
         return self.centres < MIN_CENTRES or self.slices < MIN_SLICES
 
+    @property
+    def weight(self) -> float:
+        """Share (0-1) of the systematic widening this parameter's support calls for: 1
+        when thin, 0 from :data:`FULL_CENTRES` centres and :data:`FULL_SLICES` slices
+        on, linear in between (the larger of the two ramps)."""
+        by_centres = (FULL_CENTRES - self.centres) / (FULL_CENTRES - MIN_CENTRES)
+        by_slices = (FULL_SLICES - self.slices) / (FULL_SLICES - MIN_SLICES)
+        return float(np.clip(max(by_centres, by_slices), 0.0, 1.0))
+
     def describe(self) -> str:
         why = []
         if self.centres < MIN_CENTRES:
             why.append(f"{self.centres:.1f} independent centre(s)")
         if self.slices < MIN_SLICES:
             why.append("the centres of one slice")
-        return f"the {self.name} rests on {' and '.join(why) or f'{self.centres:.1f} centres'} " \
-               f"({', '.join(self.tubes) or 'no tube'})"
+        if not why:  # partly checked: say both counts
+            why.append(f"only {self.centres:.1f} independent centres in {self.slices:.1f} slices")
+        return f"the {self.name} rests on {' and '.join(why)} ({', '.join(self.tubes) or 'no tube'})"
 
 
 @dataclass(frozen=True)
@@ -104,9 +137,9 @@ class PoseSupport:
         In :data:`PARAMETER_NAMES` order.
     systematic_sd_mm : float
         Per-centre systematic error SD per in-plane axis (mm) added to the uncertainty
-        when a parameter is thin (0 when none is).
+        when a parameter is thin or partly checked (0 when none is).
     source : str
-        Where ``systematic_sd_mm`` comes from.
+        Where ``systematic_sd_mm`` comes from, and how it was added.
     """
 
     parameters: tuple
@@ -117,20 +150,33 @@ class PoseSupport:
     def thin(self) -> tuple:
         return tuple(p for p in self.parameters if p.thin)
 
+    @property
+    def partly_checked(self) -> tuple:
+        """The parameters with a share of the systematic widening (the thin ones too)."""
+        return tuple(p for p in self.parameters if p.weight > 0)
+
+    @property
+    def weight(self) -> float:
+        """The widening's weight: the largest of the parameters' (0 when none calls for it)."""
+        return max((p.weight for p in self.parameters), default=0.0)
+
     def describe(self) -> str:
-        """One sentence for the result's warnings (empty when nothing is thin)."""
-        if not self.thin:
+        """One sentence for the result's warnings (empty when every parameter is checked)."""
+        if not self.partly_checked:
             return ""
-        return ("; ".join(p.describe() for p in self.thin)
-                + f": its error leaves no residual, so the uncertainty is widened by a systematic error of up to "
-                  f"{self.systematic_sd_mm:.2f} mm SD per centre ({self.source}); to decide it, scan more slices "
-                  "through the diagonal tubes (a thicker slab or more slices) and check they are filled")
+        share = "" if self.weight >= 1.0 else f"{self.weight:.0%} of "
+        return ("; ".join(p.describe() for p in self.partly_checked)
+                + f": its error leaves little or no residual, so the uncertainty is widened by {share}a systematic "
+                  f"error of up to {self.systematic_sd_mm:.2f} mm SD per centre ({self.source}); to decide it, scan "
+                  "more slices through the diagonal tubes (a thicker slab or more slices) and check they are filled")
 
     def to_dict(self) -> dict:
         return {
             "parameters": [{"name": p.name, "centres": round(float(p.centres), 2), "slices": round(float(p.slices), 2),
-                            "tubes": list(p.tubes), "thin": bool(p.thin)} for p in self.parameters],
+                            "tubes": list(p.tubes), "thin": bool(p.thin), "weight": round(p.weight, 3)}
+                           for p in self.parameters],
             "systematic_sd_mm": round(float(self.systematic_sd_mm), 6),
+            "systematic_weight": round(float(self.weight), 3),
             "source": self.source,
         }
 
@@ -312,9 +358,46 @@ def _with_support(u: PoseUncertainty, support: PoseSupport) -> SupportedUncertai
     return SupportedUncertainty(**values, support=support)
 
 
+def _sqrt_psd(cov: np.ndarray) -> np.ndarray:
+    """Symmetric square roots of ``(N, 2, 2)`` positive semi-definite matrices."""
+    evals, evecs = np.linalg.eigh(cov)
+    return np.einsum("nij,nj,nkj->nik", evecs, np.sqrt(np.clip(evals, 0.0, None)), evecs)
+
+
+def systematic_pose_covariance(gain: np.ndarray, whitening: np.ndarray, cov: np.ndarray, tubes: np.ndarray,
+                               target_jacobian: np.ndarray) -> tuple[np.ndarray, str]:
+    """The pose covariance (6x6, the parameters of ``gain``) of per-centre systematic
+    errors of covariance ``cov`` (``(N, 2, 2)``, mm^2, slice ``(u, v)``), taken either
+    **independent** from centre to centre or **shared** by the centres of each tube (one
+    error per tube, ``cov_i^(1/2) z_tube`` in centre ``i``), whichever gives the target
+    the larger variance; and which it was.
+
+    The residuals cannot tell the two apart where a parameter rests on few centres (a
+    tube's shared error moves the pose until it fits; independent ones do too), and
+    they act differently: errors shared by one tube's sections across the slab shift it
+    without tilting, independent ones at the slab's two ends tilt it. The target's
+    variance is linear in the correlation between them, so its worst case is one of the
+    two ends.
+
+    ``gain`` is ``(6, N, 2)``: the least-squares pose change per whitened residual;
+    ``whitening`` ``(N, 2, 2)``; ``target_jacobian`` ``(3, 6)``.
+    """
+    per = np.einsum("ani,nij,njk->ank", gain, whitening, _sqrt_psd(cov))  # (6, N, 2)
+    independent = np.einsum("ank,bnk->ab", per, per)
+    labels, group = np.unique(np.asarray(tubes), return_inverse=True)
+    by_tube = np.zeros((per.shape[0], len(labels), 2))
+    np.add.at(by_tube, (slice(None), group), per)
+    shared = np.einsum("atk,btk->ab", by_tube, by_tube)
+    a = np.asarray(target_jacobian, float)
+    if np.trace(a @ shared @ a.T) > np.trace(a @ independent @ a.T):
+        return 0.5 * (shared + shared.T), "shared by each tube's centres"
+    return 0.5 * (independent + independent.T), "independent from centre to centre"
+
+
 def assess_support(frame: FrameModel, obs: Observations, pose: RigidTransform, uncertainty, thickness_mm: float,
                    shape_tolerance: float | None = 1.33):
-    """Count what the pose rests on; widen ``uncertainty`` when a parameter is thin.
+    """Count what the pose rests on; widen ``uncertainty`` when a parameter is thin or
+    partly checked.
 
     Parameters
     ----------
@@ -334,29 +417,31 @@ def assess_support(frame: FrameModel, obs: Observations, pose: RigidTransform, u
     Returns
     -------
     (SupportedUncertainty, str)
-        The uncertainty (widened by the systematic per-centre term ``G S G^T`` when a
-        parameter is thin, ``G`` the least-squares gain of the whitened fit and ``S``
-        the whitened :func:`systematic_covariances`) with its support, and the sentence
-        for the warnings ("" when nothing is thin).
+        The uncertainty (widened by ``weight G S G^T``, ``G`` the least-squares gain
+        of the whitened fit, ``S`` the whitened :func:`systematic_covariances`, either
+        independent or shared by each tube's centres as
+        :func:`systematic_pose_covariance` chooses, ``weight`` the support's
+        :attr:`PoseSupport.weight`) with its support, and the sentence for the
+        warnings ("" when every parameter is checked).
     """
     w = _whitening(pose, frame, obs)
     support = pose_support(frame, obs, pose, w)
-    if not support.thin:
+    weight = support.weight
+    if weight <= 0.0:
         return _with_support(uncertainty, support), ""
     tol = 1.33 if shape_tolerance is None else float(shape_tolerance)
     cov, largest, source = systematic_covariances(frame, obs, pose, thickness_mm, tol)
-    support = dataclasses.replace(support, systematic_sd_mm=largest, source=source)
     n = len(obs)
     jac = np.einsum("nij,njk->nik", w, residual_jacobian(pose, frame, obs).reshape(n, 2, 6)).reshape(2 * n, 6)
     gain = (np.linalg.pinv(jac.T @ jac) @ jac.T).reshape(6, n, 2)  # LPS parameters, whitened residuals
-    wcw = np.einsum("nij,njk,nlk->nil", w, cov, w)  # whitened systematic covariance per centre
-    extra = np.einsum("ani,nij,bnj->ab", gain, wcw, gain)
-    extra = 0.5 * (extra + extra.T)
+    extra, how = systematic_pose_covariance(gain, w, cov, obs.tube,
+                                            _target_jacobian(pose, np.asarray(uncertainty.target_frame_mm, float)))
+    support = dataclasses.replace(support, systematic_sd_mm=largest, source=f"{source}; {how}")
     p = uncertainty.parts
     k = len(p.scales)
     scale_cov = np.zeros((k + 1, k + 1))
     scale_cov[:k, :k] = p.scale_cov
-    parts = _Parts(np.append(p.scales, 1.0), scale_cov, np.concatenate([p.unit_covs, extra[None]]))
+    parts = _Parts(np.append(p.scales, weight), scale_cov, np.concatenate([p.unit_covs, extra[None]]))
     widened = _summary(parts, uncertainty.frame_to_lps, uncertainty.target_frame_mm, uncertainty.noise_sd_mm,
                        uncertainty.tube_sd_mm, uncertainty.n_centres)
     return _with_support(widened, support), support.describe()

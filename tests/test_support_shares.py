@@ -60,12 +60,13 @@ def test_a_group_that_alone_decides_a_parameter_has_all_of_it_and_no_warning():
 
 
 @pytest.mark.parametrize("centres, slices, weight", [
-    (1.0, 1.0, 1.0), (2.9, 8.0, 1.0), (3.0, 8.0, 1.0), (4.5, 8.0, 0.5), (6.0, 8.0, 0.0), (20.0, 8.0, 0.0),
-    (20.0, 1.4, 1.0), (20.0, 2.25, 0.5), (20.0, 3.0, 0.0), (3.3, 2.7, 0.9),
+    (1.0, 1.0, 1.0), (2.9, 8.0, 1.0), (3.0, 8.0, 1.0), (3.75, 8.0, 0.5), (4.5, 8.0, 0.0), (20.0, 8.0, 0.0),
+    (20.0, 1.4, 1.0), (20.0, 1.875, 0.5), (20.0, 2.25, 0.0), (3.3, 2.1, 0.8),
 ])
 def test_a_parameter_on_few_centres_or_slices_gets_a_share_of_the_widening(centres, slices, weight):
-    """Thin (fewer than 3 centres, or one slice): all of it; from 6 centres and 3 slices:
-    none; linear between, the larger of the two ramps (3.3 centres in 2.7 slices: 0.9)."""
+    """Thin (fewer than 3 centres, or one slice): all of it; from 4.5 centres and 2.25
+    slices: none; linear between, the larger of the two ramps (3.3 centres in 2.1
+    slices: 0.8 by the centres, 0.2 by the slices)."""
     from zframe.support import ParameterSupport
 
     p = ParameterSupport("position along frame z", centres, slices, ("P2",))

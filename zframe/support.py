@@ -23,7 +23,7 @@ freedom, and an error the ``N`` centres **share** (air along the top of a short 
 a tube off its model: every section of the tube moved alike) leaves none. So a
 parameter resting on fewer than :data:`FULL_CENTRES` centres or :data:`FULL_SLICES`
 slices gets a share of the same widening (:attr:`ParameterSupport.weight`: 1 below the
-minimum, falling linearly to 0 at twice it), and the systematic error is taken either
+minimum, falling linearly to 0 at half again the minimum), and the systematic error is taken either
 independent from centre to centre or shared by each tube's centres, whichever moves
 the target more (the residuals cannot tell which: see :func:`assess_support`).
 Measured on the bench ``uncertainty`` study's "few diagonal crossings" condition
@@ -68,15 +68,19 @@ MIN_CENTRES = 3.0
 #: A parameter resting on fewer effective slices than this rests on one slice: an error
 #: shared by that slice (its position, a local distortion) is then not averaged at all.
 MIN_SLICES = 1.5
-#: From this many independent centres (slices) on, a parameter's centres are checked by
-#: their residuals well enough that no systematic widening is added: twice the fewest
-#: that leave a residual at all (5 degrees of freedom about their own fit, where the 95 %
-#: prediction factor of an estimated scale, ``sqrt(3 F(3, 5) / chi2(3))``, is 1.44 and
-#: falling slowly). Between the minimum and this, the widening's weight falls linearly
-#: (:attr:`ParameterSupport.weight`). The issue-protocol phantoms' parameters rest on 6
-#: or more centres and 4.6 or more slices (50 of 50 trials): they are not widened.
-FULL_CENTRES = 2.0 * MIN_CENTRES
-FULL_SLICES = 2.0 * MIN_SLICES
+#: From this many independent centres (slices) on, a parameter's centres are taken as
+#: checked by their residuals, and no systematic widening is added; between the minimum
+#: and this the widening's weight falls linearly (:attr:`ParameterSupport.weight`).
+#: Half again the minimum: at 3 equal centres their spread about their own fit has 2
+#: degrees of freedom, at 4.5 it has 3.5 (where the 95 % prediction factor of a 3D
+#: error with an estimated scale, ``sqrt(3 F(3, dof) / chi2(3))``, has fallen from 2.7
+#: to 1.7). An empirical setting, measured on the bench ``uncertainty`` study (README,
+#: issue 23): the issue-protocol phantoms' parameters rest on 6 or more centres and 4.6
+#: or more slices (not widened); with air along the diagonals many rest on 3-6 centres
+#: and 2.4-5 slices, already covered (49 of 50) without a widening, which a ramp to
+#: twice the minimum widened 2.3x (median bound) and this one 5 %.
+FULL_CENTRES = 1.5 * MIN_CENTRES
+FULL_SLICES = 1.5 * MIN_SLICES
 #: Names of the frame-axis pose parameters, in order.
 PARAMETER_NAMES = ("rotation about frame x", "rotation about frame y", "rotation about frame z",
                    "position along frame x", "position along frame y", "position along frame z")

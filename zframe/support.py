@@ -168,9 +168,10 @@ class PoseSupport:
         """One sentence for the result's warnings (empty when every parameter is checked)."""
         if not self.partly_checked:
             return ""
-        share = "" if self.weight >= 1.0 else f"{self.weight:.0%} of "
+        full = self.weight >= 1.0
+        residual, share = ("no residual", "") if full else ("little residual", f"{self.weight:.0%} of ")
         return ("; ".join(p.describe() for p in self.partly_checked)
-                + f": its error leaves little or no residual, so the uncertainty is widened by {share}a systematic "
+                + f": its error leaves {residual}, so the uncertainty is widened by {share}a systematic "
                   f"error of up to {self.systematic_sd_mm:.2f} mm SD per centre ({self.source}); to decide it, scan "
                   "more slices through the diagonal tubes (a thicker slab or more slices) and check they are filled")
 

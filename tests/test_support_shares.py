@@ -87,9 +87,10 @@ def test_systematic_error_of_one_centre_per_tube_is_the_same_shared_or_not():
     gain, w = _gain_and_whitening(rng, 5)
     root = rng.normal(size=(5, 2, 2))
     cov = np.einsum("nij,nkj->nik", root, root)
-    shared_like = systematic_pose_covariance(gain, w, cov, np.arange(5), np.eye(3, 6))[0]
     want = np.einsum("ani,nij,njk,nlk,bnl->ab", gain, w, cov, w, gain)
-    np.testing.assert_allclose(shared_like, want, rtol=1e-10, atol=1e-12)
+    for labels in (np.arange(5), -np.ones(5, int), np.array([3, -1, 0, -1, 7])):  # negative: its own
+        got = systematic_pose_covariance(gain, w, cov, labels, np.eye(3, 6))[0]
+        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
 
 
 def test_systematic_error_takes_the_correlation_that_moves_the_target_more():
@@ -107,4 +108,7 @@ def test_systematic_error_takes_the_correlation_that_moves_the_target_more():
     assert how.startswith("shared") and extra[3, 3] == pytest.approx(4 * 0.04)
     gain[3, 1, 0] = -1.0
     extra, how = systematic_pose_covariance(gain, w, cov, np.array([4, 4]), a)
+    assert how.startswith("independent") and extra[3, 3] == pytest.approx(2 * 0.04)
+    gain[3, 1, 0] = 1.0
+    extra, how = systematic_pose_covariance(gain, w, cov, np.array([-1, -1]), a)  # not shared: independent
     assert how.startswith("independent") and extra[3, 3] == pytest.approx(2 * 0.04)

@@ -24,8 +24,9 @@ a tube off its model: every section of the tube moved alike) leaves none. So a
 parameter resting on fewer than :data:`FULL_CENTRES` centres or :data:`FULL_SLICES`
 slices gets a share of the same widening (:attr:`ParameterSupport.weight`: 1 below the
 minimum, falling linearly to 0 at half again the minimum), and the systematic error is taken either
-independent from centre to centre or shared by each tube's centres, whichever moves
-the target more (the residuals cannot tell which: see :func:`assess_support`).
+independent from centre to centre or shared by each diagonal tube's centres (which the
+frame z position and tilts absorb whole), whichever moves the target more (the
+residuals cannot tell which: :func:`systematic_pose_covariance`).
 Measured on the bench ``uncertainty`` study's "few diagonal crossings" condition
 (diagonals filled over 9 mm of their length, seen in 2-3 slices each): two poses whose
 frame z or tilt rested on 3.3-3.5 centres in 2.7-2.9 slices, 0.6 mm and 1.5 deg off,
@@ -55,7 +56,7 @@ from .geometry import FrameModel
 from .observations import Observations
 from .solving import in_plane_residuals_mm, residual_jacobian
 from .transform import RigidTransform
-from .uncertainty import PoseUncertainty, _Parts, _summary, _target_jacobian, _whitening
+from .uncertainty import PoseUncertainty, _Parts, _kind, _summary, _target_jacobian, _whitening
 
 __all__ = ["FULL_CENTRES", "FULL_SLICES", "MIN_CENTRES", "MIN_SLICES", "PARAMETER_NAMES", "ParameterSupport",
            "PoseSupport", "SupportedUncertainty", "assess_support", "pose_support", "shape_bias_fraction",
@@ -369,33 +370,36 @@ def _sqrt_psd(cov: np.ndarray) -> np.ndarray:
     return np.einsum("nij,nj,nkj->nik", evecs, np.sqrt(np.clip(evals, 0.0, None)), evecs)
 
 
-def systematic_pose_covariance(gain: np.ndarray, whitening: np.ndarray, cov: np.ndarray, tubes: np.ndarray,
+def systematic_pose_covariance(gain: np.ndarray, whitening: np.ndarray, cov: np.ndarray, shared_by: np.ndarray,
                                target_jacobian: np.ndarray) -> tuple[np.ndarray, str]:
     """The pose covariance (6x6, the parameters of ``gain``) of per-centre systematic
     errors of covariance ``cov`` (``(N, 2, 2)``, mm^2, slice ``(u, v)``), taken either
-    **independent** from centre to centre or **shared** by the centres of each tube (one
-    error per tube, ``cov_i^(1/2) z_tube`` in centre ``i``), whichever gives the target
-    the larger variance; and which it was.
+    **independent** from centre to centre or **shared** by the centres with one label
+    in ``shared_by`` (one error per label, ``cov_i^(1/2) z_label`` in centre ``i``; a
+    negative label: the centre's own), whichever gives the target the larger variance;
+    and which it was.
 
-    The residuals cannot tell the two apart where a parameter rests on few centres (a
-    tube's shared error moves the pose until it fits; independent ones do too), and
-    they act differently: errors shared by one tube's sections across the slab shift it
-    without tilting, independent ones at the slab's two ends tilt it. The target's
-    variance is linear in the correlation between them, so its worst case is one of the
-    two ends.
+    The residuals cannot tell the two apart where a parameter rests on few centres (an
+    error that a tube's sections share moves the pose until they fit; independent ones
+    do too), and they act differently: a shared one shifts without tilting,
+    independent ones at the slab's two ends tilt. The target's variance is linear in
+    the correlation between them, so its worst case is one of the two ends.
 
     ``gain`` is ``(6, N, 2)``: the least-squares pose change per whitened residual;
     ``whitening`` ``(N, 2, 2)``; ``target_jacobian`` ``(3, 6)``.
     """
     per = np.einsum("ani,nij,njk->ank", gain, whitening, _sqrt_psd(cov))  # (6, N, 2)
     independent = np.einsum("ank,bnk->ab", per, per)
-    labels, group = np.unique(np.asarray(tubes), return_inverse=True)
-    by_tube = np.zeros((per.shape[0], len(labels), 2))
-    np.add.at(by_tube, (slice(None), group), per)
-    shared = np.einsum("atk,btk->ab", by_tube, by_tube)
+    labels = np.asarray(shared_by, int)
+    own = labels < 0
+    labels = np.where(own, labels.max(initial=0) + 1 + np.arange(len(labels)), labels)
+    _, group = np.unique(labels, return_inverse=True)
+    by_group = np.zeros((per.shape[0], group.max(initial=-1) + 1, 2))
+    np.add.at(by_group, (slice(None), group), per)
+    shared = np.einsum("atk,btk->ab", by_group, by_group)
     a = np.asarray(target_jacobian, float)
     if np.trace(a @ shared @ a.T) > np.trace(a @ independent @ a.T):
-        return 0.5 * (shared + shared.T), "shared by each tube's centres"
+        return 0.5 * (shared + shared.T), "shared by each diagonal tube's centres"
     return 0.5 * (independent + independent.T), "independent from centre to centre"
 
 
@@ -424,7 +428,7 @@ def assess_support(frame: FrameModel, obs: Observations, pose: RigidTransform, u
     (SupportedUncertainty, str)
         The uncertainty (widened by ``weight G S G^T``, ``G`` the least-squares gain
         of the whitened fit, ``S`` the whitened :func:`systematic_covariances`, either
-        independent or shared by each tube's centres as
+        independent or shared by each diagonal tube's centres as
         :func:`systematic_pose_covariance` chooses, ``weight`` the support's
         :attr:`PoseSupport.weight`) with its support, and the sentence for the
         warnings ("" when every parameter is checked).
@@ -439,7 +443,11 @@ def assess_support(frame: FrameModel, obs: Observations, pose: RigidTransform, u
     n = len(obs)
     jac = np.einsum("nij,njk->nik", w, residual_jacobian(pose, frame, obs).reshape(n, 2, 6)).reshape(2 * n, 6)
     gain = (np.linalg.pinv(jac.T @ jac) @ jac.T).reshape(6, n, 2)  # LPS parameters, whitened residuals
-    extra, how = systematic_pose_covariance(gain, w, cov, obs.tube,
+    # A diagonal tube's sections can share an error (air along its top, a partial fill)
+    # that the frame z position and tilts absorb whole; a parallel tube's shared error is
+    # measured by the per-tube variance component (zframe.uncertainty) instead.
+    diagonal = np.array([_kind(frame.tubes[int(t)]) == "diagonal" for t in obs.tube], bool)
+    extra, how = systematic_pose_covariance(gain, w, cov, np.where(diagonal, obs.tube, -1),
                                             _target_jacobian(pose, np.asarray(uncertainty.target_frame_mm, float)))
     support = dataclasses.replace(support, systematic_sd_mm=largest, source=f"{source}; {how}")
     p = uncertainty.parts

@@ -23,14 +23,14 @@ freedom, and an error the ``N`` centres **share** (air along the top of a short 
 a tube off its model: every section of the tube moved alike) leaves none. So a
 parameter resting on fewer than :data:`FULL_CENTRES` centres or :data:`FULL_SLICES`
 slices gets a share of the same widening (:attr:`ParameterSupport.weight`: 1 below the
-minimum, falling linearly to 0 at half again the minimum), and the systematic error is taken either
-independent from centre to centre or shared by each diagonal tube's centres (which the
-frame z position and tilts absorb whole), whichever moves the target more (the
-residuals cannot tell which: :func:`systematic_pose_covariance`).
-Measured on the bench ``uncertainty`` study's "few diagonal crossings" condition
-(diagonals filled over 9 mm of their length, seen in 2-3 slices each): two poses whose
-frame z or tilt rested on 3.3-3.5 centres in 2.7-2.9 slices, 0.6 mm and 1.5 deg off,
-with bounds their true TRE exceeded 1.08x and 1.75x, and no widening at all.
+minimum, falling linearly to 0 at half again the minimum), and the systematic error is
+taken either independent from centre to centre or shared by each diagonal tube's
+centres (which the frame z position and tilts absorb whole), whichever moves the target
+more (the residuals cannot tell which: :func:`systematic_pose_covariance`). Measured on
+the bench ``uncertainty`` study's "few diagonal crossings" condition (diagonals filled
+over 9 mm of their length, seen in 2-3 slices each): two poses whose frame z or tilt
+rested on 3.3-3.6 centres in 2.7-3.1 slices, 0.6 mm and 1.5 deg off, with bounds their
+true TRE exceeded 1.08x and 1.75x, and no widening at all.
 
 Counting
 --------

@@ -50,11 +50,14 @@ ANSWER_TARGET_S = 0.2  # the CLI's answer to a missing path or a bad option
 LOCALIZE_TARGET_S = 0.5  # zframe localize of the demo, end to end
 REPORT_TARGET_S = 0.3  # the QA report drawn
 #: The packages ``zframe localize`` of a DICOM series imports besides zframe (issue 21:
-#: scipy 1.17's array-API layer, which scipy.special imports, and pydicom's own imports are
-#: the largest parts; scipy.spatial, which the summary's Euler angles took, and
-#: scipy.ndimage are off the path: tests/test_footprint.py guards it, and the line
-#: "its libraries" below lists what the process imported).
-PATH_LIBRARIES = ("numpy", "pydicom", "cv2", "scipy.special")
+#: pydicom's own imports are the largest part; scipy.special's compiled functions come
+#: through zframe.scipy_ufuncs, without the package's array-API layer, which cost 0.15 s;
+#: scipy.spatial, which the summary's Euler angles took, and scipy.ndimage are off the
+#: path: tests/test_footprint.py guards it, and the line "its libraries" below lists what
+#: the process imported).
+PATH_LIBRARIES = ("numpy", "pydicom", "cv2", "zframe.scipy_ufuncs")
+#: The same with the whole scipy.special package, as the path imported it before, for scale.
+PATH_LIBRARIES_BEFORE = ("numpy", "pydicom", "cv2", "scipy.special")
 #: Third-party packages whose import the "its libraries" line reports.
 _THIRD_PARTY = ("numpy", "scipy", "pydicom", "cv2", "skimage", "matplotlib", "nibabel", "nrrd", "PIL", "tqdm",
                 "pynetdicom", "pyigtl")
@@ -134,7 +137,8 @@ def _cli_and_report(pre: str, n: int) -> None:
                       f"    main(['localize', {dicom!r}])\n"
                       "print(' '.join(sorted({m.split('.')[0] for m in sys.modules if not m.startswith('_')}"
                       " | {'.'.join(m.split('.')[:2]) for m in sys.modules if m.startswith('scipy.')"
-                      " and not m.split('.')[1].startswith('_')})))\n")
+                      " and not m.split('.')[1].startswith('_')} - ({'scipy.special'} - set(sys.modules))"
+                      " | {m for m in sys.modules if m == 'scipy.special._ufuncs'})))\n")
         seen = set(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                                   env=_ENV).stdout.split())
         third = sorted(m for m in seen if m.split(".")[0] in _THIRD_PARTY)
@@ -144,6 +148,9 @@ def _cli_and_report(pre: str, n: int) -> None:
         libs, cpu = _timed([sys.executable, "-c", "import " + ", ".join(PATH_LIBRARIES)], n)
         print(_row("  its libraries alone (wall)", libs, "import " + ", ".join(PATH_LIBRARIES)))
         print(_row("  its libraries alone, CPU", cpu, f"min is {min(cpu) / LOCALIZE_TARGET_S:.2f} x the target"))
+        libs_before, cpu_before = _timed([sys.executable, "-c", "import " + ", ".join(PATH_LIBRARIES_BEFORE)], n)
+        print(_row("  with all of scipy.special, CPU", cpu_before,
+                   f"import {', '.join(PATH_LIBRARIES_BEFORE)}: {min(cpu_before) - min(cpu):+.3f} s (min)"))
         code = pre + (
             "import sys, time, zframe\nfrom zframe.qa import html_report\n"
             f"for path in {[dicom] + ([REAL] if os.path.exists(REAL) else [])!r}:\n"

@@ -172,6 +172,48 @@ def test_a_localization_imports_only_what_it_needs(footprints):
     assert loaded == [], f"localizing NRRD volumes imported {loaded}"
 
 
+_UFUNCS = r"""
+import json, sys, threading
+order = sys.argv[1]
+if order == "scipy-first":
+    import scipy.special
+seen = {}
+if order == "concurrent":  # another thread imports scipy.special while zframe loads the extension
+    def other():
+        import scipy.special as s
+        seen["other"] = hasattr(s, "fdtrc") and hasattr(s, "logsumexp")
+    t = threading.Thread(target=other)
+    t.start()
+import zframe.consistency, zframe.distributions, zframe.uncertainty
+from zframe import scipy_ufuncs as z
+if order == "concurrent":
+    t.join()
+seen["package_before"] = "scipy.special" in sys.modules and order == "zframe-first"
+import scipy.special as s
+seen["same"] = {n: getattr(s, n) is getattr(z, n) for n in z.__all__}
+seen["complete"] = all(hasattr(s, n) for n in ("logsumexp", "softmax", "gammaln", "erf", "ndtr"))
+seen["consistency"] = zframe.consistency.fdtrc is s.fdtrc and zframe.distributions.chdtrc is s.chdtrc
+print(json.dumps(seen))
+"""
+
+
+@pytest.mark.parametrize("order", ["zframe-first", "scipy-first", "concurrent"])
+def test_the_pipelines_special_functions_are_scipy_specials_own_ufuncs(order):
+    """zframe.scipy_ufuncs loads scipy.special's compiled functions without the package
+    (whose array-API layer cost 0.15 s of CPU): they are the very objects
+    ``scipy.special`` exports, whichever of the two is imported first or when another
+    thread imports scipy.special meanwhile, and that package is whole afterwards."""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT)] + [p for p in [os.environ.get("PYTHONPATH")] if p]))
+    proc = subprocess.run([sys.executable, "-c", _UFUNCS, order], capture_output=True, text=True, env=env,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    got = json.loads(proc.stdout.splitlines()[-1])
+    assert got["package_before"] is False, "importing the pipeline imported the scipy.special package"
+    assert all(got["same"].values()) and len(got["same"]) == 6, got["same"]
+    assert got["complete"] and got["consistency"], got
+    assert got.get("other", True) is True, got
+
+
 @pytest.mark.parametrize("name", list(_cases()))
 def test_a_localization_keeps_and_allocates_no_image(name, footprints):
     """Issue 21's memory target (peak RSS of localize on a 20-slice 256 x 256 volume <= 150 MB,
@@ -306,10 +348,15 @@ def test_the_matchers_written_out_products_are_einsums_bit_for_bit():
 #: trees, Delaunay and scipy.linalg cost about 0.1 s of CPU), the other image readers'
 #: libraries, scipy's statistics and optimizers, the detectors' fallbacks
 #: (scikit-image, scipy.ndimage: a clean phantom never needs them) and the plotting stack.
+#: scipy.special's array-API layer is off it too (zframe.scipy_ufuncs loads the compiled
+#: functions alone: the package itself cost 0.15 s of CPU, numpy.f2py, numpy.testing and
+#: unittest among it); the exact name "scipy.special" is checked below.
 NOT_ON_THE_CLI_PATH = ("scipy.spatial", "scipy.linalg", "scipy.stats", "scipy.optimize", "scipy.ndimage",
                        "skimage", "matplotlib", "nibabel", "nrrd", "zframe.qa", "zframe.figures",
                        "zframe.phantom", "zframe.bench", "zframe.scanner", "zframe.calibration",
-                       "zframe.tracking.tracker", "zframe.tracking.replay")
+                       "zframe.tracking.tracker", "zframe.tracking.replay",
+                       "scipy._lib._array_api", "scipy._lib.array_api_compat", "scipy.special._support_alternative_backends",
+                       "numpy.f2py", "numpy.testing", "unittest")
 
 
 def test_zframe_localize_of_the_demo_series_imports_only_what_it_needs(tmp_path):
@@ -331,6 +378,7 @@ def test_zframe_localize_of_the_demo_series_imports_only_what_it_needs(tmp_path)
     lps = [float(v) for v in proc.stdout.split("about LPS x, y, z (DICOM):")[1].split("\n")[0].split()]
     assert np.allclose(lps, rotation_angles_deg(ph.frame_to_lps.rotation), atol=0.05), lps
     loaded = [m for m in got["modules"] if any(m == bad or m.startswith(bad + ".") for bad in NOT_ON_THE_CLI_PATH)]
+    assert "scipy.special" not in got["modules"], "zframe localize of a DICOM series imported the scipy.special package"
     assert loaded == [], f"zframe localize of a DICOM series imported {loaded}"
 
 

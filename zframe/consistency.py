@@ -69,7 +69,7 @@ from dataclasses import dataclass
 from functools import partial
 
 import numpy as np
-from scipy.special import fdtrc  # the F distribution's upper tail (scipy.stats.f.sf)
+from .scipy_ufuncs import fdtrc  # the F distribution's upper tail (scipy.stats.f.sf)
 
 from .geometry import FrameModel
 from .observations import Observations
@@ -582,7 +582,7 @@ def outside_confidence(frame: FrameModel, obs: Observations, pose: RigidTransfor
     region, as :func:`zframe.uncertainty.pose_uncertainty` measures it on these centres
     (Mahalanobis distance against the chi-square quantile of 6 degrees)? True when
     that covariance cannot be had."""
-    from scipy.special import chdtri  # scipy.stats.chi2.isf
+    from .scipy_ufuncs import chdtri  # scipy.stats.chi2.isf
 
     from .uncertainty import pose_uncertainty
 

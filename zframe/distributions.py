@@ -17,7 +17,7 @@ included (``sf = 1`` there), checked by tests/test_footprint.py.
 from __future__ import annotations
 
 import numpy as np
-from scipy.special import chdtrc, fdtrc
+from .scipy_ufuncs import chdtrc, fdtrc  # scipy.special's own ufuncs
 
 __all__ = ["chi2_sf", "f_sf"]
 

@@ -336,7 +336,7 @@ def _sobol_sample() -> np.ndarray:
 @lru_cache(maxsize=1)
 def _normal_samples_sq() -> np.ndarray:
     """Squares of a fixed (N, 3) quasi-random standard normal sample."""
-    from scipy.special import ndtri  # scipy.stats.norm.ppf, without importing scipy.stats
+    from .scipy_ufuncs import ndtri  # scipy.stats.norm.ppf, without importing scipy.stats
 
     z = ndtri(np.clip(_sobol_sample(), 1e-12, 1 - 1e-12))
     out = z * z
@@ -934,7 +934,7 @@ def _estimated_scale_factor(dof: float, q: float = 0.95) -> float:
     """Widening of a 3D Gaussian ``q`` bound whose covariance was estimated with ``dof``
     degrees of freedom: ``sqrt(3 F_q(3, dof) / chi2_q(3))`` (the prediction bound of an
     isotropic error with an estimated scale; 1 for ``dof`` = inf)."""
-    from scipy import special  # scipy.stats' f.ppf and chi2.ppf, without their overhead
+    from . import scipy_ufuncs as special  # scipy.stats' f.ppf and chi2.ppf, without their overhead
 
     if not np.isfinite(dof) or dof > 1e6:
         return 1.0

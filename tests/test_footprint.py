@@ -412,3 +412,32 @@ def test_the_summarys_euler_angles_are_scipys():
         assert np.allclose(Rotation.from_euler("xyz", mine, degrees=True).as_matrix(), m, atol=1e-12), angles
         d = (mine - scipy_deg(m) + 180) % 360 - 180
         assert np.abs(d).max() < 1e-6, (angles, mine, scipy_deg(m))
+
+
+_BLAS = r"""
+import json, os, sys
+from zframe.cli import main
+code = main(sys.argv[1:])
+import numpy  # noqa: F401
+print(json.dumps({"code": code, "blas": os.environ.get("OPENBLAS_NUM_THREADS")}))
+"""
+
+
+@pytest.mark.parametrize("user", [None, "2"])
+def test_a_fresh_zframe_process_runs_openblas_on_one_thread_unless_told(tmp_path, user):
+    """``zframe localize`` in a fresh process sets OpenBLAS to one thread before numpy is
+    imported (its idle threads spun beside the pipeline's small products: 0.25 s of CPU
+    on the demo, no wall time), and leaves a user's own OPENBLAS_NUM_THREADS alone."""
+    from zframe import phantom as P
+    from zframe.io import write_dicom_series
+
+    write_dicom_series(P.render(P.load_scenario("paper", n_slices=4), 0).volume, tmp_path / "dicom", uid_seed=0)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT)] + [p for p in [os.environ.get("PYTHONPATH")] if p]))
+    env.pop("OPENBLAS_NUM_THREADS", None)
+    if user is not None:
+        env["OPENBLAS_NUM_THREADS"] = user
+    proc = subprocess.run([sys.executable, "-c", _BLAS, "localize", str(tmp_path / "dicom")], capture_output=True,
+                          text=True, env=env, timeout=300)
+    got = json.loads(proc.stdout.splitlines()[-1])
+    assert got["code"] in (0, 1), proc.stderr[-3000:]
+    assert got["blas"] == (user or "1"), got

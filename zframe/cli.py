@@ -1199,7 +1199,17 @@ def _configure_zframe_log(verbose: bool) -> None:
     log.setLevel(logging.INFO if verbose else logging.WARNING)
 
 
+#: OpenBLAS's worker threads in a fresh zframe process: one. The pipeline's matrices are
+#: 6 x 6 to a few hundred rows, too small to share out, and OpenBLAS's idle threads spin
+#: beside each product: 0.25 s of CPU in ``zframe localize`` of the demo (0.64 s against
+#: 0.39 s, the same wall time, issue 21), taken from whatever else shares the machine.
+#: Set before numpy is imported, and only where the user has not set it.
+_BLAS_THREADS = ("OPENBLAS_NUM_THREADS", "1")
+
+
 def main(argv: list[str] | None = None) -> int:
+    if "numpy" not in sys.modules:  # a fresh process (a script or test that imported numpy keeps its own)
+        os.environ.setdefault(*_BLAS_THREADS)
     parser = _build_parser()
     args = parser.parse_args(argv)
     if not hasattr(args, "command_line"):

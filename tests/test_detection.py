@@ -442,6 +442,17 @@ def test_opencv_morphology_equals_scipy_ndimage():
         assert n - 1 == n_ref and np.array_equal(lab, ref)  # same numbering: the largest piece is the same
 
 
+def _stages_to_regions(img, spacing, method, p):
+    """``detect_slice``'s stages up to the merged regions, for the tests that check the
+    later ones: (geometry, maps, components, regions, batch)."""
+    img, spacing, r = D._check_inputs(img, spacing, 3.0, method)
+    g = D._geometry(img.shape, spacing, r, p)
+    maps = D._slice_maps(img, g, p)
+    comps = D._components(maps, p, [])
+    regions, batch = D._regions(comps, maps, g, p, [])
+    return g, maps, comps, D._merge_fragments(regions, g, p), batch
+
+
 def test_all_candidates_at_once_equal_one_by_one(several_slices):
     """The mosaic path of the regions gives, bit for bit, what the per-component path
     (:func:`zframe.detection._regions_of`) gives on each component."""
@@ -496,12 +507,7 @@ def test_all_candidates_measured_at_once_equal_their_own_patches(several_slices)
     p = DetectionParams()
     n = 0
     for img, spacing in several_slices:
-        img, spacing, r = D._check_inputs(img, spacing, 3.0, "centroid")
-        g = D._geometry(img.shape, spacing, r, p)
-        maps = D._slice_maps(img, g, p)
-        comps = D._components(maps, p, [])
-        regions, batch = D._regions(comps, maps, g, p, [])
-        regions = D._merge_fragments(regions, g, p)
+        g, maps, comps, regions, batch = _stages_to_regions(img, spacing, "centroid", p)
         labels = D._label_image(regions, comps, batch, maps, p)
         kept = D._select(regions, img.shape, g, p, [])
         blobs = D._measure(kept, labels, maps, g, p, "centroid")
@@ -715,12 +721,7 @@ def test_label_image_equals_drawing_every_candidate_in_order(several_slices):
         vol = phantom.render(phantom.load_scenario(name), seed=1).volume
         mixed += [(vol.voxels[k], vol.pixel_spacing_mm) for k in ks]
     for img, spacing in list(several_slices) + mixed:
-        img, spacing, r = D._check_inputs(img, spacing, 3.0, "flip")
-        g = D._geometry(img.shape, spacing, r, p)
-        maps = D._slice_maps(img, g, p)
-        comps = D._components(maps, p, [])
-        regions, batch = D._regions(comps, maps, g, p, [])
-        regions = D._merge_fragments(regions, g, p)
+        g, maps, comps, regions, batch = _stages_to_regions(img, spacing, "flip", p)
         cases.append((regions, comps, batch, maps))
         if regions and any(reg.comp < 0 for reg in regions):
             # The same candidates with a whole one copied in front as a part: it overlaps.

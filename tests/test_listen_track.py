@@ -429,7 +429,9 @@ def test_track_files_are_never_overwritten(make_node, node_log, moving, tmp_path
 
 def test_track_options_need_track(tmp_path, capsys):
     code = main(["listen", "--port", "0", "--out", str(tmp_path / "o"), "--track-igtl", "127.0.0.1:1"])
-    assert code == 2 and "need --track" in capsys.readouterr().err
+    assert code == 2 and "--track-igtl needs --track" in capsys.readouterr().err
+    code = main(["listen", "--port", "0", "--out", str(tmp_path / "o"), "--track", "--track-igtl", "nohost"])
+    assert code == 2 and "--track-igtl expects HOST:PORT" in capsys.readouterr().err  # the flag given, named
     code = main(["listen", "--port", "0", "--out", str(tmp_path / "o"), "--track", "--track-queue", "0"])
     assert code == 2 and "--track-queue must be an integer" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()

@@ -99,8 +99,8 @@ class IgtlAckError(IgtlError):
     one sent by more than :data:`ACK_TOLERANCE`. Do not move the robot on this pose."""
 
 
-def parse_host_port(text: str) -> tuple[str, int]:
-    """Split ``"HOST:PORT"`` (``--igtl`` argument) into ``(host, port)``.
+def parse_host_port(text: str, flag: str = "--igtl") -> tuple[str, int]:
+    """Split ``"HOST:PORT"`` (the argument of ``flag``, ``--igtl`` by default) into ``(host, port)``.
 
     IPv6 addresses go in brackets, ``"[::1]:18944"``.
 
@@ -125,23 +125,23 @@ def parse_host_port(text: str) -> tuple[str, int]:
     if raw.startswith("["):
         host, sep, rest = raw[1:].partition("]")
         if not sep or not rest.startswith(":"):
-            raise InputError(f"--igtl expects [IPV6]:PORT, {example}, got {text!r}")
+            raise InputError(f"{flag} expects [IPV6]:PORT, {example}, got {text!r}")
         port_text = rest[1:]
     else:
         host, sep, port_text = raw.rpartition(":")
         if not sep:
-            raise InputError(f"--igtl expects HOST:PORT, {example}, got {text!r}")
+            raise InputError(f"{flag} expects HOST:PORT, {example}, got {text!r}")
         if ":" in host:
-            raise InputError(f"--igtl: put an IPv6 address in brackets, [::1]:{DEFAULT_PORT}; "
+            raise InputError(f"{flag}: put an IPv6 address in brackets, [::1]:{DEFAULT_PORT}; "
                              f"got {text!r}")
     if not host:
-        raise InputError(f"--igtl: missing host before ':', {example}, got {text!r}")
+        raise InputError(f"{flag}: missing host before ':', {example}, got {text!r}")
     try:
         port = int(port_text)
     except ValueError:
-        raise InputError(f"--igtl: port must be an integer, {example}, got {text!r}") from None
+        raise InputError(f"{flag}: port must be an integer, {example}, got {text!r}") from None
     if not 1 <= port <= 65535:
-        raise InputError(f"--igtl: port must be in 1-65535, got {port} in {text!r}")
+        raise InputError(f"{flag}: port must be in 1-65535, got {port} in {text!r}")
     return host, port
 
 
@@ -723,7 +723,7 @@ def resolve_network_target(text: str, flag: str, timeout_s: float = RESOLVE_TIME
     Returns ``(host, port)`` as given (the connection resolves it again when it is made).
     Raises :class:`~zframe.errors.InputError` naming ``flag``.
     """
-    host, port = parse_host_port(text)  # an InputError naming the form expected
+    host, port = parse_host_port(text, flag)  # an InputError naming the flag and the form expected
     outcome: list = []
 
     def look_up():

@@ -1071,7 +1071,9 @@ def _track_config(args):
                                       ("--track-igtl-name", args.track_igtl_name != "ZFrameTrack")) if given]
     if not args.track:
         if extra:
-            raise InputError(f"{', '.join(extra)} {'needs' if len(extra) == 1 else 'need'} --track (tracking each received instance); add --track or leave {'it' if len(extra) == 1 else 'them'} out")
+            one = len(extra) == 1
+            raise InputError(f"{', '.join(extra)} {'needs' if one else 'need'} --track (tracking each received "
+                             f"instance); add --track or leave {'it' if one else 'them'} out")
         return None
     igtl = resolve_network_target(args.track_igtl, "--track-igtl") if args.track_igtl else None
     return TrackConfig(queue=args.track_queue, max_series=args.track_series, igtl=igtl,

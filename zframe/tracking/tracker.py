@@ -27,7 +27,8 @@ a fixed point at the refitted pose, no residual near the outlier threshold: the 
 and the update says ``settled`` with *that* pose: current, with this image (``slices``
 include it; ``pose_from`` is ``"warm refit, checks pending"``, ``pending`` names the
 image), its uncertainty the last full refit's (``uncertainty_from`` names its images:
-one image fewer, so slightly wider). ``localize``'s later stages on that fit
+without this image, so wider while the window grows, about the same once it is full).
+``localize``'s later stages on that fit
 (hypotheses, consistency, uncertainty, judge) run in :meth:`Tracker.refit` (the
 caller's idle time, after the answer went out) or at the start of the next update; when
 they pass (they do for every image of ``benchmarks/tracking_answer_first.py``) the
@@ -234,8 +235,9 @@ class TrackUpdate:
         Milliseconds per stage of this update.
     uncertainty_from : tuple of int
         With ``pending``: the images of the full refit whose uncertainty this is (the
-        last one, without the pending image: its covariance, slightly wider than the
-        window's with it); empty: the uncertainty is the pose's own.
+        last one, without the pending image: its covariance, wider than the window's
+        with it while the window grows, about the same once the window is full and the
+        new image replaced another); empty: the uncertainty is the pose's own.
     """
 
     index: int
